@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import FlightError
+from .errors import ConfigError, FlightError
 from .model import INPUT_NAMES, OUTPUT_NAMES, STATE_NAMES, STATE_UNITS
 from .params import PARAM_NAMES, PLUS_PAPER, QuadParams, RotorLayout, check_names
 
@@ -247,7 +247,10 @@ class Flight:
             raise FlightError(f"meta.input_kind {m.input_kind!r} is not one of {sorted(INPUT_KINDS)}")
         if m.state_source not in STATE_SOURCES:
             raise FlightError(f"meta.state_source {m.state_source!r} is not one of {sorted(STATE_SOURCES)}")
-        check_names(m.known_params.keys(), PARAM_NAMES, what="known parameter")
+        try:
+            check_names(m.known_params.keys(), PARAM_NAMES, what="known parameter")
+        except ConfigError as e:
+            raise FlightError(f"meta.known_params: {e}{where}") from None
         for k, v in m.noise.items():
             if k not in self._meas.columns and k not in STATE_NAMES:
                 raise FlightError(f"meta.noise names channel {k!r}, which is neither a measurement nor a state")
