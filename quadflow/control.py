@@ -13,8 +13,9 @@ Controller (:class:`Controller`, configured by the frozen :class:`ControllerConf
 3. **rate** P on the body rates -> angular acceleration -> torque ``J a + w x J w`` (+ yaw-acceleration
    feed-forward), using the controller's *own nominal* parameters, never the truth;
 4. **mixer**: the inverse of the layout's :meth:`~quadflow.params.RotorLayout.mixer_matrix` scaled by the
-   nominal ``b``, ``d``, ``k`` gives ``u_i^2``; yaw is given up first when a rotor would leave [0, 1], then the
-   squares are clipped to [0, 1] and ``u_i = sqrt(.)``.
+   nominal ``b``, ``d``, ``k`` gives ``u_i^2``; yaw is given up first when a rotor would leave [0.1, 0.99]
+   (yaw demand is also capped at ``yaw_accel_fraction`` of the yaw authority), then the squares are clipped to
+   [0, 1] and ``u_i = sqrt(.)``.
 
 Gains are scaled to the vehicle: the attitude bandwidth follows from the control authority (angular
 acceleration available around hover, per axis, from the nominal parameters and the layout), the position
@@ -47,15 +48,20 @@ from .model import GRAVITY
 from .params import PLUS_PAPER, QuadParams, RotorLayout
 
 __all__ = [
-    "DEFAULT_EXCITATION_NOTE", "MISSIONS", "Controller", "ControllerConfig", "Excitation", "Mission", "Reference",
+    "DEFAULT_EXCITATION_NOTE", "HOVER_STEPS", "MISSIONS", "PAPER", "Controller", "ControllerConfig", "Excitation",
+    "Mission", "Reference",
     "get_mission", "load_trajectory_csv", "mission_names", "random_quadrotor", "wrap_angle",
 ]
 
 DEFAULT_EXCITATION_NOTE = (
-    "No command excitation by default: the paper mission's figure-eight, yaw sweep and heave already excite roll, "
-    "pitch, yaw and heave through the closed loop; pass Excitation(...) to fly() to add a seeded multisine or "
-    "band-limited noise on the commands."
+    "No command excitation by default. The paper mission's figure-eight, yaw sweep and heave already excite "
+    "roll, pitch, yaw and heave through the closed loop, and added excitation did not improve identifiability: "
+    "the Cramer-Rao bound of the five groups (output error on x y z phi theta psi with the default noise, 1 s "
+    "windows with free initial states, Table 1) is 0.39 / 0.75 / 1.6 / 1.3 / 2.9 % without excitation and changes "
+    "by at most 4 % of those values with a 0.01-0.02 RMS multisine (0.5-8 Hz or 0.2-3 Hz) or band-limited noise "
+    "on the commands. Pass Excitation(...) to fly() to add it anyway (e.g. for a mission of your own)."
 )
+"""Why :func:`quadflow.sources.cosim.fly` adds no excitation unless asked (measured on this code)."""
 
 
 def wrap_angle(a: float) -> float:
@@ -138,15 +144,37 @@ def _sin(t: np.ndarray, amp: float, omega: float, t0: float) -> _Sig:
     return amp * np.sin(ph), amp * omega * np.cos(ph), -amp * omega**2 * np.sin(ph)
 
 
+def _window_integral(t: np.ndarray, t0: float, t1: float, ramp: float) -> _Sig:
+    """Integral of :func:`_window` from -inf to t (with its first two derivatives: the window and its slope)."""
+
+    def ramp_int(t0_: float) -> np.ndarray:
+        tau = np.clip((t - t0_) / ramp, 0.0, 1.0)
+        full = np.maximum(t - (t0_ + ramp), 0.0)
+        return ramp * (2.5 * tau**4 - 3.0 * tau**5 + tau**6) + full
+
+    w = _window(t, t0, t1, ramp)
+    return ramp_int(t0) - ramp_int(t1 - ramp), w[0], w[1]
+
+
+def _figure_eight(t: np.ndarray, t0: float, t1: float, ramp: float, amp: float) -> tuple[_Sig, _Sig]:
+    """A figure-eight ``x = amp sin(phi)``, ``y = amp/2 sin(2 phi)`` flown once between ``t0`` and ``t1``."""
+    w8 = 2.0 * math.pi / ((t1 - t0) - ramp)
+    ph, dph, ddph = (w8 * v for v in _window_integral(t, t0, t1, ramp))
+
+    def sinus(a: float, n: float) -> _Sig:
+        s, c = np.sin(n * ph), np.cos(n * ph)
+        return a * s, a * n * c * dph, a * n * (c * ddph - n * s * dph**2)
+
+    return sinus(amp, 1.0), sinus(0.5 * amp, 2.0)
+
+
 def _paper_reference(t: np.ndarray) -> tuple[_Sig, _Sig, _Sig, _Sig]:
-    # z: take-off 0 -> 1 m (0-2 s), climb 1 -> 2 m (2-3.5 s), heave +-0.3 m at 0.5 Hz (10.5-14.5 s).
+    # z: take-off 0 -> 1 m (0-2 s), climb 1 -> 2 m (2-3.5 s), heave +-0.25 m at 0.5 Hz (11.5-14.5 s).
     z = _add(_ramp(t, 0.0, 2.0, 0.0, 1.0), _ramp(t, 2.0, 3.5, 0.0, 1.0),
-             _mul(_window(t, 10.5, 14.5, 1.0), _sin(t, 0.3, 2.0 * math.pi * 0.5, 10.5)))
-    # figure-eight (3.5-11.5 s): x = A sin(w t), y = A/2 sin(2 w t), A = 1.5 m, period 8 s, smooth envelope.
-    w8 = 2.0 * math.pi / 8.0
-    env = _window(t, 3.5, 11.5, 1.5)
-    x = _mul(env, _sin(t, 1.5, w8, 3.5))
-    y = _mul(env, _sin(t, 0.75, 2.0 * w8, 3.5))
+             _mul(_window(t, 11.5, 14.5, 1.0), _sin(t, 0.25, 2.0 * math.pi * 0.5, 11.5)))
+    # figure-eight (3.5-11.5 s): x = A sin(phi(t)), y = A/2 sin(2 phi(t)), A = 1 m; the phase rate ramps smoothly
+    # from 0 to 2 pi / 6 s and back (2 s ramps), so the eight starts and ends at the centre at rest; flown once.
+    x, y = _figure_eight(t, 3.5, 11.5, 2.0, 1.0)
     # yaw sweep: 0 -> +60 deg (5.5-8 s) -> -60 deg (8-11.5 s) -> 0 (11.5-14 s), minimum-jerk segments.
     d60 = math.radians(60.0)
     psi = _add(_ramp(t, 5.5, 8.0, 0.0, d60), _ramp(t, 8.0, 11.5, 0.0, -2.0 * d60), _ramp(t, 11.5, 14.0, 0.0, d60))
@@ -219,8 +247,8 @@ PAPER = Mission(
     name="paper",
     duration=15.0,
     description="paper-like 15 s mission: take-off 0->1 m (0-2 s), climb to 2 m (2-3.5 s), figure-eight "
-    "x = 1.5 sin(2 pi t/8), y = 0.75 sin(4 pi t/8) (3.5-11.5 s), yaw sweep 0 -> +60 -> -60 -> 0 deg (5.5-14 s), "
-    "heave +-0.3 m at 0.5 Hz (10.5-14.5 s), hover to 15 s",
+    "x = sin(p), y = 0.5 sin(2 p) m flown once (3.5-11.5 s, phase rate ramped in and out over 2 s), yaw sweep "
+    "0 -> +60 -> -60 -> 0 deg (5.5-14 s), heave +-0.25 m at 0.5 Hz (11.5-14.5 s), hover to 15 s",
     build=_paper_reference,
 )
 
@@ -315,7 +343,8 @@ def load_trajectory_csv(path: str | os.PathLike[str]) -> Mission:
             try:
                 v = float(c)
             except ValueError:
-                raise ConfigError(f"trajectory file {p}, line {lineno}, column {col!r}: {c!r} is not a number") from None
+                raise ConfigError(f"trajectory file {p}, line {lineno}, column {col!r}: {c!r} is not a "
+                                  "number") from None
             if not math.isfinite(v):
                 raise ConfigError(f"trajectory file {p}, line {lineno}, column {col!r}: value {c!r} is not finite")
             vals.append(v)
@@ -457,6 +486,10 @@ class ControllerConfig:
         Tilt limit of the desired attitude [rad].
     min_thrust_accel
         Lower limit of the commanded vertical specific force as a fraction of g (never command free fall).
+    yaw_accel_fraction
+        The yaw loop asks for at most this fraction of the yaw angular acceleration available around hover
+        (yaw is the weakest axis; beyond it the yaw reference is followed late rather than driving rotors to 0
+        or 1).
     """
 
     nominal: QuadParams | None = None
@@ -464,19 +497,22 @@ class ControllerConfig:
     att_bandwidth: float | None = None
     yaw_bandwidth: float | None = None
     pos_bandwidth: float | None = None
-    authority_fraction: float = 0.5
-    angle_scale: float = 0.3
-    yaw_scale: float = 0.5
+    authority_fraction: float = 0.6
+    angle_scale: float = 0.1
+    yaw_scale: float = 0.3
     pos_ratio: float = 4.0
     pos_max: float = 2.0
-    z_integral: float = 0.15
+    z_integral: float = 0.4
     max_tilt: float = math.radians(35.0)
     min_thrust_accel: float = 0.2
+    yaw_accel_fraction: float = 0.7
 
     def __post_init__(self) -> None:
         if self.nominal is not None and not isinstance(self.nominal, QuadParams):
-            raise ConfigError(f"ControllerConfig.nominal must be a QuadParams or None, got {type(self.nominal).__name__}")
-        for nm in ("damping", "authority_fraction", "angle_scale", "yaw_scale", "pos_ratio", "pos_max", "max_tilt"):
+            raise ConfigError("ControllerConfig.nominal must be a QuadParams or None, got "
+                              f"{type(self.nominal).__name__}")
+        for nm in ("damping", "authority_fraction", "angle_scale", "yaw_scale", "pos_ratio", "pos_max", "max_tilt",
+                   "yaw_accel_fraction"):
             v = getattr(self, nm)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"ControllerConfig.{nm} must be a finite number > 0, got {v!r}")
@@ -561,8 +597,9 @@ class Controller:
         self._k_yaw = g["yaw_bandwidth"] / (2.0 * cfg.damping)
         self._k_yrate = 2.0 * cfg.damping * g["yaw_bandwidth"]
         self._tan_tilt = math.tan(cfg.max_tilt)
+        self._a3_max = cfg.yaw_accel_fraction * g["acc_max_yaw"]
         self._iz = 0.0
-        self._iz_max = 0.3 * GRAVITY
+        self._iz_max = 0.5 * GRAVITY
 
     # ------------------------------------------------------------------ gains
     def _compute_gains(self, C: np.ndarray) -> dict[str, float]:
@@ -609,7 +646,12 @@ class Controller:
         p = self.nominal
         kp, kd = self._kp_xy, self._kd_xy
         ez = rz - z
-        iz = self._iz + self._ki_z * ez * self.dt
+        evz = rvz - vz
+        # integrate a clipped error, and only while the vertical speed follows the reference: absorbs a
+        # thrust-coefficient error (a slowly varying offset) without winding up while a step is being flown
+        iz = self._iz
+        if -0.3 < evz < 0.3:
+            iz += self._ki_z * (ez if -0.2 < ez < 0.2 else (0.2 if ez > 0 else -0.2)) * self.dt
         if iz > self._iz_max:
             iz = self._iz_max
         elif iz < -self._iz_max:
@@ -618,7 +660,7 @@ class Controller:
         # desired specific force (world) = acceleration + g e3
         fx = rax + kp * (rx - x) + kd * (rvx - vx)
         fy = ray + kp * (ry - y) + kd * (rvy - vy)
-        fz = raz + kp * ez + kd * (rvz - vz) + iz + GRAVITY
+        fz = raz + kp * ez + kd * evz + iz + GRAVITY
         fzmin = self.config.min_thrust_accel * GRAVITY
         if fz < fzmin:
             fz = fzmin
@@ -638,12 +680,12 @@ class Controller:
         T = p.m * (fx * b3x + fy * b3y + fz * b3z)
         if T < 0.0:
             T = 0.0
-        # desired roll/pitch from the force direction and the reference yaw
+        # desired roll/pitch from the force direction in the *current* heading (a lagging yaw then does not
+        # misdirect the thrust)
         fn = math.sqrt(fx * fx + fy * fy + fz * fz)
-        spr, cpr = math.sin(rpsi), math.cos(rpsi)
-        a = (fx * spr - fy * cpr) / fn
+        a = (fx * sps - fy * cps) / fn
         phd = math.asin(a if -1.0 < a < 1.0 else (1.0 if a > 0 else -1.0))
-        thd = math.atan2(fx * cpr + fy * spr, fz)
+        thd = math.atan2(fx * cps + fy * sps, fz)
         # attitude loop -> desired Euler rates -> desired body rates (W = M^-1)
         dph = self._k_att * (phd - ph)
         dth = self._k_att * (thd - th)
@@ -656,10 +698,15 @@ class Controller:
         a1 = self._k_rate * (wd1 - w1)
         a2 = self._k_rate * (wd2 - w2)
         a3 = self._k_yrate * (wd3 - w3) + cph * cth * rddpsi
+        if a3 > self._a3_max:  # yaw is the weakest axis: ask for at most a fraction of its authority
+            a3 = self._a3_max
+        elif a3 < -self._a3_max:
+            a3 = -self._a3_max
         t1 = jx * a1 + (jz - jy) * w2 * w3
         t2 = jy * a2 + (jx - jz) * w1 * w3
         t3 = jz * a3 + (jy - jx) * w1 * w2
-        # mixer: u^2 = C [T, t1, t2, t3]; give up yaw first, then clip
+        # mixer: u^2 = C [T, t1, t2, t3]; give up yaw first (keeping u^2 inside [0.01, 0.98], i.e. u in
+        # [0.1, 0.99], so that a yaw demand alone never drives a rotor to a limit), then clip to [0, 1]
         c = self._C
         q0 = c[0][0] * T + c[0][1] * t1 + c[0][2] * t2
         q1 = c[1][0] * T + c[1][1] * t1 + c[1][2] * t2
@@ -669,12 +716,12 @@ class Controller:
         k = 1.0
         for qb, qy in ((q0, y0), (q1, y1), (q2, y2), (q3, y3)):
             v = qb + qy
-            if v > 1.0 and qy > 0.0:
-                lim = (1.0 - qb) / qy
+            if v > 0.98 and qy > 0.0:
+                lim = (0.98 - qb) / qy
                 if lim < k:
                     k = lim if lim > 0.0 else 0.0
-            elif v < 0.0 and qy < 0.0:
-                lim = -qb / qy
+            elif v < 0.01 and qy < 0.0:
+                lim = (0.01 - qb) / qy
                 if lim < k:
                     k = lim if lim > 0.0 else 0.0
         out = []

@@ -18,8 +18,8 @@
  *   drag_x/y/z > 0  linear drag per unit mass in the WORLD frame: v' -= drag .* v   [1/s].
  *   ground_contact  a flat ground at z = z_ground: after every RK4 substep that ends below the ground, or on it
  *                   while moving down, the vehicle is put on the ground: z = z_ground, velocities and body rates
- *                   zero, Euler angles kept at their values before the substep (it can neither sink nor tilt
- *                   through the ground). It leaves the ground as soon as the thrust lifts it. Output on_ground.
+ *                   zero, x, y and the Euler angles kept at their values before the substep (it can neither sink
+ *                   nor slide, tilt or turn on the ground). It leaves the ground as soon as the thrust lifts it. Output on_ground.
  *
  * doStep integrates the communication step H with n = ceil(H / step_size) equal classical RK4 substeps of
  * h = H / n (so h = min(step_size, H) when H <= step_size), commands held (zero-order hold).
@@ -741,16 +741,17 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     zg = in->v.r[VR_Z_GROUND];
     ground = in->v.bo[VR_ON_GROUND] ? 1 : 0;
     for (j = 0; j < n; j++) {
-        double ang[3];
-        ang[0] = s[6];
-        ang[1] = s[7];
-        ang[2] = s[8];
+        double before[NS];
+        memcpy(before, s, sizeof before);
         rk4(&k, s, u, h);
         if (in->v.bo[VR_GROUND_CONTACT]) {
             if (s[2] < zg || (s[2] <= zg && s[5] <= 0.0)) {
+                /* resting on the ground: horizontal position and attitude as before the substep, at rest */
+                s[0] = before[0];
+                s[1] = before[1];
                 s[2] = zg;
                 for (i = 3; i < 6; i++) s[i] = 0.0;
-                for (i = 0; i < 3; i++) s[6 + i] = ang[i];
+                for (i = 6; i < 9; i++) s[i] = before[i];
                 for (i = 9; i < 12; i++) s[i] = 0.0;
                 ground = 1;
             } else {

@@ -1,0 +1,1232 @@
+"""Extended Kalman filter identification (paper Section 3.1, eqs. 10-14; DESIGN.md §3).
+
+The filter runs on an *augmented* state ``x = [s, z]`` (shape (12 + p,)): the 12 model states ``s``
+(:data:`quadflow.model.STATE_NAMES`, world z-up / body FLU, SI units) and ``p`` unknown parameters as random walks,
+estimated as logarithms ``z = log(param)`` so that they stay positive by construction.
+
+What is estimated
+-----------------
+- **Anchored (the paper's case)**: when the known parameters determine every physical parameter (m and d known,
+  :func:`quadflow.identify.base.determined`), ``z`` holds the logs of the unknown physical parameters (with m, d
+  known: Jx, Jy, Jz, b, k, a 17-state filter). The groups follow exactly: ``log(theta) = L_u z + L_k log(known)``
+  with the constant exponent matrix of :data:`quadflow.params.GROUP_NAMES` (``theta = b/m, d b/Jx, ...``).
+- **No anchors**: ``z`` holds the logs of the five identifiable groups (17 states too); physical parameters are
+  reported only where the anchors determine them (``make_result`` applies the identifiability rules).
+
+Default anchors: ``known`` if given; else ``flight.meta.known_params``; else, for a simulation with
+``meta.true_params``, m and d from the truth as in the paper (the result message says so).
+
+Transition and Jacobians
+------------------------
+``s_{k+1} = F(s_k, u_k, theta(z_k))`` with the command ``u_k`` held over ``[t_k, t_k + dt)``. ``F`` is one classical
+RK4 step of :meth:`quadflow.model.QuadModel.f` (default) or the paper's first-order (explicit Euler) step
+(``EKFConfig(discretization="euler")``). The transition Jacobian ``Phi = dF/dx`` (n, n) is *exact*: the analytic
+``A = df/ds`` and ``G = df/dtheta`` of :meth:`QuadModel.jacobians` are chained through the four RK4 stages
+(``dk_i/dx = A_i (E + c_i h dk_{i-1}/dx) + G_i dtheta/dz``) - no finite differences anywhere in the loop.
+First-order Euler at 100 Hz biases the estimates (its local error is O(dt^2) against data from a smooth plant):
+on the paper scenario by about 0.4 % (Jy) at the default process noise and by 1.1-1.5 % (Jx, Jy, Jz, k) once the
+process noise is small enough not to hide it (benchmarks/results/ekf.md), which is why RK4 is the default.
+
+Measurement model: the observed channels are states (``h(x) = H x`` with ``H`` a selection matrix, exact and
+linear): by default ``x y z phi theta psi`` plus the gyro ``w1 w2 w3`` when the flight measures them. ``R`` is
+diagonal from ``flight.meta.noise`` (overrides: ``EKFConfig.meas_noise``). The yaw innovation is wrapped to
+[-pi, pi) so that a measured yaw that wraps around does not look like a 2 pi jump (the state's yaw stays
+continuous).
+
+Backends
+--------
+The whole filter loop runs in one compiled function when numba is installed (``backend="auto"`` or ``"numba"``);
+otherwise (or with ``backend="numpy"``) a pure-numpy loop that calls :meth:`QuadModel.f` / :meth:`QuadModel.jacobians`
+themselves runs the same algorithm. Both give the same estimates to round-off (tests hold them to 1e-9) and the
+numba kernel's dynamics are held equal to :class:`QuadModel` to 1e-12 by the tests.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import scipy.linalg as sla
+from scipy import stats
+
+from ..errors import ConfigError, IdentificationError, QuadflowError
+from ..flight import Flight
+from ..model import OUTPUT_NAMES, STATE_NAMES, QuadModel
+from ..params import GROUP_NAMES, PARAM_NAMES, TABLE1, check_names
+from .base import (
+    _LOG_GROUPS,
+    IdentificationResult,
+    Prior,
+    check_flight,
+    determined,
+    make_result,
+    model_for,
+    physical_from_groups,
+)
+
+try:  # optional accelerator: the same algorithm compiled; pure-numpy fallback below
+    import numba as _numba
+
+    HAVE_NUMBA = True
+    _jit = _numba.njit(cache=True, nogil=True)
+except ImportError:  # pragma: no cover - depends on the environment
+    _numba = None
+    HAVE_NUMBA = False
+
+    def _jit(fn: Any) -> Any:
+        return fn
+
+
+GYRO_CHANNELS: tuple[str, ...] = ("w1", "w2", "w3")
+_WRAP_CHANNELS = ("psi",)
+_TWO_PI = 2.0 * math.pi
+
+
+# ====================================================================================================== config
+@dataclass(frozen=True)
+class EKFConfig:
+    """Settings of the EKF identifier (frozen; unknown keywords are errors).
+
+    Process noise is continuous-time white noise, given as a standard deviation per square-root second on each
+    state block; the per-step covariance is ``Q = diag(q**2) * dt``.
+
+    Attributes
+    ----------
+    discretization
+        "rk4" (default: one classical RK4 step per sample, Jacobian exact through the stages) or "euler" (the
+        paper's first-order step; biased at 100 Hz, kept for comparison).
+    channels
+        Observed state channels; None: ``x y z phi theta psi`` plus ``w1 w2 w3`` where the flight measures them.
+    meas_noise
+        Measurement noise sigma per channel (channel unit), overriding ``flight.meta.noise``.
+    q_pos, q_vel, q_att, q_rate
+        Process-noise densities of position [m/sqrt(s)], velocity [m/s/sqrt(s)], Euler angles [rad/sqrt(s)] and
+        body rates [rad/s/sqrt(s)]. They stand for model error (unmodelled forces and torques, discretisation and
+        linearisation error). Defaults: ``q_vel = q_rate = 1e-3``, a white acceleration of about 0.01 m/s^2
+        (rad/s^2) RMS over the 50 Hz band of 100 Hz data; position and angle only integrate velocity and rate
+        (1e-4). Chosen as the *smallest* density for which the parameter errors stay consistent with the
+        reported sigma (normalised-error RMS <= 1) on model-exact simulations held out from the benchmark
+        (seeds 100-109 of the paper mission): 1e-4 makes the filter over-confident (error/sigma RMS 1.4-2.6,
+        linearisation error), 1e-2 wastes information (errors ~2x larger). Real logs (wind, drag, motor lag)
+        need larger values: the NIS check says when they are too small.
+    q_param
+        Random-walk density of the log-parameters [1/sqrt(s)]. The physical parameters are constant over a
+        mission; the random walk only keeps the filter from becoming over-confident through linearisation
+        error. 1e-4 allows a 0.04 % drift over 15 s, well below what 15 s of data determine.
+    initial_rel_std
+        Relative standard deviation of the initial parameter guess (std of the log-parameter), default 0.3 (30 %).
+    vel_std0, rate_std0
+        Initial standard deviation of velocities [m/s] and body rates [rad/s] (estimated from the first
+        measurements).
+    init_window
+        Duration [s] of the start of the record used to initialise velocities and rates (a straight-line fit).
+    use_lsq
+        Take the initial parameter guess from the least-squares baseline (:mod:`quadflow.identify.lsq`) where
+        ``initial`` does not give it; fall back to ``nominal`` if that is unavailable or fails.
+    nominal
+        Fallback initial guess (physical names or group names); None: the paper's Table 1 groups with ``b/m``
+        replaced by the hover value ``g / mean(sum u_i^2)`` of the flight.
+    smoother
+        Run a Rauch-Tung-Striebel smoother after the filter (offline use): the reported states are smoothed.
+        The parameter estimate is the final filtered one, which is also the smoothed estimate at the last
+        sample (for constant parameters the smoothed parameter trajectory is flat at that value).
+    backend
+        "auto" (numba when installed, else numpy), "numba" or "numpy".
+    small_angle
+        Use the model's small-angle kinematics (M = I).
+    nis_alpha
+        Significance level of the two-sided chi-square test of the mean NIS.
+    conv_max_rel_std
+        Converged only if every estimated parameter's final relative std is below this.
+    conv_shrink
+        ... and has shrunk below this fraction of its initial std (the data informed it).
+    conv_tail
+        Fraction of the record at the end whose parameter trajectory must be stable.
+    conv_drift_sigma
+        Stable: over the tail, ``|z(t) - z_final| <= conv_drift_sigma * std(t)`` for every parameter.
+    require_nis
+        Converged only if the NIS is consistent (chi-square test).
+    """
+
+    discretization: str = "rk4"
+    channels: tuple[str, ...] | None = None
+    meas_noise: Mapping[str, float] = field(default_factory=dict)
+    q_pos: float = 1e-4
+    q_vel: float = 1e-3
+    q_att: float = 1e-4
+    q_rate: float = 1e-3
+    q_param: float = 1e-4
+    initial_rel_std: float = 0.3
+    vel_std0: float = 0.5
+    rate_std0: float = 0.5
+    init_window: float = 0.1
+    use_lsq: bool = True
+    nominal: Mapping[str, float] | None = None
+    smoother: bool = False
+    backend: str = "auto"
+    small_angle: bool = False
+    nis_alpha: float = 0.01
+    conv_max_rel_std: float = 0.1
+    conv_shrink: float = 0.5
+    conv_tail: float = 0.2
+    conv_drift_sigma: float = 4.0
+    require_nis: bool = True
+
+    def __post_init__(self) -> None:
+        if self.discretization not in ("rk4", "euler"):
+            raise ConfigError(f"EKFConfig.discretization must be 'rk4' or 'euler', got {self.discretization!r}")
+        if self.backend not in ("auto", "numba", "numpy"):
+            raise ConfigError(f"EKFConfig.backend must be 'auto', 'numba' or 'numpy', got {self.backend!r}")
+        if self.backend == "numba" and not HAVE_NUMBA:
+            raise ConfigError("EKFConfig.backend='numba' but numba is not installed (pip install numba), "
+                              "or use backend='auto'/'numpy'")
+        if self.channels is not None:
+            ch = tuple(self.channels)
+            check_names(ch, STATE_NAMES, what="EKF channel")
+            if len(ch) == 0 or len(set(ch)) != len(ch):
+                raise ConfigError(f"EKFConfig.channels must be distinct state names, got {ch}")
+            object.__setattr__(self, "channels", ch)
+        check_names(self.meas_noise.keys(), STATE_NAMES, what="EKFConfig.meas_noise channel")
+        for k, v in self.meas_noise.items():
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"EKFConfig.meas_noise[{k!r}] must be a finite number > 0, got {v!r}")
+        object.__setattr__(self, "meas_noise", dict(self.meas_noise))
+        for name in ("q_pos", "q_vel", "q_att", "q_rate", "q_param"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"EKFConfig.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("initial_rel_std", "vel_std0", "rate_std0", "init_window", "conv_max_rel_std",
+                     "conv_drift_sigma"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"EKFConfig.{name} must be a finite number > 0, got {v!r}")
+        for name in ("nis_alpha", "conv_shrink", "conv_tail"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v < 1):
+                raise ConfigError(f"EKFConfig.{name} must lie in (0, 1), got {v!r}")
+        if self.nominal is not None:
+            check_names(self.nominal.keys(), PARAM_NAMES + GROUP_NAMES, what="EKFConfig.nominal parameter")
+            for k, v in self.nominal.items():
+                if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                    raise ConfigError(f"EKFConfig.nominal[{k!r}] must be a finite number > 0, got {v!r}")
+            object.__setattr__(self, "nominal", dict(self.nominal))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["channels"] = None if self.channels is None else list(self.channels)
+        return d
+
+
+# ====================================================================================================== spec
+@dataclass(frozen=True)
+class AugmentedSpec:
+    """What the augmented filter estimates (derived from the anchors; immutable).
+
+    Attributes
+    ----------
+    names
+        Names of the estimated log-quantities, ``p`` entries (physical names or group names).
+    physical
+        True when ``names`` are physical parameters (anchored case), False for groups.
+    Lu
+        (5, p) exponents: ``log(theta) = Lu @ z + c``.
+    c
+        (5,) constant part from the known anchors.
+    known
+        The anchors.
+    """
+
+    names: tuple[str, ...]
+    physical: bool
+    Lu: np.ndarray
+    c: np.ndarray
+    known: Mapping[str, float]
+
+    @classmethod
+    def build(cls, known: Mapping[str, float]) -> AugmentedSpec:
+        det = determined(known)
+        if all(det.values()):
+            unk = tuple(p for p in PARAM_NAMES if p not in known)
+            if not unk:
+                raise ConfigError("every parameter is given as known: there is nothing for the EKF to estimate")
+            ui = [PARAM_NAMES.index(p) for p in unk]
+            ki = [PARAM_NAMES.index(p) for p in PARAM_NAMES if p in known]
+            Lu = _LOG_GROUPS[:, ui].copy()
+            c = _LOG_GROUPS[:, ki] @ np.log([float(known[p]) for p in PARAM_NAMES if p in known])
+            return cls(unk, True, np.ascontiguousarray(Lu), np.ascontiguousarray(c), dict(known))
+        return cls(GROUP_NAMES, False, np.eye(5), np.zeros(5), dict(known))
+
+    @property
+    def n_par(self) -> int:
+        return len(self.names)
+
+    def theta(self, z: np.ndarray) -> np.ndarray:
+        """Groups (5,) from the log-parameters ``z`` (p,)."""
+        return np.exp(self.Lu @ z + self.c)
+
+
+# ====================================================================================================== numba kernel
+# The dynamics below mirror QuadModel.f and QuadModel.jacobians line by line (same expressions, same order) so
+# that the compiled filter is the same algorithm; tests/test_ekf.py holds them equal to 1e-12.
+@_jit
+def _k_fjac(s, u, th, mix, gravity, small_angle, fo, A, G):  # pragma: no cover - compiled
+    bm = th[0]
+    gx = th[1]
+    gy = th[2]
+    gz = th[3]
+    rz = th[4]
+    vx = s[3]
+    vy = s[4]
+    vz = s[5]
+    ph = s[6]
+    th_ = s[7]
+    ps = s[8]
+    w1 = s[9]
+    w2 = s[10]
+    w3 = s[11]
+    sph = math.sin(ph)
+    cph = math.cos(ph)
+    sth = math.sin(th_)
+    cth = math.cos(th_)
+    sps = math.sin(ps)
+    cps = math.cos(ps)
+    mixed = np.zeros(4)
+    for r in range(4):
+        acc = 0.0
+        for i in range(4):
+            c = mix[r, i]
+            qi = u[i] * u[i]
+            if c == 1.0:
+                acc = acc + qi
+            elif c == -1.0:
+                acc = acc - qi
+            elif c != 0.0:
+                acc = acc + c * qi
+        mixed[r] = acc
+    U = mixed[0]
+    tx = mixed[1]
+    ty = mixed[2]
+    tz = mixed[3]
+    a = bm * U
+    r0 = cph * sth * cps + sph * sps
+    r1 = cph * sth * sps - sph * cps
+    r2 = cph * cth
+    fo[0] = vx
+    fo[1] = vy
+    fo[2] = vz
+    fo[3] = r0 * a
+    fo[4] = r1 * a
+    fo[5] = cph * cth * a - gravity
+    A[:, :] = 0.0
+    G[:, :] = 0.0
+    A[0, 3] = 1.0
+    A[1, 4] = 1.0
+    A[2, 5] = 1.0
+    A[3, 6] = (-sph * sth * cps + cph * sps) * a
+    A[3, 7] = cph * cth * cps * a
+    A[3, 8] = (-cph * sth * sps + sph * cps) * a
+    A[4, 6] = (-sph * sth * sps - cph * cps) * a
+    A[4, 7] = cph * cth * sps * a
+    A[4, 8] = (cph * sth * cps + sph * sps) * a
+    A[5, 6] = -sph * cth * a
+    A[5, 7] = -cph * sth * a
+    G[3, 0] = r0 * U
+    G[4, 0] = r1 * U
+    G[5, 0] = r2 * U
+    if small_angle:
+        fo[6] = w1
+        fo[7] = w2
+        fo[8] = w3
+        A[6, 9] = 1.0
+        A[7, 10] = 1.0
+        A[8, 11] = 1.0
+    else:
+        tth = sth / cth
+        q = sph * w2 + cph * w3
+        fo[6] = w1 + tth * q
+        fo[7] = cph * w2 - sph * w3
+        fo[8] = q / cth
+        dq = cph * w2 - sph * w3
+        A[6, 6] = tth * dq
+        A[6, 7] = q / cth**2
+        A[6, 9] = 1.0
+        A[6, 10] = sph * tth
+        A[6, 11] = cph * tth
+        A[7, 6] = -sph * w2 - cph * w3
+        A[7, 10] = cph
+        A[7, 11] = -sph
+        A[8, 6] = dq / cth
+        A[8, 7] = q * sth / cth**2
+        A[8, 10] = sph / cth
+        A[8, 11] = cph / cth
+    jy_jx = gx / gy
+    c1 = jy_jx - rz
+    c2 = (rz - 1.0) / jy_jx
+    c3 = (1.0 - jy_jx) / rz
+    fo[9] = c1 * w2 * w3 + gx * tx
+    fo[10] = c2 * w1 * w3 + gy * ty
+    fo[11] = c3 * w1 * w2 + gz * tz
+    A[9, 10] = c1 * w3
+    A[9, 11] = c1 * w2
+    A[10, 9] = c2 * w3
+    A[10, 11] = c2 * w1
+    A[11, 9] = c3 * w2
+    A[11, 10] = c3 * w1
+    d1x = 1.0 / gy
+    d1y = -gx / gy**2
+    d1z = -1.0
+    d2x = -(rz - 1.0) * gy / gx**2
+    d2y = (rz - 1.0) / gx
+    d2z = gy / gx
+    d3x = -1.0 / (gy * rz)
+    d3y = gx / (gy**2 * rz)
+    d3z = -(1.0 - jy_jx) / rz**2
+    p23 = w2 * w3
+    p13 = w1 * w3
+    p12 = w1 * w2
+    G[9, 1] = d1x * p23 + tx
+    G[9, 2] = d1y * p23
+    G[9, 4] = d1z * p23
+    G[10, 1] = d2x * p13
+    G[10, 2] = d2y * p13 + ty
+    G[10, 4] = d2z * p13
+    G[11, 1] = d3x * p12
+    G[11, 2] = d3y * p12
+    G[11, 4] = d3z * p12
+    G[11, 3] = tz
+
+
+@_jit
+def _k_transition(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi):  # pragma: no cover - compiled
+    """Augmented transition: xn = F(x), Phi = dF/dx (exact)."""
+    n = x.shape[0]
+    npar = n - 12
+    th = np.empty(5)
+    for i in range(5):
+        acc = cvec[i]
+        for j in range(npar):
+            acc += Lu[i, j] * x[12 + j]
+        th[i] = math.exp(acc)
+    Gz = np.empty((5, npar))
+    for i in range(5):
+        for j in range(npar):
+            Gz[i, j] = th[i] * Lu[i, j]
+    s = x[:12].copy()
+    fo = np.empty(12)
+    A = np.empty((12, 12))
+    G = np.empty((12, 5))
+    GG = np.empty((12, npar))
+    Phi[:, :] = 0.0
+    for i in range(n):
+        Phi[i, i] = 1.0
+    if not rk4:
+        _k_fjac(s, u, th, mix, gravity, small_angle, fo, A, G)
+        GG[:, :] = G @ Gz
+        for i in range(12):
+            xn[i] = s[i] + dt * fo[i]
+            for j in range(12):
+                Phi[i, j] += dt * A[i, j]
+            for j in range(npar):
+                Phi[i, 12 + j] = dt * GG[i, j]
+        for j in range(npar):
+            xn[12 + j] = x[12 + j]
+        return
+    h = dt
+    ksum = np.zeros(12)
+    Dsum = np.zeros((12, n))
+    Dprev = np.zeros((12, n))
+    Ds = np.zeros((12, n))
+    st = s.copy()
+    coef = (0.0, 0.5, 0.5, 1.0)
+    wgt = (1.0, 2.0, 2.0, 1.0)
+    kprev = np.zeros(12)
+    for stage in range(4):
+        cst = coef[stage]
+        if stage > 0:
+            for i in range(12):
+                st[i] = s[i] + cst * h * kprev[i]
+            # dS/dx = E + c h Dprev
+            for i in range(12):
+                for j in range(n):
+                    Ds[i, j] = cst * h * Dprev[i, j]
+                Ds[i, i] += 1.0
+        _k_fjac(st, u, th, mix, gravity, small_angle, fo, A, G)
+        GG[:, :] = G @ Gz
+        if stage == 0:
+            for i in range(12):
+                for j in range(12):
+                    Dprev[i, j] = A[i, j]
+                for j in range(npar):
+                    Dprev[i, 12 + j] = GG[i, j]
+        else:
+            Dnew = A @ Ds
+            for i in range(12):
+                for j in range(npar):
+                    Dnew[i, 12 + j] += GG[i, j]
+            Dprev[:, :] = Dnew
+        w = wgt[stage]
+        for i in range(12):
+            kprev[i] = fo[i]
+            ksum[i] += w * fo[i]
+            for j in range(n):
+                Dsum[i, j] += w * Dprev[i, j]
+    for i in range(12):
+        xn[i] = s[i] + (h / 6.0) * ksum[i]
+        for j in range(n):
+            Phi[i, j] += (h / 6.0) * Dsum[i, j]
+    for j in range(npar):
+        xn[12 + j] = x[12 + j]
+
+
+@_jit
+def _k_chol(S, L):  # pragma: no cover - compiled
+    """Cholesky S = L L' (lower); returns False if S is not positive definite."""
+    m = S.shape[0]
+    L[:, :] = 0.0
+    for j in range(m):
+        acc = S[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if not (acc > 0.0):
+            return False
+        L[j, j] = math.sqrt(acc)
+        for i in range(j + 1, m):
+            acc = S[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / L[j, j]
+    return True
+
+
+@_jit
+def _k_cho_solve(L, B, X):  # pragma: no cover - compiled
+    """Solve (L L') X = B for X (B, X: (m, r))."""
+    m = L.shape[0]
+    r = B.shape[1]
+    for c in range(r):
+        for i in range(m):  # forward
+            acc = B[i, c]
+            for k in range(i):
+                acc -= L[i, k] * X[k, c]
+            X[i, c] = acc / L[i, i]
+        for i in range(m - 1, -1, -1):  # backward
+            acc = X[i, c]
+            for k in range(i + 1, m):
+                acc -= L[k, i] * X[k, c]
+            X[i, c] = acc / L[i, i]
+
+
+@_jit
+def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small_angle, rk4, store,
+              X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast):  # pragma: no cover - compiled
+    """The whole EKF loop; returns (step where it failed or 0, failure code, log-likelihood)."""
+    N = Y.shape[0]
+    n = x0.shape[0]
+    m = obs.shape[0]
+    x = x0.copy()
+    P = P0.copy()
+    xn = np.empty(n)
+    Phi = np.empty((n, n))
+    S = np.empty((m, m))
+    L = np.empty((m, m))
+    PHt = np.empty((n, m))
+    Kt = np.empty((m, n))
+    nu = np.empty(m)
+    nu2 = np.empty((m, 1))
+    sol = np.empty((m, 1))
+    IKH = np.empty((n, n))
+    loglik = 0.0
+    c2pi = m * math.log(2.0 * math.pi)
+    X[0] = x
+    for i in range(n):
+        Pdiag[0, i] = P[i, i]
+    if store:
+        Xp[0] = x
+        Pp[0] = P
+        Pf[0] = P
+    for k in range(1, N):
+        _k_transition(x, U[k - 1], Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi)
+        Pn = Phi @ P @ Phi.T
+        for i in range(n):
+            Pn[i, i] += Qd[i]
+        if store:
+            Phis[k - 1] = Phi
+            Xp[k] = xn
+            Pp[k] = Pn
+        # update: H selects the observed states
+        for a in range(m):
+            ia = obs[a]
+            v = Y[k, a] - xn[ia]
+            if wrap[a]:
+                v = (v + math.pi) % (2.0 * math.pi) - math.pi
+            nu[a] = v
+            for b in range(m):
+                S[a, b] = Pn[ia, obs[b]]
+            S[a, a] += Rd[a]
+            for i in range(n):
+                PHt[i, a] = Pn[i, ia]
+        ok = _k_chol(S, L)
+        if not ok:
+            return k, 2, loglik
+        _k_cho_solve(L, PHt.T.copy(), Kt)  # Kt = S^-1 (P H')' ; K = Kt'
+        for a in range(m):
+            nu2[a, 0] = nu[a]
+        _k_cho_solve(L, nu2, sol)
+        nis = 0.0
+        logdet = 0.0
+        for a in range(m):
+            nis += nu[a] * sol[a, 0]
+            logdet += 2.0 * math.log(L[a, a])
+        NIS[k] = nis
+        loglik += -0.5 * (nis + logdet + c2pi)
+        for a in range(m):
+            Nu[k, a] = nu[a]
+        for i in range(n):
+            acc = 0.0
+            for a in range(m):
+                acc += Kt[a, i] * nu[a]
+            x[i] = xn[i] + acc
+        # Joseph form P = (I - K H) P (I - K H)' + K R K': unlike (I - K H) P it stays symmetric positive
+        # (semi)definite under round-off, which matters here: the parameter variances shrink by orders of
+        # magnitude and the short form loses positivity once they are near the round-off of the state block.
+        for i in range(n):
+            for j in range(n):
+                IKH[i, j] = 0.0
+            IKH[i, i] = 1.0
+            for a in range(m):
+                IKH[i, obs[a]] -= Kt[a, i]
+        Pn2 = IKH @ Pn @ IKH.T
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for a in range(m):
+                    acc += Kt[a, i] * Rd[a] * Kt[a, j]
+                Pn2[i, j] += acc
+        for i in range(n):
+            for j in range(i, n):
+                v = 0.5 * (Pn2[i, j] + Pn2[j, i])
+                P[i, j] = v
+                P[j, i] = v
+        X[k] = x
+        for i in range(n):
+            Pdiag[k, i] = P[i, i]
+        if store:
+            Pf[k] = P
+        for i in range(n):
+            if not math.isfinite(x[i]):
+                return k, 1, loglik
+    Plast[:, :] = P
+    return 0, 0, loglik
+
+
+# ====================================================================================================== numpy path
+def transition_numpy(model: QuadModel, x: np.ndarray, u: np.ndarray, spec: AugmentedSpec, dt: float,
+                     discretization: str = "rk4") -> tuple[np.ndarray, np.ndarray]:
+    """Augmented transition with :class:`QuadModel` itself: ``(x_next (n,), Phi = dF/dx (n, n))``.
+
+    ``x = [s (12), z (p)]``, command ``u`` (4,) held over the step of ``dt`` [s]. The Jacobian is exact: the
+    analytic ``A, G`` of :meth:`QuadModel.jacobians` chained through the RK4 stages (or Euler's one stage).
+    """
+    n = x.shape[0]
+    npar = n - 12
+    s = x[:12]
+    th = spec.theta(x[12:])
+    Gz = th[:, None] * spec.Lu
+    Phi = np.eye(n)
+    xn = x.copy()
+    E = np.eye(12, n)
+    if discretization == "euler":
+        k1 = model.f(0.0, s, u, th)
+        A, G = model.jacobians(s, u, th)
+        xn[:12] = s + dt * k1
+        Phi[:12, :12] += dt * A
+        Phi[:12, 12:] = dt * (G @ Gz)
+        return xn, Phi
+    h = dt
+    ksum = np.zeros(12)
+    Dsum = np.zeros((12, n))
+    kprev = np.zeros(12)
+    Dprev = np.zeros((12, n))
+    for stage, (cst, w) in enumerate(((0.0, 1.0), (0.5, 2.0), (0.5, 2.0), (1.0, 1.0))):
+        if stage == 0:
+            st = s
+            Ds = E
+        else:
+            st = s + cst * h * kprev
+            Ds = E + cst * h * Dprev
+        k = model.f(0.0, st, u, th)
+        A, G = model.jacobians(st, u, th)
+        D = A @ Ds
+        D[:, 12:] += G @ Gz
+        kprev, Dprev = k, D
+        ksum += w * k
+        Dsum += w * D
+    xn[:12] = s + (h / 6.0) * ksum
+    Phi[:12, :] += (h / 6.0) * Dsum
+    del npar
+    return xn, Phi
+
+
+def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarray, obs: np.ndarray,
+               wrap: np.ndarray, Rd: np.ndarray, x0: np.ndarray, P0: np.ndarray, Qd: np.ndarray, dt: float,
+               disc: str, store: bool, X: np.ndarray, Pdiag: np.ndarray, Nu: np.ndarray, NIS: np.ndarray,
+               Xp: np.ndarray, Pp: np.ndarray, Pf: np.ndarray, Phis: np.ndarray,
+               Plast: np.ndarray) -> tuple[int, int, float]:
+    """Pure-numpy EKF loop, the same algorithm as :func:`_k_filter` (the reference and the fallback)."""
+    N = Y.shape[0]
+    n = x0.shape[0]
+    m = obs.shape[0]
+    x = x0.copy()
+    P = P0.copy()
+    Rm = np.diag(Rd)
+    I = np.eye(n)
+    loglik = 0.0
+    c2pi = m * math.log(2.0 * math.pi)
+    X[0] = x
+    Pdiag[0] = np.diag(P)
+    if store:
+        Xp[0], Pp[0], Pf[0] = x, P, P
+    for k in range(1, N):
+        xn, Phi = transition_numpy(model, x, U[k - 1], spec, dt, disc)
+        Pn = Phi @ P @ Phi.T
+        Pn[np.diag_indices(n)] += Qd
+        if store:
+            Phis[k - 1], Xp[k], Pp[k] = Phi, xn, Pn
+        nu = Y[k] - xn[obs]
+        nu[wrap] = (nu[wrap] + math.pi) % _TWO_PI - math.pi
+        S = Pn[np.ix_(obs, obs)] + Rm
+        PHt = Pn[:, obs]
+        try:
+            cf = sla.cho_factor(S, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            return k, 2, loglik
+        K = sla.cho_solve(cf, PHt.T, check_finite=False).T
+        sol = sla.cho_solve(cf, nu, check_finite=False)
+        nis = float(nu @ sol)
+        NIS[k] = nis
+        loglik += -0.5 * (nis + 2.0 * float(np.sum(np.log(np.diag(cf[0])))) + c2pi)
+        Nu[k] = nu
+        x = xn + K @ nu
+        # Joseph form (see _k_filter): keeps P symmetric positive definite under round-off.
+        IKH = I.copy()
+        IKH[:, obs] -= K
+        P = IKH @ Pn @ IKH.T + (K * Rd) @ K.T
+        P = 0.5 * (P + P.T)
+        X[k] = x
+        Pdiag[k] = np.diag(P)
+        if store:
+            Pf[k] = P
+        if not np.all(np.isfinite(x)):
+            return k, 1, loglik
+    Plast[:, :] = P
+    return 0, 0, loglik
+
+
+def rts_smoother(Xf: np.ndarray, Pf: np.ndarray, Xp: np.ndarray, Pp: np.ndarray,
+                 Phis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel smoother on stored filter output.
+
+    ``Xf, Xp`` (N, n) filtered and predicted states, ``Pf, Pp`` (N, n, n) their covariances, ``Phis`` (N, n, n)
+    with ``Phis[k]`` the transition Jacobian from ``t_k`` to ``t_{k+1}``. Returns smoothed ``(Xs, Ps)``.
+    """
+    N = Xf.shape[0]
+    Xs = Xf.copy()
+    Ps = Pf.copy()
+    for k in range(N - 2, -1, -1):
+        cf = sla.cho_factor(Pp[k + 1], lower=True, check_finite=False)
+        C = sla.cho_solve(cf, Phis[k] @ Pf[k], check_finite=False).T  # Pf Phi' Pp^-1
+        Xs[k] = Xf[k] + C @ (Xs[k + 1] - Xp[k + 1])
+        Ps[k] = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
+    return Xs, Ps
+
+
+# ====================================================================================================== helpers
+def _resolve_known(flight: Flight, known: Mapping[str, float] | None) -> tuple[dict[str, float], str]:
+    if known is not None:
+        return dict(known), "anchors given by the caller"
+    if flight.meta.known_params:
+        return dict(flight.meta.known_params), "anchors from flight.meta.known_params"
+    tp = flight.meta.true_params
+    if tp is not None:
+        return ({"m": tp.m, "d": tp.d},
+                "m and d taken as known from the simulation's true parameters, as in the paper")
+    return {}, "no anchors: the identifiable groups are estimated"
+
+
+def _channels(flight: Flight, cfg: EKFConfig) -> tuple[str, ...]:
+    if cfg.channels is not None:
+        return cfg.channels
+    meas = set(flight.measurements.columns)
+    return OUTPUT_NAMES + tuple(c for c in GYRO_CHANNELS if c in meas)
+
+
+def _meas_sigma(flight: Flight, channels: tuple[str, ...], cfg: EKFConfig) -> np.ndarray:
+    out = []
+    for c in channels:
+        v = cfg.meas_noise.get(c, flight.meta.noise.get(c))
+        if v is None or not (float(v) > 0 and math.isfinite(float(v))):
+            raise IdentificationError(
+                f"flight {flight.meta.source_file or flight.meta.mission!r}: no positive measurement noise for "
+                f"channel {c!r} (meta.noise has {dict(flight.meta.noise)}); give it in "
+                f"EKFConfig(meas_noise={{{c!r}: sigma}})")
+        out.append(float(v))
+    return np.asarray(out)
+
+
+def _initial_state(Y: np.ndarray, channels: tuple[str, ...], sigma: np.ndarray, dt: float, cfg: EKFConfig
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Initial state (12,) and its std (12,) from the first measurements: observed channels from the first
+    sample, velocities and (unobserved) rates from a straight-line fit over ``init_window``."""
+    s0 = np.zeros(12)
+    sd = np.zeros(12)
+    nfit = int(min(max(5, round(cfg.init_window / dt) + 1), Y.shape[0]))
+    tt = np.arange(nfit) * dt
+    Yw = Y[:nfit].copy()
+    ci = {c: i for i, c in enumerate(channels)}
+    if "psi" in ci:
+        Yw[:, ci["psi"]] = np.unwrap(Yw[:, ci["psi"]])
+    slope = np.polyfit(tt, Yw, 1)[0] if nfit >= 2 else np.zeros(Y.shape[1])
+    for c, i in ci.items():
+        j = STATE_NAMES.index(c)
+        s0[j] = Y[0, i]
+        sd[j] = sigma[i]
+    for a, c in enumerate(("x", "y", "z")):
+        j = 3 + a
+        if STATE_NAMES[j] in ci:
+            s0[j], sd[j] = Y[0, ci[STATE_NAMES[j]]], sigma[ci[STATE_NAMES[j]]]
+        elif c in ci:
+            s0[j], sd[j] = slope[ci[c]], cfg.vel_std0
+        else:
+            s0[j], sd[j] = 0.0, cfg.vel_std0
+        if STATE_NAMES[a] not in ci:
+            sd[a] = 10.0
+    for a, c in enumerate(("phi", "theta", "psi")):
+        j = 9 + a
+        if STATE_NAMES[j] in ci:
+            continue
+        s0[j] = slope[ci[c]] if c in ci else 0.0  # small-angle: body rates ~ Euler-angle rates
+        sd[j] = cfg.rate_std0
+        if c not in ci:
+            sd[6 + a] = 1.0
+    return s0, sd
+
+
+def _nominal_groups(flight: Flight, cfg: EKFConfig, model: QuadModel) -> np.ndarray:
+    th = TABLE1.groups().copy()
+    Usum = np.sum(flight.U**2, axis=1)
+    if float(np.mean(Usum)) > 0:
+        th[0] = model.gravity / float(np.mean(Usum))
+    if cfg.nominal:
+        from .base import theta_from_prior
+
+        th = theta_from_prior(Prior(known={}, initial=dict(cfg.nominal)), th)
+    return th
+
+
+def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFConfig, model: QuadModel
+                   ) -> tuple[np.ndarray, str, list[str]]:
+    """Initial log-parameters (p,) and where they came from."""
+    warnings: list[str] = []
+    given = set(prior.initial)
+    if spec.physical:
+        needs_base = not set(spec.names) <= given
+    else:
+        needs_base = not (set(GROUP_NAMES) <= given)
+    base_theta = None
+    source = "initial"
+    if needs_base and cfg.use_lsq:
+        try:
+            from . import lsq  # written beside this module; optional at run time
+
+            res = lsq.fit(flight, known=dict(prior.known))
+            th = np.asarray(res.theta, dtype=float)
+            if th.shape == (5,) and np.all(np.isfinite(th)) and np.all(th > 0):
+                base_theta, source = th, "lsq"
+            else:
+                warnings.append("least-squares initial guess unusable (non-finite or non-positive groups); "
+                                "used the nominal guess")
+        except ImportError:
+            warnings.append("least-squares baseline not available; initial guess from the nominal parameters")
+        except Exception as e:  # the baseline failing must not stop the EKF: fall back, and say so
+            warnings.append(f"least-squares initial guess failed ({type(e).__name__}: {e}); used the nominal guess")
+    if needs_base and base_theta is None:
+        base_theta, source = _nominal_groups(flight, cfg, model), "nominal"
+    if base_theta is None:
+        base_theta = _nominal_groups(flight, cfg, model)
+    # group-level overrides from `initial`
+    th = base_theta.copy()
+    for i, g in enumerate(GROUP_NAMES):
+        if g in prior.initial:
+            th[i] = float(prior.initial[g])
+    phys_init = {k: float(v) for k, v in prior.initial.items() if k in PARAM_NAMES}
+    if given and needs_base:
+        source = f"{source} + initial"
+    if spec.physical:
+        vals, _ = physical_from_groups(th, None, spec.known)
+        vals.update(phys_init)
+        z = np.log([vals[p] for p in spec.names])
+    else:
+        if phys_init:
+            full = {**phys_init, **spec.known}
+            if all(p in full for p in PARAM_NAMES):
+                from ..params import QuadParams
+
+                th2 = QuadParams.from_dict(full).groups()
+                for i, g in enumerate(GROUP_NAMES):
+                    if g not in prior.initial:
+                        th[i] = th2[i]
+            else:
+                raise ConfigError(
+                    f"initial guesses {sorted(phys_init)} are physical parameters, but without m and d known the "
+                    "EKF estimates the groups: give group guesses (names in GROUP_NAMES) or all 7 parameters")
+        z = np.log(th)
+    # respect bounds on the initial guess
+    for i, nme in enumerate(spec.names):
+        if nme in prior.bounds:
+            lo, hi = prior.bounds[nme]
+            v = float(np.exp(z[i]))
+            if not (lo <= v <= hi):
+                vv = min(max(v, lo), hi)
+                if vv <= 0:
+                    vv = hi / 2
+                warnings.append(f"initial {nme}={v:.4g} outside bounds {prior.bounds[nme]}; clipped to {vv:.4g}")
+                z[i] = math.log(vv)
+    return z, source, warnings
+
+
+def _nis_test(nis: np.ndarray, m: int, alpha: float) -> tuple[float, tuple[float, float], bool]:
+    """Mean NIS and its two-sided chi-square acceptance region: sum(NIS) ~ chi2(m * K) if consistent."""
+    K = nis.shape[0]
+    mean = float(np.mean(nis))
+    lo = float(stats.chi2.ppf(alpha / 2, m * K)) / K
+    hi = float(stats.chi2.ppf(1 - alpha / 2, m * K)) / K
+    return mean, (lo, hi), bool(lo <= mean <= hi)
+
+
+# ====================================================================================================== problem
+@dataclass(frozen=True)
+class EKFProblem:
+    """Everything the filter loop needs, prepared from a flight (shared by :func:`fit`, the tests and the
+    filterpy comparison in benchmarks/bench_ekf.py).
+
+    Attributes
+    ----------
+    Y
+        (N, m) observations of ``channels`` (state units); ``Y[0]`` initialises the state, updates use 1..N-1.
+    U
+        (N, 4) commands, ``U[k]`` held over ``[t_k, t_{k+1})``.
+    x0, P0
+        Initial augmented state (n,) and covariance (n, n), ``n = 12 + p``.
+    Qd
+        (n,) diagonal of the per-step process noise.
+    Rd
+        (m,) diagonal of the measurement noise (sigma^2).
+    obs
+        (m,) state index of each channel (``H`` selects them); ``wrap`` (m,) bool: innovation wrapped (yaw).
+    """
+
+    flight: Flight
+    config: EKFConfig
+    spec: AugmentedSpec
+    prior: Prior
+    model: QuadModel
+    channels: tuple[str, ...]
+    sigma: np.ndarray
+    Y: np.ndarray
+    U: np.ndarray
+    dt: float
+    x0: np.ndarray
+    P0: np.ndarray
+    Qd: np.ndarray
+    Rd: np.ndarray
+    obs: np.ndarray
+    wrap: np.ndarray
+    initial_source: str
+    known_note: str
+    warnings: tuple[str, ...]
+
+    def transition(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Numpy transition from ``t_k`` (command ``U[k]``): ``(x_next, Phi)``."""
+        return transition_numpy(self.model, x, self.U[k], self.spec, self.dt, self.config.discretization)
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    """Raw output of one filter run: ``X`` (N, n) filtered states, ``Pdiag`` (N, n) their variances, ``Nu`` (N, m)
+    innovations and ``NIS`` (N,) (row 0 unused), ``Plast`` (n, n) final covariance; ``Xp, Pp, Pf, Phis`` the
+    predicted states, covariances, filtered covariances and transition Jacobians when stored (smoother)."""
+
+    X: np.ndarray
+    Pdiag: np.ndarray
+    Nu: np.ndarray
+    NIS: np.ndarray
+    loglik: float
+    Plast: np.ndarray
+    Xp: np.ndarray
+    Pp: np.ndarray
+    Pf: np.ndarray
+    Phis: np.ndarray
+    fail_step: int
+    fail_code: int
+    filter_s: float
+    backend: str
+
+
+def build_problem(
+    flight: Flight,
+    *,
+    known: Mapping[str, float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    initial: Mapping[str, float] | None = None,
+    config: EKFConfig | None = None,
+) -> EKFProblem:
+    """Validate the inputs and prepare the filter (arguments as :func:`fit`)."""
+    cfg = config if config is not None else EKFConfig()
+    if not isinstance(cfg, EKFConfig):
+        raise ConfigError(f"config must be an EKFConfig, got {type(cfg).__name__}")
+    if not isinstance(flight, Flight):
+        raise IdentificationError(f"flight must be a quadflow Flight, got {type(flight).__name__}")
+    prior0 = Prior.build(known, bounds, initial)  # validates names and values
+    kn, known_note = _resolve_known(flight, None if known is None else prior0.known)
+    prior = Prior.build(kn, prior0.bounds, {k: v for k, v in prior0.initial.items() if k not in kn})
+    spec = AugmentedSpec.build(prior.known)
+    channels = _channels(flight, cfg)
+    if flight.n < 20:
+        raise IdentificationError(f"flight {flight.meta.source_file or flight.meta.mission!r} has {flight.n} "
+                                  "samples; the EKF needs at least 20")
+    warnings = check_flight(flight, channels=channels)
+    model = model_for(flight, small_angle=cfg.small_angle)
+    Y, _ = flight.observations(channels)
+    sigma = _meas_sigma(flight, channels, cfg)
+    U = np.ascontiguousarray(flight.U)
+    dt = flight.dt
+    z0, init_source, w_init = _initial_guess(flight, spec, prior, cfg, model)
+    warnings += w_init
+    s0, sd0 = _initial_state(Y, channels, sigma, dt, cfg)
+    x0 = np.concatenate([s0, z0])
+    P0 = np.diag(np.concatenate([sd0, np.full(spec.n_par, cfg.initial_rel_std)]) ** 2)
+    qs = np.array([cfg.q_pos] * 3 + [cfg.q_vel] * 3 + [cfg.q_att] * 3 + [cfg.q_rate] * 3
+                  + [cfg.q_param] * spec.n_par)
+    obs = np.array([STATE_NAMES.index(c) for c in channels], dtype=np.int64)
+    wrap = np.array([c in _WRAP_CHANNELS for c in channels], dtype=np.bool_)
+    return EKFProblem(flight=flight, config=cfg, spec=spec, prior=prior, model=model, channels=channels,
+                      sigma=sigma, Y=np.ascontiguousarray(Y), U=U, dt=dt, x0=x0, P0=P0, Qd=qs**2 * dt,
+                      Rd=sigma**2, obs=obs, wrap=wrap, initial_source=init_source, known_note=known_note,
+                      warnings=tuple(warnings))
+
+
+def run_filter(pb: EKFProblem, backend: str | None = None) -> FilterOutput:
+    """Run the EKF loop on a prepared problem; ``backend`` None: as ``pb.config.backend`` says."""
+    cfg = pb.config
+    want = cfg.backend if backend is None else backend
+    if want not in ("auto", "numba", "numpy"):
+        raise ConfigError(f"backend must be 'auto', 'numba' or 'numpy', got {want!r}")
+    if want == "numba" and not HAVE_NUMBA:
+        raise ConfigError("backend 'numba' requested but numba is not installed")
+    be = "numba" if (want == "numba" or (want == "auto" and HAVE_NUMBA)) else "numpy"
+    N, m = pb.Y.shape
+    n = pb.x0.shape[0]
+    X = np.zeros((N, n))
+    Pdiag = np.zeros((N, n))
+    Nu = np.zeros((N, m))
+    NIS = np.zeros(N)
+    store = bool(cfg.smoother)
+    shp = (N, n, n) if store else (1, n, n)
+    Xp = np.zeros((N if store else 1, n))
+    Pp, Pf, Phis = np.zeros(shp), np.zeros(shp), np.zeros(shp)
+    Plast = np.zeros((n, n))
+    t0 = time.perf_counter()
+    if be == "numba":
+        mix = np.ascontiguousarray(pb.model.layout.mixer_matrix())
+        fk, fc, ll = _k_filter(pb.Y, pb.U, pb.obs, pb.wrap, pb.Rd, pb.x0, pb.P0, pb.Qd, pb.spec.Lu, pb.spec.c, mix,
+                               pb.dt, float(pb.model.gravity), bool(cfg.small_angle), cfg.discretization == "rk4",
+                               store, X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast)
+    else:
+        fk, fc, ll = _np_filter(pb.model, pb.spec, pb.Y, pb.U, pb.obs, pb.wrap, pb.Rd, pb.x0, pb.P0, pb.Qd, pb.dt,
+                                cfg.discretization, store, X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast)
+    filter_s = time.perf_counter() - t0
+    return FilterOutput(X=X, Pdiag=Pdiag, Nu=Nu, NIS=NIS, loglik=float(ll), Plast=Plast, Xp=Xp, Pp=Pp, Pf=Pf,
+                        Phis=Phis, fail_step=int(fk), fail_code=int(fc), filter_s=filter_s, backend=be)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the filter kernel on a tiny problem; no-op without numba."""
+    if not HAVE_NUMBA:
+        return
+    from ..params import TABLE1 as _T
+
+    n, m, N = 17, 6, 3
+    spec = AugmentedSpec.build({"m": _T.m, "d": _T.d})
+    x0 = np.concatenate([np.zeros(12), np.log([_T.Jx, _T.Jy, _T.Jz, _T.b, _T.k])])
+    z = np.zeros
+    _k_filter(z((N, m)), np.full((N, 4), 0.7), np.array([0, 1, 2, 6, 7, 8], dtype=np.int64),
+              np.array([False] * 5 + [True]), np.full(m, 1e-4), x0, np.eye(n), np.full(n, 1e-8), spec.Lu, spec.c,
+              np.ascontiguousarray(QuadModel().layout.mixer_matrix()), 0.01, 9.81, False, True, False,
+              z((N, n)), z((N, n)), z((N, m)), z(N), z((1, n)), z((1, n, n)), z((1, n, n)), z((1, n, n)), z((n, n)))
+
+
+# ====================================================================================================== fit
+def fit(
+    flight: Flight,
+    *,
+    known: Mapping[str, float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    initial: Mapping[str, float] | None = None,
+    config: EKFConfig | None = None,
+) -> IdentificationResult:
+    """Identify the quadrotor model of ``flight`` with an augmented EKF (method "ekf").
+
+    Parameters
+    ----------
+    flight
+        The mission: commands ``u1..u4`` (normalised, held over each sample), measured channels with their noise
+        in ``meta.noise``.
+    known
+        Anchors ``{name: value}`` (SI units); None: ``flight.meta.known_params``, else m and d from the truth of a
+        simulation (as in the paper), else none (groups estimated).
+    bounds
+        ``{name: (lo, hi)}`` for estimated quantities: the initial guess is clipped into them and a final
+        estimate outside them makes the result ``not_converged``.
+    initial
+        Initial guesses (physical or group names); the rest from the least-squares baseline or the nominal guess.
+    config
+        :class:`EKFConfig`.
+
+    Returns
+    -------
+    IdentificationResult
+        ``states``: filtered (or smoothed) states, DataFrame ``t`` + 12 states. ``diagnostics``: ``param_history``
+        ({name: DataFrame t, value, std} in the quantity's unit), ``innovations`` (DataFrame t + channels),
+        ``nis`` (N-1,), ``nis_mean``, ``nis_bounds``, ``nis_consistent``, ``log_likelihood``, ``steps_per_s``,
+        ``filter_s``, ``backend``, ``estimated``, ``initial_source``, ``initial_values``, ``checks``.
+    """
+    t_start = time.perf_counter()
+    pb = build_problem(flight, known=known, bounds=bounds, initial=initial, config=config)
+    cfg, spec, prior, channels, sigma = pb.config, pb.spec, pb.prior, pb.channels, pb.sigma
+    warnings, init_source, known_note, z0 = list(pb.warnings), pb.initial_source, pb.known_note, pb.x0[12:]
+    N, m = pb.Y.shape
+    out = run_filter(pb)
+    X, Pdiag, Nu, NIS, loglik = out.X, out.Pdiag, out.Nu, out.NIS, out.loglik
+    Xp, Pp, Pf, Phis, Plast = out.Xp, out.Pp, out.Pf, out.Phis, out.Plast
+    fail_k, fail_code, filter_s, backend = out.fail_step, out.fail_code, out.filter_s, out.backend
+    store = bool(cfg.smoother)
+
+    cfg_dict = {**cfg.to_dict(), "channels": list(channels)}
+    t = flight.t
+    base_diag: dict[str, Any] = {
+        "backend": backend, "estimated": list(spec.names), "estimated_kind": "physical" if spec.physical else "groups",
+        "initial_source": init_source, "initial_values": dict(zip(spec.names, np.exp(z0).tolist())),
+        "channels": list(channels), "meas_sigma": dict(zip(channels, sigma.tolist())),
+        "discretization": cfg.discretization, "filter_s": filter_s, "n_steps": N - 1,
+        "steps_per_s": (N - 1) / filter_s if filter_s > 0 else float("inf"), "known_source": known_note,
+    }
+    if fail_code:
+        why = "the state became non-finite" if fail_code == 1 else "the innovation covariance lost positive definiteness"
+        msg = (f"EKF diverged at step {fail_k} (t={t[fail_k]:.3f} s): {why}; initial guess from {init_source} "
+               f"(the EKF is sensitive to initial estimates: give a better `initial`, or raise the process noise)")
+        zl = X[max(fail_k - 1, 0), 12:]
+        return _assemble(flight, spec, zl, None, X[:fail_k, :12], t[:fail_k], known=prior.known, status="failed",
+                         message=msg, diagnostics={**base_diag, "failed_step": fail_k}, warnings=warnings,
+                         elapsed=time.perf_counter() - t_start, cfg=cfg_dict)
+
+    # ---------------------------------------------------------------- results
+    Xs = X
+    if store:
+        Xs, _Ps = rts_smoother(X, Pf, Xp, Pp, Phis)
+    zf = X[-1, 12:].copy()
+    Cz = Plast[12:, 12:].copy()
+    nis = NIS[1:]
+    nis_mean, nis_bounds, nis_ok = _nis_test(nis, m, cfg.nis_alpha)
+    zstd = np.sqrt(np.maximum(Pdiag[:, 12:], 0.0))
+    hist = {}
+    for i, nme in enumerate(spec.names):
+        val = np.exp(X[:, 12 + i])
+        hist[nme] = pd.DataFrame({"t": t, "value": val, "std": val * zstd[:, i]})
+    innov = pd.DataFrame(Nu[1:], columns=list(channels))
+    innov.insert(0, "t", t[1:])
+
+    # ---------------------------------------------------------------- convergence verdict
+    reasons = []
+    rel_std = np.sqrt(np.maximum(np.diag(Cz), 0.0))
+    ntail = max(2, int(round(cfg.conv_tail * N)))
+    tail = slice(N - ntail, N)
+    drift = np.max(np.abs(X[tail, 12:] - zf) / np.maximum(zstd[tail], 1e-300), axis=0)
+    checks = {}
+    for i, nme in enumerate(spec.names):
+        c_std = rel_std[i] <= cfg.conv_max_rel_std
+        c_shr = rel_std[i] <= cfg.conv_shrink * cfg.initial_rel_std
+        c_drf = drift[i] <= cfg.conv_drift_sigma
+        checks[nme] = {"rel_std": float(rel_std[i]), "drift_sigma": float(drift[i]),
+                       "std_ok": bool(c_std), "shrunk": bool(c_shr), "stable": bool(c_drf)}
+        if not c_std:
+            reasons.append(f"{nme} relative std {rel_std[i]:.1%} > {cfg.conv_max_rel_std:.0%}")
+        elif not c_shr:
+            reasons.append(f"{nme} std barely shrank ({rel_std[i]:.1%} of initial {cfg.initial_rel_std:.0%}): the "
+                           "data hardly inform it")
+        if not c_drf:
+            reasons.append(f"{nme} still drifting over the last {cfg.conv_tail:.0%} of the record "
+                           f"({drift[i]:.1f} sigma > {cfg.conv_drift_sigma:g})")
+    if not nis_ok:
+        side = "too large: innovations exceed what P and R predict (model error, bad initial guess or Q too small)" \
+            if nis_mean > nis_bounds[1] else "too small: Q or R larger than the data need"
+        note = f"mean NIS {nis_mean:.3f} outside [{nis_bounds[0]:.3f}, {nis_bounds[1]:.3f}] for {m} channels, {side}"
+        if cfg.require_nis:
+            reasons.append(note)
+        else:
+            warnings.append(note)
+    for i, nme in enumerate(spec.names):
+        if nme in prior.bounds:
+            lo, hi = prior.bounds[nme]
+            v = float(np.exp(zf[i]))
+            if not (lo <= v <= hi):
+                reasons.append(f"{nme}={v:.4g} outside its bounds {prior.bounds[nme]}")
+    if reasons:
+        status = "not_converged"
+        message = "EKF did not converge: " + "; ".join(reasons) + f". Initial guess from {init_source}; {known_note}."
+    else:
+        status = "converged"
+        message = (f"EKF converged ({N - 1} steps, {cfg.discretization}, mean NIS {nis_mean:.2f} for {m} channels); "
+                   f"initial guess from {init_source}; {known_note}.")
+    diag = {**base_diag, "param_history": hist, "innovations": innov, "nis": nis, "nis_mean": nis_mean,
+            "nis_bounds": nis_bounds, "nis_consistent": nis_ok, "log_likelihood": float(loglik), "checks": checks,
+            "smoothed": store, "param_log_cov": Cz}
+    # group-level bounds in the physical case
+    if spec.physical and prior.bounds:
+        th = spec.theta(zf)
+        for i, g in enumerate(GROUP_NAMES):
+            if g in prior.bounds and not (prior.bounds[g][0] <= th[i] <= prior.bounds[g][1]):
+                status = "not_converged"
+                message += f" {g}={th[i]:.4g} outside its bounds {prior.bounds[g]}."
+    return _assemble(flight, spec, zf, Cz, Xs[:, :12], t, known=prior.known, status=status, message=message,
+                     diagnostics=diag, warnings=warnings, elapsed=time.perf_counter() - t_start, cfg=cfg_dict)
+
+
+def _assemble(flight: Flight, spec: AugmentedSpec, z: np.ndarray, Cz: np.ndarray | None, S: np.ndarray,
+              t: np.ndarray, *, known: Mapping[str, float], status: str, message: str,
+              diagnostics: Mapping[str, Any], warnings: list[str], elapsed: float,
+              cfg: Mapping[str, Any]) -> IdentificationResult:
+    states = pd.DataFrame(S, columns=list(STATE_NAMES))
+    states.insert(0, "t", t[: len(states)])
+    vals = np.exp(z)
+    if spec.physical:
+        pv = {**{p: float(v) for p, v in known.items()}, **dict(zip(spec.names, vals.tolist()))}
+        pcov = None
+        if Cz is not None:
+            pcov = np.zeros((7, 7))
+            idx = [PARAM_NAMES.index(p) for p in spec.names]
+            pcov[np.ix_(idx, idx)] = Cz * np.outer(vals, vals)
+        return make_result("ekf", flight, None, None, states, known=known, status=status, message=message,
+                           diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg,
+                           param_values=pv, param_cov=pcov)
+    th_cov = None if Cz is None else Cz * np.outer(vals, vals)
+    return make_result("ekf", flight, vals, th_cov, states, known=known, status=status, message=message,
+                       diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg)
+
+
+__all__ = ["AugmentedSpec", "EKFConfig", "EKFProblem", "FilterOutput", "HAVE_NUMBA", "build_problem", "fit", "run_filter",
+           "rts_smoother", "transition_numpy", "warm_up"]

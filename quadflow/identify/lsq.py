@@ -1,0 +1,667 @@
+"""Least-squares (equation-error) identification of the five groups: the classical, fast baseline.
+
+Method (DESIGN.md §3, paper eq. 9)
+----------------------------------
+Given states and commands, :meth:`quadflow.model.QuadModel.f` is *affine* in the linear parameters
+
+    beta = (b/m, Gx = d b/Jx, Gy = d b/Jy, Gz = k/Jz, c1 = (Jy-Jz)/Jx, c2 = (Jz-Jx)/Jy, c3 = (Jx-Jy)/Jz)
+
+so the regressors are obtained by *evaluating the model itself* at unit parameter vectors (no second copy of
+the equations): ``f(s, u, theta)`` with ``b/m = 1`` gives the thrust direction times ``U = sum u^2``, ``d b/Jx = 1``
+gives the normalised roll torque, and so on; the coupling regressors ``w2 w3, w1 w3, w1 w2`` come from
+``f`` with all torque groups zero and ``(c1, c2, c3)`` chosen through ``Jz/Jx`` and ``Jy/Jx``
+(:func:`_regressors`). The equations decouple into four small problems: ``b/m`` from the three translational
+equations, ``(Gx, c1)``, ``(Gy, c2)``, ``(Gz, c3)`` from the three rotational ones.
+
+Derivatives of noisy data (the integrated, "modulating function" form)
+---------------------------------------------------------------------
+Instead of differentiating noisy positions twice, each equation ``y'' = phi(t) beta`` is multiplied by a smooth
+kernel ``g(tau) = (1 - (tau/h)^2)^4`` on ``[-h, h]`` around every sample and integrated by parts::
+
+    sum_j g''(tau_j) y(t_k + tau_j) dt  =  beta . int g(tau) phi(t_k + tau) dtau
+
+The left side uses the *raw* measurements (no differentiation, no smoothing bias; trapezoid rule, exact for
+the kernel's vanishing end derivatives to O(dt^2)); the right side integrates the regressors over each sample
+interval, where the commands are held (zero-order hold): the interval weights ``int_{t_i}^{t_i+1} g`` are exact,
+the state-dependent factors are taken at the interval midpoints. The rotational equations are handled the same
+way with one integration by parts, ``int g w' = -int g' w``, where ``w = M(alpha)^-1 alpha'``: the dominant part
+``alpha'`` again goes onto the kernel (``int g'' alpha``, raw data) and only the small correction
+``(M^-1 - I) alpha'`` uses smoothed derivatives.
+
+Smoothing (only for the regressors: rotation matrix, Euler-rate correction, rate products, the initial state):
+Savitzky-Golay (``scipy.signal.savgol_filter``, cubic) over a window chosen from the noise level and the
+sample rate (:func:`choose_windows`). The kernel half-widths follow the same rule: the filtered noise of a
+second derivative scales as ``sigma sqrt(dt) h^-5/2`` so ``h = c (sigma^2 dt)^(1/5)`` keeps it at a fixed
+fraction of the signal; ``c`` was tuned on the paper mission (see ``benchmarks/bench_lsq.py``) and clipped
+to ``[h_min, h_max]``. Noise sigma: ``meta.noise`` when given, else estimated from the data (MAD of third
+differences).
+
+Covariance
+----------
+Overlapping kernels make neighbouring equations correlated, so the textbook ``s^2 (X'X)^-1`` would be far too
+small. The covariance of each block is the exact sandwich for white measurement noise passed through the
+kernel, ``A^-1 (sum_a sigma_a^2 X_a' K K' X_a) A^-1`` (``K`` the kernel's convolution matrix, so the
+correlation between overlapping windows is accounted for exactly), then inflated by the ratio of the observed
+residual variance to the variance that the noise alone predicts when that ratio exceeds 1 (model error,
+errors in the regressors). The linear estimates are mapped to the five groups by a minimum-distance (weighted
+Gauss-Newton) fit of ``(b/m, Gx, Gy, Gz, c1(theta), c2(theta), c3(theta))`` with ``Jz/Jx`` in log space (kept
+positive), whose inverse Fisher matrix is the group covariance (delta method).
+
+States
+------
+The result's ``states`` are the free-run simulation of the identified model from the first smoothed state with
+the recorded commands. An open-loop quadrotor diverges within seconds on a long record; the diagnostics say
+when (``free_run_divergence_s``) -- the smoothed states (``diagnostics["smoothed_states"]``) are the better
+starting point for other identifiers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from ..errors import ConfigError, IdentificationError
+from ..flight import Flight
+from ..model import OUTPUT_NAMES, STATE_NAMES, QuadModel
+from ..params import GROUP_NAMES
+from .base import IdentificationResult, Prior, check_flight, make_result, model_for, theta_from_prior
+
+__all__ = ["LINEAR_NAMES", "LSQConfig", "choose_windows", "estimate_noise", "fit", "smooth_states"]
+
+LINEAR_NAMES: tuple[str, ...] = ("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz", "c1", "c2", "c3")
+"""Order of the linear parameters: the four effectiveness groups and the coupling coefficients
+c1 = (Jy-Jz)/Jx, c2 = (Jz-Jx)/Jy, c3 = (Jx-Jy)/Jz."""
+
+_Q = 4  # kernel exponent: g = (1 - s^2)^4 has g, g', g'', g''' = 0 at s = +-1
+
+
+@dataclass(frozen=True)
+class LSQConfig:
+    """Settings of the least-squares identifier (immutable; all optional).
+
+    Attributes
+    ----------
+    kernel_halfwidth_trans_s, kernel_halfwidth_rot_s
+        Half-widths h [s] of the integration kernel of the translational / rotational equations; None: from the
+        noise level (:func:`choose_windows`).
+    smooth_window_s
+        Savitzky-Golay window [s] for the smoothed angles and rates used in the regressors; None: from noise.
+    smooth_polyorder
+        Savitzky-Golay polynomial order.
+    window_coef, smooth_coef
+        ``c`` of the rule ``h = c (sigma^2 dt)^(1/5)`` for the kernels and the smoothing window.
+    h_min_s, h_max_s
+        Clip of the automatic half-widths [s] (at least 4 samples are used in any case).
+    small_angle
+        Use the model with ``M(alpha) = I`` (the paper's approximation).
+    max_condition
+        Condition number (of the column-scaled normal matrix of a block) above which the fit is
+        "not_converged".
+    warn_condition
+        Condition number above which a weak-excitation warning is raised.
+    divergence_pos_m, divergence_ang_rad
+        Free-run error thresholds that define divergence in the diagnostics.
+    min_rows
+        Minimum number of kernel windows (equations per block).
+    free_run
+        Simulate the identified model for ``result.states`` (about 0.2 s for 1500 samples). False: ``states``
+        holds the smoothed data instead (fast path for bootstraps and for seeding other identifiers).
+    """
+
+    kernel_halfwidth_trans_s: float | None = None
+    kernel_halfwidth_rot_s: float | None = None
+    smooth_window_s: float | None = None
+    smooth_polyorder: int = 3
+    window_coef: float = 15.0
+    smooth_coef: float = 4.5
+    h_min_s: float = 0.05
+    h_max_s: float = 2.0
+    small_angle: bool = False
+    max_condition: float = 1e8
+    warn_condition: float = 1e4
+    divergence_pos_m: float = 1.0
+    divergence_ang_rad: float = 0.5
+    min_rows: int = 50
+    free_run: bool = True
+
+    def __post_init__(self) -> None:
+        for nm in ("kernel_halfwidth_trans_s", "kernel_halfwidth_rot_s", "smooth_window_s"):
+            v = getattr(self, nm)
+            if v is not None and not (_is_num(v) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"LSQConfig.{nm} must be None or a finite number > 0 [s], got {v!r}")
+        for nm in ("window_coef", "smooth_coef", "h_min_s", "h_max_s", "max_condition", "warn_condition",
+                   "divergence_pos_m", "divergence_ang_rad"):
+            v = getattr(self, nm)
+            if not (_is_num(v) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"LSQConfig.{nm} must be a finite number > 0, got {v!r}")
+        if not self.h_min_s < self.h_max_s:
+            raise ConfigError(f"LSQConfig needs h_min_s < h_max_s, got {self.h_min_s} and {self.h_max_s}")
+        if not (isinstance(self.smooth_polyorder, int) and 2 <= self.smooth_polyorder <= 6):
+            raise ConfigError(f"LSQConfig.smooth_polyorder must be an integer in [2, 6], got {self.smooth_polyorder!r}")
+        if not (isinstance(self.min_rows, int) and self.min_rows >= 10):
+            raise ConfigError(f"LSQConfig.min_rows must be an integer >= 10, got {self.min_rows!r}")
+        if not isinstance(self.free_run, bool):
+            raise ConfigError(f"LSQConfig.free_run must be a bool, got {self.free_run!r}")
+        if not isinstance(self.small_angle, bool):
+            raise ConfigError(f"LSQConfig.small_angle must be a bool, got {self.small_angle!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
+
+
+# ====================================================================== noise and windows
+
+
+def estimate_noise(y: np.ndarray) -> np.ndarray:
+    """Noise sigma of each column of ``y`` (N, k) from the MAD of third differences (white noise: var = 20 s^2).
+
+    Smooth signals sampled fast contribute ~dt^3 y''' (negligible), so this estimates the measurement noise.
+    """
+    d3 = np.diff(np.asarray(y, dtype=float), 3, axis=0)
+    mad = np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0)
+    return 1.4826 * mad / math.sqrt(20.0)
+
+
+def _rule(sigma: float, dt: float, coef: float, lo: float, hi: float) -> float:
+    if sigma <= 0:
+        return lo
+    return float(min(hi, max(lo, coef * (sigma * sigma * dt) ** 0.2)))
+
+
+def choose_windows(sigma_pos: float, sigma_ang: float, dt: float, config: LSQConfig | None = None,
+                   duration: float | None = None) -> dict[str, float]:
+    """Kernel half-widths and smoothing window [s] from the noise sigmas (m, rad) and the sample interval dt [s].
+
+    Rule: ``h = c (sigma^2 dt)^(1/5)`` clipped to ``[h_min_s, h_max_s]`` (the filtered noise of a second
+    derivative is ``~ sigma sqrt(dt) h^-5/2``); the smoothing window is ``2 c_s (sigma_ang^2 dt)^(1/5)``.
+    The automatic half-widths are also kept below ``duration / 6`` [s] so that a short flight keeps most of
+    its equations. Overrides in ``config`` win. Returns ``{"h_trans", "h_rot", "smooth_window"}`` in seconds.
+    """
+    cfg = config or LSQConfig()
+    if duration is not None:
+        cfg = replace(cfg, h_max_s=max(cfg.h_min_s * 1.0001, min(cfg.h_max_s, duration / 6.0)))
+    h_t = cfg.kernel_halfwidth_trans_s or _rule(sigma_pos, dt, cfg.window_coef, cfg.h_min_s, cfg.h_max_s)
+    h_r = cfg.kernel_halfwidth_rot_s or _rule(sigma_ang, dt, cfg.window_coef, cfg.h_min_s, cfg.h_max_s)
+    sw = cfg.smooth_window_s or 2.0 * _rule(sigma_ang, dt, cfg.smooth_coef, cfg.h_min_s, cfg.h_max_s)
+    return {"h_trans": float(h_t), "h_rot": float(h_r), "smooth_window": float(sw)}
+
+
+def _kernel(J: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discrete kernel on 2J+1 samples, ``G_j = (1 - (j/J)^2)^4`` (zero at both ends), and its exact companions.
+
+    Summation by parts gives *exact* discrete identities for the piecewise-linear interpolant ``g`` of G:
+    ``sum_j G_j (y_{j+1} - 2 y_j + y_{j-1}) = dt int g y''`` and, for a quantity held over each interval, the
+    interval integral of ``g`` is ``dt (G_i + G_{i+1}) / 2``. Returns ``(c2, c1, w)``:
+
+    - ``c2`` (2J+1,): ``(Delta^2 G)_j / dt``, so ``sum c2_j y_{k+j} = int g(tau) y''(t_k + tau) dtau`` exactly;
+    - ``c1`` (2J,): ``G_{i+1} - G_i`` per interval, so ``-sum_i c1_i ybar_i = int g y'`` (``ybar`` interval mean);
+    - ``w`` (2J,): ``dt (G_i + G_{i+1}) / 2``, so ``sum_i w_i phi_i = int g phi`` for ``phi`` held per interval.
+
+    Constants and linear trends are annihilated exactly by ``c2`` (``sum c2 = 0``, ``sum j c2_j = 0``).
+    """
+    s = np.arange(-J, J + 1) / J
+    G = (1.0 - s * s) ** _Q
+    Gp = np.concatenate([[0.0], G, [0.0]])
+    c2 = (Gp[2:] - 2.0 * Gp[1:-1] + Gp[:-2]) / dt
+    c1 = G[1:] - G[:-1]
+    w = dt * 0.5 * (G[1:] + G[:-1])
+    return c2, c1, w
+
+
+def _samples(window_s: float, dt: float, minimum: int) -> int:
+    return max(minimum, int(round(window_s / dt)))
+
+
+# ====================================================================== smoothing
+
+
+def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int = 3,
+                  model: QuadModel | None = None) -> np.ndarray:
+    """Smoothed 12-state trajectory (N, 12) from the six outputs ``Y`` (N, 6) = x y z [m], phi theta psi [rad].
+
+    Savitzky-Golay over ``window_s`` [s] (odd number of samples, at least polyorder + 3): positions and angles
+    smoothed, velocities = first derivative of the positions, body rates ``w = M(alpha)^-1 alpha'`` from the
+    smoothed Euler angles and their derivative (``w = alpha'`` for a small-angle model). Yaw is unwrapped.
+    """
+    Y = np.array(Y, dtype=float)
+    Y[:, 5] = np.unwrap(Y[:, 5])
+    dt = float(t[1] - t[0])
+    n = Y.shape[0]
+    win = _samples(window_s, dt, polyorder + 3)
+    win += 1 - win % 2
+    win = min(win, n - (1 - n % 2))
+    if win <= polyorder:
+        raise IdentificationError(f"flight of {n} samples is too short to smooth with a cubic window")
+    ys = savgol_filter(Y, win, polyorder, deriv=0, axis=0, mode="interp")
+    yd = savgol_filter(Y, win, polyorder, deriv=1, delta=dt, axis=0, mode="interp")
+    S = np.empty((n, 12))
+    S[:, 0:3] = ys[:, 0:3]
+    S[:, 3:6] = yd[:, 0:3]
+    S[:, 6:9] = ys[:, 3:6]
+    small = model.small_angle if model is not None else False
+    S[:, 9:12] = yd[:, 3:6] if small else _rates_from_euler(ys[:, 3:6], yd[:, 3:6])
+    return S
+
+
+def _rates_from_euler(a: np.ndarray, ad: np.ndarray) -> np.ndarray:
+    """Body rates w = M(alpha)^-1 alpha' (ZYX), a and ad (N, 3). M^-1 = [[1,0,-s_th],[0,c_ph,s_ph c_th],
+    [0,-s_ph,c_ph c_th]] is the inverse of the model's Euler-rate matrix (checked against QuadModel.f in the tests)."""
+    ph, th = a[:, 0], a[:, 1]
+    sph, cph, sth, cth = np.sin(ph), np.cos(ph), np.sin(th), np.cos(th)
+    w1 = ad[:, 0] - sth * ad[:, 2]
+    w2 = cph * ad[:, 1] + sph * cth * ad[:, 2]
+    w3 = -sph * ad[:, 1] + cph * cth * ad[:, 2]
+    return np.column_stack([w1, w2, w3])
+
+
+# ====================================================================== regressors from the model
+
+
+def _regressors(model: QuadModel, S: np.ndarray, U: np.ndarray) -> dict[str, np.ndarray]:
+    """Regressors (N, ...) obtained by evaluating ``model.f`` at chosen parameter vectors.
+
+    ``f`` is affine in b/m (translation) and in the torque groups (rotation); the coupling part at fixed w is
+    ``(c1 w2 w3, c2 w1 w3, c3 w1 w2)``. Returns ``thrust`` (N, 3): d v/dt + g e3 per unit b/m; ``torque`` (N, 3):
+    dw_i/dt per unit G_i; ``coupling`` (N, 3): dw_i/dt per unit c_i (torques off).
+    """
+    n = S.shape[0]
+    z = np.zeros(n)
+    one = np.ones(n)
+
+    def th(bm, gx, gy, gz, rz):
+        return np.stack(np.broadcast_arrays(bm, gx, gy, gz, rz), axis=-1)
+
+    f_thr = model.f(0.0, S, U, th(one, one, one, one, 2.0))
+    f_nothr = model.f(0.0, S, U, th(z, one, one, one, 2.0))
+    thrust = f_thr[:, 3:6] - f_nothr[:, 3:6]
+    S0 = S.copy()
+    S0[:, 9:12] = 0.0  # w = 0: no coupling, pure torque
+    tq1 = model.f(0.0, S0, U, th(one, one, one, one, 2.0))[:, 9:12]
+    # coupling with zero commands: u = 0 gives no torque at all
+    U0 = np.zeros_like(U)
+    a = model.f(0.0, S, U0, th(one, one, one, one, 2.0))[:, 9:12]  # c = (-1, 1, 0): (-w2w3, w1w3, 0)
+    b = model.f(0.0, S, U0, th(one, 2.0, one, one, 2.0))[:, 9:12]  # Jy/Jx = 2: c = (0, 1/2, -1/2)
+    coupling = np.column_stack([-a[:, 0], a[:, 1], -2.0 * b[:, 2]])
+    return {"thrust": thrust, "torque": tq1, "coupling": coupling}
+
+
+# ====================================================================== the fit
+
+
+def _solve_block(L: np.ndarray, X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Least squares L ~ X beta (rows stacked), with optional box bounds; returns (beta, bound_active)."""
+    beta, *_ = np.linalg.lstsq(X, L, rcond=None)
+    if np.all(beta >= lo) and np.all(beta <= hi):
+        return beta, False
+    from scipy.optimize import lsq_linear
+
+    res = lsq_linear(X, L, bounds=(lo, hi))
+    return res.x, True
+
+
+def _cond_scaled(A: np.ndarray) -> float:
+    d = np.sqrt(np.clip(np.diag(A), 1e-300, None))
+    As = A / np.outer(d, d)
+    ev = np.linalg.eigvalsh(As)
+    return float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
+
+
+def _adjoint(v: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """K' v for K = np.correlate(., c, 'valid')."""
+    return np.convolve(v, c, mode="full")
+
+
+def fit(
+    flight: Flight,
+    *,
+    known: Mapping[str, float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    initial: Mapping[str, float] | None = None,
+    config: LSQConfig | None = None,
+) -> IdentificationResult:
+    """Equation-error least squares on a Flight's observations (x y z phi theta psi).
+
+    Parameters
+    ----------
+    flight
+        Uniformly sampled mission with normalised commands; the six outputs are read with
+        :meth:`Flight.observations` (measurements when present, else states).
+    known
+        Physical anchors (e.g. ``{"m": 0.65, "d": 0.165}``): passed to :func:`make_result`, which derives the
+        physical parameters they determine. They do not change the group estimates.
+    bounds
+        ``{name: (lo, hi)}``; bounds on the groups ``b_over_m``, ``db_over_Jx``, ``db_over_Jy``, ``k_over_Jz``,
+        ``Jz_over_Jx`` are enforced (bounded least squares); bounds on physical parameters are checked after the
+        fit (a warning when violated).
+    initial
+        Accepted for the common interface; only ``Jz_over_Jx`` (or a complete physical guess) seeds the
+        minimum-distance step. Linear least squares needs no initial guess.
+    config
+        :class:`LSQConfig`.
+
+    Returns
+    -------
+    IdentificationResult
+        method "lsq"; ``states`` = free-run simulation from the first smoothed state; diagnostics hold the
+        windows, noise, linear estimates and their covariance, condition numbers, residual RMS, inflation factors,
+        the smoothed states (N, 12) and the free-run divergence time.
+
+    Raises
+    ------
+    IdentificationError
+        Too short, constant commands, NaN observations, rotor-speed inputs.
+    ConfigError
+        Unknown parameter names or bad bounds/config.
+    """
+    t0 = time.perf_counter()
+    cfg = config if config is not None else LSQConfig()
+    if not isinstance(cfg, LSQConfig):
+        raise ConfigError(f"config must be an LSQConfig or None, got {type(cfg).__name__}")
+    if not isinstance(flight, Flight):
+        raise ConfigError(f"flight must be a quadflow Flight, got {type(flight).__name__}")
+    prior = Prior.build(known, bounds, initial)
+    warnings = check_flight(flight, min_duration=1.0, channels=OUTPUT_NAMES)
+    model = model_for(flight, small_angle=cfg.small_angle)
+    where = flight.meta.source_file or flight.meta.mission or "<in-memory flight>"
+
+    t = flight.t
+    dt = flight.dt
+    n = flight.n
+    U = flight.U
+    Y, sig_meta = flight.observations(OUTPUT_NAMES)
+    Y = Y.copy()
+    Y[:, 5] = np.unwrap(Y[:, 5])
+    sig_data = estimate_noise(Y)
+    sig = np.where(sig_meta > 0, sig_meta, sig_data)
+    sig_pos = float(np.max(sig[:3]))
+    sig_ang = float(np.max(sig[3:]))
+    win = choose_windows(sig_pos, sig_ang, dt, cfg, flight.duration)
+    Jt = _samples(win["h_trans"], dt, 4)
+    Jr = _samples(win["h_rot"], dt, 4)
+    rows_t, rows_r = n - 2 * Jt, n - 2 * Jr
+    if min(rows_t, rows_r) < cfg.min_rows:
+        raise IdentificationError(
+            f"flight {where!r}: {n} samples ({flight.duration:.2f} s) give {min(rows_t, rows_r)} equation windows "
+            f"with kernel half-widths {win['h_trans']:.3f}/{win['h_rot']:.3f} s; at least {cfg.min_rows} are needed "
+            "(a longer flight or smaller LSQConfig kernel widths)")
+
+    # ---------------------------------------------------------------- smoothed states and regressors
+    S_s = smooth_states(t, Y, win["smooth_window"], cfg.smooth_polyorder, model)
+    S_mid = 0.5 * (S_s[:-1] + S_s[1:])  # interval midpoints (commands U[:-1] held over each)
+    reg = _regressors(model, S_mid, U[:-1])
+    # rate products at the midpoints: average of the products at both ends (O(dt^2))
+    reg_c_ends = _regressors(model, S_s, np.zeros_like(U))["coupling"]
+    reg["coupling"] = 0.5 * (reg_c_ends[:-1] + reg_c_ends[1:])
+
+    # ---------------------------------------------------------------- translational block: b/m
+    c2t, _, wt = _kernel(Jt, dt)
+    Lt, Xt, sig_t = [], [], []
+    for a in range(3):
+        L = np.correlate(Y[:, a], c2t, mode="valid")
+        if a == 2:
+            L = L + model.gravity * wt.sum()
+        Lt.append(L)
+        Xt.append(np.correlate(reg["thrust"][:, a], wt, mode="valid"))
+        sig_t.append(sig[a])
+    wts = np.array([1.0 / s if s > 0 else 1.0 for s in sig_t])
+    Lt_all = np.concatenate([wts[a] * Lt[a] for a in range(3)])
+    Xt_all = np.concatenate([wts[a] * Xt[a] for a in range(3)])[:, None]
+    bnd = prior.bounds
+    lo_bm, hi_bm = bnd.get("b_over_m", (-np.inf, np.inf))
+    beta_bm, act_bm = _solve_block(Lt_all, Xt_all, np.array([lo_bm]), np.array([hi_bm]))
+    A_t = Xt_all.T @ Xt_all
+    meat_t = np.zeros((1, 1))
+    pred_var_t = 0.0
+    for a in range(3):
+        z = _adjoint(wts[a] * Xt[a], c2t)
+        meat_t += (wts[a] * sig_t[a]) ** 2 * float(z @ z)
+        pred_var_t += (wts[a] * sig_t[a]) ** 2 * float(c2t @ c2t) * len(Lt[a])
+    res_t = Lt_all - Xt_all @ beta_bm
+    Ainv_t = np.linalg.inv(A_t)
+    infl_t = max(1.0, float(res_t @ res_t) / pred_var_t) if pred_var_t > 0 else float(res_t @ res_t) / len(res_t)
+    if pred_var_t > 0:
+        cov_t = Ainv_t @ meat_t @ Ainv_t * infl_t
+    else:  # noise unknown and zero: residual-based OLS covariance (overlap ignored; only for exact data)
+        cov_t = Ainv_t * float(res_t @ res_t) / max(len(res_t) - 1, 1) * (2 * Jt + 1)
+    cond_t = 1.0
+
+    # ---------------------------------------------------------------- rotational blocks: (G_i, c_i)
+    c2r, c1r, wr = _kernel(Jr, dt)
+    ang = Y[:, 3:6]
+    # w = alpha' + delta, delta = (M^-1 - I) alpha' from the smoothed series (zero for a small-angle model)
+    win_n = _samples(win["smooth_window"], dt, cfg.smooth_polyorder + 3)
+    win_n += 1 - win_n % 2
+    win_n = min(win_n, n - (1 - n % 2))
+    angd_s = savgol_filter(ang, win_n, cfg.smooth_polyorder, deriv=1, delta=dt, axis=0, mode="interp")
+    delta = S_s[:, 9:12] - angd_s if not model.small_angle else np.zeros_like(angd_s)
+    delta_mid = 0.5 * (delta[:-1] + delta[1:])
+    n_rows = {"b_over_m": int(Lt_all.shape[0])}
+    gnames = ("db_over_Jx", "db_over_Jy", "k_over_Jz")
+    beta = np.zeros(7)
+    cov = np.zeros((7, 7))
+    beta[0] = beta_bm[0]
+    cov[0, 0] = cov_t[0, 0]
+    conds = {"b_over_m": cond_t}
+    bound_active = ["b_over_m"] if act_bm else []
+    resid_rms = {"trans": float(np.sqrt(np.mean(res_t**2)))}
+    inflation = {"trans": infl_t}
+    for i in range(3):
+        L = np.correlate(ang[:, i], c2r, mode="valid") - np.correlate(delta_mid[:, i], c1r, mode="valid")
+        X = np.column_stack([np.correlate(reg["torque"][:, i], wr, mode="valid"),
+                             np.correlate(reg["coupling"][:, i], wr, mode="valid")])
+        lo, hi = bnd.get(gnames[i], (-np.inf, np.inf))
+        b_i, act = _solve_block(L, X, np.array([lo, -np.inf]), np.array([hi, np.inf]))
+        if act:
+            bound_active.append(gnames[i])
+        A = X.T @ X
+        cond = _cond_scaled(A)
+        Ainv = np.linalg.pinv(A)
+        res = L - X @ b_i
+        s_i = float(sig[3 + i])
+        if s_i > 0:
+            Z = np.column_stack([_adjoint(X[:, 0], c2r), _adjoint(X[:, 1], c2r)])
+            meat = s_i**2 * (Z.T @ Z)
+            pred = s_i**2 * float(c2r @ c2r) * len(L)
+            infl = max(1.0, float(res @ res) / pred)
+            C = Ainv @ meat @ Ainv * infl
+        else:
+            infl = 1.0
+            C = Ainv * float(res @ res) / max(len(res) - 2, 1) * (2 * Jr + 1)
+        idx = (1 + i, 4 + i)
+        beta[list(idx)] = b_i
+        cov[np.ix_(idx, idx)] = C
+        conds[gnames[i]] = cond
+        resid_rms[f"rot{i + 1}"] = float(np.sqrt(np.mean(res**2)))
+        inflation[f"rot{i + 1}"] = infl
+        n_rows[gnames[i]] = int(len(L))
+
+    # ---------------------------------------------------------------- map to the five groups
+    rz0 = theta_from_prior(prior, np.array([np.nan] * 5))[4]
+    theta, theta_cov, md_info = _to_groups(beta, cov, rz0, bnd.get("Jz_over_Jx"))
+
+    # ---------------------------------------------------------------- status and warnings
+    status, message = "converged", "normal equations well conditioned"
+    worst = max(conds, key=lambda k: conds[k])
+    if not np.all(np.isfinite(beta)) or conds[worst] > cfg.max_condition:
+        status = "not_converged"
+        message = (f"normal equations ill-conditioned (condition {conds[worst]:.3g} for {worst} > "
+                   f"{cfg.max_condition:g}): the commands do not excite that axis independently of the coupling")
+    for g, c in conds.items():
+        if cfg.warn_condition < c <= cfg.max_condition:
+            warnings.append(f"weak excitation of {g}: condition number {c:.3g} of its normal equations (torque and "
+                            "gyroscopic-coupling regressors nearly collinear)")
+    for g in bound_active:
+        warnings.append(f"{g} estimate is at its bound")
+    if md_info["rz_at_bound"]:
+        warnings.append("Jz_over_Jx estimate is at its bound")
+    for g, bm_i in zip(("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz"), beta[:4]):
+        if bm_i <= 0:
+            status, message = "failed", f"{g} estimate {bm_i:.4g} is not positive: the data do not fit the model"
+
+    # ---------------------------------------------------------------- free run from the first smoothed state
+    s0 = S_s[0].copy()
+    if not cfg.free_run:
+        Sf = S_s
+    elif np.all(np.isfinite(theta)) and np.all(theta > 0):
+        Sf = model.simulate(s0, U[:-1], dt, theta)
+    else:
+        Sf = np.full((n, 12), np.nan)
+    div = _divergence_time(t, Sf, Y, cfg) if cfg.free_run else None
+    if div is not None:
+        warnings.append(f"free-run simulation of the identified model departs from the data after {div:.2f} s "
+                        "(open-loop quadrotor; the states are a free-run prediction, not a filter estimate)")
+    elapsed = time.perf_counter() - t0
+    # physical-parameter bounds: checked only
+    diagnostics: dict[str, Any] = {
+        "windows_s": win,
+        "kernel_samples": {"trans": 2 * Jt + 1, "rot": 2 * Jr + 1},
+        "noise_meta": dict(zip(OUTPUT_NAMES, sig_meta.tolist())),
+        "noise_estimated": dict(zip(OUTPUT_NAMES, sig_data.tolist())),
+        "noise_used": dict(zip(OUTPUT_NAMES, sig.tolist())),
+        "linear_names": list(LINEAR_NAMES),
+        "linear_estimate": beta.tolist(),
+        "linear_cov": cov.tolist(),
+        "condition": conds,
+        "n_equations": n_rows,
+        "residual_rms": resid_rms,
+        "covariance_inflation": inflation,
+        "covariance_method": "exact sandwich for kernel-filtered white noise x max(1, residual/predicted variance)",
+        "min_distance": md_info,
+        "smoothed_states": S_s,
+        "states_kind": "free_run" if cfg.free_run else "smoothed",
+        "free_run_divergence_s": div,
+        "free_run_rms": _rms_err(Sf, Y) if cfg.free_run else None,
+        "timing_s": {"fit": elapsed},
+        "initial_ignored": sorted(k for k in prior.initial if k != "Jz_over_Jx"),
+    }
+    res = make_result("lsq", flight, theta, theta_cov, Sf, known=prior.known, status=status, message=message,
+                      diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),
+                      gravity=model.gravity)
+    extra = _check_param_bounds(res, prior.bounds)
+    if extra:
+        res = replace(res, warnings=tuple(dict.fromkeys(list(res.warnings) + extra)))
+    return res
+
+
+def _c_of(th: np.ndarray) -> np.ndarray:
+    """(c1, c2, c3) from (Gx, Gy, rz): the model's own formulas (QuadModel.f)."""
+    gx, gy, rz = th
+    rho = gx / gy
+    return np.array([rho - rz, (rz - 1.0) / rho, (1.0 - rho) / rz])
+
+
+def _to_groups(beta: np.ndarray, cov: np.ndarray, rz_init: float, rz_bounds: tuple[float, float] | None
+               ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Minimum-distance map of the 7 linear estimates to the 5 groups (weighted Gauss-Newton, log Jz/Jx).
+
+    Minimises ``(h(theta) - beta)' C^-1 (h(theta) - beta)``, ``h = (bm, Gx, Gy, Gz, c1, c2, c3)(theta)``;
+    covariance ``(H' C^-1 H)^-1`` (delta method).
+    """
+    bm, gx, gy, gz = beta[:4]
+    c = beta[4:]
+    rho = gx / gy if gy != 0 else 1.0
+    if not (np.isfinite(rz_init) and rz_init > 0):
+        cands = [rho - c[0], 1.0 + rho * c[1]]
+        if abs(c[2]) > 1e-9:
+            cands.append((1.0 - rho) / c[2])
+        pos = [x for x in cands if np.isfinite(x) and x > 0]
+        rz_init = float(np.median(pos)) if pos else 1.0
+    lo, hi = rz_bounds if rz_bounds is not None else (1e-6, 1e6)
+    lo = max(lo, 1e-6)
+    # weights: regularised inverse of the (block-diagonal) covariance
+    scale = np.sqrt(np.clip(np.diag(cov), 0, None))
+    floor = 1e-12 * np.maximum(np.abs(beta), 1e-12)
+    scale = np.maximum(scale, floor)
+    Cn = cov / np.outer(scale, scale) + 1e-12 * np.eye(7)
+    W = np.linalg.inv(Cn) / np.outer(scale, scale)
+
+    def h(p):  # p = (bm, gx, gy, gz, log rz)
+        return np.concatenate([p[:4], _c_of(np.array([p[1], p[2], math.exp(p[4])]))])
+
+    def jac(p):
+        Hm = np.zeros((7, 5))
+        Hm[:4, :4] = np.eye(4)
+        g1, g2, rz = p[1], p[2], math.exp(p[4])
+        r = g1 / g2
+        # dc/d(gx, gy, log rz)
+        Hm[4, 1], Hm[4, 2], Hm[4, 4] = 1.0 / g2, -g1 / g2**2, -rz
+        Hm[5, 1], Hm[5, 2], Hm[5, 4] = -(rz - 1.0) * g2 / g1**2, (rz - 1.0) / g1, rz / r
+        Hm[6, 1], Hm[6, 2], Hm[6, 4] = -1.0 / (g2 * rz), g1 / (g2**2 * rz), -(1.0 - r) / rz
+        return Hm
+
+    p = np.array([bm, gx, gy, gz, math.log(min(max(rz_init, lo), hi))])
+    ok = bool(np.all(np.isfinite(p)) and gx > 0 and gy > 0)
+    at_bound = False
+    it = 0
+    if ok:
+        for it in range(50):
+            r = beta - h(p)
+            Hm = jac(p)
+            Fi = Hm.T @ W @ Hm
+            step = np.linalg.lstsq(Fi, Hm.T @ W @ r, rcond=None)[0]
+            # keep gx, gy positive
+            lam = 1.0
+            while lam > 1e-4 and (p[1] + lam * step[1] <= 0 or p[2] + lam * step[2] <= 0):
+                lam *= 0.5
+            p = p + lam * step
+            p[4] = min(max(p[4], math.log(lo)), math.log(hi))
+            if np.max(np.abs(lam * step) / np.maximum(np.abs(p), 1e-12)) < 1e-12:
+                break
+        at_bound = bool(p[4] <= math.log(lo) + 1e-12 or p[4] >= math.log(hi) - 1e-12) and rz_bounds is not None
+        Hm = jac(p)
+        Fi = Hm.T @ W @ Hm
+        cov_p = np.linalg.pinv(Fi)
+        rz = math.exp(p[4])
+        T = np.diag([1, 1, 1, 1, rz])  # d theta / d p
+        theta = np.array([p[0], p[1], p[2], p[3], rz])
+        theta_cov = T @ cov_p @ T
+        chi2 = float((beta - h(p)) @ W @ (beta - h(p)))
+    else:
+        theta = np.array([bm, gx, gy, gz, np.nan])
+        theta_cov = None
+        chi2 = math.nan
+    info = {"iterations": it + 1, "chi2": chi2, "dof": 2, "rz_start": float(rz_init), "rz_at_bound": at_bound}
+    return theta, theta_cov, info
+
+
+def _rms_err(Sf: np.ndarray, Y: np.ndarray) -> dict[str, float | None]:
+    idx = [STATE_NAMES.index(c) for c in OUTPUT_NAMES]
+    n = min(len(Sf), len(Y))
+    with np.errstate(all="ignore"):
+        e = Sf[:n, idx] - Y[:n]
+        out = np.sqrt(np.mean(e**2, axis=0))
+    return {c: (float(v) if np.isfinite(v) else None) for c, v in zip(OUTPUT_NAMES, out)}
+
+
+def _divergence_time(t: np.ndarray, Sf: np.ndarray, Y: np.ndarray, cfg: LSQConfig) -> float | None:
+    idx = [STATE_NAMES.index(c) for c in OUTPUT_NAMES]
+    n = min(len(Sf), len(Y))
+    with np.errstate(all="ignore"):
+        e = np.abs(Sf[:n, idx] - Y[:n])
+        bad = (e[:, :3] > cfg.divergence_pos_m).any(axis=1) | (e[:, 3:] > cfg.divergence_ang_rad).any(axis=1)
+        bad |= ~np.isfinite(e).all(axis=1)
+    if not bad.any():
+        return None
+    return float(t[int(np.argmax(bad))])
+
+
+def _check_param_bounds(res: IdentificationResult, bounds: Mapping[str, tuple[float, float]]) -> list[str]:
+    out = []
+    for k, (lo, hi) in bounds.items():
+        if k in GROUP_NAMES:
+            continue
+        e = res.params.get(k)
+        if e is not None and e.value is not None and not (lo <= e.value <= hi):
+            out.append(f"{k} = {e.value:.4g} lies outside its bounds ({lo:g}, {hi:g}); least squares does not "
+                       "enforce bounds on physical parameters")
+    return out

@@ -1,0 +1,1051 @@
+"""Physics-Informed Neural Network identifier (paper Section 3, eqs. 15-19; DESIGN.md §3).
+
+A network of time represents the state trajectory; the loss is (eq. 17)::
+
+    MSE = MSE_data + gamma * MSE_physics        (+ continuity between time windows)
+
+with MSE_data over the N_t measured samples (eq. 18) and MSE_physics over the N_l residual points (eq. 19). The
+unknown physical quantities are trained with the weights, positive by construction (log-parameterised).
+
+Default configuration (:class:`PINNConfig`, what identifies the paper's mission; DESIGN.md §3):
+
+- the record is split into windows of ``window`` seconds; each window has its own small tanh network of its own
+  normalised time ``tau in [-1, 1]`` (all windows are batched: one ``torch.baddbmm`` per layer trains them at
+  once); all windows share one set of physical quantities;
+- the networks output all 12 states (scaled: ``s = offset_window + scale_channel * net(tau)``);
+- the physics residual is first order and *integrated* over each sample interval: the commands are held over the
+  interval (zero-order hold), so ``r_k = s(t_{k+1}) - RK4(s(t_k), u_k, theta, dt)`` is exact up to the RK4
+  truncation (``QuadModel.rk4_step``, the one dynamics definition);
+- continuity of the states between consecutive windows is a loss term of its own;
+- the five identifiable groups (``quadflow.params.GROUP_NAMES``) are the trained physical quantities;
+- training in stages: fit the data (with weak physics and the smoothed-derivative pseudo data for unmeasured
+  states), raise gamma geometrically while the groups train (Adam), then L-BFGS on the full loss.
+
+``PINNConfig.paper()`` is the paper's own configuration, kept as a baseline: one 4 x 80 tanh network of time over
+the whole record, six outputs (x y z phi theta psi), second-order residuals (translational and rotational
+accelerations, derivatives by exact forward-mode differentiation of the network) at random collocation points.
+
+Normalisation: the data residual of channel c is divided by its noise sigma (known from the flight metadata or
+estimated from second differences of the data), so ``MSE_data`` is about 1 at noise level. The physics residual
+is expressed as a rate error in network units: ``r_hat = r / (scale_c * dt / h)`` (integrated), ``(ds/dt - f) *
+h / scale_c`` (pointwise) with ``h`` the time scale (half the window), and multiplied by ``physics_weight``
+(the internal normaliser that makes gamma = 1 an effectively hard constraint).
+
+Uncertainty (``theta_cov``): the Gauss-Newton (Cramer-Rao) covariance of the *output-error* problem that the
+PINN approximates as gamma -> hard: the record is cut into segments of ``cov_segment`` seconds, each segment's
+initial state (12 values, taken from the reconstructed trajectory) is a free nuisance parameter, the measured
+outputs of each segment are simulated with the identified groups (RK4, held commands), their exact sensitivities
+to the groups and the segment's initial state come from forward-mode differentiation, the noise variance of each
+channel from the data residuals of the fit, and the initial states are eliminated by the Schur complement. The
+states are thus allowed to adapt to the parameters (unlike a Hessian with the networks held fixed, which is far
+too optimistic); treating each segment's start as free discards the continuity between segments, which makes the
+estimate slightly conservative.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, IdentificationError
+from ..flight import Flight
+from ..model import STATE_NAMES, QuadModel
+from ..params import GROUP_NAMES, PARAM_NAMES, TABLE1, check_names, groups_from_params
+from .base import IdentificationResult, Prior, check_flight, make_result, model_for, theta_from_prior
+
+METHOD = "pinn"
+
+_RESIDUALS = ("integrated", "pointwise", "second_order")
+_PARAMETERISATIONS = ("groups", "physical")
+_INITS = ("lsq", "nominal")
+_DEVICES = ("auto", "cpu", "cuda")
+_DTYPES = ("float64", "float32")
+_POS = (0, 1, 2)
+_ANG = (6, 7, 8)
+_OUT6 = (0, 1, 2, 6, 7, 8)
+
+
+@dataclass(frozen=True)
+class PINNConfig:
+    """Settings of the PINN identifier (frozen; unknown names are errors).
+
+    Architecture
+        ``window`` [s] length of one time window (None: one network over the whole record); ``hidden`` neurons
+        per hidden layer; ``layers`` hidden layers (tanh); ``residual``: "integrated" (first order over each
+        sample interval, 12 outputs; default), "pointwise" (first order at collocation points, 12 outputs) or
+        "second_order" (the paper's: 6 outputs, accelerations at collocation points); ``n_collocation``
+        collocation points in all for the pointwise residuals (None: one per data sample); ``continuity``
+        weight of the continuity terms between windows (0 switches them off); ``scale``: scale time and outputs
+        to O(1) (False: time in seconds and states in SI units straight out of the network).
+    Loss
+        ``gamma`` in [0, 1] (eq. 17); ``physics_weight`` internal normaliser of the physics term (> 0);
+        ``holdout`` fraction of the data samples left out of the data term and scored afterwards (random
+        search uses it to rank configurations).
+    Physical quantities
+        ``parameterisation``: "groups" (train the five identifiable groups, default) or "physical" (train the
+        logs of the unknown physical parameters, the known ones fixed; the groups are derived);
+        ``init``: where the initial guess comes from when ``initial`` is not given: "lsq" (the least-squares
+        baseline, falling back to "nominal" if it is unavailable or fails) or "nominal" (b/m from the mean
+        thrust, the torque groups of the paper's Table 1).
+    Training
+        ``pretrain_iters`` (stage 1: data and pseudo data, weak physics, groups frozen), ``ramp_iters`` (stage
+        2: gamma raised geometrically from ``gamma * ramp_start`` to ``gamma``, groups trained), ``adam_iters``
+        (stage 3: Adam at full gamma), ``lbfgs_iters`` (stage 4: L-BFGS, strong-Wolfe line search); ``lr``
+        (network weights) and ``lr_params`` (log of the physical quantities) for Adam; ``seed`` for the
+        weight initialisation and collocation points (a local torch.Generator; no global state);
+        ``time_limit_s``: stop training when exceeded (the result is then "not_converged").
+    Runtime
+        ``device``: "auto" (CUDA when present, else CPU), "cpu" or "cuda"; ``dtype``; ``num_threads``: torch
+        CPU threads during the fit (restored afterwards; None leaves the setting alone); ``small_angle``: the
+        model's M = I option; ``rk4_substeps`` per sample interval; ``covariance``: compute ``theta_cov``;
+        ``cov_segment`` [s] segment length of the covariance computation.
+    """
+
+    window: float | None = 0.5
+    hidden: int = 32
+    layers: int = 2
+    residual: str = "integrated"
+    n_collocation: int | None = None
+    continuity: float = 1.0
+    scale: bool = True
+    gamma: float = 1.0
+    physics_weight: float = 1.0e4
+    holdout: float = 0.0
+    parameterisation: str = "groups"
+    init: str = "lsq"
+    pretrain_iters: int = 600
+    ramp_iters: int = 1500
+    ramp_start: float = 1.0e-4
+    adam_iters: int = 300
+    lbfgs_iters: int = 600
+    lr: float = 3.0e-3
+    lr_params: float = 3.0e-3
+    seed: int = 0
+    time_limit_s: float | None = None
+    device: str = "auto"
+    dtype: str = "float64"
+    num_threads: int | None = 1
+    small_angle: bool = False
+    rk4_substeps: int = 1
+    covariance: bool = True
+    cov_segment: float = 1.0
+
+    def __post_init__(self) -> None:
+        def bad(name: str, what: str) -> ConfigError:
+            return ConfigError(f"PINNConfig.{name}={getattr(self, name)!r}: {what}")
+
+        def num(name: str) -> float:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise bad(name, "must be a finite number")
+            return float(v)
+
+        def integer(name: str, lo: int) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise bad(name, f"must be an integer >= {lo}")
+
+        if not 0.0 <= num("gamma") <= 1.0:
+            raise bad("gamma", "must lie in [0, 1] (eq. 17); scale the physics term with physics_weight instead")
+        if self.window is not None and num("window") <= 0:
+            raise bad("window", "must be > 0 seconds, or None for one network over the record")
+        for n in ("physics_weight", "lr", "lr_params", "cov_segment"):
+            if num(n) <= 0:
+                raise bad(n, "must be > 0")
+        if num("continuity") < 0:
+            raise bad("continuity", "must be >= 0")
+        if not 0.0 < num("ramp_start") <= 1.0:
+            raise bad("ramp_start", "must lie in (0, 1]")
+        if not 0.0 <= num("holdout") < 0.5:
+            raise bad("holdout", "must lie in [0, 0.5)")
+        for n, lo in (("hidden", 1), ("layers", 1), ("pretrain_iters", 0), ("ramp_iters", 0), ("adam_iters", 0),
+                      ("lbfgs_iters", 0), ("seed", 0), ("rk4_substeps", 1)):
+            integer(n, lo)
+        if self.n_collocation is not None:
+            integer("n_collocation", 1)
+        if self.num_threads is not None:
+            integer("num_threads", 1)
+        if self.time_limit_s is not None and num("time_limit_s") <= 0:
+            raise bad("time_limit_s", "must be > 0 or None")
+        for n, allowed in (("residual", _RESIDUALS), ("parameterisation", _PARAMETERISATIONS), ("init", _INITS),
+                           ("device", _DEVICES), ("dtype", _DTYPES)):
+            if getattr(self, n) not in allowed:
+                raise bad(n, f"must be one of {list(allowed)}")
+        for n in ("scale", "small_angle", "covariance"):
+            if not isinstance(getattr(self, n), bool):
+                raise bad(n, "must be True or False")
+
+    @classmethod
+    def from_mapping(cls, d: Mapping[str, Any]) -> PINNConfig:
+        """Build from a mapping; a misspelt key is a ConfigError naming the valid ones."""
+        check_names(d.keys(), [f.name for f in fields(cls)], what="PINNConfig field")
+        return cls(**dict(d))
+
+    def with_(self, **changes: Any) -> PINNConfig:
+        """A validated copy with fields changed (unknown names are a ConfigError)."""
+        check_names(changes.keys(), [f.name for f in fields(self)], what="PINNConfig field")
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def paper(cls, **changes: Any) -> PINNConfig:
+        """The paper's configuration (Section 4.2): one network of 4 hidden layers x 80 tanh neurons over the
+        whole record, six outputs x y z phi theta psi, second-order residuals at random collocation points,
+        all physical parameters trained (log-parameterised), no windows hence no continuity terms.
+
+        Time and outputs are still scaled to O(1) (the paper does not say; without scaling it does worse)."""
+        base = cls(window=None, hidden=80, layers=4, residual="second_order", continuity=0.0,
+                   parameterisation="physical", physics_weight=1.0, ramp_start=1.0e-3, pretrain_iters=1000,
+                   ramp_iters=2000, adam_iters=500, lbfgs_iters=500, lr=1.0e-3, lr_params=3.0e-3)
+        return base.with_(**changes)
+
+    @classmethod
+    def fast(cls, **changes: Any) -> PINNConfig:
+        """Small budgets for tests and quick looks (a few seconds on a 3 s flight)."""
+        base = cls(pretrain_iters=200, ramp_iters=400, adam_iters=100, lbfgs_iters=200)
+        return base.with_(**changes)
+
+
+# ---------------------------------------------------------------------------------------------------- helpers
+def _resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("PINNConfig.device='cuda' but torch sees no CUDA device; use 'auto' or 'cpu'")
+    return torch.device(name)
+
+
+def _measured_channels(flight: Flight) -> tuple[str, ...]:
+    """State channels the flight measures; a log without measurements falls back to the autopilot's states."""
+    meas = [c for c in STATE_NAMES if c in flight.measurements.columns]
+    if meas:
+        return tuple(meas)
+    avail = flight.available_states()
+    chans = tuple(c for c in STATE_NAMES if c in avail and flight.meta.state_source != "truth")
+    if not chans:
+        raise IdentificationError(
+            f"flight {flight.meta.source_file or flight.meta.mission!r}: no measured state channels (measurement "
+            f"columns {list(flight.measurements.columns)}) and no autopilot state estimate to fit")
+    return chans
+
+
+def _noise_from_data(y: np.ndarray) -> float:
+    """White-noise sigma from second differences (robust: MAD), for channels without known noise."""
+    d2 = np.diff(y, 2)
+    if d2.size < 3:
+        return float(np.std(y)) or 1e-6
+    return max(float(np.median(np.abs(d2 - np.median(d2))) / 0.6745 / math.sqrt(6.0)), 1e-9)
+
+
+def _savgol_derivative(y: np.ndarray, dt: float, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Smoothed value and first derivative (Savitzky-Golay, cubic) of each column of ``y`` (N, k)."""
+    from scipy.signal import savgol_filter
+
+    n = y.shape[0]
+    w = min(window, n if n % 2 == 1 else n - 1)
+    if w < 5:
+        return y.copy(), np.gradient(y, dt, axis=0)
+    return (savgol_filter(y, w, 3, axis=0, mode="interp"),
+            savgol_filter(y, w, 3, deriv=1, delta=dt, axis=0, mode="interp"))
+
+
+def _euler_rates_to_body(ang: np.ndarray, dang: np.ndarray, small_angle: bool) -> np.ndarray:
+    """Body rates (N, 3) from ZYX Euler angles and their rates (N, 3): ``w = M(alpha)^-1 alpha'``."""
+    if small_angle:
+        return dang.copy()
+    ph, th = ang[:, 0], ang[:, 1]
+    dph, dth, dps = dang[:, 0], dang[:, 1], dang[:, 2]
+    w1 = dph - np.sin(th) * dps
+    w2 = np.cos(ph) * dth + np.sin(ph) * np.cos(th) * dps
+    w3 = -np.sin(ph) * dth + np.cos(ph) * np.cos(th) * dps
+    return np.column_stack([w1, w2, w3])
+
+
+def _pseudo_states(flight: Flight, chans: Sequence[str], Y: np.ndarray, small_angle: bool) -> np.ndarray:
+    """A rough 12-state trajectory (N, 12) from the measured channels (smoothing, derivatives); used for scales,
+    offsets and the stage-1 pseudo data of unmeasured states. States neither measured nor derivable are 0
+    (position/attitude) or derived from their derivative (velocity/rates)."""
+    dt = flight.dt
+    n = flight.n
+    S = np.zeros((n, 12))
+    have = {c: Y[:, i] for i, c in enumerate(chans)}
+    win = int(round(0.21 / dt)) | 1
+    for group_pos, group_vel in (((0, 1, 2), (3, 4, 5)),):
+        for p_i, v_i in zip(group_pos, group_vel):
+            pname, vname = STATE_NAMES[p_i], STATE_NAMES[v_i]
+            if pname in have:
+                sm, der = _savgol_derivative(have[pname][:, None], dt, win)
+                S[:, p_i] = sm[:, 0]
+                S[:, v_i] = der[:, 0]
+            if vname in have:
+                S[:, v_i] = have[vname]
+    ang = np.zeros((n, 3))
+    dang = np.zeros((n, 3))
+    for j, a_i in enumerate(_ANG):
+        name = STATE_NAMES[a_i]
+        if name in have:
+            sm, der = _savgol_derivative(have[name][:, None], dt, win)
+            ang[:, j], dang[:, j] = sm[:, 0], der[:, 0]
+    S[:, 6:9] = ang
+    S[:, 9:12] = _euler_rates_to_body(ang, dang, small_angle)
+    for j in range(9, 12):
+        if STATE_NAMES[j] in have:
+            S[:, j] = have[STATE_NAMES[j]]
+    return S
+
+
+def _nominal_theta(flight: Flight, model: QuadModel) -> np.ndarray:
+    """Data-based b/m (mean vertical thrust balances gravity) and the paper's Table-1 torque groups."""
+    th = TABLE1.groups().copy()
+    U = flight.U
+    Usum = np.sum(U**2, axis=1)
+    if float(np.mean(Usum)) > 0:
+        th[0] = model.gravity / float(np.mean(Usum))
+    return th
+
+
+def _initial_theta(flight: Flight, prior: Prior, cfg: PINNConfig, model: QuadModel,
+                   warnings: list[str]) -> tuple[np.ndarray, str]:
+    nominal = _nominal_theta(flight, model)
+    fallback, source = nominal, "nominal"
+    if cfg.init == "lsq" and not any(g in prior.initial for g in GROUP_NAMES):
+        try:
+            from . import lsq  # written by another engineer; optional at run time
+
+            r = lsq.fit(flight, known=dict(prior.known))
+            th = np.asarray(r.theta, dtype=float)
+            if th.shape == (5,) and np.all(np.isfinite(th)) and np.all(th > 0):
+                fallback, source = th, "lsq"
+            else:
+                warnings.append("least-squares initial guess unusable (non-finite or non-positive); nominal used")
+        except ImportError:
+            warnings.append("least-squares baseline (quadflow.identify.lsq) not available; nominal initial guess")
+        except Exception as e:  # the baseline failing must not stop the PINN
+            warnings.append(f"least-squares initial guess failed ({type(e).__name__}: {e}); nominal used")
+    th = theta_from_prior(prior, fallback)
+    if prior.initial:
+        source = "initial"
+    return th, source
+
+
+# ---------------------------------------------------------------------------------------------------- network
+class _WindowNets(torch.nn.Module):
+    """``nw`` independent tanh MLPs R -> R^k, batched: weights (nw, fan_in, fan_out), one baddbmm per layer."""
+
+    def __init__(self, nw: int, hidden: int, layers: int, k: int, gen: torch.Generator,
+                 dtype: torch.dtype) -> None:
+        super().__init__()
+        dims = [1] + [hidden] * layers + [k]
+        self.W = torch.nn.ParameterList()
+        self.b = torch.nn.ParameterList()
+        for i, (a, c) in enumerate(zip(dims[:-1], dims[1:])):
+            std = math.sqrt(2.0 / (a + c))
+            if i == len(dims) - 2:
+                std *= 0.1  # small output layer: the trajectory starts near the window offsets
+            w = torch.randn(nw, a, c, generator=gen, dtype=torch.float64) * std
+            self.W.append(torch.nn.Parameter(w.to(dtype)))
+            self.b.append(torch.nn.Parameter(torch.zeros(nw, 1, c, dtype=dtype)))
+
+    def forward(self, tau: torch.Tensor, order: int = 0) -> list[torch.Tensor]:
+        """Outputs at ``tau`` (nw, n, 1) and their first ``order`` time derivatives (exact forward mode), each
+        (nw, n, k), in network units (derivatives w.r.t. tau)."""
+        h = tau
+        dh = torch.ones_like(tau) if order >= 1 else None
+        d2h = torch.zeros_like(tau) if order >= 2 else None
+        nl = len(self.W)
+        for i in range(nl):
+            W, b = self.W[i], self.b[i]
+            z = torch.baddbmm(b, h, W)
+            dz = torch.bmm(dh, W) if dh is not None else None
+            d2z = torch.bmm(d2h, W) if d2h is not None else None
+            if i == nl - 1:
+                h, dh, d2h = z, dz, d2z
+                break
+            a = torch.tanh(z)
+            g = 1.0 - a * a
+            if d2z is not None:
+                d2h = g * d2z - 2.0 * a * g * dz * dz
+            if dz is not None:
+                dh = g * dz
+            h = a
+        out = [h]
+        if order >= 1:
+            out.append(dh)
+        if order >= 2:
+            out.append(d2h)
+        return out
+
+
+@dataclass
+class _Problem:
+    """Tensors of one fit (windows, scaling, data, masks)."""
+
+    nw: int
+    L: int  # sample intervals per window
+    idx: torch.Tensor  # (nw, L+1) sample index (clipped)
+    valid: torch.Tensor  # (nw, L+1) bool: a real sample
+    tau: torch.Tensor  # (nw, L+1, 1)
+    h: float  # time scale [s] (tau = (t - c_w)/h)
+    centre: torch.Tensor  # (nw,)
+    offset: torch.Tensor  # (nw, 1, k) output offset per window (network units -> SI)
+    sc: torch.Tensor  # (k,) output scale
+    sc12: torch.Tensor  # (12,) state scale
+    Y: torch.Tensor  # (N, nout) observations
+    sig: torch.Tensor  # (nout,)
+    ch: list[int]  # state indices of the observed channels
+    data_mask: torch.Tensor  # (nw, L+1) included in the data term
+    hold_mask: torch.Tensor  # (nw, L+1) held out
+    pseudo: torch.Tensor  # (N, 12)
+    pseudo_ch: list[int]  # unmeasured state indices with pseudo data
+    U: torch.Tensor  # (N, 4)
+    phys_mask: torch.Tensor  # (nw, L) interval k -> k+1 inside the record
+    tau_col: torch.Tensor | None  # (nw, nc, 1) collocation points
+    u_col: torch.Tensor | None  # (nw, nc, 4)
+    col_mask: torch.Tensor | None  # (nw, nc)
+
+
+# ---------------------------------------------------------------------------------------------------- fit
+class _Fitter:
+    def __init__(self, flight: Flight, prior: Prior, cfg: PINNConfig, theta0: np.ndarray,
+                 chans: tuple[str, ...], Y: np.ndarray, sig: np.ndarray, device: torch.device) -> None:
+        self.flight, self.prior, self.cfg = flight, prior, cfg
+        self.dev = device
+        self.dt_ = torch.float64 if cfg.dtype == "float64" else torch.float32
+        self.model = model_for(flight, small_angle=cfg.small_angle)
+        self.gen = torch.Generator(device="cpu").manual_seed(int(cfg.seed))
+        self.chans = chans
+        self.k = 6 if cfg.residual == "second_order" else 12
+        self.dt = flight.dt
+        self.prob = self._build(Y, sig)
+        self.nets = _WindowNets(self.prob.nw, cfg.hidden, cfg.layers, self.k, self.gen, self.dt_).to(device)
+        # physical quantities, log-parameterised
+        self.known_vec = None
+        if cfg.parameterisation == "groups":
+            self.logp = torch.nn.Parameter(torch.tensor(np.log(theta0), dtype=self.dt_, device=device))
+            self.names = list(GROUP_NAMES)
+        else:
+            p0 = _physical_from_theta(theta0, prior.known)
+            self.free = [i for i, p in enumerate(PARAM_NAMES) if p not in prior.known]
+            self.known_vec = torch.tensor(np.log(p0), dtype=self.dt_, device=device)
+            self.logp = torch.nn.Parameter(torch.tensor(np.log(p0[self.free]), dtype=self.dt_, device=device))
+            self.names = [PARAM_NAMES[i] for i in self.free]
+        self.bounds = self._log_bounds()
+        self.history: dict[str, list[list[float]]] = {}
+        self.t_start = time.perf_counter()
+        self.stopped_early = False
+
+    # -------------------------------------------------------------- setup
+    def _build(self, Y_np: np.ndarray, sig_np: np.ndarray) -> _Problem:
+        cfg, fl = self.cfg, self.flight
+        n, dt = fl.n, self.dt
+        dev, dty = self.dev, self.dt_
+        if cfg.window is None:
+            L = n - 1
+        else:
+            L = max(2, int(round(cfg.window / dt)))
+            L = min(L, n - 1)
+        nw = int(math.ceil((n - 1) / L))
+        raw = np.arange(nw)[:, None] * L + np.arange(L + 1)[None, :]
+        valid = raw <= n - 1
+        idx = np.minimum(raw, n - 1)
+        t_raw = fl.t[0] + raw * dt  # extrapolated time for padded points
+        centre = fl.t[0] + (np.arange(nw) * L + 0.5 * L) * dt
+        h = 0.5 * L * dt if cfg.scale else 1.0
+        tau = (t_raw - centre[:, None]) / h if cfg.scale else t_raw - 0.0 * centre[:, None]
+        if not cfg.scale:
+            centre = np.zeros(nw)
+        ch = [STATE_NAMES.index(c) for c in self.chans]
+        pseudo = _pseudo_states(fl, self.chans, Y_np, cfg.small_angle)
+        # scales of the 12 states: spread of the (pseudo) trajectory, floored by the noise and a small absolute
+        sc12 = np.std(pseudo, axis=0)
+        floor = np.array([0.05] * 3 + [0.05] * 3 + [0.01] * 3 + [0.02] * 3)
+        for i, c in enumerate(ch):
+            floor[c] = max(floor[c], 3.0 * sig_np[i])
+        sc12 = np.maximum(sc12, floor)
+        out_idx = list(range(12)) if self.k == 12 else list(_OUT6)
+        if cfg.scale:
+            off = np.stack([pseudo[idx[w][valid[w]]].mean(axis=0) for w in range(nw)])[:, None, out_idx]
+            sc = sc12[out_idx]
+        else:
+            off = np.zeros((nw, 1, self.k))
+            sc = np.ones(self.k)
+            sc12 = np.ones(12)
+        # data masks (hold-out drawn with the local generator)
+        data_mask = valid.copy()
+        hold = np.zeros_like(valid)
+        if cfg.holdout > 0:
+            r = torch.rand(n, generator=self.gen, dtype=torch.float64).numpy()
+            held = r < cfg.holdout
+            hold = valid & held[idx]
+            data_mask = valid & ~held[idx]
+        phys_mask = raw[:, 1:] <= n - 1
+        U = fl.U
+        tau_col = u_col = col_mask = None
+        if cfg.residual != "integrated":
+            nc_total = cfg.n_collocation or (n - 1)
+            nc = max(1, int(math.ceil(nc_total / nw)))
+            tc = torch.rand(nw, nc, generator=self.gen, dtype=torch.float64).numpy()  # in [0, 1)
+            t_col = fl.t[0] + (np.arange(nw)[:, None] * L + tc * L) * dt
+            col_mask = t_col <= fl.t[-1]
+            k_col = np.clip(np.floor((t_col - fl.t[0]) / dt + 1e-9).astype(int), 0, n - 2)
+            u_col = U[k_col]
+            tcol = (t_col - centre[:, None]) / h if cfg.scale else t_col
+            tau_col = torch.tensor(tcol[..., None], dtype=dty, device=dev)
+            u_col = torch.tensor(u_col, dtype=dty, device=dev)
+            col_mask = torch.tensor(col_mask, device=dev)
+        unmeasured = [i for i in range(12) if i not in ch]
+        T = lambda a: torch.tensor(a, dtype=dty, device=dev)  # noqa: E731
+        return _Problem(
+            nw=nw, L=L, idx=torch.tensor(idx, device=dev), valid=torch.tensor(valid, device=dev),
+            tau=T(tau[..., None]), h=h, centre=T(centre), offset=T(off), sc=T(sc), sc12=T(sc12), Y=T(Y_np),
+            sig=T(sig_np), ch=ch, data_mask=torch.tensor(data_mask, device=dev),
+            hold_mask=torch.tensor(hold, device=dev), pseudo=T(pseudo), pseudo_ch=unmeasured, U=T(U),
+            phys_mask=torch.tensor(phys_mask, device=dev), tau_col=tau_col, u_col=u_col, col_mask=col_mask)
+
+    def _log_bounds(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        b = self.prior.bounds
+        lo = np.full(len(self.names), -np.inf)
+        hi = np.full(len(self.names), np.inf)
+        anyb = False
+        for i, nme in enumerate(self.names):
+            if nme in b:
+                lo[i] = math.log(b[nme][0]) if b[nme][0] > 0 else -np.inf
+                hi[i] = math.log(b[nme][1])
+                anyb = True
+        if not anyb:
+            return None
+        return (torch.tensor(lo, dtype=self.dt_, device=self.dev), torch.tensor(hi, dtype=self.dt_, device=self.dev))
+
+    # -------------------------------------------------------------- model pieces
+    def theta(self) -> torch.Tensor:
+        if self.cfg.parameterisation == "groups":
+            return torch.exp(self.logp)
+        lp = self.known_vec.clone()
+        lp[self.free] = self.logp
+        return groups_from_params(torch.exp(lp))
+
+    def _to_si(self, outs: list[torch.Tensor], off: bool = True) -> list[torch.Tensor]:
+        p = self.prob
+        res = [p.offset + p.sc * outs[0]]
+        for j, d in enumerate(outs[1:], start=1):
+            res.append(p.sc * d / (p.h ** j))
+        return res
+
+    def states_on(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """SI states (nw, n, 12) at ``tau``; for the 6-output network also returns d(states)/dt of p-dot and w
+        (nw, n, 6) for the second-order residual."""
+        if self.k == 12:
+            return self._to_si(self.nets(tau))[0], None
+        y, dy, d2y = self._to_si(self.nets(tau, order=2))
+        pos, ang = y[..., 0:3], y[..., 3:6]
+        vel, dang = dy[..., 0:3], dy[..., 3:6]
+        acc, d2ang = d2y[..., 0:3], d2y[..., 3:6]
+        if self.cfg.small_angle:
+            w, dw = dang, d2ang
+        else:
+            ph, th = ang[..., 0], ang[..., 1]
+            dph, dth, dps = dang[..., 0], dang[..., 1], dang[..., 2]
+            d2ph, d2th, d2ps = d2ang[..., 0], d2ang[..., 1], d2ang[..., 2]
+            sf, cf, st, ct = torch.sin(ph), torch.cos(ph), torch.sin(th), torch.cos(th)
+            w = torch.stack([dph - st * dps, cf * dth + sf * ct * dps, -sf * dth + cf * ct * dps], dim=-1)
+            dw = torch.stack([
+                d2ph - ct * dth * dps - st * d2ps,
+                -sf * dph * dth + cf * d2th + (cf * ct * dph - sf * st * dth) * dps + sf * ct * d2ps,
+                -cf * dph * dth - sf * d2th + (-sf * ct * dph - cf * st * dth) * dps + cf * ct * d2ps,
+            ], dim=-1)
+        s = torch.cat([pos, vel, ang, w], dim=-1)
+        return s, torch.cat([acc, dw], dim=-1)
+
+    def losses(self, gamma_eff: float, pseudo_w: float) -> dict[str, torch.Tensor]:
+        p, cfg = self.prob, self.cfg
+        th = self.theta()
+        S, _ = self.states_on(p.tau)  # (nw, L+1, 12)
+        # data term (eq. 18), sigma-normalised
+        Yw = p.Y[p.idx]  # (nw, L+1, nout)
+        e = (S[..., p.ch] - Yw) / p.sig
+        m = p.data_mask.to(e.dtype)[..., None]
+        data = (e * e * m).sum() / (m.sum() * e.shape[-1])
+        out = {"data": data}
+        if pseudo_w > 0 and p.pseudo_ch:
+            ep = (S[..., p.pseudo_ch] - p.pseudo[p.idx][..., p.pseudo_ch]) / p.sc12[p.pseudo_ch]
+            mv = p.valid.to(e.dtype)[..., None]
+            out["pseudo"] = (ep * ep * mv).sum() / (mv.sum() * ep.shape[-1])
+        # physics term (eq. 19)
+        if cfg.residual == "integrated":
+            u = p.U[p.idx[:, :-1]]
+            pred = self.model.rk4_step(S[:, :-1], u, th, self.dt, cfg.rk4_substeps)
+            r = (S[:, 1:] - pred) / (p.sc12 * self.dt / p.h)
+            mp = p.phys_mask.to(r.dtype)[..., None]
+        else:
+            Sc, acc = self.states_on(p.tau_col)
+            f = self.model.f(0.0, Sc, p.u_col, th)
+            if cfg.residual == "pointwise":
+                dS = self._to_si(self.nets(p.tau_col, order=1))[1]
+                r = (dS - f) * p.h / p.sc12
+            else:
+                fr = torch.cat([f[..., 3:6], f[..., 9:12]], dim=-1)
+                scr = torch.cat([p.sc12[0:3], p.sc12[6:9]]) / (p.h * p.h)
+                r = (acc - fr) / scr
+            mp = p.col_mask.to(r.dtype)[..., None]
+        phys = (r * r * mp).sum() / (mp.sum() * r.shape[-1])
+        out["physics"] = phys
+        if p.nw > 1 and cfg.continuity > 0:
+            c = (S[:-1, -1] - S[1:, 0]) / (p.sc12 * self.dt / p.h)
+            out["continuity"] = (c * c).mean()
+        else:
+            out["continuity"] = torch.zeros((), dtype=self.dt_, device=self.dev)
+        total = data + pseudo_w * out.get("pseudo", 0.0) + gamma_eff * cfg.physics_weight * (
+            phys + cfg.continuity * out["continuity"])
+        out["total"] = total
+        return out
+
+    # -------------------------------------------------------------- training
+    def _record(self, stage: str, it: int, ls: dict[str, torch.Tensor], gamma_eff: float) -> None:
+        self.history.setdefault(stage, []).append(
+            [it, float(ls["total"].detach()), float(ls["data"].detach()), float(ls["physics"].detach()),
+             float(ls["continuity"].detach()), gamma_eff])
+
+    def _over_time(self) -> bool:
+        lim = self.cfg.time_limit_s
+        if lim is not None and time.perf_counter() - self.t_start > lim:
+            self.stopped_early = True
+            return True
+        return False
+
+    def _clamp(self) -> None:
+        if self.bounds is not None:
+            with torch.no_grad():
+                self.logp.copy_(torch.maximum(torch.minimum(self.logp, self.bounds[1]), self.bounds[0]))
+
+    def _adam(self, stage: str, iters: int, gam: Any, pseudo_w: float, train_theta: bool) -> None:
+        if iters <= 0 or self.stopped_early:
+            return
+        groups = [{"params": list(self.nets.parameters()), "lr": self.cfg.lr}]
+        if train_theta:
+            groups.append({"params": [self.logp], "lr": self.cfg.lr_params})
+        opt = torch.optim.Adam(groups)
+        every = max(1, iters // 50)
+        for it in range(iters):
+            g = gam(it)
+            opt.zero_grad(set_to_none=True)
+            ls = self.losses(g, pseudo_w)
+            if not torch.isfinite(ls["total"]):
+                raise _Diverged(f"loss became non-finite in stage {stage} at iteration {it}")
+            ls["total"].backward()
+            if not train_theta:
+                self.logp.grad = None
+            opt.step()
+            self._clamp()
+            if it % every == 0 or it == iters - 1:
+                self._record(stage, it, ls, g)
+            if it % 20 == 0 and self._over_time():
+                break
+
+    def _lbfgs(self, iters: int, gamma: float) -> tuple[bool, str]:
+        if iters <= 0 or self.stopped_early:
+            return True, "L-BFGS skipped"
+        params = list(self.nets.parameters()) + [self.logp]
+        saved = [q.detach().clone() for q in params]
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=iters, max_eval=int(iters * 1.25) + 10, history_size=50,
+                                tolerance_grad=1e-10, tolerance_change=1e-14, line_search_fn="strong_wolfe")
+        n_eval = [0]
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad(set_to_none=True)
+            ls = self.losses(gamma, 0.0)
+            ls["total"].backward()
+            if n_eval[0] % 10 == 0:
+                self._record("lbfgs", n_eval[0], ls, gamma)
+            n_eval[0] += 1
+            return ls["total"]
+
+        before = float(self.losses(gamma, 0.0)["total"].detach())
+        try:
+            opt.step(closure)
+        except RuntimeError as e:  # pragma: no cover - numerical breakdown
+            self._restore(params, saved)
+            return False, f"L-BFGS failed ({e}); Adam result kept"
+        after = float(self.losses(gamma, 0.0)["total"].detach())
+        if not math.isfinite(after) or after > before * (1 + 1e-9):
+            self._restore(params, saved)
+            return False, f"L-BFGS did not decrease the loss ({before:.4g} -> {after:.4g}); Adam result kept"
+        self._clamp()
+        st = opt.state[opt._params[0]]
+        n_iter = int(st.get("n_iter", 0))
+        return True, f"L-BFGS {n_iter} iterations, {n_eval[0]} evaluations"
+
+    @staticmethod
+    def _restore(params: list[torch.Tensor], saved: list[torch.Tensor]) -> None:
+        with torch.no_grad():
+            for q, s in zip(params, saved):
+                q.copy_(s)
+
+    def train(self) -> tuple[bool, str, dict[str, float]]:
+        cfg = self.cfg
+        gamma = cfg.gamma
+        stage_t: dict[str, float] = {}
+        t0 = time.perf_counter()
+        g1 = gamma * cfg.ramp_start
+        self._adam("fit", cfg.pretrain_iters, lambda it: g1, 1.0, train_theta=False)
+        stage_t["fit"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        n = max(cfg.ramp_iters, 1)
+        self._adam("ramp", cfg.ramp_iters, lambda it: gamma * cfg.ramp_start ** (1.0 - it / n), 0.0,
+                   train_theta=False)
+        stage_t["ramp"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self._adam("adam", cfg.adam_iters, lambda it: gamma, 0.0, train_theta=gamma > 0)
+        stage_t["adam"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if gamma > 0:
+            ok, msg = self._lbfgs(cfg.lbfgs_iters, gamma)
+        else:
+            ok, msg = True, "gamma = 0: the physical quantities receive no gradient and stay at their initial guess"
+        stage_t["lbfgs"] = time.perf_counter() - t0
+        return ok, msg, stage_t
+
+    # -------------------------------------------------------------- outputs
+    @torch.no_grad()
+    def grid_states(self) -> np.ndarray:
+        """Reconstructed states (N, 12) on the data grid: each sample from the window that starts at or before it
+        (the shared boundary point from the later window), the last sample from the last window."""
+        p = self.prob
+        S, _ = self.states_on_nograd(p.tau)
+        n = self.flight.n
+        out = np.empty((n, 12))
+        Sn = S.detach().cpu().numpy()
+        idx = p.idx.cpu().numpy()
+        val = p.valid.cpu().numpy()
+        for w in range(p.nw):
+            sel = val[w].copy()
+            out[idx[w][sel]] = Sn[w][sel]
+        return out
+
+    def states_on_nograd(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        with torch.enable_grad():  # forward-mode derivatives are explicit; grad mode is irrelevant but harmless
+            s, a = self.states_on(tau)
+        return s.detach(), None if a is None else a.detach()
+
+    @torch.no_grad()
+    def holdout_score(self) -> float | None:
+        p = self.prob
+        if not bool(p.hold_mask.any()):
+            return None
+        S, _ = self.states_on_nograd(p.tau)
+        e = (S[..., p.ch] - p.Y[p.idx]) / p.sig
+        m = p.hold_mask.to(e.dtype)[..., None]
+        return float((e * e * m).sum() / (m.sum() * e.shape[-1]))
+
+
+class _Diverged(Exception):
+    pass
+
+
+def _physical_from_theta(theta: np.ndarray, known: Mapping[str, float]) -> np.ndarray:
+    """A physical parameter vector (7,) consistent with the groups, anchored by the known values (else Table-1's
+    m and d, which only fix the unidentifiable scale)."""
+    from ..params import params_from_groups
+
+    m = float(known.get("m", TABLE1.m))
+    d = float(known.get("d", TABLE1.d))
+    p = params_from_groups(theta, m, d).to_vector()
+    for i, n in enumerate(PARAM_NAMES):
+        if n in known:
+            p[i] = float(known[n])
+    return p
+
+
+# ---------------------------------------------------------------------------------------------------- uncertainty
+def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, Y: np.ndarray, ch: Sequence[int],
+                            sigma: np.ndarray, theta: np.ndarray, dt: float, segment: int,
+                            substeps: int = 1) -> np.ndarray:
+    """Gauss-Newton covariance (5, 5) of the groups for the output-error problem (see the module docstring).
+
+    ``S`` (N, 12) reconstructed states (segment starts), ``U`` (N, 4) commands, ``Y`` (N, k) observations of the
+    state channels ``ch``, ``sigma`` (k,) their noise standard deviation, ``theta`` (5,) the groups, ``segment``
+    samples per segment. Segments' initial states are nuisance parameters eliminated by the Schur complement.
+    """
+    n = S.shape[0]
+    segment = max(2, min(segment, n - 1))
+    ns = (n - 1) // segment
+    if ns < 1:
+        raise IdentificationError("flight too short for the covariance computation")
+    dty = torch.float64
+    starts = np.arange(ns) * segment
+    s0 = torch.tensor(S[starts], dtype=dty)
+    th = torch.tensor(np.asarray(theta, dtype=float), dtype=dty).expand(ns, 5).clone()
+    Ut = torch.tensor(U, dtype=dty)
+    st_idx = torch.tensor(starts)
+    chs = list(ch)
+
+    def sim(s_init: torch.Tensor, thb: torch.Tensor) -> torch.Tensor:
+        s = s_init
+        outs = [s[:, chs]]
+        for j in range(segment - 1):
+            s = model.rk4_step(s, Ut[st_idx + j], thb, dt, substeps)
+            outs.append(s[:, chs])
+        return torch.stack(outs, dim=1)  # (ns, segment, k)
+
+    cols = []
+    for j in range(17):
+        ts = torch.zeros_like(s0)
+        tt = torch.zeros_like(th)
+        if j < 12:
+            ts[:, j] = 1.0
+        else:
+            tt[:, j - 12] = 1.0
+        _, tan = torch.func.jvp(sim, (s0, th), (ts, tt))
+        cols.append(tan)
+    Jac = torch.stack(cols, dim=-1).numpy()  # (ns, segment, k, 17)
+    w = 1.0 / np.asarray(sigma, dtype=float) ** 2
+    F = np.zeros((5, 5))
+    for i in range(ns):
+        J = Jac[i].reshape(-1, 17)
+        W = np.tile(w, segment)
+        A = J.T @ (J * W[:, None])
+        Att, Ats, Ass = A[12:, 12:], A[12:, :12], A[:12, :12]
+        F += Att - Ats @ np.linalg.solve(Ass + 1e-12 * np.trace(Ass) * np.eye(12), Ats.T)
+    return np.linalg.inv(F)
+
+
+# ---------------------------------------------------------------------------------------------------- API
+def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
+        bounds: Mapping[str, tuple[float, float]] | None = None, initial: Mapping[str, float] | None = None,
+        config: PINNConfig | Mapping[str, Any] | None = None) -> IdentificationResult:
+    """Identify the groups (and, with anchors, the physical parameters) of ``flight`` with a PINN.
+
+    Parameters
+    ----------
+    flight
+        The mission; its measured state channels (``flight.measurements`` columns named like states, with
+        ``meta.noise``) are the data. A flight without measurements falls back to the autopilot's state estimate.
+    known, bounds, initial
+        See :mod:`quadflow.identify.base`. Group bounds are enforced by projection (with
+        ``parameterisation="physical"`` the physical-parameter bounds too).
+    config
+        :class:`PINNConfig` (or a mapping of its fields). Default: the windowed, integrated-residual PINN.
+
+    Returns
+    -------
+    IdentificationResult
+        ``method="pinn"``; ``states`` the networks' reconstruction on the data grid (t and 12 states);
+        ``diagnostics``: loss history per stage (``[iteration, total, data, physics, continuity, gamma]``
+        rows), final losses, timing per stage [s], device, windows, initial guess, residual checks.
+    """
+    t_all = time.perf_counter()
+    if config is None:
+        cfg = PINNConfig()
+    elif isinstance(config, PINNConfig):
+        cfg = config
+    elif isinstance(config, Mapping):
+        cfg = PINNConfig.from_mapping(config)
+    else:
+        raise ConfigError(f"config must be a PINNConfig or a mapping of its fields, got {type(config).__name__}")
+    if not isinstance(flight, Flight):
+        raise ConfigError(f"flight must be a quadflow Flight, got {type(flight).__name__}")
+    prior = Prior.build(known, bounds, initial)
+    chans = _measured_channels(flight)
+    warnings = check_flight(flight, min_duration=1.0, channels=chans)
+    if flight.n < 20:
+        raise IdentificationError(f"flight {flight.meta.mission!r} has {flight.n} samples; the PINN needs >= 20")
+    if cfg.residual == "second_order" and not all(STATE_NAMES[i] in chans for i in _OUT6):
+        raise IdentificationError(
+            f"residual='second_order' needs the six outputs {[STATE_NAMES[i] for i in _OUT6]} measured; flight "
+            f"measures {list(chans)}")
+    Y, sig = flight.observations(chans)
+    sig = sig.copy()
+    est = []
+    for i, c in enumerate(chans):
+        if not sig[i] > 0:
+            sig[i] = _noise_from_data(Y[:, i])
+            est.append(c)
+    if est:
+        warnings.append(f"noise of {est} unknown: estimated from second differences of the data")
+    device = _resolve_device(cfg.device)
+    model = model_for(flight, small_angle=cfg.small_angle)
+    theta0, init_source = _initial_theta(flight, prior, cfg, model, warnings)
+
+    old_threads = torch.get_num_threads()
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        fitter = _Fitter(flight, prior, cfg, theta0, chans, Y, sig, device)
+        try:
+            lb_ok, lb_msg, stage_t = fitter.train()
+            diverged = None
+        except _Diverged as e:
+            lb_ok, lb_msg, stage_t, diverged = False, str(e), {}, str(e)
+        theta = fitter.theta().detach().cpu().numpy().astype(float)
+        final = {k: float(v) for k, v in fitter.losses(cfg.gamma, 0.0).items()}
+        S = fitter.grid_states()
+        # post-hoc residual check on the data grid (same for every configuration)
+        St = torch.tensor(S, dtype=torch.float64)
+        Ut = torch.tensor(flight.U, dtype=torch.float64)
+        with torch.no_grad():
+            pred = model.rk4_step(St[:-1], Ut[:-1], torch.tensor(theta, dtype=torch.float64), flight.dt,
+                                  cfg.rk4_substeps).numpy()
+        r = S[1:] - pred  # (N-1, 12) one-step equation error of the reconstruction
+        steps = fitter.prob.L if cfg.window is not None else int(round(1.0 / flight.dt))
+        ch = fitter.prob.ch
+        drift = np.sqrt(np.mean(r[:, ch] ** 2, axis=0)) * math.sqrt(steps)
+        fit_res = S[:, ch] - Y
+        dof = max(flight.n - 1, 1)
+        sig_hat = np.sqrt(np.sum(fit_res**2, axis=0) / dof)
+        data_ratio = sig_hat / sig
+        holdout = fitter.holdout_score()
+        cov = None
+        cov_msg = ""
+        if cfg.covariance and np.all(np.isfinite(theta)) and np.all(theta > 0) and np.all(np.isfinite(S)):
+            try:
+                seg = int(round(cfg.cov_segment / flight.dt))
+                cov = output_error_covariance(model, S, flight.U, Y, ch, np.maximum(sig_hat, 1e-12), theta,
+                                              flight.dt, seg, cfg.rk4_substeps)
+                if not np.all(np.isfinite(cov)):
+                    cov, cov_msg = None, "covariance not finite"
+            except (np.linalg.LinAlgError, IdentificationError) as e:
+                cov, cov_msg = None, f"covariance failed: {e}"
+        if cov_msg:
+            warnings.append(cov_msg)
+    finally:
+        if cfg.num_threads is not None:
+            torch.set_num_threads(old_threads)
+
+    physics_ok = bool(np.all(drift <= 0.5 * sig))
+    data_ok = bool(np.all(data_ratio <= 1.5))
+    finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(S)))
+    reasons = []
+    if diverged:
+        reasons.append(diverged)
+    if not lb_ok:
+        reasons.append(lb_msg)
+    if fitter.stopped_early:
+        reasons.append(f"time limit {cfg.time_limit_s} s reached before training finished")
+    if cfg.gamma == 0:
+        reasons.append("gamma = 0: no physics, the groups are the initial guess")
+    if not physics_ok:
+        worst = int(np.argmax(drift / sig))
+        reasons.append(f"physics residual above noise level: implied drift of {chans[worst]} over a window "
+                       f"{drift[worst]:.3g} > 0.5 sigma ({0.5 * sig[worst]:.3g})")
+    if not data_ok:
+        worst = int(np.argmax(data_ratio))
+        reasons.append(f"data residual of {chans[worst]} is {data_ratio[worst]:.2f} x its noise sigma")
+    if not finite:
+        reasons.append("non-finite estimate")
+    status = "converged" if not reasons else "not_converged"
+    message = (f"converged: {lb_msg}; physics residual at noise level" if status == "converged"
+               else "; ".join(reasons))
+    if status == "not_converged" and not finite:
+        status = "failed"
+    elapsed = time.perf_counter() - t_all
+    diagnostics = {
+        "history": {k: np.asarray(v) for k, v in fitter.history.items()},
+        "history_columns": ["iteration", "total", "data", "physics", "continuity", "gamma"],
+        "final_losses": final,
+        "timing_s": {**stage_t, "total": elapsed},
+        "device": str(device),
+        "torch_threads": cfg.num_threads if cfg.num_threads is not None else old_threads,
+        "n_windows": fitter.prob.nw,
+        "window_samples": fitter.prob.L,
+        "channels": list(chans),
+        "sigma": sig.tolist(),
+        "residual_sigma": sig_hat.tolist(),
+        "data_residual_over_sigma": data_ratio.tolist(),
+        "physics_drift_per_window": drift.tolist(),
+        "theta_init": theta0.tolist(),
+        "init_source": init_source,
+        "lbfgs": lb_msg,
+        "holdout_mse": holdout,
+        "trained": fitter.names,
+        "covariance_method": "output-error Gauss-Newton, free segment initial states (Schur complement), "
+                             f"segments of {cfg.cov_segment} s, noise from the fit residuals",
+    }
+    return make_result(METHOD, flight, theta, cov, S, known=prior.known, status=status, message=message,
+                       diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),
+                       gravity=model.gravity)
+
+
+# ---------------------------------------------------------------------------------------------------- search
+DEFAULT_SPACE: dict[str, Any] = {
+    "window": [0.5, 0.75, 1.0],
+    "hidden": [16, 32, 48],
+    "layers": [2, 3],
+    "lr": ("log", 1.0e-3, 1.0e-2),
+    "physics_weight": ("log", 1.0e3, 1.0e5),
+    "gamma": [0.5, 1.0],
+}
+"""Default random-search space: a list is a set of choices, ``("log", lo, hi)`` log-uniform, ``("uniform", lo,
+hi)`` uniform, ``("int", lo, hi)`` integers in [lo, hi]."""
+
+
+@dataclass(frozen=True)
+class RandomSearchResult:
+    """Trials of :func:`random_search`: ``trials`` rows ``{"config": {...changed fields}, "score": float,
+    "status": str, "elapsed_s": float}``; ``best`` the refitted (or best trial's) result and its config."""
+
+    best_config: PINNConfig
+    best: IdentificationResult
+    trials: tuple[dict[str, Any], ...] = field(default_factory=tuple)
+
+
+def _sample(spec: Any, rng: np.random.Generator, name: str) -> Any:
+    if isinstance(spec, (list, tuple)) and spec and spec[0] in ("log", "uniform", "int") and len(spec) == 3:
+        kind, lo, hi = spec
+        if kind == "log":
+            return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+        if kind == "uniform":
+            return float(rng.uniform(lo, hi))
+        return int(rng.integers(int(lo), int(hi) + 1))
+    if isinstance(spec, (list, tuple)) and len(spec) > 0:
+        v = spec[int(rng.integers(len(spec)))]
+        return v.item() if isinstance(v, np.generic) else v
+    raise ConfigError(f"random_search space[{name!r}]: need a non-empty list of choices or ('log'|'uniform'|'int', "
+                      f"lo, hi), got {spec!r}")
+
+
+def random_search(flight: Flight, n_trials: int, space: Mapping[str, Any] | None = None, seed: int = 0, *,
+                  known: Mapping[str, float] | None = None, initial: Mapping[str, float] | None = None,
+                  bounds: Mapping[str, tuple[float, float]] | None = None, base: PINNConfig | None = None,
+                  holdout: float = 0.1, refit: bool = True) -> RandomSearchResult:
+    """The paper's random search over hyper-parameters (Section 4.1).
+
+    Each trial draws the fields of ``space`` (default :data:`DEFAULT_SPACE`) with ``numpy.random.default_rng(seed)``
+    (trial ``i`` also uses network seed ``seed + i``), fits with ``holdout`` of the samples left out of the data
+    term, and is scored by the sigma-normalised MSE at the held-out samples (lower is better; a trial that is not
+    converged is ranked after every converged one). The best configuration is refitted on all the data when
+    ``refit`` is True. The truth is never used.
+    """
+    if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
+        raise ConfigError(f"random_search n_trials must be an integer >= 1, got {n_trials!r}")
+    space = dict(DEFAULT_SPACE if space is None else space)
+    base = base or PINNConfig()
+    check_names(space.keys(), [f.name for f in fields(PINNConfig)], what="random-search space field")
+    rng = np.random.default_rng(seed)
+    trials: list[dict[str, Any]] = []
+    best_key, best_cfg, best_res = None, None, None
+    for i in range(n_trials):
+        changes = {k: _sample(v, rng, k) for k, v in space.items()}
+        cfg = base.with_(**changes, holdout=holdout, seed=int(seed) + i)
+        res = fit(flight, known=known, bounds=bounds, initial=initial, config=cfg)
+        score = res.diagnostics.get("holdout_mse")
+        score = float("inf") if score is None or not math.isfinite(score) else float(score)
+        trials.append({"config": changes, "score": score, "status": res.status, "elapsed_s": res.elapsed_s,
+                       "theta": res.theta.tolist()})
+        key = (0 if res.converged else 1, score)
+        if best_key is None or key < best_key:
+            best_key, best_cfg, best_res = key, cfg, res
+    assert best_cfg is not None and best_res is not None  # n_trials >= 1 (checked above)
+    final_cfg = best_cfg.with_(holdout=0.0)
+    if refit:
+        best_res = fit(flight, known=known, bounds=bounds, initial=initial, config=final_cfg)
+    return RandomSearchResult(best_config=final_cfg, best=best_res, trials=tuple(trials))
+
+
+__all__ = ["DEFAULT_SPACE", "PINNConfig", "RandomSearchResult", "fit", "output_error_covariance", "random_search"]

@@ -1,0 +1,570 @@
+"""MAVLink telemetry logs (.tlog) and ArduPilot DataFlash logs (.bin binary, .log text) via pymavlink.
+
+Each reader extracts a :class:`~quadflow.sources.logcommon.RawLog` in the autopilot's own frames (NED/FRD,
+radians, metres) and raw motor outputs in motor order; every conversion to the model convention happens in
+:func:`quadflow.sources.logcommon.build_flights`.
+
+DataFlash (ArduCopter 3.3 .. 4.x): times from ``TimeUS`` [us] or ``TimeMS`` [ms] (messages without one take the
+time of the message before them); ``RCOU`` ``C1..`` (4.x) or ``Ch1..`` (3.3); attitude ``ATT`` [deg]; body rates
+``RATE`` R/P/Y [deg/s]; position/velocity from ``XKF1`` / ``NKF1`` / ``EKF1`` core 0 (PN, PE, PD, VN, VE, VD);
+raw IMU ``IMU`` instance 0 (GyrX.. [rad/s], AccX.. [m/s^2], FRD); battery ``BAT`` / ``CURR`` (centivolts in 3.3);
+``MOTB`` battery ratio and lift max; ``CTUN`` ThO / ThH (0..1) or ThrOut (0..1000); arming from ``EV`` (10 armed,
+11 disarmed) or ``ARM``; parameters from ``PARM`` Name/Value; firmware, board and frame from ``MSG``.
+
+tlog: the vehicle is the system whose HEARTBEAT is not a GCS (autopilot != MAV_AUTOPILOT_INVALID); only its
+messages are used. Times from ``time_boot_ms`` / ``time_usec`` (boot clock); messages without one (HEARTBEAT,
+SYS_STATUS, PARAM_VALUE...) are placed on the boot clock through the tlog's own 8-byte timestamps. Armed from
+HEARTBEAT ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``; attitude ATTITUDE or ATTITUDE_QUATERNION; LOCAL_POSITION_NED;
+SERVO_OUTPUT_RAW port 0 (or ACTUATOR_OUTPUT_STATUS); HIGHRES_IMU > SCALED_IMU > RAW_IMU (ArduPilot's RAW_IMU is
+scaled like SCALED_IMU: mG and mrad/s); SYS_STATUS / BATTERY_STATUS voltage [mV]; PARAM_VALUE; VFR_HUD throttle.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import defaultdict
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import LogReadError
+from ..params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PX4_QUAD_X, RotorLayout
+from .logcommon import RawLog, Series, ThrustCurve, median_rate
+
+DEG = math.pi / 180.0
+G0 = 9.80665
+
+ARDUPILOT_QUAD_H = RotorLayout(
+    name="ardupilot_quad_h", xy=ARDUPILOT_QUAD_X.xy, yaw_sign=tuple(-s for s in ARDUPILOT_QUAD_X.yaw_sign),
+    description="ArduPilot quad H (FRAME_TYPE 3): X positions, every spin direction reversed",
+)
+
+FRAME_CLASSES = {1: "quad", 2: "hexa", 3: "octa", 4: "octaquad", 5: "y6", 6: "heli", 7: "tri", 8: "singlecopter",
+                 9: "coaxcopter", 10: "bicopter", 11: "heli_dual", 12: "dodecahexa", 13: "heliquad", 14: "deca"}
+MAV_TYPES = {0: "generic", 1: "fixed_wing", 2: "quadrotor", 3: "coaxial", 4: "helicopter", 6: "gcs",
+             10: "ground_rover", 11: "surface_boat", 12: "submarine", 13: "hexarotor", 14: "octorotor",
+             15: "tricopter", 19: "vtol_tailsitter_duorotor", 20: "vtol_tailsitter_quadrotor", 21: "vtol_tiltrotor",
+             22: "vtol_fixedrotor", 23: "vtol_tailsitter", 29: "dodecarotor"}
+
+DF_TYPES = ["PARM", "MSG", "RCOU", "ATT", "RATE", "IMU", "EKF1", "NKF1", "XKF1", "CTUN", "CURR", "BAT", "BATT",
+            "MOTB", "EV", "ARM", "MODE"]
+MOTOR_LOOKED_FOR_DF = ("RCOU (C1..C4 or Ch1..Ch4)",)
+MOTOR_LOOKED_FOR_TLOG = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS")
+
+
+# ---------------------------------------------------------------------------------------------------- ArduPilot
+def ardupilot_vehicle(raw: RawLog, texts: list[str], mav_type: int | None = None) -> None:
+    """Firmware, board, vehicle type, frame and layout of an ArduPilot log from its texts and parameters."""
+    p = raw.params
+    for tx in texts:
+        m = re.search(r"(ArduCopter|APM:Copter|ArduPlane|APM:Plane|ArduRover|APM:Rover|ArduSub|AntennaTracker|"
+                      r"Blimp|ArduHeli)\s*V?[\w.\-]*( \([0-9a-f]+\))?", tx)
+        if m and not raw.firmware:
+            raw.firmware = m.group(0)
+        if re.match(r"^(PX4v\d|Pixhawk|CubeOrange|CubeBlack|Cube|fmuv|PXF|Erle|Navio|MatekH|ChibiOS|NuttX|"
+                    r"Linux|[A-Za-z0-9_\-]+ [0-9A-F]{8} [0-9A-F]{8} [0-9A-F]{8})", tx) and not raw.board:
+            raw.board = tx.strip()
+        fm = re.match(r"^Frame: (\S+)", tx)
+        if fm and not raw.frame:
+            raw.frame = tx.strip()
+    fw = raw.firmware
+    if any(k in fw for k in ("Plane", "Rover", "Sub", "Tracker", "Blimp")):
+        raw.vehicle_type = {"Plane": "fixed_wing (ArduPlane)", "Rover": "ground_rover (ArduRover)",
+                            "Sub": "submarine (ArduSub)", "Tracker": "antenna_tracker", "Blimp": "blimp"}[
+            next(k for k in ("Plane", "Rover", "Sub", "Tracker", "Blimp") if k in fw)]
+        raw.is_quad = False
+        return
+    if mav_type is not None and mav_type not in (2, 0):
+        raw.vehicle_type = MAV_TYPES.get(mav_type, f"MAV_TYPE {mav_type}")
+        raw.is_quad = False
+        return
+    fc = p.get("FRAME_CLASS")
+    ft = p.get("FRAME_TYPE")
+    if fc is not None and int(fc) != 1 and int(fc) != 0:
+        raw.vehicle_type = f"multicopter {FRAME_CLASSES.get(int(fc), 'class ' + str(int(fc)))} (FRAME_CLASS={int(fc)})"
+        raw.is_quad = False
+        return
+    if raw.frame and re.search(r"HEXA|OCTA|Y6|TRI|HELI|DECA|DODECA", raw.frame.upper()):
+        raw.vehicle_type = f"multicopter ({raw.frame})"
+        raw.is_quad = False
+        return
+    raw.vehicle_type = "quadrotor" if (fc is not None or mav_type == 2 or "QUAD" in raw.frame.upper()) else \
+        "copter (assumed quadrotor)"
+    raw.is_quad = True
+    kind = ft if ft is not None else p.get("FRAME")
+    src = "FRAME_TYPE" if ft is not None else "FRAME"
+    if kind is None:
+        raw.layout = ARDUPILOT_QUAD_X
+        raw.notes.append("no FRAME/FRAME_TYPE parameter in the log: ArduPilot quad X numbering assumed")
+        desc = "X (assumed)"
+    else:
+        k = int(kind)
+        lay = {0: ARDUPILOT_QUAD_PLUS, 1: ARDUPILOT_QUAD_X, 3: ARDUPILOT_QUAD_H}.get(k)
+        raw.layout = lay
+        desc = {0: "+", 1: "X", 3: "H"}.get(k, f"type {k} (no preset)")
+        if lay is None:
+            raw.problems.append(f"{src}={k}: no rotor-layout preset for this quad frame type; pass layout=")
+    raw.frame = f"{raw.frame + ', ' if raw.frame else ''}quad {desc} ({src}={'?' if kind is None else int(kind)}" \
+                f"{', FRAME_CLASS=' + str(int(fc)) if fc is not None else ''})"
+
+
+def ardupilot_motor_channels(params: Mapping[str, float], notes: list[str]) -> list[int]:
+    """Output channel (1-based) of motors 1..4 from SERVOn_FUNCTION (33..36); channels 1..4 when absent."""
+    chans: dict[int, int] = {}
+    for n in range(1, 17):
+        f = params.get(f"SERVO{n}_FUNCTION")
+        if f is not None and 33 <= int(f) <= 36:
+            chans.setdefault(int(f) - 32, n)
+    if len(chans) == 4:
+        out = [chans[i] for i in range(1, 5)]
+        if out != [1, 2, 3, 4]:
+            notes.append(f"motors 1-4 on outputs {out} (SERVOn_FUNCTION 33-36)")
+        return out
+    if any(k.startswith("SERVO") and k.endswith("_FUNCTION") for k in params):
+        notes.append("SERVOn_FUNCTION does not assign all of motors 1-4 (33-36): outputs 1-4 assumed")
+    return [1, 2, 3, 4]
+
+
+def ardupilot_thrust_curve(params: Mapping[str, float], notes: list[str], *, has_ratio: bool) -> ThrustCurve:
+    """The ArduPilot thrust model from the log's parameters (fallbacks noted)."""
+    src: dict[str, str] = {}
+
+    def pick(*names: str, default: float, positive: bool = False) -> float:
+        for n in names:
+            v = params.get(n)
+            if v is not None and math.isfinite(v) and (not positive or v > 0):
+                src[names[0]] = n
+                return float(v)
+        src[names[0]] = f"default {default}"
+        return default
+
+    lo = pick("MOT_PWM_MIN", "RC3_MIN", default=1000.0, positive=True)
+    hi = pick("MOT_PWM_MAX", "RC3_MAX", default=2000.0, positive=True)
+    if not hi > lo:
+        notes.append(f"PWM range [{lo}, {hi}] from the log is empty: 1000..2000 used")
+        lo, hi = 1000.0, 2000.0
+    if "MOT_SPIN_MIN" in params:
+        smin = pick("MOT_SPIN_MIN", default=0.15)
+    else:  # <= 3.4: the thrust curve spans the whole PWM range (THR_MIN limits the input, not the output)
+        smin = 0.0
+        src["MOT_SPIN_MIN"] = "0 (not in log: curve over the whole PWM range)"
+    smax = pick("MOT_SPIN_MAX", "MOT_THST_MAX", default=1.0)
+    if "MOT_THST_EXPO" in params:
+        expo = pick("MOT_THST_EXPO", default=0.0)
+    else:
+        expo = 0.0
+        src["MOT_THST_EXPO"] = "0 (not in log: linear)"
+        if params.get("MOT_TCRV_ENABLE"):
+            notes.append("MOT_TCRV_* thrust curve (pre-3.3) not modelled: thrust taken linear in throttle")
+        else:
+            notes.append("MOT_THST_EXPO not in log: thrust taken linear in throttle")
+    smin = min(max(smin, 0.0), 0.9)
+    smax = min(max(smax, smin + 0.05), 1.0)
+    expo = min(max(expo, -1.0), 1.0)
+    vmax = params.get("MOT_BAT_VOLT_MAX", params.get("MOT_THST_BAT_MAX", 0.0)) or 0.0
+    comp = bool(has_ratio and vmax > 0)
+    if vmax > 0 and not has_ratio:
+        notes.append("battery compensation configured but no battery voltage logged: not undone")
+    return ThrustCurve(kind="ardupilot", out_min=lo, out_max=hi, spin_min=smin, spin_max=smax, expo=expo,
+                       battery_compensation=comp, sources=src)
+
+
+def ardupilot_references(params: Mapping[str, float]) -> dict[str, float]:
+    """Hover-throttle parameters as thrust fractions (0..1)."""
+    refs = {}
+    if "MOT_THST_HOVER" in params:
+        refs["MOT_THST_HOVER"] = float(params["MOT_THST_HOVER"])
+    for n in ("THR_MID", "TRIM_THROTTLE"):
+        if n in params:
+            refs[n] = float(params[n]) / 1000.0
+    return refs
+
+
+def volt_ratio_series(raw: RawLog) -> None:
+    """ArduPilot battery ratio V/MOT_BAT_VOLT_MAX from the voltage when MOTB is not logged."""
+    if "volt_ratio" in raw.series:
+        return
+    vmax = raw.params.get("MOT_BAT_VOLT_MAX", raw.params.get("MOT_THST_BAT_MAX", 0.0)) or 0.0
+    vmin = raw.params.get("MOT_BAT_VOLT_MIN", raw.params.get("MOT_THST_BAT_MIN", 0.0)) or 0.0
+    bv = raw.series.get("battery_voltage")
+    if vmax > 0 and bv is not None and bv.n > 1:
+        r = np.clip(bv.v[:, 0], vmin, vmax) / vmax
+        raw.series["volt_ratio"] = Series(bv.t, r.reshape(-1, 1), ("ratio",), bv.source + "/MOT_BAT_VOLT_MAX")
+        raw.notes.append("battery compensation undone with measured voltage / MOT_BAT_VOLT_MAX (ArduPilot uses a "
+                         "filtered resting-voltage estimate: approximate)")
+
+
+# ---------------------------------------------------------------------------------------------------- DataFlash
+def _open_dataflash(path: Path, kind: str) -> Any:
+    from pymavlink import DFReader
+
+    if kind == "dataflash_bin":
+        return DFReader.DFReader_binary(str(path), zero_time_base=False)
+    return DFReader.DFReader_text(str(path), zero_time_base=False)
+
+
+def read_dataflash(path: str | Path, kind: str) -> RawLog:
+    """Extract a RawLog from a DataFlash .bin (``kind="dataflash_bin"``) or text .log (``"dataflash_log"``)."""
+    path = Path(path)
+    raw = RawLog(path=str(path), kind=kind, autopilot="ArduPilot", motor_looked_for=MOTOR_LOOKED_FOR_DF)
+    try:
+        log = _open_dataflash(path, kind)
+    except Exception as e:  # pymavlink raises bare Exceptions, struct.error, IndexError... on corrupt files
+        raise LogReadError(path, f"pymavlink cannot open it as a DataFlash log ({type(e).__name__}: {e})") from None
+    rows: dict[str, list[tuple[float, dict[str, Any]]]] = defaultdict(list)
+    texts: list[str] = []
+    last_t = math.nan
+    all_counts: dict[str, int] = {}
+    try:
+        counts = getattr(log, "counts", None)
+        id_to_name = getattr(log, "id_to_name", None)
+        if counts is not None and id_to_name is not None:
+            for i, c in enumerate(counts):
+                if c and i in id_to_name:
+                    all_counts[id_to_name[i]] = int(c)
+        while True:
+            msg = log.recv_match(type=DF_TYPES)
+            if msg is None:
+                break
+            typ = msg.get_type()
+            d = msg.to_dict()
+            tu = d.get("TimeUS")
+            tm = d.get("TimeMS")
+            if isinstance(tu, (int, float)):
+                last_t = tu * 1e-6
+            elif isinstance(tm, (int, float)):
+                last_t = tm * 1e-3
+            if typ == "PARM":
+                name, val = d.get("Name"), d.get("Value")
+                if isinstance(name, str) and isinstance(val, (int, float)) and math.isfinite(val):
+                    raw.params[name] = float(val)
+                continue
+            if typ == "MSG":
+                if isinstance(d.get("Message"), str):
+                    texts.append(d["Message"])
+                continue
+            rows[typ].append((last_t, d))
+    except LogReadError:
+        raise
+    except Exception as e:
+        if not rows:
+            raise LogReadError(path, f"pymavlink failed while reading it ({type(e).__name__}: {e})") from None
+        raw.problems.append(f"reading stopped early at a corrupt record ({type(e).__name__}: {e}); "
+                            "data before it kept")
+    if not rows and not raw.params and not texts:
+        raise LogReadError(path, "no DataFlash messages could be read", looked_for=DF_TYPES,
+                           found=tuple(all_counts))
+    for typ, rr in rows.items():
+        all_counts.setdefault(typ, len(rr))
+    ts = {typ: np.array([r[0] for r in rr], dtype=float) for typ, rr in rows.items()}
+    raw.messages = {typ: (int(c), median_rate(ts[typ]) if typ in ts else math.nan) for typ, c in all_counts.items()}
+    ardupilot_vehicle(raw, texts)
+    _df_series(raw, rows)
+    raw.extra["texts"] = texts[:20]
+    return raw
+
+
+def _field(d: Mapping[str, Any], *names: str) -> Any:
+    for n in names:
+        if n in d:
+            return d[n]
+    return None
+
+
+def _instance0(rr: list[tuple[float, dict[str, Any]]], *keys: str) -> list[tuple[float, dict[str, Any]]]:
+    for k in keys:
+        if rr and k in rr[0][1]:
+            return [r for r in rr if r[1].get(k) == 0]
+    return rr
+
+
+def _mk(rr: list[tuple[float, dict[str, Any]]], fields: list[tuple[str, ...]], names: tuple[str, ...], source: str,
+        scale: float | list[float] = 1.0) -> Series | None:
+    if not rr:
+        return None
+    t = np.array([r[0] for r in rr], dtype=float)
+    cols = []
+    for alts in fields:
+        vals = [_field(r[1], *alts) for r in rr]
+        if all(v is None for v in vals):
+            return None
+        cols.append(np.array([v if isinstance(v, (int, float)) else np.nan for v in vals], dtype=float))
+    v = np.column_stack(cols) * np.asarray(scale, dtype=float)
+    return Series.make(t, v, names, source)
+
+
+def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]]) -> None:
+    p = raw.params
+    # motors
+    rc = rows.get("RCOU", [])
+    if rc:
+        chans = ardupilot_motor_channels(p, raw.notes)
+        key = "C" if any(k.startswith("C") and k[1:].isdigit() for k in rc[0][1]) else "Ch"
+        raw.add("motors", _mk(rc, [(f"{key}{c}",) for c in chans], ("m1", "m2", "m3", "m4"),
+                              f"RCOU.{key}{chans[0]}..{key}{chans[-1]}"))
+    raw.add("att", _mk(rows.get("ATT", []), [("Roll",), ("Pitch",), ("Yaw",)], ("roll", "pitch", "yaw"), "ATT",
+                       DEG))
+    raw.add("rates", _mk(rows.get("RATE", []), [("R",), ("P",), ("Y",)], ("p", "q", "r"), "RATE.R/P/Y", DEG))
+    for ek in ("XKF1", "NKF1", "EKF1"):
+        rr = _instance0(rows.get(ek, []), "C", "Core")
+        if rr:
+            raw.add("pos", _mk(rr, [("PN",), ("PE",), ("PD",)], ("n", "e", "d"), f"{ek}.PN/PE/PD"))
+            raw.add("vel", _mk(rr, [("VN",), ("VE",), ("VD",)], ("vn", "ve", "vd"), f"{ek}.VN/VE/VD"))
+            break
+    imu = _instance0(rows.get("IMU", []), "I", "Instance")
+    raw.add("gyro", _mk(imu, [("GyrX",), ("GyrY",), ("GyrZ",)], ("gx", "gy", "gz"), "IMU.Gyr"))
+    raw.add("acc", _mk(imu, [("AccX",), ("AccY",), ("AccZ",)], ("ax", "ay", "az"), "IMU.Acc"))
+    if "rates" not in raw.series and "gyro" in raw.series:
+        g = raw.series["gyro"]
+        raw.series["rates"] = Series(g.t, g.v, ("p", "q", "r"), "IMU.Gyr (no RATE message)")
+        raw.notes.append("no RATE message: body-rate states taken from the IMU gyro (ArduPilot's rate estimate "
+                         "is the bias-corrected gyro; bias not removed)")
+    bat = _instance0(rows.get("BAT", []) or rows.get("BATT", []), "Inst", "Instance")
+    bv = _mk(bat, [("Volt",)], ("V",), "BAT.Volt") if bat else None
+    if bv is None:
+        bv = _mk(rows.get("CURR", []), [("Volt",)], ("V",), "CURR.Volt")
+        if bv is not None and bv.n and np.median(bv.v) > 100.0:  # 3.3: centivolts
+            bv = Series(bv.t, bv.v / 100.0, bv.names, "CURR.Volt/100")
+    if bv is not None:
+        ok = bv.v[:, 0] > 0.5
+        if not np.any(ok):
+            raw.notes.append(f"{bv.source} reads 0 V throughout (no battery monitor): no battery_voltage")
+        else:
+            raw.add("battery_voltage", Series(bv.t[ok], bv.v[ok], bv.names, bv.source))
+    motb = rows.get("MOTB", [])
+    if motb:
+        raw.add("volt_ratio", _mk(motb, [("BatVolt",)], ("ratio",), "MOTB.BatVolt"))
+    ct = rows.get("CTUN", [])
+    if ct:
+        if "ThO" in ct[0][1]:
+            raw.add("ref:CTUN.ThO", _mk(ct, [("ThO",)], ("ThO",), "CTUN.ThO"))
+        if "ThH" in ct[0][1]:
+            raw.add("ref:CTUN.ThH", _mk(ct, [("ThH",)], ("ThH",), "CTUN.ThH"))
+        if "ThrOut" in ct[0][1]:
+            raw.add("ref:CTUN.ThrOut", _mk(ct, [("ThrOut",)], ("ThrOut",), "CTUN.ThrOut/1000", 1e-3))
+    # arming
+    ev_t, ev_v = [], []
+    for t, d in rows.get("EV", []):
+        if d.get("Id") in (10, 11):
+            ev_t.append(t)
+            ev_v.append(1.0 if d["Id"] == 10 else 0.0)
+    for t, d in rows.get("ARM", []):
+        s = d.get("ArmState")
+        if isinstance(s, (int, float)):
+            ev_t.append(t)
+            ev_v.append(1.0 if s else 0.0)
+    if ev_t:
+        t = np.array(ev_t)
+        v = np.array(ev_v)
+        # before the first event the vehicle was in the opposite state
+        t0 = min(t.min(), min((r[0] for rr in rows.values() for r in rr if math.isfinite(r[0])), default=t.min()))
+        t = np.concatenate([[t0 - 1.0], t])
+        v = np.concatenate([[1.0 - v[np.argmin(t[1:])]], v])
+        raw.add("armed", Series.make(t, v, ("armed",), "EV 10/11, ARM"))
+    else:
+        raw.notes.append("no arming events (EV 10/11 or ARM) in the log: armed assumed throughout")
+    raw.thrust_curve = ardupilot_thrust_curve(p, raw.notes, has_ratio=bool(motb) or "BAT" in rows or "CURR" in rows)
+    volt_ratio_series(raw)
+    if raw.thrust_curve.battery_compensation and "volt_ratio" not in raw.series:
+        from dataclasses import replace
+
+        raw.thrust_curve = replace(raw.thrust_curve, battery_compensation=False)
+    raw.references = ardupilot_references(p)
+    _time_span(raw)
+
+
+def _time_span(raw: RawLog) -> None:
+    t0 = [s.t[0] for s in raw.series.values() if s.n]
+    t1 = [s.t[-1] for s in raw.series.values() if s.n]
+    if t0:
+        raw.t_start, raw.t_end = float(min(t0)), float(max(t1))
+
+
+# ---------------------------------------------------------------------------------------------------- tlog
+_TIMED = {"ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "RAW_IMU", "SCALED_IMU",
+          "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU", "ACTUATOR_OUTPUT_STATUS", "GLOBAL_POSITION_INT",
+          "SYSTEM_TIME", "AHRS2", "VFR_HUD", "ESC_TELEMETRY_1_TO_4", "SCALED_PRESSURE"}
+_TLOG_KEEP = {"HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW",
+              "ACTUATOR_OUTPUT_STATUS", "HIGHRES_IMU", "SCALED_IMU", "RAW_IMU", "SYS_STATUS", "BATTERY_STATUS",
+              "PARAM_VALUE", "STATUSTEXT", "VFR_HUD", "AUTOPILOT_VERSION", "ESC_TELEMETRY_1_TO_4"}
+
+
+def read_tlog(path: str | Path) -> RawLog:
+    """Extract a RawLog from a MAVLink telemetry log (ArduPilot or PX4)."""
+    from pymavlink import mavutil
+
+    path = Path(path)
+    raw = RawLog(path=str(path), kind="tlog", motor_looked_for=MOTOR_LOOKED_FOR_TLOG)
+    try:
+        mavutil.set_dialect("ardupilotmega")
+        log = mavutil.mavlogfile(str(path), robust_parsing=True)
+    except Exception as e:
+        raise LogReadError(path, f"pymavlink cannot open it as a tlog ({type(e).__name__}: {e})") from None
+    msgs: list[tuple[str, int, int, float, float, Any]] = []  # type, sys, comp, tlog time, boot time, msg
+    hb: dict[tuple[int, int], int] = defaultdict(int)
+    try:
+        while True:
+            m = log.recv_match()
+            if m is None:
+                break
+            typ = m.get_type()
+            if typ == "BAD_DATA":
+                continue
+            sysid, comp = m.get_srcSystem(), m.get_srcComponent()
+            tb = math.nan
+            if typ in _TIMED:
+                if hasattr(m, "time_boot_ms"):
+                    tb = m.time_boot_ms * 1e-3
+                elif hasattr(m, "time_usec") and 0 < m.time_usec < 1e11:
+                    tb = m.time_usec * 1e-6
+            if typ == "HEARTBEAT" and m.type != 6 and m.autopilot != 8:
+                hb[(sysid, comp)] += 1
+            msgs.append((typ, sysid, comp, float(getattr(m, "_timestamp", math.nan)), tb,
+                         m if typ in _TLOG_KEEP else None))
+    except Exception as e:
+        if not msgs:
+            raise LogReadError(path, f"pymavlink failed while reading it ({type(e).__name__}: {e})") from None
+        raw.problems.append(f"reading stopped early ({type(e).__name__}: {e}); data before it kept")
+    found = sorted({m[0] for m in msgs})
+    if not hb:
+        raise LogReadError(path, "no vehicle HEARTBEAT (only GCS or none) in the MAVLink stream",
+                           looked_for=("HEARTBEAT from an autopilot",), found=found)
+    vsys, vcomp = max(hb, key=lambda k: hb[k])
+    mine = [m for m in msgs if m[1] == vsys]
+    # boot clock for every message: last known offset between boot and tlog time (first one applied backwards)
+    offs = [(m[3], m[4] - m[3]) for m in mine if math.isfinite(m[4]) and math.isfinite(m[3])]
+    if offs:
+        first_off = offs[0][1]
+        off = first_off
+        timed: list[tuple[str, float, Any]] = []
+        for typ, _s, _c, tl, tb, mm in mine:
+            if math.isfinite(tb) and math.isfinite(tl):
+                off = tb - tl
+                timed.append((typ, tb, mm))
+            elif math.isfinite(tb):
+                timed.append((typ, tb, mm))
+            else:
+                timed.append((typ, tl + off, mm))
+    else:
+        raw.notes.append("no boot-clock timestamps: tlog receive times used")
+        timed = [(typ, tl, mm) for typ, _s, _c, tl, _tb, mm in mine]
+    by: dict[str, list[tuple[float, Any]]] = defaultdict(list)
+    for typ, t, mm in timed:
+        by[typ].append((t, mm))
+    raw.messages = {typ: (len(rr), median_rate(np.array([r[0] for r in rr]))) for typ, rr in by.items()}
+    _tlog_series(raw, by, vcomp)
+    return raw
+
+
+def _arr(rr: list[tuple[float, Any]], fn: Any, names: tuple[str, ...], source: str) -> Series | None:
+    if not rr:
+        return None
+    t, v = [], []
+    for tt, m in rr:
+        try:
+            val = fn(m)
+        except (AttributeError, IndexError, TypeError):
+            continue
+        if val is None:
+            continue
+        t.append(tt)
+        v.append(val)
+    if not t:
+        return None
+    return Series.make(np.array(t), np.array(v, dtype=float).reshape(len(t), -1), names, source)
+
+
+def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]], vcomp: int) -> None:
+    hbs = [(t, m) for t, m in by.get("HEARTBEAT", []) if m is not None and m.type != 6 and m.autopilot != 8]
+    mav_type = None
+    if hbs:
+        types = [m.type for _, m in hbs]
+        mav_type = max(set(types), key=types.count)
+        ap = max(set(m.autopilot for _, m in hbs), key=[m.autopilot for _, m in hbs].count)
+        raw.autopilot = {3: "ArduPilot", 12: "PX4"}.get(ap, f"MAV_AUTOPILOT {ap}")
+        raw.add("armed", _arr(hbs, lambda m: float(bool(m.base_mode & 128)), ("armed",), "HEARTBEAT.base_mode"))
+    for t, m in by.get("PARAM_VALUE", []):
+        if m is not None and math.isfinite(m.param_value):
+            raw.params[str(m.param_id)] = float(m.param_value)
+    texts = [m.text for _, m in by.get("STATUSTEXT", []) if m is not None]
+    raw.extra["texts"] = texts[:20]
+    for _, m in by.get("AUTOPILOT_VERSION", [])[:1]:
+        v = int(m.flight_sw_version)
+        raw.extra["flight_sw_version"] = f"{(v >> 24) & 0xFF}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}"
+    if raw.autopilot == "PX4":
+        from .ulog import px4_vehicle
+
+        px4_vehicle(raw, mav_type)
+        if not raw.firmware and "flight_sw_version" in raw.extra:
+            raw.firmware = "PX4 v" + raw.extra["flight_sw_version"]
+    else:
+        ardupilot_vehicle(raw, texts, mav_type)
+    if raw.vehicle_type in ("unknown", "") and mav_type is not None:
+        raw.vehicle_type = MAV_TYPES.get(mav_type, f"MAV_TYPE {mav_type}")
+    # states
+    att = by.get("ATTITUDE", [])
+    if att:
+        raw.add("att", _arr(att, lambda m: (m.roll, m.pitch, m.yaw), ("roll", "pitch", "yaw"), "ATTITUDE"))
+        raw.add("rates", _arr(att, lambda m: (m.rollspeed, m.pitchspeed, m.yawspeed), ("p", "q", "r"),
+                              "ATTITUDE.rollspeed.."))
+    elif by.get("ATTITUDE_QUATERNION"):
+        from .logcommon import quat_to_euler_zyx
+
+        aq = by["ATTITUDE_QUATERNION"]
+        s = _arr(aq, lambda m: (m.q1, m.q2, m.q3, m.q4), ("w", "x", "y", "z"), "ATTITUDE_QUATERNION")
+        if s is not None:
+            raw.add("att", Series.make(s.t, quat_to_euler_zyx(s.v), ("roll", "pitch", "yaw"), s.source))
+        raw.add("rates", _arr(aq, lambda m: (m.rollspeed, m.pitchspeed, m.yawspeed), ("p", "q", "r"),
+                              "ATTITUDE_QUATERNION.rollspeed.."))
+    lp = by.get("LOCAL_POSITION_NED", [])
+    raw.add("pos", _arr(lp, lambda m: (m.x, m.y, m.z), ("n", "e", "d"), "LOCAL_POSITION_NED.x/y/z"))
+    raw.add("vel", _arr(lp, lambda m: (m.vx, m.vy, m.vz), ("vn", "ve", "vd"), "LOCAL_POSITION_NED.vx/vy/vz"))
+    if by.get("HIGHRES_IMU"):
+        hi = by["HIGHRES_IMU"]
+        raw.add("gyro", _arr(hi, lambda m: (m.xgyro, m.ygyro, m.zgyro), ("gx", "gy", "gz"), "HIGHRES_IMU"))
+        raw.add("acc", _arr(hi, lambda m: (m.xacc, m.yacc, m.zacc), ("ax", "ay", "az"), "HIGHRES_IMU"))
+    else:
+        key = "SCALED_IMU" if by.get("SCALED_IMU") else ("RAW_IMU" if raw.autopilot == "ArduPilot" else "")
+        rr = by.get(key, []) if key else []
+        raw.add("gyro", _arr(rr, lambda m: (m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3), ("gx", "gy", "gz"),
+                             f"{key} [mrad/s]"))
+        raw.add("acc", _arr(rr, lambda m: (m.xacc * G0 * 1e-3, m.yacc * G0 * 1e-3, m.zacc * G0 * 1e-3),
+                            ("ax", "ay", "az"), f"{key} [mG]"))
+    bv = _arr(by.get("SYS_STATUS", []), lambda m: (m.voltage_battery * 1e-3
+                                                   if 0 < m.voltage_battery < 65535 else None), ("V",),
+              "SYS_STATUS.voltage_battery")
+    if bv is None:
+        bv = _arr(by.get("BATTERY_STATUS", []), lambda m: (m.voltages[0] * 1e-3
+                                                           if 0 < m.voltages[0] < 65535 else None), ("V",),
+                  "BATTERY_STATUS.voltages[0]")
+    raw.add("battery_voltage", bv)
+    vfr = by.get("VFR_HUD", [])
+    raw.add("ref:VFR_HUD.throttle", _arr(vfr, lambda m: m.throttle / 100.0, ("thr",), "VFR_HUD.throttle/100"))
+    # motors
+    sv = [(t, m) for t, m in by.get("SERVO_OUTPUT_RAW", []) if m is not None and getattr(m, "port", 0) == 0]
+    p = raw.params
+    if raw.autopilot == "PX4":
+        from .ulog import px4_thrust_curve
+
+        chans = [1, 2, 3, 4]
+    else:
+        chans = ardupilot_motor_channels(p, raw.notes)
+    if sv:
+        raw.add("motors", _arr(sv, lambda m: tuple(float(getattr(m, f"servo{c}_raw")) for c in chans),
+                               ("m1", "m2", "m3", "m4"), f"SERVO_OUTPUT_RAW.servo{chans[0]}..{chans[-1]}_raw"))
+    elif by.get("ACTUATOR_OUTPUT_STATUS"):
+        raw.add("motors", _arr(by["ACTUATOR_OUTPUT_STATUS"], lambda m: tuple(float(m.actuator[c - 1]) for c in chans),
+                               ("m1", "m2", "m3", "m4"), "ACTUATOR_OUTPUT_STATUS.actuator[0..3]"))
+    mot = raw.series.get("motors")
+    if raw.autopilot == "PX4":
+        big = mot is not None and mot.n and float(np.nanmax(mot.v)) > 2500.0
+        normalized = mot is not None and mot.n and float(np.nanmax(np.abs(mot.v))) <= 1.0 + 1e-6
+        raw.thrust_curve = px4_thrust_curve(p, raw.notes, uavcan=bool(big), normalized=bool(normalized))
+    else:
+        raw.thrust_curve = ardupilot_thrust_curve(p, raw.notes, has_ratio="battery_voltage" in raw.series)
+        volt_ratio_series(raw)
+        raw.references = ardupilot_references(p)
+    _time_span(raw)

@@ -1,0 +1,232 @@
+"""PX4 ULog (.ulg) via pyulog.
+
+Extracts a :class:`~quadflow.sources.logcommon.RawLog` in PX4's frames (NED world, FRD body) on the log's clock
+(``timestamp`` [us] since boot, converted to s here); :func:`quadflow.sources.logcommon.build_flights` converts.
+
+Topics used (first instance unless said): motors ``actuator_motors`` (control[0..3], thrust fractions 0..1,
+newer PX4) else ``actuator_outputs`` (the instance whose first four outputs vary most; PWM with PWM_MAIN_MIN/MAX,
+or a UAVCAN ESC command on the 0..8191 scale when values exceed 2500); attitude ``vehicle_attitude.q``
+(scalar-first, body FRD -> NED); body rates ``vehicle_angular_velocity.xyz`` else ``vehicle_attitude``
+rollspeed/pitchspeed/yawspeed (PX4 <= 1.9) else ``vehicle_rates``; ``vehicle_local_position`` x..vz; raw IMU
+``sensor_combined`` gyro_rad / accelerometer_m_s2; ``battery_status.voltage_v``; ``esc_status`` esc[i].esc_rpm
+(ESC i taken as motor i+1) -> rotor speed [rad/s]; ``vehicle_status.arming_state`` (2 = armed);
+``vehicle_land_detected.landed``; ``hover_thrust_estimate.hover_thrust``; parameters (initial values).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import LogReadError
+from ..params import PX4_QUAD_X, RotorLayout
+from .logcommon import RawLog, Series, ThrustCurve, median_rate, quat_to_euler_zyx
+
+UAVCAN_MAX = 8191.0
+MOTOR_LOOKED_FOR_ULOG = ("actuator_motors", "actuator_outputs")
+
+
+def px4_vehicle(raw: RawLog, mav_type: int | None = None) -> None:
+    """Vehicle type, frame and layout of a PX4 log from MAV_TYPE / SYS_AUTOSTART / CA_ROTOR* parameters."""
+    p = raw.params
+    mt = mav_type if mav_type is not None else (int(p["MAV_TYPE"]) if "MAV_TYPE" in p else None)
+    ast = int(p["SYS_AUTOSTART"]) if "SYS_AUTOSTART" in p else None
+    from .mavlink import MAV_TYPES
+
+    frame = []
+    if ast is not None:
+        frame.append(f"SYS_AUTOSTART={ast}")
+    if mt is not None:
+        frame.append(f"MAV_TYPE={mt}")
+    raw.frame = ", ".join(frame)
+    nrot = int(p["CA_ROTOR_COUNT"]) if "CA_ROTOR_COUNT" in p else None
+    if mt is not None and mt not in (0, 2):
+        raw.vehicle_type = MAV_TYPES.get(mt, f"MAV_TYPE {mt}")
+        raw.is_quad = False
+        return
+    if nrot is not None and nrot != 4:
+        raw.vehicle_type = f"multirotor with {nrot} rotors (CA_ROTOR_COUNT)"
+        raw.is_quad = False
+        return
+    if ast is not None and not (4000 <= ast < 5000) and mt is None:
+        raw.vehicle_type = f"airframe {ast} (not in the 4xxx quadrotor range)"
+        raw.is_quad = False
+        return
+    raw.vehicle_type = "quadrotor"
+    raw.is_quad = True
+    if nrot == 4 and all(f"CA_ROTOR{i}_PX" in p and f"CA_ROTOR{i}_PY" in p for i in range(4)):
+        xy_frd = [(p[f"CA_ROTOR{i}_PX"], p[f"CA_ROTOR{i}_PY"]) for i in range(4)]
+        d = float(np.mean([math.hypot(x, y) for x, y in xy_frd])) or 1.0
+        km = [p.get(f"CA_ROTOR{i}_KM", 0.05) for i in range(4)]
+        raw.layout = RotorLayout(
+            name="px4_ca_rotors", xy=tuple((x / d, -y / d) for x, y in xy_frd),
+            yaw_sign=tuple(-1 if k > 0 else 1 for k in km),
+            description=f"from CA_ROTOR0..3_PX/PY/KM (FRD -> FLU, positions / {d:.3f} m; KM > 0 = CCW)")
+        raw.extra["rotor_radius_m"] = d
+        raw.frame += f", CA_ROTOR* geometry (mean radius {d:.3f} m)"
+        return
+    raw.layout = PX4_QUAD_X
+    if ast is not None and ast != 4001:
+        raw.notes.append(f"SYS_AUTOSTART={ast} is a 4xxx (quadrotor) airframe other than 4001: PX4 quad X motor "
+                         "numbering assumed (1 front-right, 2 rear-left, 3 front-left, 4 rear-right)")
+    elif ast is None:
+        raw.notes.append("no SYS_AUTOSTART in the log: PX4 quad X numbering assumed")
+
+
+def px4_thrust_curve(params: Mapping[str, float], notes: list[str], *, uavcan: bool,
+                     normalized: bool = False) -> ThrustCurve:
+    """PX4 thrust model: PWM_MAIN_MIN/MAX (or 0..8191 UAVCAN, or already normalised) and THR_MDL_FAC."""
+    f = float(params.get("THR_MDL_FAC", 0.0))
+    f = min(max(f, 0.0), 1.0)
+    src = {"expo": "THR_MDL_FAC" if "THR_MDL_FAC" in params else "default 0"}
+    if normalized:
+        return ThrustCurve(kind="px4_normalized", out_min=0.0, out_max=1.0, expo=0.0,
+                           sources={"out": "actuator_motors (thrust fraction)"})
+    if uavcan:
+        notes.append("motor outputs on the UAVCAN ESC scale 0..8191")
+        return ThrustCurve(kind="px4_uavcan", out_min=0.0, out_max=UAVCAN_MAX, expo=f,
+                           sources={**src, "out": "UAVCAN 0..8191"})
+    lo = params.get("PWM_MAIN_MIN", params.get("PWM_MAIN_MIN1", 1000.0))
+    hi = params.get("PWM_MAIN_MAX", params.get("PWM_MAIN_MAX1", 2000.0))
+    if not (hi > lo > 0):
+        lo, hi = 1000.0, 2000.0
+    return ThrustCurve(kind="px4_pwm", out_min=float(lo), out_max=float(hi), expo=f,
+                       sources={**src, "out_min": "PWM_MAIN_MIN", "out_max": "PWM_MAIN_MAX"})
+
+
+def _topic(ulog: Any, name: str, multi_id: int | None = 0) -> Any:
+    cands = [d for d in ulog.data_list if d.name == name]
+    if not cands:
+        return None
+    if multi_id is None:
+        return cands
+    for d in cands:
+        if d.multi_id == multi_id:
+            return d
+    return cands[0]
+
+
+def _series(d: Any, fields: list[str], names: tuple[str, ...], source: str, scale: float = 1.0) -> Series | None:
+    if d is None or any(f not in d.data for f in fields):
+        return None
+    t = d.data["timestamp"].astype(np.float64) * 1e-6
+    v = np.column_stack([d.data[f].astype(np.float64) for f in fields]) * scale
+    return Series.make(t, v, names, source)
+
+
+def read_ulog(path: str | Path) -> RawLog:
+    """Extract a RawLog from a PX4 ULog file."""
+    from pyulog import ULog
+
+    path = Path(path)
+    raw = RawLog(path=str(path), kind="ulog", autopilot="PX4", motor_looked_for=MOTOR_LOOKED_FOR_ULOG)
+    try:
+        ulog = ULog(str(path))
+    except Exception as e:  # pyulog raises bare Exception, struct.error, IndexError... on corrupt files
+        raise LogReadError(path, f"pyulog cannot parse it ({type(e).__name__}: {e})") from None
+    if getattr(ulog, "file_corruption", False):
+        raw.problems.append("pyulog reports file corruption: data up to the damage kept")
+    raw.params = {k: float(v) for k, v in ulog.initial_parameters.items()
+                  if isinstance(v, (int, float)) and math.isfinite(float(v))}
+    info = ulog.msg_info_dict
+    raw.firmware = " ".join(str(x) for x in (info.get("sys_name", "PX4"), info.get("ver_sw_branch", ""),
+                                             str(info.get("ver_sw", ""))[:8]) if x)
+    rel = info.get("ver_sw_release")
+    if isinstance(rel, int) and rel:
+        raw.firmware += f" v{(rel >> 24) & 0xFF}.{(rel >> 16) & 0xFF}.{(rel >> 8) & 0xFF}"
+    raw.board = str(info.get("ver_hw", ""))
+    if raw.board in ("SITL", "PX4_SITL"):
+        raw.notes.append("ver_hw says SITL: a simulated flight")
+    raw.messages = {}
+    for d in ulog.data_list:
+        key = d.name if d.multi_id == 0 else f"{d.name}[{d.multi_id}]"
+        ts = d.data["timestamp"].astype(np.float64) * 1e-6
+        raw.messages[key] = (int(ts.shape[0]), median_rate(ts))
+    px4_vehicle(raw)
+    # motors
+    am = _topic(ulog, "actuator_motors")
+    normalized = False
+    if am is not None and all(f"control[{i}]" in am.data for i in range(4)):
+        raw.add("motors", _series(am, [f"control[{i}]" for i in range(4)], ("m1", "m2", "m3", "m4"),
+                                  "actuator_motors.control[0..3]"))
+        normalized = True
+        mot = raw.series.get("motors")
+        if mot is not None:  # NaN = disarmed/stopped in actuator_motors: Series.make dropped them; keep as 0
+            d = am.data
+            t = d["timestamp"].astype(np.float64) * 1e-6
+            v = np.column_stack([d[f"control[{i}]"].astype(np.float64) for i in range(4)])
+            raw.series["motors"] = Series.make(t, np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0),
+                                               mot.names, mot.source)
+    else:
+        outs = _topic(ulog, "actuator_outputs", None) or []
+        best, score = None, -1.0
+        for d in outs:
+            if not all(f"output[{i}]" in d.data for i in range(4)) or d.data["timestamp"].shape[0] < 2:
+                continue
+            v = np.column_stack([d.data[f"output[{i}]"].astype(np.float64) for i in range(4)])
+            v = v[np.all(np.isfinite(v), axis=1)]
+            sc = float(np.mean(np.std(v, axis=0))) if v.shape[0] > 1 else 0.0
+            if sc > score:
+                best, score = d, sc
+        if best is not None:
+            raw.add("motors", _series(best, [f"output[{i}]" for i in range(4)], ("m1", "m2", "m3", "m4"),
+                                      f"actuator_outputs[{best.multi_id}].output[0..3]"))
+            if len(outs) > 1:
+                raw.notes.append(f"motor outputs from actuator_outputs instance {best.multi_id} (the one whose "
+                                 "first four outputs vary most)")
+    mot = raw.series.get("motors")
+    uavcan = bool(mot is not None and mot.n and not normalized and float(np.max(mot.v)) > 2500.0)
+    raw.thrust_curve = px4_thrust_curve(raw.params, raw.notes, uavcan=uavcan, normalized=normalized)
+    # states
+    va = _topic(ulog, "vehicle_attitude")
+    q = _series(va, ["q[0]", "q[1]", "q[2]", "q[3]"], ("w", "x", "y", "z"), "vehicle_attitude.q")
+    if q is not None:
+        raw.add("att", Series.make(q.t, quat_to_euler_zyx(q.v), ("roll", "pitch", "yaw"), q.source))
+    rates = _series(_topic(ulog, "vehicle_angular_velocity"), ["xyz[0]", "xyz[1]", "xyz[2]"], ("p", "q", "r"),
+                    "vehicle_angular_velocity.xyz")
+    if rates is None:
+        rates = _series(va, ["rollspeed", "pitchspeed", "yawspeed"], ("p", "q", "r"), "vehicle_attitude.*speed")
+    if rates is None:
+        rates = _series(_topic(ulog, "vehicle_rates"), ["rollspeed", "pitchspeed", "yawspeed"], ("p", "q", "r"),
+                        "vehicle_rates")
+    raw.add("rates", rates)
+    lp = _topic(ulog, "vehicle_local_position")
+    raw.add("pos", _series(lp, ["x", "y", "z"], ("n", "e", "d"), "vehicle_local_position.x/y/z"))
+    raw.add("vel", _series(lp, ["vx", "vy", "vz"], ("vn", "ve", "vd"), "vehicle_local_position.vx/vy/vz"))
+    sc = _topic(ulog, "sensor_combined")
+    raw.add("gyro", _series(sc, ["gyro_rad[0]", "gyro_rad[1]", "gyro_rad[2]"], ("gx", "gy", "gz"),
+                            "sensor_combined.gyro_rad"))
+    raw.add("acc", _series(sc, ["accelerometer_m_s2[0]", "accelerometer_m_s2[1]", "accelerometer_m_s2[2]"],
+                           ("ax", "ay", "az"), "sensor_combined.accelerometer_m_s2"))
+    bs = _topic(ulog, "battery_status")
+    bv = _series(bs, ["voltage_v"], ("V",), "battery_status.voltage_v")
+    if bv is not None:
+        ok = bv.v[:, 0] > 0.5
+        if np.any(ok):
+            raw.add("battery_voltage", Series(bv.t[ok], bv.v[ok], bv.names, bv.source))
+    es = _topic(ulog, "esc_status")
+    if es is not None and all(f"esc[{i}].esc_rpm" in es.data for i in range(4)):
+        raw.add("rotor_speed", _series(es, [f"esc[{i}].esc_rpm" for i in range(4)], ("r1", "r2", "r3", "r4"),
+                                       "esc_status.esc[0..3].esc_rpm", 2.0 * math.pi / 60.0))
+        raw.notes.append("rotor speeds from esc_status rpm (ESC i taken as motor i+1), kept as measurements "
+                         "rotor1_speed..rotor4_speed [rad/s]")
+    vs = _topic(ulog, "vehicle_status")
+    if vs is not None and "arming_state" in vs.data:
+        raw.add("armed", Series.make(vs.data["timestamp"] * 1e-6, (vs.data["arming_state"] == 2).astype(float),
+                                     ("armed",), "vehicle_status.arming_state"))
+    ld = _topic(ulog, "vehicle_land_detected")
+    if ld is not None and "landed" in ld.data:
+        raw.add("landed", Series.make(ld.data["timestamp"] * 1e-6, ld.data["landed"].astype(float), ("landed",),
+                                      "vehicle_land_detected.landed"))
+    hte = _topic(ulog, "hover_thrust_estimate")
+    if hte is not None and "hover_thrust" in hte.data:
+        raw.add("ref:hover_thrust_estimate", _series(hte, ["hover_thrust"], ("h",), "hover_thrust_estimate"))
+    if "MPC_THR_HOVER" in raw.params:
+        raw.references["MPC_THR_HOVER"] = raw.params["MPC_THR_HOVER"]
+    raw.t_start = ulog.start_timestamp * 1e-6
+    raw.t_end = ulog.last_timestamp * 1e-6
+    return raw

@@ -1,0 +1,151 @@
+"""Figures (matplotlib, imported lazily): the paper's Figures 3-8 and identifier diagnostics.
+
+Each ``plot_*`` function draws on axes it is given (or creates a figure when ``ax`` is None) and returns the
+axes/figure; :func:`mission_figures` writes a mission's figures as PNG files. Nothing here computes an estimate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .flight import Flight
+from .identify.base import IdentificationResult
+from .model import OUTPUT_NAMES, STATE_UNITS
+
+_LABELS = {"x": "x", "y": "y", "z": "z", "phi": "roll φ", "theta": "pitch θ", "psi": "yaw ψ"}
+
+
+def _mpl() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def reference_of(flight: Flight, name: str) -> tuple[np.ndarray, str]:
+    """The reference trajectory of output ``name``: true state when available, else the observation."""
+    if name in flight.available_states():
+        return flight.S[:, flight.states.columns.get_loc(name)], (
+            "true" if flight.meta.state_source == "truth" else "autopilot estimate")
+    y, _ = flight.observations([name])
+    return y[:, 0], "measured"
+
+
+def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], name: str,
+                axes: Sequence[Any] | None = None) -> Sequence[Any]:
+    """One of the paper's Figures 3-8: output ``name`` of each method against the reference, and the errors.
+
+    ``axes``: two matplotlib axes (trajectory, error), created when None.
+    """
+    if axes is None:
+        plt = _mpl()
+        _, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    ref, kind = reference_of(flight, name)
+    t = flight.t
+    ax0, ax1 = axes
+    if name in flight.measurements.columns:
+        ax0.plot(t, flight.measurements[name].to_numpy(), ".", ms=1.5, color="0.7", label="measured")
+    ax0.plot(t, ref, "k-", lw=1.2, label=kind)
+    for method, r in results.items():
+        if name not in r.states.columns:
+            continue
+        y = r.states[name].to_numpy()[: len(t)]
+        ax0.plot(t[: len(y)], y, lw=1.0, label=method.upper())
+        ax1.plot(t[: len(y)], y - ref[: len(y)], lw=0.9, label=method.upper())
+    unit = STATE_UNITS.get(name, "")
+    ax0.set_ylabel(f"{_LABELS.get(name, name)} [{unit}]")
+    ax1.set_ylabel(f"error [{unit}]")
+    ax1.set_xlabel("t [s]")
+    ax0.legend(loc="best", fontsize=8)
+    ax1.axhline(0.0, color="k", lw=0.5)
+    return axes
+
+
+def plot_param_history(result: IdentificationResult, ax: Any = None) -> Any:
+    """EKF parameter trajectories with their +-1 sigma band, relative to the final estimate (or the truth)."""
+    hist = result.diagnostics.get("param_history")
+    if ax is None:
+        plt = _mpl()
+        _, ax = plt.subplots(figsize=(7, 4))
+    if hist is None:
+        ax.text(0.5, 0.5, "no parameter history", ha="center", transform=ax.transAxes)
+        return ax
+    t = np.asarray(hist["t"])
+    for col in hist.columns:
+        if col == "t" or col.endswith("_std"):
+            continue
+        v = np.asarray(hist[col], dtype=float)
+        sd = np.asarray(hist.get(f"{col}_std", np.zeros_like(v)), dtype=float)
+        est = result.estimates().get(col)
+        scale = est.truth if est is not None and est.truth else (v[-1] if v[-1] != 0 else 1.0)
+        line = ax.plot(t, v / scale, lw=1.0, label=col)[0]
+        ax.fill_between(t, (v - sd) / scale, (v + sd) / scale, color=line.get_color(), alpha=0.2)
+    ax.axhline(1.0, color="k", lw=0.5)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("estimate / truth" if any(e.truth for e in result.params.values()) else "estimate / final")
+    ax.legend(fontsize=8, ncol=3)
+    return ax
+
+
+def plot_loss_history(result: IdentificationResult, ax: Any = None) -> Any:
+    """PINN (or any method with ``diagnostics['loss_history']``) loss curves on a log scale."""
+    hist = result.diagnostics.get("loss_history")
+    if ax is None:
+        plt = _mpl()
+        _, ax = plt.subplots(figsize=(7, 4))
+    if hist is None:
+        ax.text(0.5, 0.5, "no loss history", ha="center", transform=ax.transAxes)
+        return ax
+    items = hist.items() if isinstance(hist, Mapping) else [("loss", hist)]
+    for key, vals in items:
+        v = np.asarray(vals, dtype=float)
+        if v.ndim == 1 and v.size:
+            ax.semilogy(np.arange(v.size), np.abs(v) + 1e-30, lw=1.0, label=str(key))
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=8)
+    return ax
+
+
+def mission_figures(flight: Flight, results: Mapping[str, IdentificationResult], out_dir: str | Path,
+                    outputs: Sequence[str] = OUTPUT_NAMES) -> list[Path]:
+    """Write the paper's Figures 3-8 (one PNG per output) and the diagnostics figures into ``out_dir``."""
+    plt = _mpl()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, name in enumerate(outputs):
+        fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+        plot_output(flight, results, name, axes)
+        fig.suptitle(f"Figure {3 + i}: {_LABELS.get(name, name)} and its error")
+        fig.tight_layout()
+        p = out / f"fig{3 + i}_{name}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    for method, r in results.items():
+        if "param_history" in r.diagnostics:
+            fig, ax = plt.subplots(figsize=(7, 4))
+            plot_param_history(r, ax)
+            ax.set_title(f"{method.upper()} parameter estimates ±1σ")
+            fig.tight_layout()
+            p = out / f"{method}_param_history.png"
+            fig.savefig(p, dpi=110)
+            plt.close(fig)
+            paths.append(p)
+        if "loss_history" in r.diagnostics:
+            fig, ax = plt.subplots(figsize=(7, 4))
+            plot_loss_history(r, ax)
+            ax.set_title(f"{method.upper()} training loss")
+            fig.tight_layout()
+            p = out / f"{method}_loss.png"
+            fig.savefig(p, dpi=110)
+            plt.close(fig)
+            paths.append(p)
+    return paths

@@ -1,0 +1,381 @@
+"""Log readers: frames, thrust curves, the six real logs against SOURCES.md, and bad input.
+
+Tolerances are stated next to each check with where they come from.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from quadflow.errors import LogReadError
+from quadflow.flight import Flight
+from quadflow.sources.logcommon import (
+    ThrustCurve, euler_ned_to_zup, quat_to_euler_zyx, rotation_zyx, unwrap_angle, vec_ned_to_zup,
+)
+from quadflow.sources.logs import detect_kind, format_info, ingest, inspect_log, read_log
+
+LOGS = Path(__file__).resolve().parents[2] / "shared" / "logs"
+
+# SOURCES.md figures: kind, airborne [s], motor-output rate [Hz], attitude rate [Hz], segments
+REAL = {
+    "log171.bin": ("dataflash_bin", 169.0, 50.0, 9.9),
+    "16.BIN": ("dataflash_bin", 136.0, 10.0, 50.0),
+    "dataflash-sample-1.bin": ("dataflash_bin", 261.0, 10.0, 10.0),
+    "2018-09-25 15-36-53.tlog": ("tlog", 371.0, 1.3, 1.9),
+    "mav.tlog": ("tlog", 22.5, 4.0, 4.0),
+    "esc_status_log.ulg": ("ulog", 38.9, 10.0, 31.0),
+}
+
+
+def _need(name: str) -> Path:
+    p = LOGS / name
+    if not p.is_file():
+        pytest.skip(f"shared log {p} not present")
+    return p
+
+
+_CACHE: dict[str, tuple] = {}
+
+
+def _read(name: str) -> tuple:
+    if name not in _CACHE:
+        p = _need(name)
+        _CACHE[name] = (inspect_log(p), read_log(p))
+    return _CACHE[name]
+
+
+# ---------------------------------------------------------------------------------------------------- frames
+def test_flip_maps_zyx_rotation(rng: np.random.Generator) -> None:
+    t = np.diag([1.0, -1.0, -1.0])
+    for _ in range(50):
+        phi, theta, psi = rng.uniform(-math.pi, math.pi), rng.uniform(-1.5, 1.5), rng.uniform(-math.pi, math.pi)
+        lhs = t @ rotation_zyx(phi, theta, psi) @ t
+        e = euler_ned_to_zup(np.array([phi, theta, psi]))
+        np.testing.assert_allclose(lhs, rotation_zyx(*e), atol=1e-12)
+
+
+def test_vectors_and_rates_flip() -> None:
+    np.testing.assert_array_equal(vec_ned_to_zup(np.array([[1.0, 2.0, 3.0]])), [[1.0, -2.0, -3.0]])
+
+
+def test_quaternion_to_euler_known_cases(rng: np.random.Generator) -> None:
+    # 90 deg yaw about z
+    q = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
+    np.testing.assert_allclose(quat_to_euler_zyx(q), [0.0, 0.0, math.pi / 2], atol=1e-12)
+    # composed q = qz(psi) qy(theta) qx(phi): rotation matrix of the Euler result equals the quaternion's
+    for _ in range(20):
+        phi, theta, psi = rng.uniform(-3, 3), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)
+        qx = np.array([math.cos(phi / 2), math.sin(phi / 2), 0, 0])
+        qy = np.array([math.cos(theta / 2), 0, math.sin(theta / 2), 0])
+        qz = np.array([math.cos(psi / 2), 0, 0, math.sin(psi / 2)])
+        q = _qmul(_qmul(qz, qy), qx) * 3.0  # not unit: the function normalises
+        np.testing.assert_allclose(quat_to_euler_zyx(q), [phi, theta, psi], atol=1e-9)
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def test_unwrap_removes_jumps() -> None:
+    a = np.array([3.0, 3.1, -3.1, -3.0])
+    u = unwrap_angle(a)
+    assert np.all(np.abs(np.diff(u)) < 0.3)
+
+
+# ---------------------------------------------------------------------------------------------------- thrust
+def test_ardupilot_thrust_curve_values() -> None:
+    tc = ThrustCurve(kind="ardupilot", out_min=1000, out_max=2000, spin_min=0.15, spin_max=0.95, expo=0.5)
+    # PWM 1550: p = 0.55, a = (0.55 - 0.15)/0.8 = 0.5, T = 0.5*0.5 + 0.5*0.25 = 0.375, u = sqrt(T)
+    assert tc.throttle(np.array([1550.0]))[0] == pytest.approx(0.5, abs=1e-12)
+    assert tc.thrust(np.array([1550.0]))[0] == pytest.approx(0.375, abs=1e-12)
+    assert tc.command(np.array([1550.0]))[0] == pytest.approx(math.sqrt(0.375), abs=1e-12)
+    # below spin_min and above spin_max clip
+    np.testing.assert_allclose(tc.command(np.array([1000.0, 2000.0])), [0.0, 1.0])
+    # battery compensation undone: the same thrust at half the throttle with ratio 0.5? a' = a r
+    tcb = ThrustCurve(kind="ardupilot", spin_min=0.0, spin_max=1.0, expo=0.0, battery_compensation=True)
+    assert tcb.thrust(np.array([1800.0]), 0.5)[0] == pytest.approx(0.4, abs=1e-12)
+
+
+def test_px4_uavcan_scale() -> None:
+    tc = ThrustCurve(kind="px4_uavcan", out_min=0.0, out_max=8191.0, expo=0.0)
+    assert tc.thrust(np.array([4095.5]))[0] == pytest.approx(0.5, abs=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------------- synthetic
+_TXT_FMT = """FMT, 128, 89, FMT, BBnNZ, Type,Length,Name,Format,Columns
+FMT, 129, 23, PARM, QNf, TimeUS,Name,Value
+FMT, 130, 40, ATT, QffffffHH, TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw
+FMT, 131, 40, RATE, Qffffffffffff, TimeUS,RDes,R,ROut,PDes,P,POut,YDes,Y,YOut,ADes,A,AOut
+FMT, 132, 40, RCOU, QHHHHHHHHHHHHHH, TimeUS,C1,C2,C3,C4,C5,C6,C7,C8,C9,C10,C11,C12,C13,C14
+FMT, 133, 40, XKF1, QffffffffffffffB, TimeUS,Roll,Pitch,Yaw,VN,VE,VD,dPD,PN,PE,PD,GX,GY,GZ,OH,C
+FMT, 134, 5, EV, QB, TimeUS,Id
+FMT, 135, 60, MSG, QZ, TimeUS,Message
+"""
+_PARAMS = {"FRAME_CLASS": 1, "FRAME_TYPE": 1, "MOT_PWM_MIN": 1000, "MOT_PWM_MAX": 2000, "MOT_SPIN_MIN": 0.15,
+           "MOT_SPIN_MAX": 0.95, "MOT_THST_EXPO": 0.5, "MOT_BAT_VOLT_MAX": 0, "MOT_THST_HOVER": 0.375}
+
+
+def _text_log(path: Path, *, duration: float = 20.0, rate: float = 10.0, motors: bool = True,
+              gap: tuple[float, float] | None = None) -> Path:
+    lines = [_TXT_FMT.strip()]
+    lines += [f"PARM, 1000, {k}, {v}" for k, v in _PARAMS.items()]
+    lines.append("MSG, 1000, ArduCopter V4.0.0 (test)")
+    lines.append("EV, 1500000, 10")
+    n = int(duration * rate)
+    for k in range(n):
+        t = 2.0 + k / rate
+        tu = int(round(t * 1e6))
+        if gap is None or not (gap[0] <= t - 2.0 < gap[1]):
+            # NED/FRD: roll 10 deg, pitch 5 deg, yaw 350 deg; rates (deg/s) 1, 2, 3; PN 1, PE 2, PD -3
+            lines.append(f"ATT, {tu}, 0, 10.0, 0, 5.0, 0, 350.0, 0, 0")
+            lines.append(f"RATE, {tu}, 0, 1.0, 0, 0, 2.0, 0, 0, 3.0, 0, 0, 0, 0")
+            lines.append(f"XKF1, {tu}, 10, 5, 350, 0.1, 0.2, 0.3, 0, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0")
+        if motors:
+            lines.append(f"RCOU, {tu}, 1550, 1550, 1550, 1550, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0")
+    lines.append(f"EV, {int((2.0 + duration) * 1e6)}, 11")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_text_log_conversions_end_to_end(tmp_path: Path) -> None:
+    p = _text_log(tmp_path / "synthetic.log")
+    assert detect_kind(p) == "dataflash_log"
+    (f,) = read_log(p)
+    s = f.states
+    d = math.pi / 180
+    # frames: (x, -y, -z), (p, -q, -r), (phi, -theta, -psi); yaw 350 deg -> psi = -350 deg == +10 deg mod 360
+    np.testing.assert_allclose(s[["x", "y", "z"]].to_numpy()[0], [1.0, -2.0, 3.0], atol=1e-9)
+    np.testing.assert_allclose(s[["vx", "vy", "vz"]].to_numpy()[0], [0.1, -0.2, -0.3], atol=1e-6)
+    np.testing.assert_allclose(s[["w1", "w2", "w3"]].to_numpy()[0], [1 * d, -2 * d, -3 * d], atol=1e-9)
+    np.testing.assert_allclose(s[["phi", "theta"]].to_numpy()[0], [10 * d, -5 * d], atol=1e-7)
+    assert math.remainder(s["psi"].to_numpy()[0] - 10 * d, 2 * math.pi) == pytest.approx(0.0, abs=1e-7)
+    # command: PWM 1550 with expo 0.5 -> u = sqrt(0.375)
+    np.testing.assert_allclose(f.U, math.sqrt(0.375), atol=1e-12)
+    assert f.meta.source_kind == "dataflash_log" and f.meta.layout.name == "ardupilot_quad_x"
+    assert f.meta.sample_rate == 10.0 and f.meta.state_source == "autopilot_estimate"
+    assert f.meta.references["MOT_THST_HOVER"] == pytest.approx(0.375)
+    assert f.meta.extra["hover"]["thrust_fraction_mean"] == pytest.approx(0.375, abs=1e-9)
+    assert f.meta.gaps == ()
+
+
+def test_gap_is_recorded_not_bridged(tmp_path: Path) -> None:
+    # 1.5 s without attitude at 10 Hz: > 5 periods -> a gap, < split_gap (2 s) -> kept in one segment
+    p = _text_log(tmp_path / "gap.log", gap=(8.0, 9.5))
+    (f,) = read_log(p)
+    assert f.meta.gaps, "the attitude gap must be listed"
+    g0, g1 = f.meta.gaps[0]
+    assert g0 == pytest.approx(7.9, abs=0.11) and g1 == pytest.approx(9.5, abs=0.11)
+    assert any("gap in states" in n for n in f.meta.notes)
+    # 4 s without attitude (> split_gap) splits the segment
+    p2 = _text_log(tmp_path / "gap2.log", gap=(8.0, 12.0))
+    fl = read_log(p2)
+    assert len(fl) == 2
+
+
+def test_log_without_motor_outputs(tmp_path: Path) -> None:
+    p = _text_log(tmp_path / "nomotors.log", motors=False)
+    with pytest.raises(LogReadError) as ei:
+        read_log(p)
+    msg = str(ei.value)
+    assert "nomotors.log" in msg and "no motor outputs" in msg and "RCOU" in msg and "ATT" in msg
+    info = inspect_log(p)
+    assert any("no motor outputs" in pr for pr in info.problems)
+
+
+def _tlog(path: Path, mav_type: int, autopilot: int = 3, n: int = 60) -> Path:
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    class _Buf:
+        def __init__(self) -> None:
+            self.data = b""
+
+        def write(self, b: bytes) -> None:
+            self.data += b
+
+    out = bytearray()
+    m = mav.MAVLink(_Buf(), srcSystem=1, srcComponent=1)
+    for k in range(n):
+        tb = 1000 + 100 * k
+        msgs = [m.attitude_encode(tb, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0),
+                m.servo_output_raw_encode(tb * 1000, 0, 1600, 1600, 1600, 1600, 0, 0, 0, 0)]
+        if k % 10 == 0:
+            msgs.insert(0, m.heartbeat_encode(mav_type, autopilot, 128 | 1, 0, 4))
+        for msg in msgs:
+            out += struct.pack(">Q", 1_700_000_000_000_000 + tb * 1000) + msg.pack(m)
+    path.write_bytes(bytes(out))
+    return path
+
+
+def test_fixed_wing_tlog_is_refused(tmp_path: Path) -> None:
+    p = _tlog(tmp_path / "plane.tlog", mav_type=1)
+    assert detect_kind(p) == "tlog"
+    with pytest.raises(LogReadError) as ei:
+        read_log(p)
+    msg = str(ei.value)
+    assert "plane.tlog" in msg and "fixed_wing" in msg and "not a quadrotor" in msg
+    assert any("fixed_wing" in pr for pr in inspect_log(p).problems)
+
+
+def test_quad_tlog_synthetic_reads(tmp_path: Path) -> None:
+    (f,) = read_log(_tlog(tmp_path / "quad.tlog", mav_type=2))
+    assert f.meta.source_kind == "tlog" and f.duration == pytest.approx(5.9, abs=0.11)
+    assert f.states["phi"].to_numpy()[0] == pytest.approx(0.1, abs=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------- bad input
+def test_empty_file(tmp_path: Path) -> None:
+    p = tmp_path / "empty.bin"
+    p.write_bytes(b"")
+    with pytest.raises(LogReadError, match="empty"):
+        read_log(p)
+
+
+def test_random_bytes(tmp_path: Path, rng: np.random.Generator) -> None:
+    p = tmp_path / "noise.tlog"
+    p.write_bytes(rng.integers(0, 256, 20000, dtype=np.uint8).tobytes())
+    with pytest.raises(LogReadError, match="unknown log format") as ei:
+        read_log(p)
+    assert "noise.tlog" in str(ei.value) and "ULog" in str(ei.value)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(LogReadError, match="no such file"):
+        inspect_log(tmp_path / "nope.ulg")
+
+
+def test_wrong_extension_reads_by_content(tmp_path: Path) -> None:
+    src = _need("log171.bin")
+    p = tmp_path / "renamed.ulg"
+    shutil.copyfile(src, p)
+    assert detect_kind(p) == "dataflash_bin"
+    fl = read_log(p)
+    assert len(fl) == len(_read("log171.bin")[1])
+
+
+def test_truncated_log_keeps_what_is_there(tmp_path: Path) -> None:
+    src = _need("log171.bin")
+    data = src.read_bytes()
+    p = tmp_path / "half.bin"
+    p.write_bytes(data[: len(data) // 2])
+    fl = read_log(p)  # airborne from ~83 s of a 243 s log: half the file still holds part of the flight
+    full = _read("log171.bin")[1]
+    assert 0 < sum(f.duration for f in fl) < sum(f.duration for f in full)
+
+
+def test_bad_options(tmp_path: Path) -> None:
+    from quadflow.errors import ConfigError
+
+    p = _text_log(tmp_path / "ok.log")
+    with pytest.raises(ConfigError):
+        read_log(p, rate=-1)
+    with pytest.raises(ConfigError):
+        read_log(p, layout="hexa")
+    with pytest.raises(ConfigError):
+        read_log(p, thrust_curve={"bogus": 1})
+    (f,) = read_log(p, thrust_curve="pwm", rate=20.0)
+    np.testing.assert_allclose(f.U, 0.5, atol=1e-12)  # u = throttle fraction a
+    assert f.meta.sample_rate == 20.0
+
+
+# ---------------------------------------------------------------------------------------------------- real logs
+@pytest.mark.parametrize("name", list(REAL))
+def test_real_log_figures(name: str) -> None:
+    kind, airborne, r_mot, r_att = REAL[name]
+    info, flights = _read(name)
+    assert detect_kind(LOGS / name) == kind
+    assert info.vehicle_type == "quadrotor" and info.layout in ("ardupilot_quad_x", "px4_quad_x")
+    assert flights and all(isinstance(f, Flight) for f in flights)
+    total = sum(s[2] for s in info.segments)
+    # SOURCES.md measures airborne with another threshold (35 % of the PWM range, or the PX4 land detector);
+    # each takeoff/landing edge may move by the ~1 s SOURCES.md states for <= 10 Hz logs, and the two
+    # thresholds differ by up to ~2 % of the time (throttle ramps): tolerance 1 s per edge + 2 %.
+    tol = 2.0 * len(info.segments) + 0.02 * airborne
+    assert abs(total - airborne) <= tol, (total, airborne, tol)
+    # median rates within 15 % of SOURCES.md (which quotes them to 2 significant figures)
+    assert info.motor_output_rate == pytest.approx(r_mot, rel=0.15)
+    assert info.attitude_rate == pytest.approx(r_att, rel=0.15)
+    for f in flights:
+        assert f.meta.source_kind == kind and f.meta.state_source == "autopilot_estimate"
+        assert f.meta.noise_estimated and f.meta.noise
+        assert set(f.available_states()) >= {"phi", "theta", "psi", "w1", "w2", "w3"}
+        assert np.all((f.U >= 0) & (f.U <= 1))
+        assert np.all(np.abs(np.diff(f.states["psi"].to_numpy())) < 1.0)  # unwrapped
+
+
+# hover: mean thrust fraction of motors 1-4 while airborne (what the data imply) vs the autopilot's figures.
+# Collective outputs logged over the same samples (CTUN.ThO, VFR_HUD.throttle, CTUN.ThrOut) differ from the
+# mean of the motors only by the thrust model and rounding: 5 % (VFR_HUD: integer percent, +-0.02 absolute).
+# Learned/configured hover parameters describe level hover, the segment mean includes climbs and tilt: 10 %
+# (MOT_THST_HOVER), 12 % (PX4 1.9 MPC_THR_HOVER is a setting, not learned).
+HOVER = [
+    ("dataflash-sample-1.bin", "CTUN.ThO_median", 0.05, None),
+    ("dataflash-sample-1.bin", "CTUN.ThH_median", 0.05, None),
+    ("dataflash-sample-1.bin", "MOT_THST_HOVER", 0.10, None),
+    ("mav.tlog", "MOT_THST_HOVER", 0.10, None),
+    ("mav.tlog", "VFR_HUD.throttle_median", None, 0.02),
+    ("2018-09-25 15-36-53.tlog", "VFR_HUD.throttle_median", None, 0.02),
+    ("2018-09-25 15-36-53.tlog", "MOT_THST_HOVER", 0.10, None),
+    ("esc_status_log.ulg", "MPC_THR_HOVER", 0.12, None),
+    ("16.BIN", "CTUN.ThrOut_median", 0.05, None),
+    # ArduCopter 3.3 with MOT_THST_EXPO: our model of its thrust curve is not verified against the 3.3 source;
+    # the data give ~0.32 vs ThrOut 0.40. Checked loosely (25 %) so a regression shows; see the report.
+    ("log171.bin", "CTUN.ThrOut_median", 0.25, None),
+]
+
+
+@pytest.mark.parametrize("name,ref,rel,abs_", HOVER)
+def test_hover_thrust_vs_reference(name: str, ref: str, rel: float | None, abs_: float | None) -> None:
+    info, flights = _read(name)
+    if not ref.endswith("_median"):
+        # one parameter for the whole log (MOT_THST_HOVER is saved from the previous flight and keeps learning;
+        # the battery drains between segments): compare the duration-weighted mean over all segments
+        w = np.array([f.duration for f in flights])
+        implied = float(np.sum(w * [f.meta.extra["hover"]["thrust_fraction_mean"] for f in flights]) / w.sum())
+        cases = [("all segments", implied, flights[0].meta.references[ref])]
+    else:
+        # a logged collective output: its median over the same segment (segments of >= 20 s: short hops
+        # hold a few samples of a 1-4 Hz telemetry stream)
+        segs = [f for f in flights if f.duration >= 20.0] or flights
+        cases = [(f.meta.mission, f.meta.extra["hover"]["thrust_fraction_mean"], f.meta.references[ref])
+                 for f in segs]
+    for what, implied, r in cases:
+        if rel is not None:
+            assert implied == pytest.approx(r, rel=rel), (what, implied, r)
+        else:
+            assert implied == pytest.approx(r, abs=abs_), (what, implied, r)
+
+
+def test_esc_rpm_kept_as_rotor_speed() -> None:
+    _, flights = _read("esc_status_log.ulg")
+    meas = flights[0].measurements
+    assert {"rotor1_speed", "rotor4_speed"} <= set(meas.columns)
+    assert flights[0].meta.units["rotor1_speed"] == "rad/s"
+    # SOURCES.md: airborne medians about 2270-2510 rpm -> 238-263 rad/s (+-10 % for resampling)
+    med = np.median(meas[["rotor1_speed", "rotor2_speed", "rotor3_speed", "rotor4_speed"]].to_numpy(), axis=0)
+    assert np.all((med > 2270 * 0.9 * math.pi / 30) & (med < 2510 * 1.1 * math.pi / 30)), med
+
+
+def test_accelerometer_is_flu_specific_force() -> None:
+    _, flights = _read("dataflash-sample-1.bin")
+    acc_z = flights[0].measurements["acc_z"].to_numpy()
+    assert np.median(acc_z) == pytest.approx(9.81, rel=0.1)
+
+
+def test_format_info_and_ingest(tmp_path: Path) -> None:
+    info, flights = _read("mav.tlog")
+    text = format_info(info)
+    assert "tlog" in text and "segments    1 airborne" in text and "MOT_THST_HOVER" in text
+    paths = ingest(LOGS / "mav.tlog", tmp_path / "out")
+    assert [p.name for p in paths] == ["mav_seg1.flight.npz"]
+    back = Flight.load(paths[0])
+    np.testing.assert_array_equal(back.U, flights[0].U)
+    assert back.meta.mission == "segment 1"

@@ -1,0 +1,185 @@
+"""Least-squares (equation-error) identifier: exactness of its pieces, recovery, uncertainty, bad input."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from quadflow.errors import ConfigError, IdentificationError
+from quadflow.flight import Flight, FlightMeta
+from quadflow.identify import lsq
+from quadflow.model import OUTPUT_NAMES, QuadModel
+from quadflow.params import GROUP_NAMES, PARAM_NAMES, TABLE1
+
+cosim = pytest.importorskip("quadflow.sources.cosim")
+
+TRUTH = TABLE1.groups()
+ZERO_NOISE = {c: 0.0 for c in OUTPUT_NAMES}
+
+
+@pytest.fixture(scope="module")
+def clean_flight() -> Flight:
+    return cosim.fly("paper", noise=ZERO_NOISE, seed=0)
+
+
+@pytest.fixture(scope="module")
+def noisy_flights() -> list[Flight]:
+    # the paper scenario: 15 s at 100 Hz, sigma 0.05 m on positions, 0.01 rad on angles
+    return [cosim.fly("paper", seed=s) for s in range(4)]
+
+
+@pytest.fixture(scope="module")
+def noisy_fits(noisy_flights) -> list:
+    return [lsq.fit(f, config=lsq.LSQConfig(free_run=False)) for f in noisy_flights]
+
+
+# ---------------------------------------------------------------- the pieces are exact
+
+
+def test_regressors_reproduce_model_f(rng):
+    """The regressors come from QuadModel.f: f = thrust*b/m - g e3 and torque*G + coupling*c exactly."""
+    m = QuadModel()
+    S = rng.normal(size=(50, 12)) * 0.5
+    U = rng.uniform(0.3, 0.9, size=(50, 4))
+    th = TRUTH * rng.uniform(0.7, 1.3, size=5)
+    reg = lsq._regressors(m, S, U)
+    f = m.f(0.0, S, U, th)
+    c = lsq._c_of(th[[1, 2, 4]])
+    np.testing.assert_allclose(reg["thrust"] * th[0] - np.array([0, 0, m.gravity]), f[:, 3:6], atol=1e-12)
+    np.testing.assert_allclose(reg["torque"] * th[1:4] + reg["coupling"] * c, f[:, 9:12], atol=1e-12)
+
+
+def test_rates_from_euler_inverts_model_euler_rate_matrix(rng):
+    m = QuadModel()
+    S = rng.normal(size=(40, 12)) * 0.6
+    ad = m.f(0.0, S, np.full((40, 4), 0.5), TRUTH)[:, 6:9]
+    np.testing.assert_allclose(lsq._rates_from_euler(S[:, 6:9], ad), S[:, 9:12], atol=1e-12)
+
+
+@pytest.mark.parametrize("J", [4, 7, 30])
+def test_kernel_discrete_identities(J):
+    """sum c2 y = int g y'' exactly for y = a + b t + t^2/2 (y'' = 1: int g = sum w); and -sum c1 ybar = int g y'."""
+    dt = 0.01
+    c2, c1, w = lsq._kernel(J, dt)
+    tau = np.arange(-J, J + 1) * dt
+    y = 3.0 + 2.0 * tau + 0.5 * tau**2
+    assert float(c2 @ y) == pytest.approx(float(w.sum()), rel=1e-10)
+    assert abs(float(c2.sum())) < 1e-10 and abs(float(c2 @ tau)) < 1e-12
+    # y' = tau is linear: interval means are the midpoints, and int g tau = 0 (even kernel)... use y' = 1 + tau
+    ybar = 1.0 + 0.5 * (tau[1:] + tau[:-1])
+    assert -float(c1 @ ybar) == pytest.approx(0.0, abs=1e-12)
+
+
+# ---------------------------------------------------------------- recovery
+
+
+def test_noiseless_paper_mission_recovers_groups(clean_flight):
+    """Tolerance: 0.05 % per group on exact data (the brief asks for 0.5 %; measured ~0.001 %)."""
+    r = lsq.fit(clean_flight)
+    assert r.status == "converged", r.message
+    err = np.abs(r.theta - TRUTH) / TRUTH
+    assert np.all(err < 5e-4), dict(zip(GROUP_NAMES, err))
+    assert r.states.shape == (clean_flight.n, 13) and list(r.states.columns[:2]) == ["t", "x"]
+    # a correct model started from the smoothed first state tracks for a while
+    assert r.diagnostics["free_run_divergence_s"] is None or r.diagnostics["free_run_divergence_s"] > 3.0
+
+
+def test_noisy_paper_mission_within_reported_sigma(noisy_fits):
+    """Paper noise: each group within 4 reported sigma for every seed; errors below 3 % (b/m below 0.1 %)."""
+    for r in noisy_fits:
+        assert r.status == "converged", r.message
+        sd = np.sqrt(np.diag(r.theta_cov))
+        z = (r.theta - TRUTH) / sd
+        assert np.all(np.abs(z) < 4.0), dict(zip(GROUP_NAMES, z))
+        err = np.abs(r.theta - TRUTH) / TRUTH
+        assert np.all(err < 0.03) and err[0] < 1e-3, dict(zip(GROUP_NAMES, err))
+
+
+def test_reported_sigma_is_not_absurdly_small(noisy_fits):
+    """Over 4 seeds the RMS z-score of every group stays below 2.5 (a covariance that ignored the correlation of
+    overlapping kernel windows would be ~10x too small and give z of ~10), and above 0.2 (not absurdly large)."""
+    Z = np.array([(r.theta - TRUTH) / np.sqrt(np.diag(r.theta_cov)) for r in noisy_fits])
+    rmsz = np.sqrt(np.mean(Z**2, axis=0))
+    assert np.all(rmsz < 2.5) and np.all(rmsz > 0.2), dict(zip(GROUP_NAMES, rmsz))
+
+
+def test_unidentifiable_without_anchors_determined_with_m_d(noisy_flights):
+    f = noisy_flights[0]
+    r0 = lsq.fit(f, known={}, config=lsq.LSQConfig(free_run=False))
+    for p in PARAM_NAMES:
+        assert r0.params[p].value is None and r0.params[p].status == "unidentifiable"
+    r1 = lsq.fit(f, known={"m": 0.65, "d": 0.165}, config=lsq.LSQConfig(free_run=False))
+    for p in PARAM_NAMES:
+        e = r1.params[p]
+        assert e.value is not None, p
+        assert abs(e.value - getattr(TABLE1, p)) / getattr(TABLE1, p) < 0.03, (p, e.value)
+    assert r1.params["m"].status == "known" and r1.known == {"m": 0.65, "d": 0.165}
+
+
+def test_group_bounds_are_enforced(clean_flight):
+    r = lsq.fit(clean_flight, bounds={"b_over_m": (5.0, 5.3)}, config=lsq.LSQConfig(free_run=False))
+    assert r.theta[0] == pytest.approx(5.3, rel=1e-9)
+    assert any("b_over_m estimate is at its bound" in w for w in r.warnings)
+
+
+def test_fit_is_fast(clean_flight):
+    """15 s at 100 Hz with the free run: < 0.5 s on an idle core (measured ~0.2 s); 1.5 s allowed on the shared
+    machine."""
+    lsq.fit(clean_flight)
+    t0 = time.perf_counter()
+    lsq.fit(clean_flight)
+    assert time.perf_counter() - t0 < 1.5
+
+
+# ---------------------------------------------------------------- weak excitation and bad input
+
+
+def _synthetic(U: np.ndarray, dt: float = 0.01, **meta) -> Flight:
+    m = QuadModel()
+    S = m.simulate(np.array([0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0]), U[:-1], dt, TRUTH)
+    return Flight(np.arange(len(U)) * dt, U, S, None, FlightMeta(true_params=TABLE1, **meta))
+
+
+def test_no_rotational_excitation_is_not_converged():
+    """Equal commands on all rotors (vertical motion only): the torque groups are not excited."""
+    n = 600
+    u = QuadModel().hover_command(TRUTH) * (1.0 + 0.05 * np.sin(np.arange(n) * 0.05))
+    r = lsq.fit(_synthetic(np.repeat(u[:, None], 4, axis=1)), config=lsq.LSQConfig(free_run=False))
+    assert r.status != "converged"
+    assert r.groups["b_over_m"].value == pytest.approx(TRUTH[0], rel=1e-3)  # thrust still identified
+
+
+def test_bad_input_errors(clean_flight):
+    with pytest.raises(ConfigError, match="unknown known parameter"):
+        lsq.fit(clean_flight, known={"mass": 0.65})
+    with pytest.raises(ConfigError, match="LSQConfig"):
+        lsq.fit(clean_flight, config={"window_coef": 3})  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="window_coef"):
+        lsq.LSQConfig(window_coef=-1.0)
+    with pytest.raises(IdentificationError, match="lasts"):
+        lsq.fit(clean_flight.slice(0.0, 0.5))
+    n = 300
+    with pytest.raises(IdentificationError, match="constant"):
+        lsq.fit(_synthetic(np.full((n, 4), QuadModel().hover_command(TRUTH))))
+    meas = clean_flight.measurements
+    meas.loc[100, "theta"] = np.nan
+    bad = Flight(clean_flight.t, clean_flight.inputs, clean_flight.states, meas, clean_flight.meta)
+    with pytest.raises(IdentificationError, match="theta"):
+        lsq.fit(bad)
+    with pytest.raises(IdentificationError, match="input kind"):
+        lsq.fit(clean_flight.with_meta(input_kind="rotor_speed"))
+
+
+def test_short_flight_kernel_shrinks_to_fit():
+    """A 2 s flight: kernels are clipped to duration/6 and the fit still runs."""
+    f = cosim.fly("paper", duration=2.0, noise=ZERO_NOISE)
+    r = lsq.fit(f, config=lsq.LSQConfig(free_run=False))
+    w = r.diagnostics["windows_s"]
+    assert w["h_trans"] <= 2.0 / 6 + 1e-9 and r.groups["b_over_m"].value is not None
+
+
+def test_noise_estimate_from_data(rng):
+    y = np.cumsum(rng.normal(size=(3000, 2)) * 1e-3, axis=0) * 0.01 + rng.normal(size=(3000, 2)) * [0.05, 0.01]
+    np.testing.assert_allclose(lsq.estimate_noise(y), [0.05, 0.01], rtol=0.08)
