@@ -4,7 +4,8 @@ Run ``python benchmarks/bench_fmu.py [--steps N] [--repeats R]``; writes ``bench
 and prints it. The step rate is the plain plant loop (no controller): ``plant.step(u, dt)`` with ``u`` a list of
 4 floats, returning the 12 states as a list; the closed-loop target (>= 20,000 steps/s with the controller) leaves
 the controller the rest of each step's time budget. For context the same steps of the numpy model
-(``QuadModel.rk4_step``) are timed too. Best of ``repeats`` runs (the machine may be shared: load is recorded).
+(``QuadModel.rk4_step``) are timed too, and, when quadflow.sources.cosim exists, a whole closed-loop
+``fly("paper")`` on the FMU. Best of ``repeats`` runs (the machine may be shared: load is recorded).
 """
 
 from __future__ import annotations
@@ -92,6 +93,22 @@ def bench_numpy(dt: float, substeps: int, steps: int) -> dict[str, float]:
     return {"dt_s": dt, "rk4_substeps": substeps, "steps": steps, "steps_per_s": steps / el}
 
 
+def bench_closed_loop(fmu: Path, repeats: int) -> dict[str, object] | None:
+    """``quadflow.sources.cosim.fly("paper")`` on the FMU plant (controller + plant + Flight), when that module exists."""
+    try:
+        from quadflow.sources.cosim import fly
+    except ImportError:
+        return None
+    best = math.inf
+    with FmuPlant(fmu) as plant:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            flight = fly("paper", plant=plant, seed=1)
+            best = min(best, time.perf_counter() - t0)
+    return {"mission": "paper", "samples": flight.n, "fmu_step_size_s": 0.001, "steps_per_s": flight.n / best,
+            "note": "whole fly() call: controller, FMU plant, noise and Flight construction"}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100_000, help="plant steps per timed run (default 100000)")
@@ -107,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     step_runs = [bench_step(fmu, dt, h, args.steps, args.repeats)
                  for dt, h in ((0.01, 0.01), (0.01, 0.0025), (0.01, 0.001), (0.001, 0.001))]
     numpy_runs = [bench_numpy(0.01, 4, 2000)]
+    closed_loop = bench_closed_loop(fmu, args.repeats)
     result = {
         "benchmark": "quadflow FMU build and raw FmuPlant.step rate (one core, no controller)",
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -116,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         "build": build,
         "fmu_step": step_runs,
         "numpy_model_step_for_context": numpy_runs,
+        "closed_loop_fly": closed_loop,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{args.out.name}.", suffix=".tmp", dir=args.out.parent)
@@ -123,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         with os.fdopen(fd, "w") as fh:
             json.dump(result, fh, indent=2)
             fh.write("\n")
+        os.chmod(tmp, 0o644)
         os.replace(tmp, args.out)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -245,6 +245,8 @@ def test_random_plausible_quadrotors_fly_paper_mission():
         assert _tilt_deg(S).max() < 40.0, (i, p)
         assert np.abs(S[:, :3] - ref.pos).max() < 0.5, (i, p)
         assert np.allclose(S[-1, :3], [0, 0, 2], atol=0.2), (i, p)
+        # and without saturating a rotor (yaw is given up first; 0/40 saturate in a wider sweep)
+        assert 0.0 < f.U.min() and f.U.max() < 1.0, (i, p)
 
 
 def test_random_quadrotor_needs_generator():

@@ -532,7 +532,10 @@ def test_step_and_reset_input_errors(plant: FmuPlant, fmu_path: Path) -> None:
         plant.reset([0, 0, -1.0] + [0.0] * 9, TABLE1, PLUS_PAPER)
     plant.reset([0, 0, 5.0] + [0.0] * 9, TABLE1, PLUS_PAPER)  # usable again after a failed reset
     assert plant.step([0.0] * 4, DT)[2] < 5.0
+    unzipped = plant._unzip  # extracted once, in __init__, and removed by close()
+    assert unzipped.is_dir() and plant.source_kind == "fmu" and "quadflow_quadrotor" in plant.description
     plant.close()
+    assert not unzipped.exists()
     with pytest.raises(FMUError, match="closed"):
         plant.step([0.5] * 4, DT)
     plant.close()  # idempotent

@@ -60,16 +60,16 @@ def test_rates_from_euler_inverts_model_euler_rate_matrix(rng):
 
 @pytest.mark.parametrize("J", [4, 7, 30])
 def test_kernel_discrete_identities(J):
-    """sum c2 y = int g y'' exactly for y = a + b t + t^2/2 (y'' = 1: int g = sum w); and -sum c1 ybar = int g y'."""
+    """sum c2 y = int g y'' exactly for y = a + b t + t^2/2 (y'' = 1: int g = sum w); -sum c1 dbar = int g delta'."""
     dt = 0.01
     c2, c1, w = lsq._kernel(J, dt)
     tau = np.arange(-J, J + 1) * dt
     y = 3.0 + 2.0 * tau + 0.5 * tau**2
     assert float(c2 @ y) == pytest.approx(float(w.sum()), rel=1e-10)
     assert abs(float(c2.sum())) < 1e-10 and abs(float(c2 @ tau)) < 1e-12
-    # y' = tau is linear: interval means are the midpoints, and int g tau = 0 (even kernel)... use y' = 1 + tau
-    ybar = 1.0 + 0.5 * (tau[1:] + tau[:-1])
-    assert -float(c1 @ ybar) == pytest.approx(0.0, abs=1e-12)
+    # delta = 1 + 2 tau (delta' = 2): interval means are the midpoints, and -sum c1 dbar = int g delta' = 2 int g
+    dbar = 1.0 + 2.0 * 0.5 * (tau[1:] + tau[:-1])
+    assert -float(c1 @ dbar) == pytest.approx(2.0 * float(w.sum()), rel=1e-10)
 
 
 # ---------------------------------------------------------------- recovery
@@ -147,8 +147,11 @@ def test_no_rotational_excitation_is_not_converged():
     n = 600
     u = QuadModel().hover_command(TRUTH) * (1.0 + 0.05 * np.sin(np.arange(n) * 0.05))
     r = lsq.fit(_synthetic(np.repeat(u[:, None], 4, axis=1)), config=lsq.LSQConfig(free_run=False))
-    assert r.status != "converged"
+    assert r.status == "not_converged" and "no excitation" in r.message
     assert r.groups["b_over_m"].value == pytest.approx(TRUTH[0], rel=1e-3)  # thrust still identified
+    for g in ("db_over_Jx", "db_over_Jy", "k_over_Jz", "Jz_over_Jx"):
+        assert r.groups[g].value is None and r.groups[g].std is None, g  # withheld, never a placeholder number
+    assert r.derived["hover_command"].value is not None and r.derived["Jy_over_Jx"].value is None
 
 
 def test_bad_input_errors(clean_flight):

@@ -594,3 +594,20 @@ def test_round_trip_reader_applies_thrust_curve(flight: Flight, tmp_path: Path) 
     back = read_log(path)[0]
     n = min(back.n, flight.n)
     assert np.abs(back.U[:n] - flight.U[:n]).max() < 1.5e-3
+
+
+@needs_reader
+@pytest.mark.parametrize("fmt", ["tlog", "bin", "ulg"])
+def test_identification_from_written_log(fmt: str, cosim_flight: Flight, tmp_path: Path) -> None:
+    """End to end: the log, read back, still obeys the model's physics with Table 1. Equation-error least
+    squares on it recovers the identifiable groups to 1 % (measured <= 0.17 %; the Flight itself gives <= 0.11 %),
+    which a sign or motor-numbering error anywhere between writer and reader would break."""
+    lsq = pytest.importorskip("quadflow.identify.lsq")
+    from quadflow.sources.logs import read_log
+
+    fl = cosim_flight if fmt != "ulg" else cosim_flight.with_meta(layout=PX4_QUAD_X)
+    path = tmp_path / f"id.{fmt}"
+    {"tlog": W.write_tlog, "bin": W.write_dataflash, "ulg": W.write_ulog}[fmt](fl, path)
+    res = lsq.fit(read_log(path)[0])
+    rel = res.theta / TABLE1.groups() - 1.0
+    assert np.all(np.abs(rel) < 0.01), f"{fmt}: relative group errors {rel}"

@@ -19,7 +19,8 @@
  *   ground_contact  a flat ground at z = z_ground: after every RK4 substep that ends below the ground, or on it
  *                   while moving down, the vehicle is put on the ground: z = z_ground, velocities and body rates
  *                   zero, x, y and the Euler angles kept at their values before the substep (it can neither sink
- *                   nor slide, tilt or turn on the ground). It leaves the ground as soon as the thrust lifts it. Output on_ground.
+ *                   nor slide, tilt or turn on the ground). It leaves the ground as soon as the thrust lifts
+ *                   it. Output on_ground.
  *
  * doStep integrates the communication step H with n = ceil(H / step_size) equal classical RK4 substeps of
  * h = H / n (so h = min(step_size, H) when H <= step_size), commands held (zero-order hold).

@@ -426,7 +426,7 @@ def _k_transition(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi): 
         Phi[i, i] = 1.0
     if not rk4:
         _k_fjac(s, u, th, mix, gravity, small_angle, fo, A, G)
-        GG[:, :] = G @ Gz
+        _k_mm(G, Gz, GG)
         for i in range(12):
             xn[i] = s[i] + dt * fo[i]
             for j in range(12):
@@ -456,7 +456,7 @@ def _k_transition(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi): 
                     Ds[i, j] = cst * h * Dprev[i, j]
                 Ds[i, i] += 1.0
         _k_fjac(st, u, th, mix, gravity, small_angle, fo, A, G)
-        GG[:, :] = G @ Gz
+        _k_mm(G, Gz, GG)
         if stage == 0:
             for i in range(12):
                 for j in range(12):
@@ -464,11 +464,10 @@ def _k_transition(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi): 
                 for j in range(npar):
                     Dprev[i, 12 + j] = GG[i, j]
         else:
-            Dnew = A @ Ds
+            _k_mm(A, Ds, Dprev)  # Ds was built from the previous Dprev above
             for i in range(12):
                 for j in range(npar):
-                    Dnew[i, 12 + j] += GG[i, j]
-            Dprev[:, :] = Dnew
+                    Dprev[i, 12 + j] += GG[i, j]
         w = wgt[stage]
         for i in range(12):
             kprev[i] = fo[i]
@@ -481,6 +480,32 @@ def _k_transition(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi): 
             Phi[i, j] += (h / 6.0) * Dsum[i, j]
     for j in range(npar):
         xn[12 + j] = x[12 + j]
+
+
+@_jit
+def _k_mm(A, B, C):  # pragma: no cover - compiled
+    """C = A @ B (plain loops: small matrices, and much faster to compile than numba's BLAS binding)."""
+    n, r = A.shape
+    c = B.shape[1]
+    for i in range(n):
+        for j in range(c):
+            acc = 0.0
+            for k in range(r):
+                acc += A[i, k] * B[k, j]
+            C[i, j] = acc
+
+
+@_jit
+def _k_mmt(A, B, C):  # pragma: no cover - compiled
+    """C = A @ B.T."""
+    n, r = A.shape
+    c = B.shape[0]
+    for i in range(n):
+        for j in range(c):
+            acc = 0.0
+            for k in range(r):
+                acc += A[i, k] * B[j, k]
+            C[i, j] = acc
 
 
 @_jit
@@ -534,7 +559,10 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
     Phi = np.empty((n, n))
     S = np.empty((m, m))
     L = np.empty((m, m))
-    PHt = np.empty((n, m))
+    HP = np.empty((m, n))
+    T1 = np.empty((n, n))
+    Pn = np.empty((n, n))
+    Pn2 = np.empty((n, n))
     Kt = np.empty((m, n))
     nu = np.empty(m)
     nu2 = np.empty((m, 1))
@@ -551,7 +579,8 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
         Pf[0] = P
     for k in range(1, N):
         _k_transition(x, U[k - 1], Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi)
-        Pn = Phi @ P @ Phi.T
+        _k_mm(Phi, P, T1)
+        _k_mmt(T1, Phi, Pn)
         for i in range(n):
             Pn[i, i] += Qd[i]
         if store:
@@ -569,11 +598,11 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
                 S[a, b] = Pn[ia, obs[b]]
             S[a, a] += Rd[a]
             for i in range(n):
-                PHt[i, a] = Pn[i, ia]
+                HP[a, i] = Pn[ia, i]
         ok = _k_chol(S, L)
         if not ok:
             return k, 2, loglik
-        _k_cho_solve(L, PHt.T.copy(), Kt)  # Kt = S^-1 (P H')' ; K = Kt'
+        _k_cho_solve(L, HP, Kt)  # Kt = S^-1 H P = K'
         for a in range(m):
             nu2[a, 0] = nu[a]
         _k_cho_solve(L, nu2, sol)
@@ -600,7 +629,8 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
             IKH[i, i] = 1.0
             for a in range(m):
                 IKH[i, obs[a]] -= Kt[a, i]
-        Pn2 = IKH @ Pn @ IKH.T
+        _k_mm(IKH, Pn, T1)
+        _k_mmt(T1, IKH, Pn2)
         for i in range(n):
             for j in range(n):
                 acc = 0.0
@@ -693,7 +723,8 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
         Xp[0], Pp[0], Pf[0] = x, P, P
     for k in range(1, N):
         xn, Phi = transition_numpy(model, x, U[k - 1], spec, dt, disc)
-        Pn = Phi @ P @ Phi.T
+        _k_mm(Phi, P, T1)
+        _k_mmt(T1, Phi, Pn)
         Pn[np.diag_indices(n)] += Qd
         if store:
             Phis[k - 1], Xp[k], Pp[k] = Phi, xn, Pn

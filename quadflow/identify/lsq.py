@@ -78,6 +78,8 @@ LINEAR_NAMES: tuple[str, ...] = ("b_over_m", "db_over_Jx", "db_over_Jy", "k_over
 """Order of the linear parameters: the four effectiveness groups and the coupling coefficients
 c1 = (Jy-Jz)/Jx, c2 = (Jz-Jx)/Jy, c3 = (Jx-Jy)/Jz."""
 
+_NO_INFO = 1e8
+"""Standard deviation given to a parameter whose regressor is absent (no information): far above any value."""
 _Q = 4  # kernel exponent: g = (1 - s^2)^4 has g, g', g'', g''' = 0 at s = +-1
 
 
@@ -455,29 +457,49 @@ def fit(
     bound_active = ["b_over_m"] if act_bm else []
     resid_rms = {"trans": float(np.sqrt(np.mean(res_t**2)))}
     inflation = {"trans": infl_t}
+    Ls, Xs = [], []
     for i in range(3):
-        L = np.correlate(ang[:, i], c2r, mode="valid") - np.correlate(delta_mid[:, i], c1r, mode="valid")
-        X = np.column_stack([np.correlate(reg["torque"][:, i], wr, mode="valid"),
-                             np.correlate(reg["coupling"][:, i], wr, mode="valid")])
+        Ls.append(np.correlate(ang[:, i], c2r, mode="valid") - np.correlate(delta_mid[:, i], c1r, mode="valid"))
+        Xs.append(np.column_stack([np.correlate(reg["torque"][:, i], wr, mode="valid"),
+                                   np.correlate(reg["coupling"][:, i], wr, mode="valid")]))
+    # a regressor column with (numerically) no energy carries no information: it is dropped and its parameter
+    # reported with an uninformative variance (make_result then withholds it as "not determined")
+    col_scale = np.max([np.linalg.norm(X, axis=0) for X in Xs], axis=0)
+    unexcited: list[str] = []
+    for i in range(3):
+        L, X = Ls[i], Xs[i]
+        keep = np.linalg.norm(X, axis=0) > 1e-8 * np.maximum(col_scale, 1e-300)
+        keep &= col_scale > 0
+        idx_all = np.array([1 + i, 4 + i])
+        if not keep[0]:
+            unexcited.append(gnames[i])
+        if not keep[1]:
+            unexcited.append(f"c{i + 1}")
         lo, hi = bnd.get(gnames[i], (-np.inf, np.inf))
-        b_i, act = _solve_block(L, X, np.array([lo, -np.inf]), np.array([hi, np.inf]))
-        if act:
-            bound_active.append(gnames[i])
-        A = X.T @ X
-        cond = _cond_scaled(A)
-        Ainv = np.linalg.pinv(A)
-        res = L - X @ b_i
-        s_i = float(sig[3 + i])
-        if s_i > 0:
-            Z = np.column_stack([_adjoint(X[:, 0], c2r), _adjoint(X[:, 1], c2r)])
-            meat = s_i**2 * (Z.T @ Z)
-            pred = s_i**2 * float(c2r @ c2r) * len(L)
-            infl = max(1.0, float(res @ res) / pred)
-            C = Ainv @ meat @ Ainv * infl
-        else:
-            infl = 1.0
-            C = Ainv * float(res @ res) / max(len(res) - 2, 1) * (2 * Jr + 1)
-        idx = (1 + i, 4 + i)
+        b_i = np.array([1.0, 0.0])  # placeholders for dropped columns (uninformative variance below)
+        C = np.diag([_NO_INFO**2, _NO_INFO**2])
+        cond, infl, res = math.inf, 1.0, L
+        if keep.any():
+            Xk = X[:, keep]
+            bk, act = _solve_block(L, Xk, np.array([lo, -np.inf])[keep], np.array([hi, np.inf])[keep])
+            if act:
+                bound_active.append(gnames[i])
+            A = Xk.T @ Xk
+            cond = _cond_scaled(A) if keep.all() else 1.0
+            Ainv = _inv_scaled(A)
+            res = L - Xk @ bk
+            s_i = float(sig[3 + i])
+            if s_i > 0:
+                Z = np.column_stack([_adjoint(Xk[:, j], c2r) for j in range(Xk.shape[1])])
+                meat = s_i**2 * (Z.T @ Z)
+                pred = s_i**2 * float(c2r @ c2r) * len(L)
+                infl = max(1.0, float(res @ res) / pred)
+                Ck = Ainv @ meat @ Ainv * infl
+            else:
+                Ck = Ainv * float(res @ res) / max(len(res) - 2, 1) * (2 * Jr + 1)
+            b_i[keep] = bk
+            C[np.ix_(keep, keep)] = Ck
+        idx = tuple(idx_all.tolist())
         beta[list(idx)] = b_i
         cov[np.ix_(idx, idx)] = C
         conds[gnames[i]] = cond
@@ -492,7 +514,11 @@ def fit(
     # ---------------------------------------------------------------- status and warnings
     status, message = "converged", "normal equations well conditioned"
     worst = max(conds, key=lambda k: conds[k])
-    if not np.all(np.isfinite(beta)) or conds[worst] > cfg.max_condition:
+    if unexcited:
+        status = "not_converged"
+        message = (f"no excitation of {', '.join(unexcited)}: those regressors are zero (e.g. no torque or no "
+                   "rotation about the other axes); the groups that depend on them are not determined")
+    elif not np.all(np.isfinite(beta)) or conds[worst] > cfg.max_condition:
         status = "not_converged"
         message = (f"normal equations ill-conditioned (condition {conds[worst]:.3g} for {worst} > "
                    f"{cfg.max_condition:g}): the commands do not excite that axis independently of the coupling")
@@ -505,7 +531,7 @@ def fit(
     if md_info["rz_at_bound"]:
         warnings.append("Jz_over_Jx estimate is at its bound")
     for g, bm_i in zip(("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz"), beta[:4]):
-        if bm_i <= 0:
+        if bm_i <= 0 and g not in unexcited:
             status, message = "failed", f"{g} estimate {bm_i:.4g} is not positive: the data do not fit the model"
 
     # ---------------------------------------------------------------- free run from the first smoothed state
@@ -533,6 +559,7 @@ def fit(
         "linear_cov": cov.tolist(),
         "condition": conds,
         "n_equations": n_rows,
+        "unexcited": unexcited,
         "residual_rms": resid_rms,
         "covariance_inflation": inflation,
         "covariance_method": "exact sandwich for kernel-filtered white noise x max(1, residual/predicted variance)",
@@ -619,8 +646,7 @@ def _to_groups(beta: np.ndarray, cov: np.ndarray, rz_init: float, rz_bounds: tup
                 break
         at_bound = bool(p[4] <= math.log(lo) + 1e-12 or p[4] >= math.log(hi) - 1e-12) and rz_bounds is not None
         Hm = jac(p)
-        Fi = Hm.T @ W @ Hm
-        cov_p = np.linalg.pinv(Fi)
+        cov_p = _inv_scaled(Hm.T @ W @ Hm)
         rz = math.exp(p[4])
         T = np.diag([1, 1, 1, 1, rz])  # d theta / d p
         theta = np.array([p[0], p[1], p[2], p[3], rz])
@@ -632,6 +658,24 @@ def _to_groups(beta: np.ndarray, cov: np.ndarray, rz_init: float, rz_bounds: tup
         chi2 = math.nan
     info = {"iterations": it + 1, "chi2": chi2, "dof": 2, "rz_start": float(rz_init), "rz_at_bound": at_bound}
     return theta, theta_cov, info
+
+
+def _inv_scaled(F: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric PSD information matrix, scaled to unit diagonal first (entries span many decades:
+    a plain pinv would truncate the small information of a weakly excited group to zero *variance*). A
+    direction without information gets variance _NO_INFO**2."""
+    dg = np.diag(F).copy()
+    bad = ~(dg > 0)
+    d = np.where(bad, 1.0, 1.0 / np.sqrt(np.where(bad, 1.0, dg)))
+    Fs = F * np.outer(d, d)
+    Fs[bad, :] = 0.0
+    Fs[:, bad] = 0.0
+    Fs[bad, bad] = 1.0
+    C = np.linalg.pinv(Fs, rcond=1e-12, hermitian=True) * np.outer(d, d)
+    C[bad, :] = 0.0
+    C[:, bad] = 0.0
+    C[bad, bad] = _NO_INFO**2
+    return C
 
 
 def _rms_err(Sf: np.ndarray, Y: np.ndarray) -> dict[str, float | None]:

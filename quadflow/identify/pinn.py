@@ -764,55 +764,68 @@ def _physical_from_theta(theta: np.ndarray, known: Mapping[str, float]) -> np.nd
 
 
 # ---------------------------------------------------------------------------------------------------- uncertainty
-def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, Y: np.ndarray, ch: Sequence[int],
+def one_step_jacobians(model: QuadModel, S: np.ndarray, U: np.ndarray, theta: np.ndarray, dt: float,
+                       substeps: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Exact Jacobians of the held-command RK4 step ``s_{k+1} = Phi(s_k, u_k, theta)`` at every sample:
+    ``(dPhi/ds (N, 12, 12), dPhi/dtheta (N, 12, 5))`` for states ``S`` (N, 12) and commands ``U`` (N, 4);
+    forward-mode differentiation of :meth:`QuadModel.rk4_step` (17 tangents, each batched over the samples)."""
+    dty = torch.float64
+    St = torch.tensor(S, dtype=dty)
+    Ut = torch.tensor(U, dtype=dty)
+    th = torch.tensor(np.asarray(theta, dtype=float), dtype=dty).expand(St.shape[0], 5).clone()
+
+    def step(s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return model.rk4_step(s, Ut, t, dt, substeps)
+
+    cols = []
+    for j in range(17):
+        ts = torch.zeros_like(St)
+        tt = torch.zeros_like(th)
+        if j < 12:
+            ts[:, j] = 1.0
+        else:
+            tt[:, j - 12] = 1.0
+        cols.append(torch.func.jvp(step, (St, th), (ts, tt))[1])
+    jac = torch.stack(cols, dim=-1).numpy()  # (N, 12, 17)
+    return jac[:, :, :12], jac[:, :, 12:]
+
+
+def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, ch: Sequence[int],
                             sigma: np.ndarray, theta: np.ndarray, dt: float, segment: int,
                             substeps: int = 1) -> np.ndarray:
     """Gauss-Newton covariance (5, 5) of the groups for the output-error problem (see the module docstring).
 
-    ``S`` (N, 12) reconstructed states (segment starts), ``U`` (N, 4) commands, ``Y`` (N, k) observations of the
-    state channels ``ch``, ``sigma`` (k,) their noise standard deviation, ``theta`` (5,) the groups, ``segment``
-    samples per segment. Segments' initial states are nuisance parameters eliminated by the Schur complement.
+    ``S`` (N, 12) reconstructed states, ``U`` (N, 4) commands, ``ch`` the state indices of the measured channels,
+    ``sigma`` (k,) their noise standard deviation, ``theta`` (5,) the groups, ``segment`` samples per segment.
+    The output sensitivities of each segment to its initial state and the groups are chained from the exact
+    one-step Jacobians along the reconstructed trajectory; each segment's initial state is a nuisance parameter
+    eliminated by the Schur complement.
     """
     n = S.shape[0]
     segment = max(2, min(segment, n - 1))
     ns = (n - 1) // segment
     if ns < 1:
         raise IdentificationError("flight too short for the covariance computation")
-    dty = torch.float64
-    starts = np.arange(ns) * segment
-    s0 = torch.tensor(S[starts], dtype=dty)
-    th = torch.tensor(np.asarray(theta, dtype=float), dtype=dty).expand(ns, 5).clone()
-    Ut = torch.tensor(U, dtype=dty)
-    st_idx = torch.tensor(starts)
+    Phi, Gam = one_step_jacobians(model, S, U, theta, dt, substeps)
     chs = list(ch)
-
-    def sim(s_init: torch.Tensor, thb: torch.Tensor) -> torch.Tensor:
-        s = s_init
-        outs = [s[:, chs]]
-        for j in range(segment - 1):
-            s = model.rk4_step(s, Ut[st_idx + j], thb, dt, substeps)
-            outs.append(s[:, chs])
-        return torch.stack(outs, dim=1)  # (ns, segment, k)
-
-    cols = []
-    for j in range(17):
-        ts = torch.zeros_like(s0)
-        tt = torch.zeros_like(th)
-        if j < 12:
-            ts[:, j] = 1.0
-        else:
-            tt[:, j - 12] = 1.0
-        _, tan = torch.func.jvp(sim, (s0, th), (ts, tt))
-        cols.append(tan)
-    Jac = torch.stack(cols, dim=-1).numpy()  # (ns, segment, k, 17)
     w = 1.0 / np.asarray(sigma, dtype=float) ** 2
+    starts = np.arange(ns) * segment
+    X = np.zeros((ns, 12, 17))
+    X[:, :, :12] = np.eye(12)
+    A = np.zeros((ns, 17, 17))
+    for j in range(segment):
+        Xo = X[:, chs, :]  # (ns, k, 17)
+        A += np.einsum("skp,k,skq->spq", Xo, w, Xo)
+        if j < segment - 1:
+            k = starts + j
+            Xn = np.einsum("sab,sbp->sap", Phi[k], X)
+            Xn[:, :, 12:] += Gam[k]
+            X = Xn
+    Att, Ats, Ass = A[:, 12:, 12:], A[:, 12:, :12], A[:, :12, :12]
     F = np.zeros((5, 5))
     for i in range(ns):
-        J = Jac[i].reshape(-1, 17)
-        W = np.tile(w, segment)
-        A = J.T @ (J * W[:, None])
-        Att, Ats, Ass = A[12:, 12:], A[12:, :12], A[:12, :12]
-        F += Att - Ats @ np.linalg.solve(Ass + 1e-12 * np.trace(Ass) * np.eye(12), Ats.T)
+        reg = 1e-12 * np.trace(Ass[i]) * np.eye(12)
+        F += Att[i] - Ats[i] @ np.linalg.solve(Ass[i] + reg, Ats[i].T)
     return np.linalg.inv(F)
 
 
@@ -906,7 +919,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         if cfg.covariance and np.all(np.isfinite(theta)) and np.all(theta > 0) and np.all(np.isfinite(S)):
             try:
                 seg = int(round(cfg.cov_segment / flight.dt))
-                cov = output_error_covariance(model, S, flight.U, Y, ch, np.maximum(sig_hat, 1e-12), theta,
+                cov = output_error_covariance(model, S, flight.U, ch, np.maximum(sig_hat, 1e-12), theta,
                                               flight.dt, seg, cfg.rk4_substeps)
                 if not np.all(np.isfinite(cov)):
                     cov, cov_msg = None, "covariance not finite"
@@ -1048,4 +1061,7 @@ def random_search(flight: Flight, n_trials: int, space: Mapping[str, Any] | None
     return RandomSearchResult(best_config=final_cfg, best=best_res, trials=tuple(trials))
 
 
-__all__ = ["DEFAULT_SPACE", "PINNConfig", "RandomSearchResult", "fit", "output_error_covariance", "random_search"]
+__all__ = [
+    "DEFAULT_SPACE", "PINNConfig", "RandomSearchResult", "fit", "one_step_jacobians", "output_error_covariance",
+    "random_search",
+]

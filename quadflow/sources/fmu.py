@@ -162,6 +162,7 @@ def build_fmu(output_dir: Path | str | None = None, *, force: bool = False) -> P
             if problems:
                 raise FMUError(f"the built FMU does not validate ({FMU_SOURCE_DIR / 'modelDescription.xml'}): "
                                + "; ".join(problems))
+            os.chmod(tmp_fmu, 0o644)  # mkstemp makes 0600; the FMU is meant to be shared
             os.replace(tmp_fmu, target)
         except BaseException:
             Path(tmp_fmu).unlink(missing_ok=True)
@@ -380,6 +381,7 @@ class FmuMapping:
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
                 json.dump(self.to_dict(), fh, indent=2)
+            os.chmod(tmp, 0o644)
             os.replace(tmp, p)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -534,6 +536,9 @@ class FmuPlant:
     (ConfigError) or ``dt <= 0`` (ConfigError) raise; FMU log messages at warning level or worse are kept in
     :attr:`log` and quoted in :class:`FMUError` messages.
     """
+
+    source_kind = "fmu"
+    """Flight source kind of data flown on this plant (see quadflow.flight)."""
 
     def __init__(
         self,
@@ -784,6 +789,14 @@ class FmuPlant:
         if self._get_real(self._c, self._vr_out, 12, sb) > 1:
             raise FMUError(f"{self.fmu_path}: fmi2GetReal of the states failed{self._log_tail()}")
         return [a * v + b for v, (a, b) in zip(sb, self._out_conv)]
+
+    @property
+    def description(self) -> str:
+        """One line for reports: the FMU, its mapping and the start values set at each reset."""
+        md = self.model_description
+        sv = ", ".join(f"{k}={v!r}" for k, v in self._start_values.items())
+        return (f"FMU {md.modelName} (FMI {md.fmiVersion} co-simulation, {self.fmu_path.name}), mapping "
+                f"{self.mapping.source}" + (f", start values {sv}" if sv else ""))
 
     @property
     def time(self) -> float:

@@ -567,7 +567,7 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
     motors = raw.series["motors"]
     raw_u = resample_hold(motors, grid)
     u = tc.command(raw_u, _ratio_at(raw, grid))
-    notes = list(raw.notes)
+    notes = list(raw.notes) + [f"problem while reading: {pr}" for pr in raw.problems]
     gaps: list[tuple[float, float]] = []
 
     def note_gaps(s: Series, what: str, hold: bool) -> None:

@@ -259,8 +259,7 @@ class _Track:
     acc: np.ndarray  # (N, 3) FRD specific force [m/s^2] (what an accelerometer reads: -g on z at rest)
     u: np.ndarray  # (N, 4) normalised commands in autopilot motor order
     thrust: np.ndarray  # (N,) mean thrust fraction sum(u^2)/4
-    hover_thrust: float  # thrust fraction per rotor at hover
-    hover_from: str
+    hover_thrust: float  # thrust fraction per rotor at hover: m g / (n b) from true params, else mean(u^2)
     status_idx: np.ndarray  # sample indices that get status messages
     voltage: np.ndarray  # (N,) [V]
     note: str
@@ -295,8 +294,8 @@ def _specific_force_frd(t: np.ndarray, v: np.ndarray, e: np.ndarray) -> np.ndarr
 def _check_path(path: str | os.PathLike[str], suffixes: tuple[str, ...], what: str) -> Path:
     p = Path(path)
     if p.suffix.lower() not in suffixes:
-        raise ConfigError(f"{what}: path {str(p)!r} must end in {' or '.join(suffixes)} (readers pick the format "
-                          "by the file extension)")
+        raise ConfigError(f"{what}: path {str(p)!r} must end in {' or '.join(suffixes)} (pymavlink and most log "
+                          "tools pick the format by the file extension)")
     if p.is_dir():
         raise ConfigError(f"{what}: path {str(p)!r} is a directory")
     return p
@@ -349,10 +348,8 @@ def _prepare(flight: Flight, values: str, boot_time_s: float, what: str) -> _Tra
     tp = m.true_params
     if tp is not None:
         hover = tp.m * GRAVITY / (m.layout.n_rotors * tp.b)
-        hover_from = "true parameters (m g / (4 b))"
     else:
         hover = float(np.mean(thrust))
-        hover_from = "mean thrust fraction over the flight"
     if "battery_voltage" in meas.columns and np.all(np.isfinite(meas["battery_voltage"].to_numpy())):
         volt = meas["battery_voltage"].to_numpy(dtype=float)
     else:
@@ -364,7 +361,7 @@ def _prepare(flight: Flight, values: str, boot_time_s: float, what: str) -> _Tra
     src = m.source_file or m.mission or "in-memory"
     note = f"quadflow simulated flight, not a real vehicle ({m.source_kind}: {src})"
     track = _Track(t_us=t_us, pos=pos, vel=vel, euler=euler, rates=rates, acc=acc, u=u, thrust=thrust,
-                   hover_thrust=float(hover), hover_from=hover_from, status_idx=status_idx, voltage=volt,
+                   hover_thrust=float(hover), status_idx=status_idx, voltage=volt,
                    note=note[:120])
     return track
 
@@ -478,7 +475,8 @@ def write_tlog(
         Output file, ending in ``.tlog``. Written atomically.
     autopilot
         "ardupilot" (parameters :data:`ARDUPILOT_DEFAULTS` + FRAME_CLASS/FRAME_TYPE + MOT_THST_HOVER; quad X or
-        quad +) or "px4" (:data:`PX4_DEFAULTS` + MPC_THR_HOVER; quad X only; SERVO_OUTPUT_RAW from
+        quad +; MOT_THST_HOVER, like MPC_THR_HOVER, is the hover thrust fraction per rotor ``m g / (4 b)`` from
+        ``meta.true_params`` when known, else the flight's mean thrust fraction ``mean(u^2)``) or "px4" (:data:`PX4_DEFAULTS` + MPC_THR_HOVER; quad X only; SERVO_OUTPUT_RAW from
         PWM_MAIN_MIN/MAX through THR_MDL_FAC).
     params
         Parameters to add or override (names as the autopilot spells them). The PWM conversion uses the merged

@@ -1,0 +1,273 @@
+"""Process one mission: identify it with each method, score it, and write its report files.
+
+This is the layer the CLI calls (and the later batch/Dask layer will map over): library functions with
+keyword-only options, returning result objects. Identifiers never open files; this module does the I/O.
+
+- :func:`load_source` turns a Flight file or a flight log into Flights (one per airborne segment).
+- :func:`identify_flight` fits each requested method on the training part of a flight (one failing method
+  does not stop the others), computes the paper's indices of each reconstruction and the free-run prediction
+  of each identified model on the held-out part, and returns a :class:`MissionReport`.
+- :func:`write_mission` writes a mission's report directory atomically (staged, then renamed into place).
+- :func:`run_demo` is the main job: fly the paper mission on quadflow's FMU, identify, report.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from .errors import ConfigError, QuadflowError
+from .flight import Flight
+from .identify import METHODS
+from .identify import fit as fit_method
+from .identify.base import IdentificationResult, model_for
+from .metrics import CONVENTIONS, FreeRunResult, free_run_prediction, indices_from_result_states
+
+DEFAULT_METHODS: tuple[str, ...] = ("lsq", "ekf", "pinn")
+
+
+@dataclass(frozen=True)
+class MissionReport:
+    """Everything known about one identified mission.
+
+    Attributes
+    ----------
+    flight
+        The whole mission.
+    train
+        The part the identifiers were fitted on (``flight`` itself when ``holdout == 0``).
+    results
+        Method name -> IdentificationResult, for the methods that ran.
+    failures
+        Method name -> error message, for the methods that could not run on this flight.
+    indices
+        Method name -> index table of its reconstructed states vs the reference over the training part.
+    free_run
+        Method name -> free-run prediction of the identified model over the held-out part.
+    convention
+        "integral" or "paper" (see :mod:`quadflow.metrics`).
+    holdout
+        Fraction of the flight held out for the free-run prediction (0: in-sample, labelled so).
+    elapsed_s
+        Wall time of the whole mission [s].
+    """
+
+    flight: Flight
+    train: Flight
+    results: Mapping[str, IdentificationResult]
+    failures: Mapping[str, str]
+    indices: Mapping[str, pd.DataFrame]
+    free_run: Mapping[str, FreeRunResult]
+    convention: str
+    holdout: float
+    elapsed_s: float = 0.0
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def name(self) -> str:
+        m = self.flight.meta
+        stem = Path(m.source_file).name if m.source_file else (m.mission or "mission")
+        return stem if not m.source_file or not m.mission else f"{stem} {m.mission}"
+
+
+def load_source(source: str | os.PathLike[str], **read_options: Any) -> list[Flight]:
+    """Flights from ``source``: a Flight file (``.npz`` written by :meth:`Flight.save`) or a flight log
+    (.tlog, .bin, .log, .ulg, detected by content): one Flight per airborne segment."""
+    path = Path(source)
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file")
+    if path.is_dir():
+        raise ConfigError(f"{path} is a folder; give one Flight file or log (batch processing of folders comes "
+                          "with the batch issue)")
+    with path.open("rb") as fh:
+        head = fh.read(4)
+    if head == b"PK\x03\x04":
+        return [Flight.load(path)]
+    from .sources.logs import read_log
+
+    return read_log(path, **read_options)
+
+
+def identify_flight(
+    flight: Flight,
+    *,
+    methods: Sequence[str] = DEFAULT_METHODS,
+    known: Mapping[str, float] | None = None,
+    configs: Mapping[str, Any] | None = None,
+    convention: str = "integral",
+    holdout: float = 0.2,
+    horizon_s: float = 1.0,
+) -> MissionReport:
+    """Identify ``flight`` with each of ``methods`` and score the results.
+
+    Parameters
+    ----------
+    methods
+        Subset of :data:`quadflow.identify.METHODS`.
+    known
+        Known physical parameters for every method; None lets each method use its default (the EKF: m and d
+        as in the paper, when the flight carries them; the PINN and least squares: nothing).
+    configs
+        Method name -> that method's config object (or mapping of its fields).
+    convention
+        Index convention, "integral" (default) or "paper" (the paper's sums over samples).
+    holdout
+        Fraction in [0, 0.5] of the flight, at its end, held out for the free-run prediction. 0 fits the whole
+        record and scores the free run in-sample (labelled so).
+    horizon_s
+        Length of each re-initialised free-run window [s] (see :func:`quadflow.metrics.free_run_prediction`).
+    """
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ConfigError(f"unknown method(s) {bad}; choose from {list(METHODS)}")
+    if convention not in CONVENTIONS:
+        raise ConfigError(f"convention must be one of {sorted(CONVENTIONS)}, got {convention!r}")
+    if not (0.0 <= holdout <= 0.5):
+        raise ConfigError(f"holdout must be within [0, 0.5], got {holdout!r}")
+    configs = dict(configs or {})
+    unknown_cfg = [k for k in configs if k not in METHODS]
+    if unknown_cfg:
+        raise ConfigError(f"configs for unknown method(s) {unknown_cfg}; choose from {list(METHODS)}")
+    t0 = time.perf_counter()
+    notes = []
+    if holdout > 0:
+        t_split = flight.t[0] + (1.0 - holdout) * flight.duration
+        train = flight.slice(flight.t[0], t_split)
+    else:
+        t_split = float(flight.t[0])
+        train = flight
+        notes.append("holdout 0: the free-run prediction is in-sample")
+    results: dict[str, IdentificationResult] = {}
+    failures: dict[str, str] = {}
+    indices: dict[str, pd.DataFrame] = {}
+    free: dict[str, FreeRunResult] = {}
+    model = model_for(flight)
+    for method in methods:
+        try:
+            r = fit_method(train, method, known=known, config=configs.get(method))
+        except QuadflowError as e:
+            failures[method] = str(e)
+            continue
+        results[method] = r
+        try:
+            indices[method] = indices_from_result_states(train, r.states, convention=convention, label=method)
+        except QuadflowError as e:
+            failures[f"{method} indices"] = str(e)
+        if r.theta is not None and r.status != "failed":
+            try:
+                free[method] = free_run_prediction(model, flight, r.theta, t_split=t_split, horizon_s=horizon_s,
+                                                   convention=convention, label=method)
+            except QuadflowError as e:
+                failures[f"{method} free run"] = str(e)
+    return MissionReport(flight=flight, train=train, results=results, failures=failures, indices=indices,
+                         free_run=free, convention=convention, holdout=holdout,
+                         elapsed_s=time.perf_counter() - t0, notes=tuple(notes))
+
+
+def mission_text(report: MissionReport, *, style: str = "text") -> str:
+    """The parameter table, the per-variable index tables and the free-run tables as text or Markdown."""
+    from .report import format_index_tables, format_parameter_table
+
+    f = report.flight
+    parts = []
+    head = (f"Mission: {report.name}  ({f.meta.source_kind}, {f.duration:.2f} s at {f.meta.sample_rate:g} Hz, "
+            f"layout {f.meta.layout.name})")
+    parts.append(f"# {head}" if style == "markdown" else head)
+    if report.results:
+        labels = list(report.results)
+        parts.append(format_parameter_table(list(report.results.values()), labels=labels, style=style))
+        for method, r in report.results.items():
+            status = f"{method}: {r.status} in {r.elapsed_s:.2f} s: {r.message}"
+            parts.append(status)
+            for w in r.warnings:
+                parts.append(f"  warning: {w}")
+    for method, msg in report.failures.items():
+        parts.append(f"{method}: FAILED: {msg}")
+    if report.indices:
+        parts.append(f"Reconstructed states vs reference over the fitted part ({CONVENTIONS[report.convention]}):")
+        parts.append(format_index_tables(report.indices, style=style))
+    if report.free_run:
+        fr = next(iter(report.free_run.values()))
+        where = "in-sample" if report.holdout == 0 else f"held-out last {report.holdout:.0%}"
+        parts.append(f"Free-run prediction on the commands alone ({where}, windows of {fr.horizon_s} s re-initialised "
+                     f"from the reference):")
+        parts.append(format_index_tables({m: v.indices for m, v in report.free_run.items()}, style=style))
+    for n in report.notes:
+        parts.append(f"note: {n}")
+    return "\n\n".join(parts) + "\n"
+
+
+def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, figures: bool = True) -> Path:
+    """Write a mission's report directory: ``report.json``, ``report.txt``, ``report.md``, one CSV of
+    reconstructed states per method, the flight itself (``flight.npz``) and, with ``figures``, the paper's
+    Figures 3-8 and the identifier diagnostics as PNG.
+
+    The directory is staged next to ``out_dir`` and renamed into place: an interrupted write leaves any
+    previous report intact and no half-written directory under the final name.
+    """
+    from .report import write_json
+
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        meta = {"mission": report.name, "source_file": report.flight.meta.source_file,
+                "source_kind": report.flight.meta.source_kind, "duration_s": report.flight.duration,
+                "sample_rate_hz": report.flight.meta.sample_rate, "layout": report.flight.meta.layout.name,
+                "convention": report.convention, "holdout": report.holdout, "failures": dict(report.failures),
+                "elapsed_s": report.elapsed_s, "notes": list(report.notes)}
+        write_json(stage / "report.json", results=list(report.results.values()) or None,
+                   labels=list(report.results) or None, indices=report.indices or None,
+                   free_run=report.free_run or None, meta=meta)
+        (stage / "report.txt").write_text(mission_text(report), encoding="utf-8")
+        (stage / "report.md").write_text(mission_text(report, style="markdown"), encoding="utf-8")
+        for method, r in report.results.items():
+            r.states.to_csv(stage / f"states_{method}.csv", index=False)
+        report.flight.save(stage / "flight.npz")
+        if figures:
+            from .viz import mission_figures
+
+            mission_figures(report.train, report.results, stage / "figures")
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, old)
+            os.replace(stage, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(stage, out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    return out
+
+
+def fly_paper_mission_on_fmu(*, seed: int = 0, fmu_path: str | os.PathLike[str] | None = None) -> Flight:
+    """The paper scenario on quadflow's own FMU: Table 1 vehicle, paper mission, 100 Hz, noise 0.05 m/0.01 rad."""
+    from .sources.cosim import fly
+    from .sources.fmu import FmuPlant, build_fmu
+
+    path = Path(fmu_path) if fmu_path is not None else build_fmu()
+    with FmuPlant(path) as plant:
+        return fly("paper", plant=plant, seed=seed)
+
+
+def run_demo(out_dir: str | os.PathLike[str] = "quadflow-demo", *, methods: Sequence[str] = DEFAULT_METHODS,
+             seed: int = 0, convention: str = "integral", holdout: float = 0.2, figures: bool = True,
+             configs: Mapping[str, Any] | None = None) -> tuple[MissionReport, Path]:
+    """The main job: build quadflow's FMU, fly the paper mission on it in closed loop, identify with each
+    method, and write the mission report into ``out_dir``."""
+    flight = fly_paper_mission_on_fmu(seed=seed)
+    report = identify_flight(flight, methods=methods, configs=configs, convention=convention, holdout=holdout)
+    return report, write_mission(report, out_dir, figures=figures)
+
+
+__all__ = ["DEFAULT_METHODS", "MissionReport", "fly_paper_mission_on_fmu", "identify_flight",
+           "load_source", "mission_text", "run_demo", "write_mission"]
