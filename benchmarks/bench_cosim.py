@@ -1,7 +1,8 @@
 """Closed-loop co-simulation speed: master steps per second on one core.
 
-Runs ``quadflow.sources.cosim.fly("paper")`` (15 s at 100 Hz = 1500 closed-loop steps: controller + plant step
-+ bookkeeping) with
+Runs ``quadflow.sources.cosim.fly("paper", duration=60)`` (the 15 s paper mission, then hover, at 100 Hz = 6000
+closed-loop steps: controller + plant step + bookkeeping, plus building the reference and the Flight; the Python
+plant flies the 15 s only) with
 
 - the Python plant (``PythonPlant()``, numpy RK4, one substep per step),
 - quadflow's FMU through fmpy (``FmuPlant``) with one RK4 substep per step (``step_size = dt``) and with its
@@ -58,13 +59,14 @@ class NullPlant:
         pass
 
 
-def _best_rate(make_plant, repeat: int, n_steps: int = 1500) -> dict:
+def _best_rate(make_plant, repeat: int, duration: float = 60.0) -> dict:
+    n_steps = int(round(duration / 0.01))
     times = []
     for _ in range(repeat):
         plant = make_plant()
         try:
             t0 = time.perf_counter()
-            fly("paper", plant=plant, noise={})
+            fly("paper", plant=plant, noise={}, duration=duration)
             times.append(time.perf_counter() - t0)
         finally:
             plant.close()
@@ -101,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
             pass
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     res: dict = {
-        "benchmark": "closed-loop co-simulation, paper mission (1500 steps at 100 Hz), best of repeats",
+        "benchmark": ("closed-loop co-simulation, paper mission at 100 Hz (60 s = 6000 steps; python plant 15 s = "
+                      "1500 steps), best of repeats, whole fly() call"),
         "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": {"python": sys.version.split()[0], "platform": platform.platform(),
                     "processor": platform.processor(), "cpu_count": os.cpu_count(), "pinned_cpu": pinned,
@@ -110,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         "target_fmu_steps_per_s": TARGET_FMU_STEPS_PER_S,
         "controller": _controller_rate(args.repeat),
         "null_plant": _best_rate(NullPlant, args.repeat),
-        "python_plant": _best_rate(PythonPlant, args.repeat),
+        "python_plant": _best_rate(PythonPlant, args.repeat, duration=15.0),
     }
     if importlib.util.find_spec("quadflow.sources.fmu") is not None:
         from quadflow.sources import fmu

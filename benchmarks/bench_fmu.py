@@ -94,7 +94,7 @@ def bench_numpy(dt: float, substeps: int, steps: int) -> dict[str, float]:
 
 
 def bench_closed_loop(fmu: Path, repeats: int) -> dict[str, object] | None:
-    """``quadflow.sources.cosim.fly("paper")`` on the FMU plant (controller + plant + Flight), when that module exists."""
+    """``cosim.fly("paper")`` on the FMU plant (controller + plant + Flight), when that module exists."""
     try:
         from quadflow.sources.cosim import fly
     except ImportError:

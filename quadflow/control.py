@@ -55,11 +55,12 @@ __all__ = [
 
 DEFAULT_EXCITATION_NOTE = (
     "No command excitation by default. The paper mission's figure-eight, yaw sweep and heave already excite "
-    "roll, pitch, yaw and heave through the closed loop, and added excitation did not improve identifiability: "
+    "roll, pitch, yaw and heave through the closed loop, and added excitation barely improves identifiability: "
     "the Cramer-Rao bound of the five groups (output error on x y z phi theta psi with the default noise, 1 s "
-    "windows with free initial states, Table 1) is 0.39 / 0.75 / 1.6 / 1.3 / 2.9 % without excitation and changes "
-    "by at most 4 % of those values with a 0.01-0.02 RMS multisine (0.5-8 Hz or 0.2-3 Hz) or band-limited noise "
-    "on the commands. Pass Excitation(...) to fly() to add it anyway (e.g. for a mission of your own)."
+    "windows with free initial states, Table 1) is 0.39 / 0.74 / 1.7 / 1.3 / 2.9 % without excitation, changes "
+    "by at most 5 % of those values with a 0.01-0.02 RMS multisine (0.5-8 Hz or 0.2-3 Hz) or band-limited noise "
+    "on the commands, and by 6-12 % with a 0.05 RMS multisine (which takes the commands to 0.26-0.93). Pass "
+    "Excitation(...) to fly() to add it anyway (e.g. for a mission of your own)."
 )
 """Why :func:`quadflow.sources.cosim.fly` adds no excitation unless asked (measured on this code)."""
 

@@ -191,7 +191,8 @@ def test_log_without_motor_outputs(tmp_path: Path) -> None:
     assert any("no motor outputs" in pr for pr in info.problems)
 
 
-def _tlog(path: Path, mav_type: int, autopilot: int = 3, n: int = 60) -> Path:
+def _tlog(path: Path, mav_type: int, autopilot: int = 3, n: int = 60,
+          params: tuple[tuple[str, float, int], ...] = ()) -> Path:
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
     class _Buf:
@@ -209,6 +210,11 @@ def _tlog(path: Path, mav_type: int, autopilot: int = 3, n: int = 60) -> Path:
                 m.servo_output_raw_encode(tb * 1000, 0, 1600, 1600, 1600, 1600, 0, 0, 0, 0)]
         if k % 10 == 0:
             msgs.insert(0, m.heartbeat_encode(mav_type, autopilot, 128 | 1, 0, 4))
+        if k == 1:
+            for i, (name, value, ptype) in enumerate(params):
+                if ptype == 6:  # PX4: int32 bit-cast into the float field
+                    value = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+                msgs.append(m.param_value_encode(name.encode(), value, ptype, len(params), i))
         for msg in msgs:
             out += struct.pack(">Q", 1_700_000_000_000_000 + tb * 1000) + msg.pack(m)
     path.write_bytes(bytes(out))
@@ -229,6 +235,16 @@ def test_quad_tlog_synthetic_reads(tmp_path: Path) -> None:
     (f,) = read_log(_tlog(tmp_path / "quad.tlog", mav_type=2))
     assert f.meta.source_kind == "tlog" and f.duration == pytest.approx(5.9, abs=0.11)
     assert f.states["phi"].to_numpy()[0] == pytest.approx(0.1, abs=1e-6)
+
+
+def test_px4_tlog_integer_params_decoded(tmp_path: Path) -> None:
+    prm = (("SYS_AUTOSTART", 4001, 6), ("CA_ROTOR_COUNT", 4, 6), ("PWM_MAIN_MIN", 1000, 6),
+           ("PWM_MAIN_MAX", 2000, 6), ("THR_MDL_FAC", 1.0, 9), ("MPC_THR_HOVER", 0.36, 9))
+    (f,) = read_log(_tlog(tmp_path / "px4.tlog", mav_type=2, autopilot=12, params=prm))
+    assert f.meta.layout.name == "px4_quad_x" and "SYS_AUTOSTART=4001" in f.meta.vehicle
+    # PWM 1600 -> s = 0.6, THR_MDL_FAC = 1: T = s^2 -> u = sqrt(T) = 0.6
+    np.testing.assert_allclose(f.U, 0.6, atol=1e-12)
+    assert f.meta.references["MPC_THR_HOVER"] == pytest.approx(0.36)
 
 
 # ---------------------------------------------------------------------------------------------------- bad input
@@ -379,3 +395,28 @@ def test_format_info_and_ingest(tmp_path: Path) -> None:
     back = Flight.load(paths[0])
     np.testing.assert_array_equal(back.U, flights[0].U)
     assert back.meta.mission == "segment 1"
+
+
+@pytest.mark.parametrize("name", ["16.BIN", "dataflash-sample-1.bin"])
+def test_mixer_signs_match_the_measured_rotation(name: str) -> None:
+    """Frames, motor numbering and spin directions together: the torque the layout predicts from u^2 must
+    correlate positively with the angular acceleration of the autopilot's rate estimate on every axis.
+
+    A sign error in the FRD->FLU flip or a wrong motor order makes a correlation negative; uncorrelated
+    series of these lengths (2600-6800 samples) give |r| < 2/sqrt(n) < 0.04, so r > 0.1 is a clear signal.
+    The logs with the strongest excitation at >= 10 Hz motor outputs are used (the others: |r| < 0.15).
+    """
+    from quadflow.params import ARDUPILOT_QUAD_PLUS
+
+    _, flights = _read(name)
+    f = flights[0]
+    dw = np.gradient(f.states[["w1", "w2", "w3"]].to_numpy(), f.t, axis=0)
+
+    def corr(layout) -> np.ndarray:  # noqa: ANN001
+        tau = (f.U**2) @ layout.mixer_matrix().T
+        return np.array([np.corrcoef(tau[:, i + 1], dw[:, i])[0, 1] for i in range(3)])
+
+    r = corr(f.meta.layout)
+    assert np.all(r > 0.1), r
+    # the '+' layout (the wrong numbering for these X frames) explains roll and pitch less well
+    assert np.all(r[:2] > corr(ARDUPILOT_QUAD_PLUS)[:2]), (r, corr(ARDUPILOT_QUAD_PLUS))

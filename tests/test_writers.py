@@ -611,3 +611,16 @@ def test_identification_from_written_log(fmt: str, cosim_flight: Flight, tmp_pat
     res = lsq.fit(read_log(path)[0])
     rel = res.theta / TABLE1.groups() - 1.0
     assert np.all(np.abs(rel) < 0.01), f"{fmt}: relative group errors {rel}"
+
+
+def test_dataflash_formats_match_a_real_arducopter_log(flight: Flight, tmp_path: Path, shared_logs: Path) -> None:
+    """The FMT definitions written are ArduCopter 3.6's own (dataflash-sample-1.bin, a real 3.6.8 flight)."""
+    from pymavlink import DFReader
+
+    real = DFReader.DFReader_binary(str(shared_logs / "dataflash-sample-1.bin"))
+    ours = DFReader.DFReader_binary(str(W.write_dataflash(flight, tmp_path / "f.bin")))
+    real_fmt = {f.name: (f.format, f.columns) for f in real.formats.values()}
+    our_fmt = {f.name: (f.format, f.columns) for f in ours.formats.values()}
+    assert set(our_fmt) <= set(real_fmt)
+    for name, fmt in our_fmt.items():
+        assert fmt == real_fmt[name], name

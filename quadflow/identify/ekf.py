@@ -567,7 +567,6 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
     nu = np.empty(m)
     nu2 = np.empty((m, 1))
     sol = np.empty((m, 1))
-    IKH = np.empty((n, n))
     loglik = 0.0
     c2pi = m * math.log(2.0 * math.pi)
     X[0] = x
@@ -623,20 +622,20 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
         # Joseph form P = (I - K H) P (I - K H)' + K R K': unlike (I - K H) P it stays symmetric positive
         # (semi)definite under round-off, which matters here: the parameter variances shrink by orders of
         # magnitude and the short form loses positivity once they are near the round-off of the state block.
+        # With H a selection, (I - K H) Pn = Pn - K (H Pn) and M (I - K H)' = M - (M H') K': the same Joseph
+        # form at a third of the cost of forming I - K H.
         for i in range(n):
             for j in range(n):
-                IKH[i, j] = 0.0
-            IKH[i, i] = 1.0
-            for a in range(m):
-                IKH[i, obs[a]] -= Kt[a, i]
-        _k_mm(IKH, Pn, T1)
-        _k_mmt(T1, IKH, Pn2)
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
+                acc = Pn[i, j]
                 for a in range(m):
-                    acc += Kt[a, i] * Rd[a] * Kt[a, j]
-                Pn2[i, j] += acc
+                    acc -= Kt[a, i] * HP[a, j]
+                T1[i, j] = acc
+        for i in range(n):
+            for j in range(n):
+                acc = T1[i, j]
+                for a in range(m):
+                    acc += (Kt[a, i] * Rd[a] - T1[i, obs[a]]) * Kt[a, j]
+                Pn2[i, j] = acc
         for i in range(n):
             for j in range(i, n):
                 v = 0.5 * (Pn2[i, j] + Pn2[j, i])
@@ -723,8 +722,7 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
         Xp[0], Pp[0], Pf[0] = x, P, P
     for k in range(1, N):
         xn, Phi = transition_numpy(model, x, U[k - 1], spec, dt, disc)
-        _k_mm(Phi, P, T1)
-        _k_mmt(T1, Phi, Pn)
+        Pn = Phi @ P @ Phi.T
         Pn[np.diag_indices(n)] += Qd
         if store:
             Phis[k - 1], Xp[k], Pp[k] = Phi, xn, Pn
@@ -1197,7 +1195,7 @@ def fit(
         if not c_std:
             reasons.append(f"{nme} relative std {rel_std[i]:.1%} > {cfg.conv_max_rel_std:.0%}")
         elif not c_shr:
-            reasons.append(f"{nme} std barely shrank ({rel_std[i]:.1%} of initial {cfg.initial_rel_std:.0%}): the "
+            reasons.append(f"{nme} std barely shrank ({rel_std[i]:.1%}, initial {cfg.initial_rel_std:.0%}): the "
                            "data hardly inform it")
         if not c_drf:
             reasons.append(f"{nme} still drifting over the last {cfg.conv_tail:.0%} of the record "

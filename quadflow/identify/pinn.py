@@ -134,7 +134,7 @@ class PINNConfig:
     small_angle: bool = False
     rk4_substeps: int = 1
     covariance: bool = True
-    cov_segment: float = 1.0
+    cov_segment: float | None = None
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> ConfigError:
@@ -155,7 +155,9 @@ class PINNConfig:
             raise bad("gamma", "must lie in [0, 1] (eq. 17); scale the physics term with physics_weight instead")
         if self.window is not None and num("window") <= 0:
             raise bad("window", "must be > 0 seconds, or None for one network over the record")
-        for n in ("physics_weight", "lr", "lr_params", "cov_segment"):
+        if self.cov_segment is not None and num("cov_segment") <= 0:
+            raise bad("cov_segment", "must be > 0 seconds or None (the whole record)")
+        for n in ("physics_weight", "lr", "lr_params"):
             if num(n) <= 0:
                 raise bad(n, "must be > 0")
         if num("continuity") < 0:
@@ -767,27 +769,43 @@ def _physical_from_theta(theta: np.ndarray, known: Mapping[str, float]) -> np.nd
 def one_step_jacobians(model: QuadModel, S: np.ndarray, U: np.ndarray, theta: np.ndarray, dt: float,
                        substeps: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Exact Jacobians of the held-command RK4 step ``s_{k+1} = Phi(s_k, u_k, theta)`` at every sample:
-    ``(dPhi/ds (N, 12, 12), dPhi/dtheta (N, 12, 5))`` for states ``S`` (N, 12) and commands ``U`` (N, 4);
-    forward-mode differentiation of :meth:`QuadModel.rk4_step` (17 tangents, each batched over the samples)."""
-    dty = torch.float64
-    St = torch.tensor(S, dtype=dty)
-    Ut = torch.tensor(U, dtype=dty)
-    th = torch.tensor(np.asarray(theta, dtype=float), dtype=dty).expand(St.shape[0], 5).clone()
+    ``(dPhi/ds (N, 12, 12), dPhi/dtheta (N, 12, 5))`` for states ``S`` (N, 12) and commands ``U`` (N, 4).
 
-    def step(s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return model.rk4_step(s, Ut, t, dt, substeps)
-
-    cols = []
-    for j in range(17):
-        ts = torch.zeros_like(St)
-        tt = torch.zeros_like(th)
-        if j < 12:
-            ts[:, j] = 1.0
-        else:
-            tt[:, j - 12] = 1.0
-        cols.append(torch.func.jvp(step, (St, th), (ts, tt))[1])
-    jac = torch.stack(cols, dim=-1).numpy()  # (N, 12, 17)
-    return jac[:, :, :12], jac[:, :, 12:]
+    The chain rule through the four RK4 stages (and ``substeps``) on the model's exact analytic Jacobians
+    (:meth:`QuadModel.jacobians`); no finite differences."""
+    theta = np.asarray(theta, dtype=float)
+    n = S.shape[0]
+    Phi = np.empty((n, 12, 12))
+    Gam = np.empty((n, 12, 5))
+    E = np.hstack([np.eye(12), np.zeros((12, 5))])
+    h = dt / substeps
+    for i in range(n):
+        s, u = np.asarray(S[i], dtype=float), np.asarray(U[i], dtype=float)
+        D = E.copy()  # d s / d (s0, theta)
+        for _ in range(substeps):
+            k1 = model.f(0.0, s, u, theta)
+            A1, G1 = model.jacobians(s, u, theta)
+            dk1 = A1 @ D
+            dk1[:, 12:] += G1
+            s2 = s + 0.5 * h * k1
+            k2 = model.f(0.0, s2, u, theta)
+            A2, G2 = model.jacobians(s2, u, theta)
+            dk2 = A2 @ (D + 0.5 * h * dk1)
+            dk2[:, 12:] += G2
+            s3 = s + 0.5 * h * k2
+            k3 = model.f(0.0, s3, u, theta)
+            A3, G3 = model.jacobians(s3, u, theta)
+            dk3 = A3 @ (D + 0.5 * h * dk2)
+            dk3[:, 12:] += G3
+            s4 = s + h * k3
+            k4 = model.f(0.0, s4, u, theta)
+            A4, G4 = model.jacobians(s4, u, theta)
+            dk4 = A4 @ (D + h * dk3)
+            dk4[:, 12:] += G4
+            D = D + (h / 6.0) * (dk1 + 2.0 * dk2 + 2.0 * dk3 + dk4)
+            s = s + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        Phi[i], Gam[i] = D[:, :12], D[:, 12:]
+    return Phi, Gam
 
 
 def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, ch: Sequence[int],
@@ -918,7 +936,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         cov_msg = ""
         if cfg.covariance and np.all(np.isfinite(theta)) and np.all(theta > 0) and np.all(np.isfinite(S)):
             try:
-                seg = int(round(cfg.cov_segment / flight.dt))
+                seg = flight.n - 1 if cfg.cov_segment is None else int(round(cfg.cov_segment / flight.dt))
                 cov = output_error_covariance(model, S, flight.U, ch, np.maximum(sig_hat, 1e-12), theta,
                                               flight.dt, seg, cfg.rk4_substeps)
                 if not np.all(np.isfinite(cov)):
@@ -978,7 +996,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         "holdout_mse": holdout,
         "trained": fitter.names,
         "covariance_method": "output-error Gauss-Newton, free segment initial states (Schur complement), "
-                             f"segments of {cfg.cov_segment} s, noise from the fit residuals",
+                             f"segments of {cfg.cov_segment or flight.duration} s, noise from the fit residuals",
     }
     return make_result(METHOD, flight, theta, cov, S, known=prior.known, status=status, message=message,
                        diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ..control import Controller, ControllerConfig, Excitation, Mission, get_mission
+from ..control import DEFAULT_EXCITATION_NOTE, Controller, ControllerConfig, Excitation, Mission, get_mission
 from ..errors import ConfigError, QuadflowError
 from ..flight import Flight, FlightMeta
 from ..model import STATE_NAMES, QuadModel
@@ -313,7 +313,10 @@ def fly(
         state_source="truth",
         mission=m.name,
         notes=(f"closed-loop co-simulation at {1.0 / dt:g} Hz, zero-order-hold commands; measurements = truth + "
-               "Gaussian noise (meta.noise)",),
+               "Gaussian noise (meta.noise)",
+               DEFAULT_EXCITATION_NOTE if excitation is None else
+               f"command excitation: {excitation.kind}, RMS {excitation.amplitude:g} per rotor, "
+               f"{excitation.f_min:g}-{excitation.f_max:g} Hz, from t = {excitation.t_start:g} s"),
         extra=extra,
     )
     return Flight(t, U, S, meas if meas else None, meta)

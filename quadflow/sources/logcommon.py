@@ -297,7 +297,7 @@ class ThrustCurve:
         return d
 
 
-def apply_thrust_curve_option(tc: ThrustCurve, option: Any, path: Any) -> ThrustCurve:
+def apply_thrust_curve_option(tc: ThrustCurve, option: Any) -> ThrustCurve:
     """Apply the user's ``thrust_curve`` override: None (the log's own), "pwm", a float expo or a dict."""
     from dataclasses import replace
 
@@ -364,6 +364,11 @@ class RawLog:
                                           f"({self.frame or 'frame unknown'}); quadflow models quadrotors only",
                                looked_for=("multirotor with 4 motors",), found=(self.vehicle_type,))
 
+    def require_thrust_curve(self) -> ThrustCurve:
+        if self.thrust_curve is None:
+            raise LogReadError(self.path, "the reader found motor outputs but no thrust model for them")
+        return self.thrust_curve
+
     def require_motors(self) -> Series:
         m = self.series.get("motors")
         if m is None or m.n < 2:
@@ -388,9 +393,7 @@ def find_segments(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, id
     one run; runs shorter than ``min_segment`` [s] are dropped.
     """
     m = raw.require_motors()
-    tc = raw.thrust_curve
-    assert tc is not None  # set by every reader together with the motors (internal invariant, not input)
-    a = tc.throttle(m.v).mean(axis=1)
+    a = raw.require_thrust_curve().throttle(m.v).mean(axis=1)
     active = (a > idle_margin) & _step_at(raw.series.get("armed"), m.t, True) & \
         ~_step_at(raw.series.get("landed"), m.t, False)
     join = max(merge_gap, 3.0 / max(m.median_rate(), 1e-9))
@@ -405,6 +408,20 @@ def find_segments(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, id
     ends = np.concatenate([breaks, [ta.size - 1]])
     runs = [(ta[s0], ta[e0]) for s0, e0 in zip(starts, ends)]
     return [(float(a0), float(a1)) for a0, a1 in runs if a1 - a0 >= min_segment]
+
+
+def airborne_segments(raw: RawLog, *, min_segment: float, idle_margin: float = 0.15,
+                      split_gap: float | None = None) -> list[tuple[float, float]]:
+    """Airborne segments ``(t0, t1)`` [s, log clock], cut where the motor outputs or the attitude stop for
+    more than ``split_gap`` [s] (default: 10 motor-output periods, at least 2 s)."""
+    motors = raw.require_motors()
+    if split_gap is None:
+        split_gap = max(2.0, 10.0 / max(motors.median_rate(), 1e-9))
+    essential = [motors] + ([raw.series["att"]] if "att" in raw.series else [])
+    pieces: list[tuple[float, float]] = []
+    for seg in find_segments(raw, min_segment=min_segment, idle_margin=idle_margin, split_gap=split_gap):
+        pieces += split_on_gaps(seg, essential, split_gap, min_segment)
+    return pieces
 
 
 def split_on_gaps(seg: tuple[float, float], series: Sequence[Series], split_gap: float,
@@ -491,9 +508,8 @@ def segment_references(raw: RawLog, seg: tuple[float, float]) -> dict[str, float
 
 def hover_summary(raw: RawLog, seg: tuple[float, float]) -> dict[str, float]:
     """Mean thrust fraction, throttle and command of motors 1-4 over the segment (raw motor samples)."""
-    m = raw.series["motors"].window(*seg)
-    tc = raw.thrust_curve
-    assert tc is not None
+    m = raw.require_motors().window(*seg)
+    tc = raw.require_thrust_curve()
     if m.n == 0:
         return {}
     vr = _ratio_at(raw, m.t)
@@ -520,7 +536,7 @@ def build_flights(raw: RawLog, *, rate: float | None, min_segment: float, layout
     motors = raw.require_motors()
     if raw.thrust_curve is None:
         raise LogReadError(raw.path, "internal: reader gave motors without a thrust curve")
-    raw.thrust_curve = apply_thrust_curve_option(raw.thrust_curve, thrust_curve, raw.path)
+    raw.thrust_curve = apply_thrust_curve_option(raw.thrust_curve, thrust_curve)
     lay = layout if layout is not None else raw.layout
     if lay is None:
         raise LogReadError(raw.path, f"rotor layout unknown ({raw.frame or 'no frame parameters'}); pass layout=",
@@ -535,13 +551,7 @@ def build_flights(raw: RawLog, *, rate: float | None, min_segment: float, layout
     grid_rate = float(rate) if rate is not None else choose_rate(r_att, r_mot)
     if grid_rate <= 0:
         raise LogReadError(raw.path, "cannot tell a sample rate from the motor outputs (fewer than 2 samples)")
-    if split_gap is None:
-        split_gap = max(2.0, 10.0 / max(r_mot, 1e-9))
-    segs = find_segments(raw, min_segment=min_segment, idle_margin=idle_margin, split_gap=split_gap)
-    essential = [motors] + ([att] if att is not None else [])
-    pieces: list[tuple[float, float]] = []
-    for seg in segs:
-        pieces += split_on_gaps(seg, essential, split_gap, min_segment)
+    pieces = airborne_segments(raw, min_segment=min_segment, idle_margin=idle_margin, split_gap=split_gap)
     if not pieces:
         raise LogReadError(raw.path, f"no airborne segment of at least {min_segment} s (armed, motors above idle "
                                      f"+{idle_margin:.2f} of the spin range, not landed)",
@@ -562,9 +572,8 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         raise LogReadError(raw.path, f"segment {index} is shorter than one sample at {rate} Hz")
     tg = np.arange(n) / rate
     grid = seg[0] + tg
-    tc = raw.thrust_curve
-    assert tc is not None
-    motors = raw.series["motors"]
+    tc = raw.require_thrust_curve()
+    motors = raw.require_motors()
     raw_u = resample_hold(motors, grid)
     u = tc.command(raw_u, _ratio_at(raw, grid))
     notes = list(raw.notes) + [f"problem while reading: {pr}" for pr in raw.problems]

@@ -29,7 +29,7 @@ from typing import Any
 from ..errors import ConfigError, FlightError, LogReadError
 from ..flight import Flight
 from ..params import RotorLayout, get_layout
-from .logcommon import RawLog, build_flights, find_segments, hover_summary, segment_references, split_on_gaps
+from .logcommon import RawLog, airborne_segments, build_flights, hover_summary, segment_references
 
 KINDS = ("tlog", "dataflash_bin", "dataflash_log", "ulog")
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -273,11 +273,7 @@ def inspect_log(path: str | os.PathLike[str], *, min_segment: float = DEFAULT_MI
         problems.append(f"no motor outputs (looked for {', '.join(raw.motor_looked_for)})")
     else:
         try:
-            r_mot = mot.median_rate()
-            split_gap = max(2.0, 10.0 / max(r_mot, 1e-9))
-            found = find_segments(raw, min_segment=min_segment, idle_margin=idle_margin, split_gap=split_gap)
-            ess = [mot] + ([att] if att is not None else [])
-            pieces = [pc for s in found for pc in split_on_gaps(s, ess, split_gap, min_segment)]
+            pieces = airborne_segments(raw, min_segment=min_segment, idle_margin=idle_margin)
             for i, (a, b) in enumerate(pieces, start=1):
                 segs.append((a, b, b - a))
                 refs[f"segment{i}"] = {**{k: v for k, v in segment_references(raw, (a, b)).items()

@@ -15,7 +15,8 @@ tlog: the vehicle is the system whose HEARTBEAT is not a GCS (autopilot != MAV_A
 messages are used. Times from ``time_boot_ms`` / ``time_usec`` (boot clock); messages without one (HEARTBEAT,
 SYS_STATUS, PARAM_VALUE...) are placed on the boot clock through the tlog's own 8-byte timestamps. Armed from
 HEARTBEAT ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``; attitude ATTITUDE or ATTITUDE_QUATERNION; LOCAL_POSITION_NED;
-SERVO_OUTPUT_RAW port 0 (or ACTUATOR_OUTPUT_STATUS); HIGHRES_IMU > SCALED_IMU > RAW_IMU (ArduPilot's RAW_IMU is
+SERVO_OUTPUT_RAW port 0 (or ACTUATOR_OUTPUT_STATUS); PARAM_VALUE (PX4's integer parameters are decoded from
+their byte-wise float encoding); HIGHRES_IMU > SCALED_IMU > RAW_IMU (ArduPilot's RAW_IMU is
 scaled like SCALED_IMU: mG and mrad/s); SYS_STATUS / BATTERY_STATUS voltage [mV]; PARAM_VALUE; VFR_HUD throttle.
 """
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import math
 import re
+import struct
 from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
@@ -31,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LogReadError
-from ..params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PX4_QUAD_X, RotorLayout
+from ..params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, RotorLayout
 from .logcommon import RawLog, Series, ThrustCurve, median_rate
 
 DEG = math.pi / 180.0
@@ -486,9 +488,16 @@ def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]], vcomp: int
         ap = max(set(m.autopilot for _, m in hbs), key=[m.autopilot for _, m in hbs].count)
         raw.autopilot = {3: "ArduPilot", 12: "PX4"}.get(ap, f"MAV_AUTOPILOT {ap}")
         raw.add("armed", _arr(hbs, lambda m: float(bool(m.base_mode & 128)), ("armed",), "HEARTBEAT.base_mode"))
+    bytewise = raw.autopilot == "PX4"  # PX4 sends integer parameters bit-cast into the float (ArduPilot: cast)
     for t, m in by.get("PARAM_VALUE", []):
-        if m is not None and math.isfinite(m.param_value):
-            raw.params[str(m.param_id)] = float(m.param_value)
+        if m is None:
+            continue
+        v = float(m.param_value)
+        if bytewise and getattr(m, "param_type", 9) in (1, 2, 3, 4, 5, 6):
+            bits = struct.pack("<f", v)
+            v = float(struct.unpack("<I" if m.param_type in (1, 3, 5) else "<i", bits)[0])
+        if math.isfinite(v):
+            raw.params[str(m.param_id)] = v
     texts = [m.text for _, m in by.get("STATUSTEXT", []) if m is not None]
     raw.extra["texts"] = texts[:20]
     for _, m in by.get("AUTOPILOT_VERSION", [])[:1]:
@@ -563,6 +572,8 @@ def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]], vcomp: int
         big = mot is not None and mot.n and float(np.nanmax(mot.v)) > 2500.0
         normalized = mot is not None and mot.n and float(np.nanmax(np.abs(mot.v))) <= 1.0 + 1e-6
         raw.thrust_curve = px4_thrust_curve(p, raw.notes, uavcan=bool(big), normalized=bool(normalized))
+        if "MPC_THR_HOVER" in p:
+            raw.references["MPC_THR_HOVER"] = p["MPC_THR_HOVER"]
     else:
         raw.thrust_curve = ardupilot_thrust_curve(p, raw.notes, has_ratio="battery_voltage" in raw.series)
         volt_ratio_series(raw)

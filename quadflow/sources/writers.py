@@ -15,8 +15,9 @@ Commands (the paper's normalised command ``u`` in [0, 1], thrust ``F = b u^2``, 
     ``apply_thrust_curve_and_volt_scaling`` with ``lift_max = 1``, battery compensation disabled by
     ``MOT_BAT_VOLT_MAX = 0``), then ``actuator = MOT_SPIN_MIN + (MOT_SPIN_MAX - MOT_SPIN_MIN) a`` and
     ``PWM = MOT_PWM_MIN + (MOT_PWM_MAX - MOT_PWM_MIN) actuator`` rounded to whole microseconds
-    (``output_to_pwm``). The default ``MOT_THST_EXPO = 1`` (ArduPilot: "0 for linear, 1 for second order") makes
-    thrust quadratic in ``a``, so ``a = u`` exactly: the reader's normalisation
+    (``output_to_pwm``). The default ``MOT_THST_EXPO = 1`` (ArduPilot wiki, Motor Thrust Scaling: 0 is a
+    completely linear curve, 1.0 very curved) makes thrust quadratic in ``a``, so ``a = u`` exactly: the reader's
+    normalisation
     ``a = ((PWM - PWM_MIN)/(PWM_MAX - PWM_MIN) - SPIN_MIN)/(SPIN_MAX - SPIN_MIN)`` gives ``u`` back whether or
     not it applies the thrust curve. With another expo only a reader that applies the curve (``u = sqrt(T)``)
     reads ``u`` back.
