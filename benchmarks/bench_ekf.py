@@ -33,7 +33,6 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
-import math  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -327,7 +326,8 @@ def _markdown(o: dict) -> str:
         L += [f"RTS smoother ({s['n']} seeds): state MAE pos {s['state_mae_pos_mean']:.5f} m, "
               f"ang {s['state_mae_ang_mean']:.5f} rad.", ""]
     L += ["## First-order (Euler) discretisation vs RK4 (same flights): mean relative error", "",
-          "| variant | " + " | ".join(UNKNOWN) + " | RMS err/sigma (max) | NIS |", "|---|" + "---|" * (len(UNKNOWN) + 2)]
+          "| variant | " + " | ".join(UNKNOWN) + " | RMS err/sigma (max) | NIS |",
+          "|---|" + "---|" * (len(UNKNOWN) + 2)]
     for k, d in o["euler"].items():
         L.append(f"| {k} | " + " | ".join(_pct(d["mean_rel_error"][q]) for q in UNKNOWN)
                  + f" | {max(d['rms_error_over_sigma'].values()):.2f} | {d['nis_mean']:.3f} |")

@@ -6,7 +6,8 @@ co-simulation default), no anchors. For every seed: relative error of each group
 deviation, the z-score (error / reported std). Summary: mean and RMS relative error, RMS z-score and 2-sigma
 coverage per group, the noiseless error, and the fit time (median, with and without the free-run simulation).
 
-Run: ``python benchmarks/bench_lsq.py [--seeds 10] [--out benchmarks/results/lsq.json]``.
+Run: ``python benchmarks/bench_lsq.py [--seeds 10] [--seed0 0] [--out benchmarks/results/lsq.json]``. The LSQ
+window defaults were chosen on seeds 0-19; ``--seed0 100`` gives an out-of-sample check.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def _write_atomic(path: Path, text: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--seed0", type=int, default=0, help="first noise seed (the defaults were tuned on 0-19)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "lsq.json")
     args = ap.parse_args(argv)
     try:
@@ -58,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()
     per_seed = []
     times_full, times_fast = [], []
-    for seed in range(args.seeds):
+    for seed in range(args.seed0, args.seed0 + args.seeds):
         f = fly("paper", seed=seed)
         t0 = time.perf_counter()
         r = lsq.fit(f)
@@ -90,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, g in enumerate(GROUP_NAMES)}
     doc = {
         "benchmark": "lsq", "scenario": "paper mission 15 s @ 100 Hz, Table 1, noise 0.05 m / 0.01 rad, known={}",
-        "seeds": args.seeds, "summary": summary,
+        "seeds": list(range(args.seed0, args.seed0 + args.seeds)), "summary": summary,
         "time_per_fit_s": {"median_with_free_run": float(np.median(times_full)),
                            "median_without_free_run": float(np.median(times_fast)),
                            "max_with_free_run": float(np.max(times_full))},

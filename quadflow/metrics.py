@@ -250,10 +250,17 @@ def free_run_prediction(
         Of the indices ("integral" or "paper").
     reference
         "states" (the flight's 12 states, e.g. simulation truth or autopilot estimate), "observations"
-        (``flight.observations(names)``, initial states from Savitzky-Golay smoothing of the six outputs) or
+        (``flight.observations(names)``, initial states from the least-squares Savitzky-Golay smoothing of the
+        six outputs, :func:`quadflow.identify.lsq.smooth_states`) or
         "auto" (states when all 12 are available).
     substeps
         RK4 substeps per sample.
+
+    Returns
+    -------
+    FreeRunResult
+        Indices over the concatenated windows (ITAE weights by the time from the segment start), the
+        predicted and reference outputs, the predicted states and the windows.
     """
     if t_split is not None and fraction is not None:
         raise ConfigError("give t_split or fraction, not both")
@@ -291,11 +298,11 @@ def free_run_prediction(
         S_ref = flight.S
         Y_ref = S_ref[:, [STATE_NAMES.index(c) for c in names]]
     else:
-        from .identify.lsq import estimate_noise, smooth_states  # numerical helper, no I/O
+        from .identify.lsq import choose_windows, estimate_noise, smooth_states  # numerical helpers, no I/O
 
         Y6, sig = flight.observations(OUTPUT_NAMES)
         sig = np.where(sig > 0, sig, estimate_noise(Y6))
-        window = max(0.05, 9.0 * float((max(sig[3:].max(), 1e-12) ** 2 * flight.dt) ** 0.2))
+        window = choose_windows(float(sig[:3].max()), float(sig[3:].max()), flight.dt)["smooth_window"]
         S_ref = smooth_states(t, Y6, window, 3, model)
         Y_ref, _ = flight.observations(names)
     U = flight.U

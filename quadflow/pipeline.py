@@ -157,10 +157,14 @@ def identify_flight(
             failures[method] = str(e)
             continue
         results[method] = r
-        try:
-            indices[method] = indices_from_result_states(train, r.states, convention=convention, label=method)
-        except QuadflowError as e:
-            failures[f"{method} indices"] = str(e)
+        if r.states_kind != "reconstruction":
+            notes.append(f"{method}: its states are a free run of the identified model over the whole fitted part "
+                         "(an open-loop quadrotor drifts away in seconds); see the windowed free-run tables")
+        else:
+            try:
+                indices[method] = indices_from_result_states(train, r.states, convention=convention, label=method)
+            except QuadflowError as e:
+                failures[f"{method} indices"] = str(e)
         if r.theta is not None and r.status != "failed":
             try:
                 free[method] = free_run_prediction(model, flight, r.theta, t_split=t_split, horizon_s=horizon_s,

@@ -230,6 +230,24 @@ def test_other_layouts_fly_paper_mission(layout):
     assert np.abs(f.S[:, :3] - ref.pos).max() < 0.25
 
 
+def test_custom_layouts_fly_paper_mission():
+    """Any invertible layout: a wide X, an off-centre CG (unequal hover commands), reversed spin directions."""
+    layouts = [
+        RotorLayout("wide_x", xy=((0.6, -0.8), (-0.6, 0.8), (0.6, 0.8), (-0.6, -0.8)), yaw_sign=(-1, -1, 1, 1)),
+        RotorLayout("offset_cg", xy=((0.8, -0.7), (-0.6, 0.7), (0.8, 0.7), (-0.6, -0.7)), yaw_sign=(-1, -1, 1, 1)),
+        RotorLayout("plus_reversed", xy=((1, 0), (0, 1), (-1, 0), (0, -1)), yaw_sign=(-1, 1, -1, 1)),
+    ]
+    for lay in layouts:
+        f = fly("paper", layout=lay, noise={})
+        ref = PAPER.reference(f.n, f.dt)
+        assert _tilt_deg(f.S).max() < 30.0, lay.name
+        assert 0.0 < f.U.min() and f.U.max() < 1.0, lay.name
+        assert np.abs(f.S[:, :3] - ref.pos).max() < 0.25, lay.name
+    # the off-centre CG hovers on unequal commands: front rotors (xhat 0.8) carry less than rear (0.6)
+    u0 = fly("paper", layout=layouts[1], noise={}, duration=0.1).U[0]
+    assert u0[0] < u0[1] and u0[0] == pytest.approx(u0[2]) and u0[1] == pytest.approx(u0[3])
+
+
 def test_random_plausible_quadrotors_fly_paper_mission():
     rng = np.random.default_rng(2024)
     layouts = [PLUS_PAPER, PX4_QUAD_X, ARDUPILOT_QUAD_X, ARDUPILOT_QUAD_PLUS, PX4_QUAD_X]

@@ -326,6 +326,17 @@ def test_bad_initial_guess_is_flagged_or_recovered(flight):
     assert flagged >= 1  # the over-confident far-off case must be flagged
 
 
+def test_divergence_is_failed_without_numbers(flight):
+    """Positions only, far-off guess: if the filter diverges the result is 'failed' and reports no estimate."""
+    r = ekf.fit(flight, initial={p: 4 * getattr(TABLE1, p) for p in UNKNOWN},
+                config=EKFConfig(channels=("x", "y", "z")))
+    assert r.status != "converged"
+    if r.status == "failed":
+        assert r.message.startswith("EKF diverged")
+        assert all(e.value is None for e in r.params.values() if e.status != "known")
+        assert all(e.value is None for e in r.groups.values())
+
+
 def test_nominal_fallback_without_lsq(flight):
     r = ekf.fit(flight, config=EKFConfig(use_lsq=False))
     assert r.diagnostics["initial_source"] == "nominal"

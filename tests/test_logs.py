@@ -125,10 +125,11 @@ _PARAMS = {"FRAME_CLASS": 1, "FRAME_TYPE": 1, "MOT_PWM_MIN": 1000, "MOT_PWM_MAX"
 
 
 def _text_log(path: Path, *, duration: float = 20.0, rate: float = 10.0, motors: bool = True,
-              gap: tuple[float, float] | None = None) -> Path:
+              gap: tuple[float, float] | None = None, firmware: str = "ArduCopter V4.0.0 (test)",
+              params: dict[str, float] | None = None) -> Path:
     lines = [_TXT_FMT.strip()]
-    lines += [f"PARM, 1000, {k}, {v}" for k, v in _PARAMS.items()]
-    lines.append("MSG, 1000, ArduCopter V4.0.0 (test)")
+    lines += [f"PARM, 1000, {k}, {v}" for k, v in {**_PARAMS, **(params or {})}.items()]
+    lines.append(f"MSG, 1000, {firmware}")
     lines.append("EV, 1500000, 10")
     n = int(duration * rate)
     for k in range(n):
@@ -231,10 +232,30 @@ def test_fixed_wing_tlog_is_refused(tmp_path: Path) -> None:
     assert any("fixed_wing" in pr for pr in inspect_log(p).problems)
 
 
+@pytest.mark.parametrize("firmware,params,found", [
+    ("ArduPlane V4.0.0 (test)", {}, "fixed_wing"),
+    ("ArduCopter V4.0.0 (test)", {"FRAME_CLASS": 2}, "hexa"),
+])
+def test_non_quad_dataflash_is_refused(tmp_path: Path, firmware: str, params: dict, found: str) -> None:
+    p = _text_log(tmp_path / "other.log", firmware=firmware, params=params)
+    with pytest.raises(LogReadError, match=f"not a quadrotor.*{found}"):
+        read_log(p)
+
+
 def test_quad_tlog_synthetic_reads(tmp_path: Path) -> None:
     (f,) = read_log(_tlog(tmp_path / "quad.tlog", mav_type=2))
     assert f.meta.source_kind == "tlog" and f.duration == pytest.approx(5.9, abs=0.11)
     assert f.states["phi"].to_numpy()[0] == pytest.approx(0.1, abs=1e-6)
+
+
+def test_tlog_reboot_keeps_boots_apart(tmp_path: Path) -> None:
+    a = _tlog(tmp_path / "a.tlog", mav_type=2).read_bytes()
+    p = tmp_path / "reboot.tlog"
+    p.write_bytes(a + a)  # the second boot's clock restarts at 1 s
+    fl = read_log(p)
+    assert len(fl) == 2 and all(f.duration == pytest.approx(5.9, abs=0.11) for f in fl)
+    assert fl[1].meta.segment[0] > fl[0].meta.segment[1]
+    assert any("boot clock restarted 1 time" in n for n in fl[0].meta.notes)
 
 
 def test_px4_tlog_integer_params_decoded(tmp_path: Path) -> None:
@@ -275,6 +296,16 @@ def test_wrong_extension_reads_by_content(tmp_path: Path) -> None:
     assert detect_kind(p) == "dataflash_bin"
     fl = read_log(p)
     assert len(fl) == len(_read("log171.bin")[1])
+
+
+def test_leading_garbage_before_dataflash(tmp_path: Path, rng: np.random.Generator) -> None:
+    src = _need("16.BIN")
+    p = tmp_path / "junk_first.bin"
+    p.write_bytes(rng.integers(0, 256, 700, dtype=np.uint8).tobytes() + src.read_bytes())
+    assert detect_kind(p) == "dataflash_bin"
+    fl = read_log(p)
+    assert len(fl) == 1 and fl[0].duration == pytest.approx(_read("16.BIN")[1][0].duration, abs=0.05)
+    assert any("damaged or unknown record" in n for n in fl[0].meta.notes)
 
 
 def test_truncated_log_keeps_what_is_there(tmp_path: Path) -> None:
@@ -325,6 +356,14 @@ def test_real_log_figures(name: str) -> None:
         assert set(f.available_states()) >= {"phi", "theta", "psi", "w1", "w2", "w3"}
         assert np.all((f.U >= 0) & (f.U <= 1))
         assert np.all(np.abs(np.diff(f.states["psi"].to_numpy())) < 1.0)  # unwrapped
+        if {"gyro_x", "gyro_y", "gyro_z"} <= set(f.measurements.columns):
+            # units of the body-rate estimate vs the raw gyro: a unit error is a factor 57 (deg) or 100
+            # (centideg). RMS, not correlation: at 1-10 Hz the two are sampled at different instants of a
+            # vibrating signal (filtering and sampling change the RMS by < 2x: 0.64-1.61 on these logs)
+            w = f.states[["w1", "w2", "w3"]].to_numpy()
+            g = f.measurements[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
+            ratio = float(np.sqrt(np.sum(w * w) / np.sum(g * g)))
+            assert 0.5 < ratio < 2.0, (f.meta.mission, ratio)
 
 
 # hover: mean thrust fraction of motors 1-4 while airborne (what the data imply) vs the autopilot's figures.
@@ -342,9 +381,11 @@ HOVER = [
     ("2018-09-25 15-36-53.tlog", "MOT_THST_HOVER", 0.10, None),
     ("esc_status_log.ulg", "MPC_THR_HOVER", 0.12, None),
     ("16.BIN", "CTUN.ThrOut_median", 0.05, None),
-    # ArduCopter 3.3 with MOT_THST_EXPO: our model of its thrust curve is not verified against the 3.3 source;
-    # the data give ~0.32 vs ThrOut 0.40. Checked loosely (25 %) so a regression shows; see the report.
-    ("log171.bin", "CTUN.ThrOut_median", 0.25, None),
+    ("16.BIN", "TRIM_THROTTLE", 0.10, None),
+    # ArduCopter 3.3 ThrOut is the curve's demand T / lift_max: with battery compensation (log171) it exceeds
+    # the thrust fraction by the battery factor lift_max ~ 0.9: 10 %
+    ("log171.bin", "CTUN.ThrOut_median", 0.10, None),
+    ("log171.bin", "THR_MID", 0.10, None),
 ]
 
 

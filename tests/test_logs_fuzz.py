@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 LOGS = Path(__file__).resolve().parents[2] / "shared" / "logs"
-N_CASES = 40
+N_CASES = 48
 CASE_TIMEOUT_S = 20
 MEMORY_LIMIT_BYTES = 3 * 1024**3
 TOTAL_TIMEOUT_S = 240

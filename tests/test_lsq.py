@@ -86,6 +86,16 @@ def test_noiseless_paper_mission_recovers_groups(clean_flight):
     assert r.diagnostics["free_run_divergence_s"] is None or r.diagnostics["free_run_divergence_s"] > 3.0
 
 
+def test_noiseless_x_frame_recovers_groups():
+    """The regressors follow the layout's mixer (QuadModel.mix): PX4 quad-X, exact data, 0.05 % per group."""
+    from quadflow.params import PX4_QUAD_X
+
+    r = lsq.fit(cosim.fly("paper", layout=PX4_QUAD_X, noise=ZERO_NOISE, seed=0),
+                config=lsq.LSQConfig(free_run=False))
+    assert r.status == "converged"
+    assert np.all(np.abs(r.theta - TRUTH) / TRUTH < 5e-4)
+
+
 def test_noisy_paper_mission_within_reported_sigma(noisy_fits):
     """Paper noise: each group within 4 reported sigma for every seed; errors below 3 % (b/m below 0.1 %)."""
     for r in noisy_fits:
@@ -152,6 +162,7 @@ def test_no_rotational_excitation_is_not_converged():
     for g in ("db_over_Jx", "db_over_Jy", "k_over_Jz", "Jz_over_Jx"):
         assert r.groups[g].value is None and r.groups[g].std is None, g  # withheld, never a placeholder number
     assert r.derived["hover_command"].value is not None and r.derived["Jy_over_Jx"].value is None
+    assert np.isfinite(r.theta[0]) and np.all(np.isnan(r.theta[1:]))  # no placeholder numbers in the raw vector
 
 
 def test_bad_input_errors(clean_flight):

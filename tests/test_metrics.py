@@ -143,3 +143,15 @@ def test_indices_from_result_states_uses_reference():
     f = _flight(2.0)
     tab = indices_from_result_states(f, f.S, convention="paper")
     assert tab.to_numpy().max() == 0.0 and tab.attrs["convention"] == "paper"
+
+
+def test_free_run_reference_observations_for_logs(rng):
+    """Without full states (a log), the reference is the measured outputs and the windows start from their
+    smoothing: a correct model then predicts within a few noise sigmas."""
+    f = _flight()
+    Y = f.S[:, [0, 1, 2, 6, 7, 8]] + rng.normal(size=(f.n, 6)) * [0.01, 0.01, 0.01, 0.002, 0.002, 0.002]
+    meas = dict(zip(OUTPUT_NAMES, Y.T))
+    g = Flight(f.t, f.inputs, None, meas, FlightMeta(noise=dict(zip(OUTPUT_NAMES, [0.01] * 3 + [0.002] * 3))))
+    fr = free_run_prediction(QuadModel(), g, TABLE1.groups(), fraction=0.5, horizon_s=0.5)
+    assert fr.reference == "observations"
+    assert fr.indices.loc["x", "MAE"] < 0.05 and fr.indices.loc["phi", "MAE"] < 0.01

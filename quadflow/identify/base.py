@@ -265,6 +265,9 @@ class IdentificationResult:
         Problems worth reading (weak excitation, slow data, saturation, ...).
     known
         The anchors used.
+    states_kind
+        What ``states`` is: "reconstruction" (filter estimate, network output) or "free_run" (the identified
+        model simulated on the commands alone from the first state, as least squares reports).
     """
 
     method: str
@@ -281,6 +284,7 @@ class IdentificationResult:
     known: Mapping[str, float] = field(default_factory=dict)
     elapsed_s: float = 0.0
     config: Mapping[str, Any] = field(default_factory=dict)
+    states_kind: str = "reconstruction"
 
     @property
     def converged(self) -> bool:
@@ -296,7 +300,9 @@ class IdentificationResult:
             if isinstance(v, np.ndarray):
                 return v.tolist() if v.size <= 64 else f"array{v.shape}"
             if isinstance(v, (np.floating, np.integer)):
-                return v.item()
+                v = v.item()
+            if isinstance(v, float) and not math.isfinite(v):
+                return None
             if isinstance(v, pd.DataFrame):
                 return f"table{v.shape}"
             if isinstance(v, Mapping):
@@ -305,7 +311,7 @@ class IdentificationResult:
                 return [_clean(x) for x in v] if len(v) <= 64 else f"list[{len(v)}]"
             return v
         return {
-            "method": self.method, "status": self.status, "message": self.message,
+            "method": self.method, "status": self.status, "message": self.message, "states_kind": self.states_kind,
             "warnings": list(self.warnings), "known": dict(self.known), "elapsed_s": self.elapsed_s,
             "groups": {k: e.to_dict() for k, e in self.groups.items()},
             "params": {k: e.to_dict() for k, e in self.params.items()},
@@ -332,6 +338,7 @@ def make_result(
     param_values: Mapping[str, float] | None = None,
     param_cov: np.ndarray | None = None,
     gravity: float = GRAVITY,
+    states_kind: str = "reconstruction",
 ) -> IdentificationResult:
     """Assemble an :class:`IdentificationResult` with the identifiability rules applied.
 
@@ -441,7 +448,7 @@ def make_result(
         method=method, theta=theta, theta_cov=theta_cov, groups=groups, params=params, derived=derived,
         states=states, diagnostics=dict(diagnostics or {}), status=status, message=message,
         warnings=tuple(dict.fromkeys(warnings)), known=dict(known), elapsed_s=float(elapsed_s),
-        config=dict(config or {}),
+        config=dict(config or {}), states_kind=states_kind,
     )
 
 

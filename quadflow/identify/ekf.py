@@ -24,8 +24,14 @@ RK4 step of :meth:`quadflow.model.QuadModel.f` (default) or the paper's first-or
 ``A = df/ds`` and ``G = df/dtheta`` of :meth:`QuadModel.jacobians` are chained through the four RK4 stages
 (``dk_i/dx = A_i (E + c_i h dk_{i-1}/dx) + G_i dtheta/dz``) - no finite differences anywhere in the loop.
 First-order Euler at 100 Hz biases the estimates (its local error is O(dt^2) against data from a smooth plant):
-on the paper scenario by about 0.4 % (Jy) at the default process noise and by 1.1-1.5 % (Jx, Jy, Jz, k) once the
-process noise is small enough not to hide it (benchmarks/results/ekf.md), which is why RK4 is the default.
+on the paper scenario the mean Jy error is 0.42 % (RK4: 0.17 %) at the default process noise, and Jx, Jy, Jz, k are
+off by 1.1-1.5 % once the process noise is small enough not to hide it (benchmarks/results/ekf.md; the verdict then
+says not_converged through the NIS test), which is why RK4 is the default.
+
+Known limitation: a first-order EKF propagates the mean of the bilinear gyroscopic terms as ``w_i w_j`` instead of
+``E[w_i w_j]``; on aggressive flights with 0.01 rad angle noise this biases ``Jz/Jx`` (and so Jz, k) by up to ~0.5 %,
+several reported sigma (it vanishes with 0.002 rad noise). On the paper mission the errors are consistent with the
+reported sigma (RMS error/sigma <= 1.05). A second-order (Hessian) mean correction would remove it.
 
 Measurement model: the observed channels are states (``h(x) = H x`` with ``H`` a selection matrix, exact and
 linear): by default ``x y z phi theta psi`` plus the gyro ``w1 w2 w3`` when the flight measures them. ``R`` is
@@ -54,7 +60,7 @@ import pandas as pd
 import scipy.linalg as sla
 from scipy import stats
 
-from ..errors import ConfigError, IdentificationError, QuadflowError
+from ..errors import ConfigError, IdentificationError
 from ..flight import Flight
 from ..model import OUTPUT_NAMES, STATE_NAMES, QuadModel
 from ..params import GROUP_NAMES, PARAM_NAMES, TABLE1, check_names
@@ -619,9 +625,9 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
             for a in range(m):
                 acc += Kt[a, i] * nu[a]
             x[i] = xn[i] + acc
-        # Joseph form P = (I - K H) P (I - K H)' + K R K': unlike (I - K H) P it stays symmetric positive
-        # (semi)definite under round-off, which matters here: the parameter variances shrink by orders of
-        # magnitude and the short form loses positivity once they are near the round-off of the state block.
+        # Joseph form P = (I - K H) P (I - K H)' + K R K': unlike the short form (I - K H) P it is symmetric
+        # positive semidefinite for *any* gain, so round-off in K cannot make P indefinite - which matters here,
+        # where the parameter variances shrink by orders of magnitude below those of the state block.
         # With H a selection, (I - K H) Pn = Pn - K (H Pn) and M (I - K H)' = M - (M H') K': the same Joseph
         # form at a third of the cost of forming I - K H.
         for i in range(n):
@@ -662,7 +668,6 @@ def transition_numpy(model: QuadModel, x: np.ndarray, u: np.ndarray, spec: Augme
     analytic ``A, G`` of :meth:`QuadModel.jacobians` chained through the RK4 stages (or Euler's one stage).
     """
     n = x.shape[0]
-    npar = n - 12
     s = x[:12]
     th = spec.theta(x[12:])
     Gz = th[:, None] * spec.Lu
@@ -697,7 +702,6 @@ def transition_numpy(model: QuadModel, x: np.ndarray, u: np.ndarray, spec: Augme
         Dsum += w * D
     xn[:12] = s + (h / 6.0) * ksum
     Phi[:12, :] += (h / 6.0) * Dsum
-    del npar
     return xn, Phi
 
 
@@ -741,7 +745,7 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
         loglik += -0.5 * (nis + 2.0 * float(np.sum(np.log(np.diag(cf[0])))) + c2pi)
         Nu[k] = nu
         x = xn + K @ nu
-        # Joseph form (see _k_filter): keeps P symmetric positive definite under round-off.
+        # Joseph form (see _k_filter): symmetric positive semidefinite for any gain, robust to round-off in K.
         IKH = I.copy()
         IKH[:, obs] -= K
         P = IKH @ Pn @ IKH.T + (K * Rd) @ K.T
@@ -1076,8 +1080,9 @@ def run_filter(pb: EKFProblem, backend: str | None = None) -> FilterOutput:
                                pb.dt, float(pb.model.gravity), bool(cfg.small_angle), cfg.discretization == "rk4",
                                store, X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast)
     else:
-        fk, fc, ll = _np_filter(pb.model, pb.spec, pb.Y, pb.U, pb.obs, pb.wrap, pb.Rd, pb.x0, pb.P0, pb.Qd, pb.dt,
-                                cfg.discretization, store, X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast)
+        with np.errstate(all="ignore"):  # a diverging filter is detected and reported, not warned about
+            fk, fc, ll = _np_filter(pb.model, pb.spec, pb.Y, pb.U, pb.obs, pb.wrap, pb.Rd, pb.x0, pb.P0, pb.Qd,
+                                    pb.dt, cfg.discretization, store, X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast)
     filter_s = time.perf_counter() - t0
     return FilterOutput(X=X, Pdiag=Pdiag, Nu=Nu, NIS=NIS, loglik=float(ll), Plast=Plast, Xp=Xp, Pp=Pp, Pf=Pf,
                         Phis=Phis, fail_step=int(fk), fail_code=int(fc), filter_s=filter_s, backend=be)
@@ -1155,13 +1160,17 @@ def fit(
         "steps_per_s": (N - 1) / filter_s if filter_s > 0 else float("inf"), "known_source": known_note,
     }
     if fail_code:
-        why = "the state became non-finite" if fail_code == 1 else "the innovation covariance lost positive definiteness"
+        why = ("the state became non-finite" if fail_code == 1
+               else "the innovation covariance lost positive definiteness")
         msg = (f"EKF diverged at step {fail_k} (t={t[fail_k]:.3f} s): {why}; initial guess from {init_source} "
                f"(the EKF is sensitive to initial estimates: give a better `initial`, or raise the process noise)")
-        zl = X[max(fail_k - 1, 0), 12:]
-        return _assemble(flight, spec, zl, None, X[:fail_k, :12], t[:fail_k], known=prior.known, status="failed",
-                         message=msg, diagnostics={**base_diag, "failed_step": fail_k}, warnings=warnings,
-                         elapsed=time.perf_counter() - t_start, cfg=cfg_dict)
+        last = dict(zip(spec.names, np.exp(X[max(fail_k - 1, 0), 12:]).tolist()))
+        states = pd.DataFrame(X[:fail_k, :12], columns=list(STATE_NAMES))
+        states.insert(0, "t", t[:fail_k])
+        # No number is reported as an estimate: the groups are NaN, so every quantity reads "estimate failed".
+        return make_result("ekf", flight, np.full(5, np.nan), None, states, known=prior.known, status="failed",
+                           message=msg, diagnostics={**base_diag, "failed_step": fail_k, "last_values": last},
+                           warnings=warnings, elapsed_s=time.perf_counter() - t_start, config=cfg_dict)
 
     # ---------------------------------------------------------------- results
     Xs = X
@@ -1257,5 +1266,5 @@ def _assemble(flight: Flight, spec: AugmentedSpec, z: np.ndarray, Cz: np.ndarray
                        diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg)
 
 
-__all__ = ["AugmentedSpec", "EKFConfig", "EKFProblem", "FilterOutput", "HAVE_NUMBA", "build_problem", "fit", "run_filter",
-           "rts_smoother", "transition_numpy", "warm_up"]
+__all__ = ["AugmentedSpec", "EKFConfig", "EKFProblem", "FilterOutput", "HAVE_NUMBA", "build_problem", "fit",
+           "run_filter", "rts_smoother", "transition_numpy", "warm_up"]

@@ -16,25 +16,28 @@ equations, ``(Gx, c1)``, ``(Gy, c2)``, ``(Gz, c3)`` from the three rotational on
 Derivatives of noisy data (the integrated, "modulating function" form)
 ---------------------------------------------------------------------
 Instead of differentiating noisy positions twice, each equation ``y'' = phi(t) beta`` is multiplied by a smooth
-kernel ``g(tau) = (1 - (tau/h)^2)^4`` on ``[-h, h]`` around every sample and integrated by parts::
+kernel around every sample and integrated by parts. Discretely (:func:`_kernel`): with ``G_j = (1 - (j/J)^2)^4``
+on ``2J + 1`` samples (half-width ``h = J dt``) and ``g`` its piecewise-linear interpolant, summation by parts
+gives the *exact* identity::
 
-    sum_j g''(tau_j) y(t_k + tau_j) dt  =  beta . int g(tau) phi(t_k + tau) dtau
+    sum_j (Delta^2 G)_j y_{k+j} / dt  =  int g(tau) y''(t_k + tau) dtau  =  beta . int g(tau) phi(t_k + tau) dtau
 
-The left side uses the *raw* measurements (no differentiation, no smoothing bias; trapezoid rule, exact for
-the kernel's vanishing end derivatives to O(dt^2)); the right side integrates the regressors over each sample
-interval, where the commands are held (zero-order hold): the interval weights ``int_{t_i}^{t_i+1} g`` are exact,
-the state-dependent factors are taken at the interval midpoints. The rotational equations are handled the same
-way with one integration by parts, ``int g w' = -int g' w``, where ``w = M(alpha)^-1 alpha'``: the dominant part
-``alpha'`` again goes onto the kernel (``int g'' alpha``, raw data) and only the small correction
+The left side uses the *raw* measurements (no differentiation, no smoothing bias; constants and linear trends
+cancel exactly); on the right the commands are held over each sample interval (zero-order hold), so the
+interval weights ``int g = dt (G_i + G_{i+1}) / 2`` are exact and only the state-dependent factors (taken at
+the interval midpoints) are approximate, to O(dt^2). The rotational equations are handled the same way with
+one integration by parts, ``int g w' = -int g' w``, where ``w = M(alpha)^-1 alpha'``: the dominant part
+``alpha'`` again goes onto the kernel (``sum (Delta^2 G) alpha``, raw data) and only the small correction
 ``(M^-1 - I) alpha'`` uses smoothed derivatives.
 
 Smoothing (only for the regressors: rotation matrix, Euler-rate correction, rate products, the initial state):
 Savitzky-Golay (``scipy.signal.savgol_filter``, cubic) over a window chosen from the noise level and the
 sample rate (:func:`choose_windows`). The kernel half-widths follow the same rule: the filtered noise of a
 second derivative scales as ``sigma sqrt(dt) h^-5/2`` so ``h = c (sigma^2 dt)^(1/5)`` keeps it at a fixed
-fraction of the signal; ``c`` was tuned on the paper mission (see ``benchmarks/bench_lsq.py``) and clipped
-to ``[h_min, h_max]``. Noise sigma: ``meta.noise`` when given, else estimated from the data (MAD of third
-differences).
+fraction of the signal; ``c`` was tuned on the paper mission (:class:`LSQConfig`) and clipped to
+``[h_min, min(h_max, duration/6)]``. Noise sigma: ``meta.noise`` when given, else estimated from the data
+(MAD of third differences, :func:`estimate_noise`). The kernel adds no smoothing bias (the identities are
+exact); only the smoothed regressors do, and that bias is what limits the windows.
 
 Covariance
 ----------
@@ -43,7 +46,10 @@ small. The covariance of each block is the exact sandwich for white measurement 
 kernel, ``A^-1 (sum_a sigma_a^2 X_a' K K' X_a) A^-1`` (``K`` the kernel's convolution matrix, so the
 correlation between overlapping windows is accounted for exactly), then inflated by the ratio of the observed
 residual variance to the variance that the noise alone predicts when that ratio exceeds 1 (model error,
-errors in the regressors). The linear estimates are mapped to the five groups by a minimum-distance (weighted
+errors in the regressors). For b/m the angle noise that reaches the thrust direction through the smoothing is
+propagated to first order as well (errors in variables, :func:`_eiv_thrust`; without it the b/m sigma is ~30 %
+too small). Checked over 20 noise seeds of the paper scenario: RMS z-score 0.84-1.10 per group
+(``benchmarks/bench_lsq.py``). The linear estimates are mapped to the five groups by a minimum-distance (weighted
 Gauss-Newton) fit of ``(b/m, Gx, Gy, Gz, c1(theta), c2(theta), c3(theta))`` with ``Jz/Jx`` in log space (kept
 positive), whose inverse Fisher matrix is the group covariance (delta method).
 
@@ -93,11 +99,18 @@ class LSQConfig:
         Half-widths h [s] of the integration kernel of the translational / rotational equations; None: from the
         noise level (:func:`choose_windows`).
     smooth_window_s
-        Savitzky-Golay window [s] for the smoothed angles and rates used in the regressors; None: from noise.
+        Savitzky-Golay window [s] for the smoothed angles and rates used in the rotational regressors, the
+        Euler-rate correction and the initial state; None: from the noise.
+    smooth_window_trans_s
+        Savitzky-Golay window [s] for the angles in the thrust direction ``R(alpha) e3``; None: from the noise.
     smooth_polyorder
         Savitzky-Golay polynomial order.
-    window_coef, smooth_coef
-        ``c`` of the rule ``h = c (sigma^2 dt)^(1/5)`` for the kernels and the smoothing window.
+    window_coef, smooth_coef, smooth_coef_trans
+        ``c`` of the rule ``h = c (sigma^2 dt)^(1/5)`` for the kernels and the two smoothing windows (the
+        windows are ``2 c (sigma_ang^2 dt)^(1/5)``). Defaults 15, 4.5, 3 were chosen on the paper mission over
+        20 noise seeds (errors fall as the kernels widen up to ``h_max_s``; at 100 Hz with 0.05 m / 0.01 rad
+        noise: h = 1.8 s translational, 0.95 s rotational, smoothing 0.57 s / 0.38 s). With exact data the
+        rule gives the minimum widths (``h_min_s``).
     h_min_s, h_max_s
         Clip of the automatic half-widths [s] (at least 4 samples are used in any case).
     small_angle
@@ -119,9 +132,11 @@ class LSQConfig:
     kernel_halfwidth_trans_s: float | None = None
     kernel_halfwidth_rot_s: float | None = None
     smooth_window_s: float | None = None
+    smooth_window_trans_s: float | None = None
     smooth_polyorder: int = 3
     window_coef: float = 15.0
     smooth_coef: float = 4.5
+    smooth_coef_trans: float = 3.0
     h_min_s: float = 0.05
     h_max_s: float = 2.0
     small_angle: bool = False
@@ -133,12 +148,12 @@ class LSQConfig:
     free_run: bool = True
 
     def __post_init__(self) -> None:
-        for nm in ("kernel_halfwidth_trans_s", "kernel_halfwidth_rot_s", "smooth_window_s"):
+        for nm in ("kernel_halfwidth_trans_s", "kernel_halfwidth_rot_s", "smooth_window_s", "smooth_window_trans_s"):
             v = getattr(self, nm)
             if v is not None and not (_is_num(v) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"LSQConfig.{nm} must be None or a finite number > 0 [s], got {v!r}")
-        for nm in ("window_coef", "smooth_coef", "h_min_s", "h_max_s", "max_condition", "warn_condition",
-                   "divergence_pos_m", "divergence_ang_rad"):
+        for nm in ("window_coef", "smooth_coef", "smooth_coef_trans", "h_min_s", "h_max_s", "max_condition",
+                   "warn_condition", "divergence_pos_m", "divergence_ang_rad"):
             v = getattr(self, nm)
             if not (_is_num(v) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"LSQConfig.{nm} must be a finite number > 0, got {v!r}")
@@ -195,7 +210,8 @@ def choose_windows(sigma_pos: float, sigma_ang: float, dt: float, config: LSQCon
     h_t = cfg.kernel_halfwidth_trans_s or _rule(sigma_pos, dt, cfg.window_coef, cfg.h_min_s, cfg.h_max_s)
     h_r = cfg.kernel_halfwidth_rot_s or _rule(sigma_ang, dt, cfg.window_coef, cfg.h_min_s, cfg.h_max_s)
     sw = cfg.smooth_window_s or 2.0 * _rule(sigma_ang, dt, cfg.smooth_coef, cfg.h_min_s, cfg.h_max_s)
-    return {"h_trans": float(h_t), "h_rot": float(h_r), "smooth_window": float(sw)}
+    swt = cfg.smooth_window_trans_s or 2.0 * _rule(sigma_ang, dt, cfg.smooth_coef_trans, cfg.h_min_s, cfg.h_max_s)
+    return {"h_trans": float(h_t), "h_rot": float(h_r), "smooth_window": float(sw), "smooth_window_trans": float(swt)}
 
 
 def _kernel(J: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -239,9 +255,7 @@ def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int 
     Y[:, 5] = np.unwrap(Y[:, 5])
     dt = float(t[1] - t[0])
     n = Y.shape[0]
-    win = _samples(window_s, dt, polyorder + 3)
-    win += 1 - win % 2
-    win = min(win, n - (1 - n % 2))
+    win = _sg_len(window_s, dt, polyorder, n)
     if win <= polyorder:
         raise IdentificationError(f"flight of {n} samples is too short to smooth with a cubic window")
     ys = savgol_filter(Y, win, polyorder, deriv=0, axis=0, mode="interp")
@@ -253,6 +267,13 @@ def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int 
     small = model.small_angle if model is not None else False
     S[:, 9:12] = yd[:, 3:6] if small else _rates_from_euler(ys[:, 3:6], yd[:, 3:6])
     return S
+
+
+def _sg_len(window_s: float, dt: float, polyorder: int, n: int) -> int:
+    """Odd Savitzky-Golay window length in samples for ``window_s`` [s], at least polyorder + 3, at most n."""
+    win = _samples(window_s, dt, polyorder + 3)
+    win += 1 - win % 2
+    return min(win, n - (1 - n % 2))
 
 
 def _rates_from_euler(a: np.ndarray, ad: np.ndarray) -> np.ndarray:
@@ -298,6 +319,37 @@ def _regressors(model: QuadModel, S: np.ndarray, U: np.ndarray) -> dict[str, np.
 
 
 # ====================================================================== the fit
+
+
+def _eiv_thrust(model: QuadModel, S_mid: np.ndarray, U: np.ndarray, Xw: list[np.ndarray], w: np.ndarray,
+                bm: float, sig_ang: np.ndarray, sg_len: int, polyorder: int) -> float:
+    """Variance of the score ``sum_a Xw_a' dX_a * bm`` (``Xw_a = weight_a^2 X_a``) caused by white angle noise
+    ``sig_ang`` (3,) [rad] passed through the Savitzky-Golay smoothing, the midpoint average and the kernel into the thrust regressor.
+
+    First-order propagation: ``dX_a = K_w (U d(R e3)_a/d alpha_j . S eps_j)``, so the score is linear in each
+    ``eps_j`` with gradient ``S' M' q_j``, ``q_j = sum_a (K_w' Xw_a) * d thrust_a / d alpha_j``. The derivatives
+    of the regressor come from the model (central differences of :func:`_regressors`, post-processing only).
+    """
+    if not np.any(sig_ang > 0):
+        return 0.0
+    from scipy.signal import savgol_coeffs
+
+    coef = savgol_coeffs(sg_len, polyorder)
+    z = [np.convolve(x, w, mode="full") for x in Xw]  # K_w' Xw_a, length N-1
+    tot = 0.0
+    for j in range(3):
+        if sig_ang[j] <= 0:
+            continue
+        h = 1e-6
+        Sp, Sm = S_mid.copy(), S_mid.copy()
+        Sp[:, 6 + j] += h
+        Sm[:, 6 + j] -= h
+        D = (_regressors(model, Sp, U)["thrust"] - _regressors(model, Sm, U)["thrust"]) / (2 * h)
+        q = sum(z[a] * D[:, a] for a in range(3))
+        pvec = 0.5 * (np.concatenate([[0.0], q]) + np.concatenate([q, [0.0]]))  # midpoint average, transposed
+        g = np.convolve(pvec, coef[::-1], mode="same")  # smoothing, transposed (interior rows)
+        tot += float(sig_ang[j] ** 2 * (g @ g))
+    return tot * bm * bm
 
 
 def _solve_block(L: np.ndarray, X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -401,6 +453,11 @@ def fit(
     S_s = smooth_states(t, Y, win["smooth_window"], cfg.smooth_polyorder, model)
     S_mid = 0.5 * (S_s[:-1] + S_s[1:])  # interval midpoints (commands U[:-1] held over each)
     reg = _regressors(model, S_mid, U[:-1])
+    S_t_mid = S_mid
+    if win["smooth_window_trans"] != win["smooth_window"]:  # thrust direction R(alpha) e3: its own window
+        S_t = smooth_states(t, Y, win["smooth_window_trans"], cfg.smooth_polyorder, model)
+        S_t_mid = 0.5 * (S_t[:-1] + S_t[1:])
+        reg["thrust"] = _regressors(model, S_t_mid, U[:-1])["thrust"]
     # rate products at the midpoints: average of the products at both ends (O(dt^2))
     reg_c_ends = _regressors(model, S_s, np.zeros_like(U))["coupling"]
     reg["coupling"] = 0.5 * (reg_c_ends[:-1] + reg_c_ends[1:])
@@ -435,15 +492,18 @@ def fit(
         cov_t = Ainv_t @ meat_t @ Ainv_t * infl_t
     else:  # noise unknown and zero: residual-based OLS covariance (overlap ignored; only for exact data)
         cov_t = Ainv_t * float(res_t @ res_t) / max(len(res_t) - 1, 1) * (2 * Jt + 1)
+    # errors in the regressor: angle noise, smoothed, enters the thrust direction R(alpha) e3 (first order)
+    eiv_t = _eiv_thrust(model, S_t_mid, U[:-1], [wts[a] ** 2 * Xt[a] for a in range(3)], wt, float(beta_bm[0]),
+                        sig[3:6], _sg_len(win["smooth_window_trans"], dt, cfg.smooth_polyorder, n),
+                        cfg.smooth_polyorder) / float(A_t[0, 0]) ** 2
+    cov_t = cov_t + eiv_t
     cond_t = 1.0
 
     # ---------------------------------------------------------------- rotational blocks: (G_i, c_i)
     c2r, c1r, wr = _kernel(Jr, dt)
     ang = Y[:, 3:6]
     # w = alpha' + delta, delta = (M^-1 - I) alpha' from the smoothed series (zero for a small-angle model)
-    win_n = _samples(win["smooth_window"], dt, cfg.smooth_polyorder + 3)
-    win_n += 1 - win_n % 2
-    win_n = min(win_n, n - (1 - n % 2))
+    win_n = _sg_len(win["smooth_window"], dt, cfg.smooth_polyorder, n)
     angd_s = savgol_filter(ang, win_n, cfg.smooth_polyorder, deriv=1, delta=dt, axis=0, mode="interp")
     delta = S_s[:, 9:12] - angd_s if not model.small_angle else np.zeros_like(angd_s)
     delta_mid = 0.5 * (delta[:-1] + delta[1:])
@@ -538,7 +598,7 @@ def fit(
     s0 = S_s[0].copy()
     if not cfg.free_run:
         Sf = S_s
-    elif np.all(np.isfinite(theta)) and np.all(theta > 0):
+    elif np.all(np.isfinite(theta)) and np.all(theta > 0) and not unexcited:
         Sf = model.simulate(s0, U[:-1], dt, theta)
     else:
         Sf = np.full((n, 12), np.nan)
@@ -547,7 +607,6 @@ def fit(
         warnings.append(f"free-run simulation of the identified model departs from the data after {div:.2f} s "
                         "(open-loop quadrotor; the states are a free-run prediction, not a filter estimate)")
     elapsed = time.perf_counter() - t0
-    # physical-parameter bounds: checked only
     diagnostics: dict[str, Any] = {
         "windows_s": win,
         "kernel_samples": {"trans": 2 * Jt + 1, "rot": 2 * Jr + 1},
@@ -557,26 +616,40 @@ def fit(
         "linear_names": list(LINEAR_NAMES),
         "linear_estimate": beta.tolist(),
         "linear_cov": cov.tolist(),
+        "eiv_var_b_over_m": float(eiv_t),
         "condition": conds,
         "n_equations": n_rows,
         "unexcited": unexcited,
         "residual_rms": resid_rms,
         "covariance_inflation": inflation,
-        "covariance_method": "exact sandwich for kernel-filtered white noise x max(1, residual/predicted variance)",
+        "covariance_method": "exact sandwich for kernel-filtered white noise x max(1, residual/predicted variance)"
+                             " + first-order errors-in-variables term for b_over_m",
         "min_distance": md_info,
         "smoothed_states": S_s,
         "states_kind": "free_run" if cfg.free_run else "smoothed",
         "free_run_divergence_s": div,
         "free_run_rms": _rms_err(Sf, Y) if cfg.free_run else None,
         "timing_s": {"fit": elapsed},
-        "initial_ignored": sorted(k for k in prior.initial if k != "Jz_over_Jx"),
+        "initial_use": "only as the Jz_over_Jx start of the minimum-distance step (linear LS needs no guess)",
     }
     res = make_result("lsq", flight, theta, theta_cov, Sf, known=prior.known, status=status, message=message,
                       diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),
-                      gravity=model.gravity)
+                      gravity=model.gravity, states_kind="free_run")
     extra = _check_param_bounds(res, prior.bounds)
     if extra:
         res = replace(res, warnings=tuple(dict.fromkeys(list(res.warnings) + extra)))
+    if theta_cov is not None:
+        # groups without any information (unexcited regressors) carry a placeholder through make_result (which
+        # needs 5 positive numbers); the raw vector says NaN so that no caller mistakes it for an estimate
+        sd = np.sqrt(np.clip(np.diag(theta_cov), 0.0, None))
+        noinfo = sd > 1e3 * np.maximum(np.abs(theta), 1e-12)
+        if noinfo.any():
+            th_out = theta.copy()
+            cov_out = theta_cov.copy()
+            th_out[noinfo] = np.nan
+            cov_out[noinfo, :] = np.nan
+            cov_out[:, noinfo] = np.nan
+            res = replace(res, theta=th_out, theta_cov=cov_out)
     return res
 
 

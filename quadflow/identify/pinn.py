@@ -110,6 +110,7 @@ class PINNConfig:
     window: float | None = 0.5
     hidden: int = 32
     layers: int = 2
+    first_scale: float = 2.0
     residual: str = "integrated"
     n_collocation: int | None = None
     continuity: float = 1.0
@@ -119,11 +120,13 @@ class PINNConfig:
     holdout: float = 0.0
     parameterisation: str = "groups"
     init: str = "lsq"
-    pretrain_iters: int = 600
-    ramp_iters: int = 1500
+    pretrain_iters: int = 300
+    ramp_optimizer: str = "lbfgs"
+    ramp_levels: int = 4
+    ramp_iters: int = 150
     ramp_start: float = 1.0e-4
-    adam_iters: int = 300
-    lbfgs_iters: int = 600
+    adam_iters: int = 0
+    lbfgs_iters: int = 800
     lr: float = 3.0e-3
     lr_params: float = 3.0e-3
     seed: int = 0
@@ -157,7 +160,7 @@ class PINNConfig:
             raise bad("window", "must be > 0 seconds, or None for one network over the record")
         if self.cov_segment is not None and num("cov_segment") <= 0:
             raise bad("cov_segment", "must be > 0 seconds or None (the whole record)")
-        for n in ("physics_weight", "lr", "lr_params"):
+        for n in ("physics_weight", "lr", "lr_params", "first_scale"):
             if num(n) <= 0:
                 raise bad(n, "must be > 0")
         if num("continuity") < 0:
@@ -166,7 +169,7 @@ class PINNConfig:
             raise bad("ramp_start", "must lie in (0, 1]")
         if not 0.0 <= num("holdout") < 0.5:
             raise bad("holdout", "must lie in [0, 0.5)")
-        for n, lo in (("hidden", 1), ("layers", 1), ("pretrain_iters", 0), ("ramp_iters", 0), ("adam_iters", 0),
+        for n, lo in (("hidden", 1), ("layers", 1), ("ramp_levels", 1), ("pretrain_iters", 0), ("ramp_iters", 0), ("adam_iters", 0),
                       ("lbfgs_iters", 0), ("seed", 0), ("rk4_substeps", 1)):
             integer(n, lo)
         if self.n_collocation is not None:
@@ -175,7 +178,7 @@ class PINNConfig:
             integer("num_threads", 1)
         if self.time_limit_s is not None and num("time_limit_s") <= 0:
             raise bad("time_limit_s", "must be > 0 or None")
-        for n, allowed in (("residual", _RESIDUALS), ("parameterisation", _PARAMETERISATIONS), ("init", _INITS),
+        for n, allowed in (("residual", _RESIDUALS), ("ramp_optimizer", ("lbfgs", "adam")), ("parameterisation", _PARAMETERISATIONS), ("init", _INITS),
                            ("device", _DEVICES), ("dtype", _DTYPES)):
             if getattr(self, n) not in allowed:
                 raise bad(n, f"must be one of {list(allowed)}")
@@ -206,13 +209,14 @@ class PINNConfig:
         Time and outputs are still scaled to O(1) (the paper does not say; without scaling it does worse)."""
         base = cls(window=None, hidden=80, layers=4, residual="second_order", continuity=0.0,
                    parameterisation="physical", physics_weight=1.0, ramp_start=1.0e-3, pretrain_iters=1000,
-                   ramp_iters=2000, adam_iters=500, lbfgs_iters=500, lr=1.0e-3, lr_params=3.0e-3)
+                   ramp_optimizer="adam", ramp_iters=2000, adam_iters=1000, lbfgs_iters=500, lr=1.0e-3,
+                   lr_params=3.0e-3)
         return base.with_(**changes)
 
     @classmethod
     def fast(cls, **changes: Any) -> PINNConfig:
         """Small budgets for tests and quick looks (a few seconds on a 3 s flight)."""
-        base = cls(pretrain_iters=200, ramp_iters=400, adam_iters=100, lbfgs_iters=200)
+        base = cls(pretrain_iters=200, ramp_levels=3, ramp_iters=60, lbfgs_iters=300)
         return base.with_(**changes)
 
 
@@ -343,18 +347,24 @@ class _WindowNets(torch.nn.Module):
     """``nw`` independent tanh MLPs R -> R^k, batched: weights (nw, fan_in, fan_out), one baddbmm per layer."""
 
     def __init__(self, nw: int, hidden: int, layers: int, k: int, gen: torch.Generator,
-                 dtype: torch.dtype) -> None:
+                 dtype: torch.dtype, first_scale: float = 1.0) -> None:
         super().__init__()
         dims = [1] + [hidden] * layers + [k]
         self.W = torch.nn.ParameterList()
         self.b = torch.nn.ParameterList()
         for i, (a, c) in enumerate(zip(dims[:-1], dims[1:])):
             std = math.sqrt(2.0 / (a + c))
+            b = torch.zeros(nw, 1, c, dtype=torch.float64)
+            if i == 0:
+                # one input in [-1, 1]: weights O(first_scale) and biases spread over the same range put the tanh
+                # transitions across the window (Xavier's ~0.25 leaves every feature nearly linear in tau)
+                std = first_scale
+                b = (2.0 * torch.rand(nw, 1, c, generator=gen, dtype=torch.float64) - 1.0) * first_scale
             if i == len(dims) - 2:
                 std *= 0.1  # small output layer: the trajectory starts near the window offsets
             w = torch.randn(nw, a, c, generator=gen, dtype=torch.float64) * std
             self.W.append(torch.nn.Parameter(w.to(dtype)))
-            self.b.append(torch.nn.Parameter(torch.zeros(nw, 1, c, dtype=dtype)))
+            self.b.append(torch.nn.Parameter(b.to(dtype)))
 
     def forward(self, tau: torch.Tensor, order: int = 0) -> list[torch.Tensor]:
         """Outputs at ``tau`` (nw, n, 1) and their first ``order`` time derivatives (exact forward mode), each
@@ -427,19 +437,21 @@ class _Fitter:
         self.k = 6 if cfg.residual == "second_order" else 12
         self.dt = flight.dt
         self.prob = self._build(Y, sig)
-        self.nets = _WindowNets(self.prob.nw, cfg.hidden, cfg.layers, self.k, self.gen, self.dt_).to(device)
+        self.nets = _WindowNets(self.prob.nw, cfg.hidden, cfg.layers, self.k, self.gen, self.dt_,
+                                cfg.first_scale).to(device)
         # physical quantities, log-parameterised
         self.known_vec = None
         if cfg.parameterisation == "groups":
-            self.logp = torch.nn.Parameter(torch.tensor(np.log(theta0), dtype=self.dt_, device=device))
+            lv0 = np.log(theta0)
             self.names = list(GROUP_NAMES)
         else:
             p0 = _physical_from_theta(theta0, prior.known)
             self.free = [i for i, p in enumerate(PARAM_NAMES) if p not in prior.known]
             self.known_vec = torch.tensor(np.log(p0), dtype=self.dt_, device=device)
-            self.logp = torch.nn.Parameter(torch.tensor(np.log(p0[self.free]), dtype=self.dt_, device=device))
+            lv0 = np.log(p0[self.free])
             self.names = [PARAM_NAMES[i] for i in self.free]
         self.bounds = self._log_bounds()
+        self.logp = torch.nn.Parameter(torch.tensor(self._z_from_log(lv0), dtype=self.dt_, device=device))
         self.history: dict[str, list[list[float]]] = {}
         self.t_start = time.perf_counter()
         self.stopped_early = False
@@ -527,11 +539,41 @@ class _Fitter:
         return (torch.tensor(lo, dtype=self.dt_, device=self.dev), torch.tensor(hi, dtype=self.dt_, device=self.dev))
 
     # -------------------------------------------------------------- model pieces
+    def log_values(self) -> torch.Tensor:
+        """Logs of the trained quantities; bounds enforced smoothly (sigmoid between two bounds, softplus
+        below an upper bound) so that every optimiser, L-BFGS included, respects them."""
+        z = self.logp
+        if self.bounds is None:
+            return z
+        lo, hi = self.bounds
+        both = torch.isfinite(lo) & torch.isfinite(hi)
+        upper = ~torch.isfinite(lo) & torch.isfinite(hi)
+        lo0 = torch.where(both, lo, torch.zeros_like(lo))
+        hi0 = torch.where(both | upper, hi, torch.zeros_like(hi))
+        return torch.where(both, lo0 + (hi0 - lo0) * torch.sigmoid(z),
+                           torch.where(upper, hi0 - torch.nn.functional.softplus(hi0 - z), z))
+
+    def _z_from_log(self, lv: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`log_values` for the initial guess (clipped inside the bounds)."""
+        if self.bounds is None:
+            return lv
+        lo, hi = (b.cpu().numpy() for b in self.bounds)
+        z = lv.copy()
+        for i in range(len(z)):
+            if np.isfinite(lo[i]) and np.isfinite(hi[i]):
+                q = np.clip((lv[i] - lo[i]) / (hi[i] - lo[i]), 1e-6, 1 - 1e-6)
+                z[i] = math.log(q / (1 - q))
+            elif np.isfinite(hi[i]):
+                gap = max(hi[i] - lv[i], 1e-6)
+                z[i] = hi[i] - math.log(math.expm1(gap)) if gap < 30 else lv[i]
+        return z
+
     def theta(self) -> torch.Tensor:
+        lv = self.log_values()
         if self.cfg.parameterisation == "groups":
-            return torch.exp(self.logp)
+            return torch.exp(lv)
         lp = self.known_vec.clone()
-        lp[self.free] = self.logp
+        lp[self.free] = lv
         return groups_from_params(torch.exp(lp))
 
     def _to_si(self, outs: list[torch.Tensor], off: bool = True) -> list[torch.Tensor]:
@@ -622,11 +664,6 @@ class _Fitter:
             return True
         return False
 
-    def _clamp(self) -> None:
-        if self.bounds is not None:
-            with torch.no_grad():
-                self.logp.copy_(torch.maximum(torch.minimum(self.logp, self.bounds[1]), self.bounds[0]))
-
     def _adam(self, stage: str, iters: int, gam: Any, pseudo_w: float, train_theta: bool) -> None:
         if iters <= 0 or self.stopped_early:
             return
@@ -645,19 +682,18 @@ class _Fitter:
             if not train_theta:
                 self.logp.grad = None
             opt.step()
-            self._clamp()
             if it % every == 0 or it == iters - 1:
                 self._record(stage, it, ls, g)
             if it % 20 == 0 and self._over_time():
                 break
 
-    def _lbfgs(self, iters: int, gamma: float) -> tuple[bool, str]:
+    def _lbfgs(self, stage: str, iters: int, gamma: float, train_theta: bool) -> tuple[bool, str]:
         if iters <= 0 or self.stopped_early:
-            return True, "L-BFGS skipped"
-        params = list(self.nets.parameters()) + [self.logp]
+            return True, f"L-BFGS ({stage}) skipped"
+        params = list(self.nets.parameters()) + ([self.logp] if train_theta else [])
         saved = [q.detach().clone() for q in params]
         opt = torch.optim.LBFGS(params, lr=1.0, max_iter=iters, max_eval=int(iters * 1.25) + 10, history_size=50,
-                                tolerance_grad=1e-10, tolerance_change=1e-14, line_search_fn="strong_wolfe")
+                                tolerance_grad=1e-12, tolerance_change=1e-15, line_search_fn="strong_wolfe")
         n_eval = [0]
 
         def closure() -> torch.Tensor:
@@ -665,7 +701,7 @@ class _Fitter:
             ls = self.losses(gamma, 0.0)
             ls["total"].backward()
             if n_eval[0] % 10 == 0:
-                self._record("lbfgs", n_eval[0], ls, gamma)
+                self._record(stage, n_eval[0], ls, gamma)
             n_eval[0] += 1
             return ls["total"]
 
@@ -674,15 +710,14 @@ class _Fitter:
             opt.step(closure)
         except RuntimeError as e:  # pragma: no cover - numerical breakdown
             self._restore(params, saved)
-            return False, f"L-BFGS failed ({e}); Adam result kept"
+            return False, f"L-BFGS ({stage}) failed ({e}); previous state kept"
         after = float(self.losses(gamma, 0.0)["total"].detach())
         if not math.isfinite(after) or after > before * (1 + 1e-9):
             self._restore(params, saved)
-            return False, f"L-BFGS did not decrease the loss ({before:.4g} -> {after:.4g}); Adam result kept"
-        self._clamp()
+            return False, f"L-BFGS ({stage}) did not decrease the loss ({before:.4g} -> {after:.4g}); previous state kept"
         st = opt.state[opt._params[0]]
         n_iter = int(st.get("n_iter", 0))
-        return True, f"L-BFGS {n_iter} iterations, {n_eval[0]} evaluations"
+        return True, f"L-BFGS ({stage}) {n_iter} iterations, {n_eval[0]} evaluations"
 
     @staticmethod
     def _restore(params: list[torch.Tensor], saved: list[torch.Tensor]) -> None:
@@ -691,6 +726,10 @@ class _Fitter:
                 q.copy_(s)
 
     def train(self) -> tuple[bool, str, dict[str, float]]:
+        """Stages: "fit" (Adam: data, pseudo data, weak physics; groups frozen), "ramp" (gamma raised
+        geometrically from gamma * ramp_start to gamma with the groups frozen: ``ramp_levels`` L-BFGS runs of
+        ``ramp_iters`` iterations, or one Adam run of ``ramp_iters`` iterations), "adam" (Adam, groups trained),
+        "lbfgs" (L-BFGS on everything at gamma)."""
         cfg = self.cfg
         gamma = cfg.gamma
         stage_t: dict[str, float] = {}
@@ -699,20 +738,33 @@ class _Fitter:
         self._adam("fit", cfg.pretrain_iters, lambda it: g1, 1.0, train_theta=False)
         stage_t["fit"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        n = max(cfg.ramp_iters, 1)
-        self._adam("ramp", cfg.ramp_iters, lambda it: gamma * cfg.ramp_start ** (1.0 - it / n), 0.0,
-                   train_theta=False)
+        msgs = []
+        ok_all = True
+        if gamma > 0:
+            if cfg.ramp_optimizer == "adam":
+                n = max(cfg.ramp_iters, 1)
+                self._adam("ramp", cfg.ramp_iters, lambda it: gamma * cfg.ramp_start ** (1.0 - it / n), 0.0,
+                           train_theta=False)
+            else:
+                for j in range(1, cfg.ramp_levels + 1):
+                    gj = gamma * cfg.ramp_start ** (1.0 - j / cfg.ramp_levels)
+                    ok, msg = self._lbfgs("ramp", cfg.ramp_iters, gj, train_theta=False)
+                    ok_all &= ok
+                    if not ok:
+                        msgs.append(msg)
         stage_t["ramp"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         self._adam("adam", cfg.adam_iters, lambda it: gamma, 0.0, train_theta=gamma > 0)
         stage_t["adam"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         if gamma > 0:
-            ok, msg = self._lbfgs(cfg.lbfgs_iters, gamma)
+            ok, msg = self._lbfgs("lbfgs", cfg.lbfgs_iters, gamma, train_theta=True)
+            ok_all &= ok
+            msgs.append(msg)
         else:
-            ok, msg = True, "gamma = 0: the physical quantities receive no gradient and stay at their initial guess"
+            msgs.append("gamma = 0: the physical quantities receive no gradient and stay at their initial guess")
         stage_t["lbfgs"] = time.perf_counter() - t0
-        return ok, msg, stage_t
+        return ok_all, "; ".join(msgs), stage_t
 
     # -------------------------------------------------------------- outputs
     @torch.no_grad()
@@ -844,7 +896,11 @@ def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, ch: 
     for i in range(ns):
         reg = 1e-12 * np.trace(Ass[i]) * np.eye(12)
         F += Att[i] - Ats[i] @ np.linalg.solve(Ass[i] + reg, Ats[i].T)
-    return np.linalg.inv(F)
+    # groups the data do not excite have (numerically) zero information: a tiny ridge turns them into huge
+    # variances, which make_result reports as "not determined", instead of a singular-matrix failure
+    F = 0.5 * (F + F.T)
+    ridge = 1e-12 * max(float(np.max(np.abs(np.diag(F)))), 1e-300)
+    return np.linalg.inv(F + ridge * np.eye(5))
 
 
 # ---------------------------------------------------------------------------------------------------- API
@@ -915,7 +971,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         except _Diverged as e:
             lb_ok, lb_msg, stage_t, diverged = False, str(e), {}, str(e)
         theta = fitter.theta().detach().cpu().numpy().astype(float)
-        final = {k: float(v) for k, v in fitter.losses(cfg.gamma, 0.0).items()}
+        final = {k: float(v.detach()) for k, v in fitter.losses(cfg.gamma, 0.0).items()}
         S = fitter.grid_states()
         # post-hoc residual check on the data grid (same for every configuration)
         St = torch.tensor(S, dtype=torch.float64)

@@ -25,7 +25,9 @@ Commands (:class:`ThrustCurve`)
     raw output the reader computes the PWM (or ESC) fraction ``p``, then the autopilot's own thrust model gives
     the thrust fraction ``T = F / F_max`` in [0, 1]:
 
-    - ArduPilot: ``a = (p - spin_min) / (spin_max - spin_min)`` clipped to [0, 1]; battery compensation undone
+    - ArduPilot: ``a = (p - spin_min) / (spin_max - spin_min)`` clipped to [0, 1] (MOT_SPIN_MIN/MAX; ArduCopter
+      <= 3.3: ``spin_min = THR_MIN/1000``, ``spin_max = (MOT_THST_MAX RC3_MAX - RC3_MIN)/(RC3_MAX - RC3_MIN)``,
+      from its AP_Motors::apply_thrust_curve_and_volt_scaling); battery compensation undone
       with the voltage ratio ``r`` (MOTB.BatVolt, else battery voltage / MOT_BAT_VOLT_MAX): ``a' = a r``;
       ``T = (1 - e) a' + e a'^2`` with ``e = MOT_THST_EXPO``: the thrust as a fraction of the full-battery
       maximum, ArduPilot's own model (AP_Motors thrust linearisation), so ``b`` stays constant as the battery
@@ -451,13 +453,22 @@ def estimate_noise(v: np.ndarray) -> np.ndarray:
 
     White noise of sigma gives a second difference of variance 6 sigma^2; a robust scale (1.4826 MAD) keeps
     manoeuvres from dominating. At low sample rates real motion leaks in: the value is then an upper bound.
+    A channel whose estimate is 0 (quantised, e.g. a voltage in 10 mV steps) gets its rounding noise,
+    ``smallest step / sqrt(12)``.
     """
     v = np.asarray(v, dtype=np.float64)
     if v.shape[0] < 5:
         return np.full(v.shape[1], np.nan)
     d2 = v[2:] - 2.0 * v[1:-1] + v[:-2]
     med = np.median(d2, axis=0)
-    return 1.4826 * np.median(np.abs(d2 - med), axis=0) / math.sqrt(6.0)
+    sig = 1.4826 * np.median(np.abs(d2 - med), axis=0) / math.sqrt(6.0)
+    # a quantised, slowly varying channel gives 0: its noise is at least the rounding, step/sqrt(12)
+    for j in np.flatnonzero(sig == 0):
+        steps = np.abs(np.diff(v[:, j]))
+        steps = steps[steps > 0]
+        if steps.size:
+            sig[j] = float(steps.min()) / math.sqrt(12.0)
+    return sig
 
 
 # ---------------------------------------------------------------------------------------------------- flights

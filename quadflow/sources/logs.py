@@ -1,7 +1,8 @@
 """Public entry points for flight logs: detect the format, inspect, read airborne segments into Flights.
 
 - :func:`detect_kind` tells the format from the file's *content* (the extension is not trusted):
-  ULog header ``ULog\\x01\\x12\\x35``; DataFlash binary records start ``0xA3 0x95`` (the first one a FMT, id 128);
+  ULog header ``ULog\\x01\\x12\\x35``; DataFlash binary records start ``0xA3 0x95`` (the first one a FMT, id 128,
+  found within the first 4 kB if the file starts with garbage);
   DataFlash text lines start ``FMT,``; a tlog is a sequence of (8-byte big-endian microsecond timestamp,
   MAVLink v1 ``0xFE`` / v2 ``0xFD`` frame) records (from the start, or three in a row within the first 4 kB for a
   tlog cut at an arbitrary byte).
@@ -82,6 +83,8 @@ def detect_kind(path: str | os.PathLike[str]) -> str:
     nframes = _tlog_frames_ok(head)
     if nframes >= 2 or (nframes == 1 and len(head) < 300):
         return "tlog"
+    if b"\xa3\x95\x80" in head:  # DataFlash with leading garbage: a FMT record (id 128) in the first 4 kB
+        return "dataflash_bin"
     # a tlog cut at an arbitrary byte: three consecutive records somewhere in the first 4 kB
     for off in range(1, max(len(head) - 300, 1)):
         if head[off + 8:off + 9] in (b"\xfe", b"\xfd") and _tlog_frames_ok(head[off:]) >= 3:
@@ -329,8 +332,14 @@ def format_info(info: LogInfo) -> str:
     if info.params:
         lines.append("  params      " + ", ".join(f"{k}={v:g}" for k, v in info.params.items()))
     lines.append(f"  messages    {len(info.messages)} types")
+    dur = info.duration if math.isfinite(info.duration) and info.duration > 0 else math.nan
     for k, (n, r) in info.messages.items():
-        lines.append(f"    {k:28s} {n:7d}  {r:8.3g} Hz" if math.isfinite(r) else f"    {k:28s} {n:7d}         -")
+        if math.isfinite(r):
+            lines.append(f"    {k:28s} {n:7d}  {r:8.3g} Hz")
+        elif math.isfinite(dur):  # a type the reader skipped: only its count is known
+            lines.append(f"    {k:28s} {n:7d} ~{n / dur:8.3g} Hz (mean over the log)")
+        else:
+            lines.append(f"    {k:28s} {n:7d}         -")
     for n in info.notes:
         lines.append(f"  note: {n}")
     for pr in info.problems:

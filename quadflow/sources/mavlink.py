@@ -6,14 +6,16 @@ radians, metres) and raw motor outputs in motor order; every conversion to the m
 
 DataFlash (ArduCopter 3.3 .. 4.x): times from ``TimeUS`` [us] or ``TimeMS`` [ms] (messages without one take the
 time of the message before them); ``RCOU`` ``C1..`` (4.x) or ``Ch1..`` (3.3); attitude ``ATT`` [deg]; body rates
-``RATE`` R/P/Y [deg/s]; position/velocity from ``XKF1`` / ``NKF1`` / ``EKF1`` core 0 (PN, PE, PD, VN, VE, VD);
+``RATE`` R/P/Y [deg/s; centideg/s in 3.3, told from the IMU gyro], or the IMU gyro when RATE is missing; position/velocity from ``XKF1`` / ``NKF1`` / ``EKF1`` core 0 (PN, PE, PD, VN, VE, VD);
 raw IMU ``IMU`` instance 0 (GyrX.. [rad/s], AccX.. [m/s^2], FRD); battery ``BAT`` / ``CURR`` (centivolts in 3.3);
-``MOTB`` battery ratio and lift max; ``CTUN`` ThO / ThH (0..1) or ThrOut (0..1000); arming from ``EV`` (10 armed,
+``MOTB`` battery ratio; ``CTUN`` ThO / ThH (0..1) or ThrOut (0..1000, converted to the 0..1 demand above
+THR_MIN, see :func:`old_throttle_to_demand`); arming from ``EV`` (10 armed,
 11 disarmed) or ``ARM``; parameters from ``PARM`` Name/Value; firmware, board and frame from ``MSG``.
 
-tlog: the vehicle is the system whose HEARTBEAT is not a GCS (autopilot != MAV_AUTOPILOT_INVALID); only its
-messages are used. Times from ``time_boot_ms`` / ``time_usec`` (boot clock); messages without one (HEARTBEAT,
-SYS_STATUS, PARAM_VALUE...) are placed on the boot clock through the tlog's own 8-byte timestamps. Armed from
+tlog: the vehicle is the system whose HEARTBEAT is not a GCS (autopilot != MAV_AUTOPILOT_INVALID); only the
+messages of that system are used (any component: a router may answer the parameter requests). Times from ``time_boot_ms`` / ``time_usec`` (boot clock); messages without one (HEARTBEAT,
+SYS_STATUS, PARAM_VALUE...) are placed on the boot clock through the tlog's own 8-byte timestamps; a reboot
+(boot clock jumping back) shifts the later boot to continue after the earlier one. Armed from
 HEARTBEAT ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``; attitude ATTITUDE or ATTITUDE_QUATERNION; LOCAL_POSITION_NED;
 SERVO_OUTPUT_RAW port 0 (or ACTUATOR_OUTPUT_STATUS); PARAM_VALUE (PX4's integer parameters are decoded from
 their byte-wise float encoding); HIGHRES_IMU > SCALED_IMU > RAW_IMU (ArduPilot's RAW_IMU is
@@ -51,8 +53,16 @@ MAV_TYPES = {0: "generic", 1: "fixed_wing", 2: "quadrotor", 3: "coaxial", 4: "he
              15: "tricopter", 19: "vtol_tailsitter_duorotor", 20: "vtol_tailsitter_quadrotor", 21: "vtol_tiltrotor",
              22: "vtol_fixedrotor", 23: "vtol_tailsitter", 29: "dodecarotor"}
 
-DF_TYPES = ["PARM", "MSG", "RCOU", "ATT", "RATE", "IMU", "EKF1", "NKF1", "XKF1", "CTUN", "CURR", "BAT", "BATT",
-            "MOTB", "EV", "ARM", "MODE"]
+_EKF = ("C", "Core", "PN", "PE", "PD", "VN", "VE", "VD")
+DF_FIELDS: dict[str, tuple[str, ...] | None] = {
+    "PARM": ("Name", "Value"), "MSG": ("Message",), "RCOU": None, "ATT": ("Roll", "Pitch", "Yaw"),
+    "RATE": ("R", "P", "Y"), "IMU": ("I", "Instance", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
+    "EKF1": _EKF, "NKF1": _EKF, "XKF1": _EKF, "CTUN": ("ThO", "ThH", "ThrOut"), "CURR": ("Volt",),
+    "BAT": ("Inst", "Instance", "Volt"), "BATT": ("Inst", "Instance", "Volt"), "MOTB": ("BatVolt",),
+    "EV": ("Id",), "ARM": ("ArmState",),
+}
+"""DataFlash message types read and the fields taken from each (None: all; TimeUS/TimeMS always)."""
+DF_TYPES = list(DF_FIELDS)
 MOTOR_LOOKED_FOR_DF = ("RCOU (C1..C4 or Ch1..Ch4)",)
 MOTOR_LOOKED_FOR_TLOG = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS")
 
@@ -150,10 +160,19 @@ def ardupilot_thrust_curve(params: Mapping[str, float], notes: list[str], *, has
         lo, hi = 1000.0, 2000.0
     if "MOT_SPIN_MIN" in params:
         smin = pick("MOT_SPIN_MIN", default=0.15)
-    else:  # <= 3.4: the thrust curve spans the whole PWM range (THR_MIN limits the input, not the output)
-        smin = 0.0
-        src["MOT_SPIN_MIN"] = "0 (not in log: curve over the whole PWM range)"
-    smax = pick("MOT_SPIN_MAX", "MOT_THST_MAX", default=1.0)
+        smax = pick("MOT_SPIN_MAX", default=0.95)
+    else:
+        # ArduCopter <= 3.3 (AP_Motors::apply_thrust_curve_and_volt_scaling): the curve runs from
+        # RC3_MIN + THR_MIN/1000 of the range to MOT_THST_MAX * RC3_MAX
+        smin = old_spin_min(params)
+        src["MOT_SPIN_MIN"] = "THR_MIN/1000 (ArduCopter <= 3.3)" if "THR_MIN" in params else "0 (not in log)"
+        tmax = params.get("MOT_THST_MAX")
+        if tmax is not None and math.isfinite(tmax) and 0 < tmax <= 1:
+            smax = (tmax * hi - lo) / (hi - lo)
+            src["MOT_SPIN_MAX"] = "(MOT_THST_MAX*RC3_MAX - RC3_MIN)/(RC3_MAX - RC3_MIN) (ArduCopter <= 3.3)"
+        else:
+            smax = 1.0
+            src["MOT_SPIN_MAX"] = "1 (not in log)"
     if "MOT_THST_EXPO" in params:
         expo = pick("MOT_THST_EXPO", default=0.0)
     else:
@@ -174,14 +193,30 @@ def ardupilot_thrust_curve(params: Mapping[str, float], notes: list[str], *, has
                        battery_compensation=comp, sources=src)
 
 
+def old_spin_min(params: Mapping[str, float]) -> float:
+    """ArduCopter <= 3.3 (no MOT_SPIN_MIN): the lowest flying output, THR_MIN on its 0..1000 scale."""
+    v = params.get("THR_MIN", 0.0)
+    return min(max(float(v) / 1000.0, 0.0), 0.9) if math.isfinite(v) else 0.0
+
+
+def old_throttle_to_demand(params: Mapping[str, float], x: float | np.ndarray) -> float | np.ndarray:
+    """An ArduCopter <= 3.3 throttle on the 0..1000 scale (CTUN.ThrOut, THR_MID, TRIM_THROTTLE) as the thrust
+    demand of the curve, 0..1 above THR_MIN: ``(x/1000 - THR_MIN/1000) / (1 - THR_MIN/1000)``.
+
+    That demand is ``T / lift_max``: with battery compensation it exceeds the thrust fraction T by the battery
+    factor (5-10 % on a partly drained pack)."""
+    m = old_spin_min(params)
+    return (np.asarray(x, dtype=float) / 1000.0 - m) / (1.0 - m)
+
+
 def ardupilot_references(params: Mapping[str, float]) -> dict[str, float]:
-    """Hover-throttle parameters as thrust fractions (0..1)."""
+    """Hover-throttle parameters as thrust fractions (0..1): MOT_THST_HOVER; THR_MID / TRIM_THROTTLE (<= 3.3)."""
     refs = {}
     if "MOT_THST_HOVER" in params:
         refs["MOT_THST_HOVER"] = float(params["MOT_THST_HOVER"])
     for n in ("THR_MID", "TRIM_THROTTLE"):
         if n in params:
-            refs[n] = float(params[n]) / 1000.0
+            refs[n] = float(old_throttle_to_demand(params, params[n]))
     return refs
 
 
@@ -220,6 +255,7 @@ def read_dataflash(path: str | Path, kind: str) -> RawLog:
     texts: list[str] = []
     last_t = math.nan
     all_counts: dict[str, int] = {}
+    fields: dict[str, list[str]] = {}
     try:
         counts = getattr(log, "counts", None)
         id_to_name = getattr(log, "id_to_name", None)
@@ -232,7 +268,12 @@ def read_dataflash(path: str | Path, kind: str) -> RawLog:
             if msg is None:
                 break
             typ = msg.get_type()
-            d = msg.to_dict()
+            names = fields.get(typ)
+            if names is None:  # decoding only the fields used is ~2x faster than to_dict()
+                want = DF_FIELDS.get(typ)
+                names = [c for c in msg.get_fieldnames() if want is None or c in want or c in ("TimeUS", "TimeMS")]
+                fields[typ] = names
+            d = {c: getattr(msg, c) for c in names}
             tu = d.get("TimeUS")
             tm = d.get("TimeMS")
             if isinstance(tu, (int, float)):
@@ -319,6 +360,7 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
     imu = _instance0(rows.get("IMU", []), "I", "Instance")
     raw.add("gyro", _mk(imu, [("GyrX",), ("GyrY",), ("GyrZ",)], ("gx", "gy", "gz"), "IMU.Gyr"))
     raw.add("acc", _mk(imu, [("AccX",), ("AccY",), ("AccZ",)], ("ax", "ay", "az"), "IMU.Acc"))
+    _rate_units(raw)
     if "rates" not in raw.series and "gyro" in raw.series:
         g = raw.series["gyro"]
         raw.series["rates"] = Series(g.t, g.v, ("p", "q", "r"), "IMU.Gyr (no RATE message)")
@@ -346,7 +388,9 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
         if "ThH" in ct[0][1]:
             raw.add("ref:CTUN.ThH", _mk(ct, [("ThH",)], ("ThH",), "CTUN.ThH"))
         if "ThrOut" in ct[0][1]:
-            raw.add("ref:CTUN.ThrOut", _mk(ct, [("ThrOut",)], ("ThrOut",), "CTUN.ThrOut/1000", 1e-3))
+            s = _mk(ct, [("ThrOut",)], ("ThrOut",), "CTUN.ThrOut above THR_MIN")
+            if s is not None:
+                raw.add("ref:CTUN.ThrOut", Series(s.t, old_throttle_to_demand(p, s.v), s.names, s.source))
     # arming
     ev_t, ev_v = [], []
     for t, d in rows.get("EV", []):
@@ -376,6 +420,37 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
         raw.thrust_curve = replace(raw.thrust_curve, battery_compensation=False)
     raw.references = ardupilot_references(p)
     _time_span(raw)
+
+
+def _firmware_version(fw: str) -> tuple[int, int] | None:
+    m = re.search(r"V(\d+)\.(\d+)", fw)
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def _rate_units(raw: RawLog) -> None:
+    """RATE.R/P/Y is in centidegrees/s in ArduCopter <= 3.3 and in degrees/s later: tell from the IMU gyro.
+
+    The least-squares ratio of RATE (read as deg/s) to the gyro is ~1 or ~100; without a gyro the firmware
+    version decides.
+    """
+    r, g = raw.series.get("rates"), raw.series.get("gyro")
+    if r is None or r.n < 10:
+        return
+    scale = None
+    if g is not None and g.n >= 10:
+        gi = np.column_stack([np.interp(r.t, g.t, g.v[:, j]) for j in range(3)])
+        den = float(np.sum(gi * gi))
+        if den > 0 and math.isfinite(den):
+            k = float(np.sum(r.v * gi)) / den
+            if math.isfinite(k) and 20.0 < k < 500.0:
+                scale, why = 0.01, f"RATE/IMU gyro ratio {k:.0f}"
+    if scale is None and g is None:
+        ver = _firmware_version(raw.firmware)
+        if ver is not None and ver < (3, 4):
+            scale, why = 0.01, f"firmware {raw.firmware}"
+    if scale is not None:
+        raw.series["rates"] = Series(r.t, r.v * scale, r.names, r.source + " [cdeg/s]")
+        raw.notes.append(f"RATE.R/P/Y logged in centidegrees/s ({why}): scaled by 1/100")
 
 
 def _time_span(raw: RawLog) -> None:
@@ -434,19 +509,31 @@ def read_tlog(path: str | Path) -> RawLog:
     if not hb:
         raise LogReadError(path, "no vehicle HEARTBEAT (only GCS or none) in the MAVLink stream",
                            looked_for=("HEARTBEAT from an autopilot",), found=found)
-    vsys, vcomp = max(hb, key=lambda k: hb[k])
-    mine = [m for m in msgs if m[1] == vsys]
+    vsys, _vcomp = max(hb, key=lambda k: hb[k])
+    mine = [m for m in msgs if m[1] == vsys]  # all components: parameters may come from another one
     # boot clock for every message: last known offset between boot and tlog time (first one applied backwards)
-    offs = [(m[3], m[4] - m[3]) for m in mine if math.isfinite(m[4]) and math.isfinite(m[3])]
+    # a vehicle reboot restarts the boot clock: later boots are shifted to continue after the earlier ones
+    shift, top, resets = 0.0, -math.inf, 0
+    for i, (typ, sy, co, tl, tb, mm) in enumerate(mine):
+        if not math.isfinite(tb):
+            continue
+        if tb + shift < top - 2.0:
+            shift = top + 1.0 - tb
+            resets += 1
+        tb += shift
+        top = max(top, tb)
+        mine[i] = (typ, sy, co, tl, tb, mm)
+    if resets:
+        raw.notes.append(f"the boot clock restarted {resets} time(s) (vehicle reboot): later boots are placed "
+                         "after the earlier ones on one continuous clock")
+    offs = [m[4] - m[3] for m in mine if math.isfinite(m[4]) and math.isfinite(m[3])]
+    timed: list[tuple[str, float, Any]] = []
     if offs:
-        first_off = offs[0][1]
-        off = first_off
-        timed: list[tuple[str, float, Any]] = []
+        off = offs[0]  # boot time - tlog time of the latest message that has both (the first one backwards)
         for typ, _s, _c, tl, tb, mm in mine:
-            if math.isfinite(tb) and math.isfinite(tl):
-                off = tb - tl
-                timed.append((typ, tb, mm))
-            elif math.isfinite(tb):
+            if math.isfinite(tb):
+                if math.isfinite(tl):
+                    off = tb - tl
                 timed.append((typ, tb, mm))
             else:
                 timed.append((typ, tl + off, mm))
@@ -457,7 +544,7 @@ def read_tlog(path: str | Path) -> RawLog:
     for typ, t, mm in timed:
         by[typ].append((t, mm))
     raw.messages = {typ: (len(rr), median_rate(np.array([r[0] for r in rr]))) for typ, rr in by.items()}
-    _tlog_series(raw, by, vcomp)
+    _tlog_series(raw, by)
     return raw
 
 
@@ -479,7 +566,7 @@ def _arr(rr: list[tuple[float, Any]], fn: Any, names: tuple[str, ...], source: s
     return Series.make(np.array(t), np.array(v, dtype=float).reshape(len(t), -1), names, source)
 
 
-def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]], vcomp: int) -> None:
+def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]]) -> None:
     hbs = [(t, m) for t, m in by.get("HEARTBEAT", []) if m is not None and m.type != 6 and m.autopilot != 8]
     mav_type = None
     if hbs:

@@ -142,6 +142,10 @@ def read_ulog(path: str | Path) -> RawLog:
     if raw.board in ("SITL", "PX4_SITL"):
         raw.notes.append("ver_hw says SITL: a simulated flight")
     raw.messages = {}
+    damaged = [d.name for d in ulog.data_list if "timestamp" not in d.data]
+    if damaged:
+        raw.problems.append(f"topics without a timestamp field ignored (damaged definitions): {sorted(set(damaged))}")
+        ulog.data_list = [d for d in ulog.data_list if "timestamp" in d.data]
     for d in ulog.data_list:
         key = d.name if d.multi_id == 0 else f"{d.name}[{d.multi_id}]"
         ts = d.data["timestamp"].astype(np.float64) * 1e-6
