@@ -39,7 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "read.json")
     ap.add_argument("--logs", type=Path, default=LOGS)
     args = ap.parse_args(argv)
-    files = sorted(p for p in args.logs.iterdir() if p.is_file() and p.suffix.lower() in (".bin", ".tlog", ".ulg", ".log"))
+    suffixes = (".bin", ".tlog", ".ulg", ".log")
+    files = sorted(p for p in args.logs.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
     if not files:
         print(f"no logs in {args.logs}", file=sys.stderr)
         return 1

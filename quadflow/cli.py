@@ -135,6 +135,11 @@ def _identify_and_write(flights: list[Any], args: argparse.Namespace, out_root: 
 def cmd_identify(args: argparse.Namespace) -> int:
     from .pipeline import load_source
 
+    _methods(args.methods)  # validate the options before any work
+    if args.known:
+        from .identify.base import Prior
+
+        Prior.build(_kv_floats(args.known, "--known"), None, None)
     if args.source is None and args.mission is None:
         raise ConfigError("identify: give a SOURCE (Flight file or log) or --mission NAME for a co-simulation run")
     if args.source is not None:

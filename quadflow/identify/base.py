@@ -54,7 +54,7 @@ UNDETERMINED_REL_STD = 0.5
 _SCALE = {"m": (1, 0), "d": (0, 1), "Jx": (1, 1), "Jy": (1, 1), "Jz": (1, 1), "b": (1, 0), "k": (1, 1)}
 
 # log(groups) = L @ log(params), rows GROUP_NAMES, columns PARAM_NAMES
-_LOG_GROUPS = np.array([
+LOG_GROUPS = np.array([
     # m  d  Jx Jy Jz b  k
     [-1, 0, 0, 0, 0, 1, 0],  # b/m
     [0, 1, -1, 0, 0, 1, 0],  # d b / Jx
@@ -169,7 +169,7 @@ def physical_from_groups(theta: np.ndarray, theta_cov: np.ndarray | None,
     E = np.zeros((len(kn), 7))
     for i, p in enumerate(kn):
         E[i, PARAM_NAMES.index(p)] = 1.0
-    Amat = np.vstack([_LOG_GROUPS, E])
+    Amat = np.vstack([LOG_GROUPS, E])
     rhs = np.concatenate([np.log(theta), np.log([known[p] for p in kn])])
     pinv = np.linalg.pinv(Amat)
     logp = pinv @ rhs

@@ -65,7 +65,7 @@ from ..flight import Flight
 from ..model import OUTPUT_NAMES, STATE_NAMES, QuadModel
 from ..params import GROUP_NAMES, PARAM_NAMES, TABLE1, check_names
 from .base import (
-    _LOG_GROUPS,
+    LOG_GROUPS,
     IdentificationResult,
     Prior,
     check_flight,
@@ -262,8 +262,8 @@ class AugmentedSpec:
                 raise ConfigError("every parameter is given as known: there is nothing for the EKF to estimate")
             ui = [PARAM_NAMES.index(p) for p in unk]
             ki = [PARAM_NAMES.index(p) for p in PARAM_NAMES if p in known]
-            Lu = _LOG_GROUPS[:, ui].copy()
-            c = _LOG_GROUPS[:, ki] @ np.log([float(known[p]) for p in PARAM_NAMES if p in known])
+            Lu = LOG_GROUPS[:, ui].copy()
+            c = LOG_GROUPS[:, ki] @ np.log([float(known[p]) for p in PARAM_NAMES if p in known])
             return cls(unk, True, np.ascontiguousarray(Lu), np.ascontiguousarray(c), dict(known))
         return cls(GROUP_NAMES, False, np.eye(5), np.zeros(5), dict(known))
 

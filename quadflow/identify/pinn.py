@@ -688,7 +688,7 @@ class _Fitter:
                 break
 
     def _lbfgs(self, stage: str, iters: int, gamma: float, train_theta: bool) -> tuple[bool, str]:
-        if iters <= 0 or self.stopped_early:
+        if iters <= 0 or self.stopped_early or self._over_time():
             return True, f"L-BFGS ({stage}) skipped"
         params = list(self.nets.parameters()) + ([self.logp] if train_theta else [])
         saved = [q.detach().clone() for q in params]
@@ -862,21 +862,22 @@ def one_step_jacobians(model: QuadModel, S: np.ndarray, U: np.ndarray, theta: np
 
 def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, ch: Sequence[int],
                             sigma: np.ndarray, theta: np.ndarray, dt: float, segment: int,
-                            substeps: int = 1) -> np.ndarray:
+                            substeps: int = 1,
+                            jacobians: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Gauss-Newton covariance (5, 5) of the groups for the output-error problem (see the module docstring).
 
     ``S`` (N, 12) reconstructed states, ``U`` (N, 4) commands, ``ch`` the state indices of the measured channels,
     ``sigma`` (k,) their noise standard deviation, ``theta`` (5,) the groups, ``segment`` samples per segment.
     The output sensitivities of each segment to its initial state and the groups are chained from the exact
     one-step Jacobians along the reconstructed trajectory; each segment's initial state is a nuisance parameter
-    eliminated by the Schur complement.
+    eliminated by the Schur complement. ``jacobians``: precomputed :func:`one_step_jacobians` output.
     """
     n = S.shape[0]
     segment = max(2, min(segment, n - 1))
     ns = (n - 1) // segment
     if ns < 1:
         raise IdentificationError("flight too short for the covariance computation")
-    Phi, Gam = one_step_jacobians(model, S, U, theta, dt, substeps)
+    Phi, Gam = jacobians if jacobians is not None else one_step_jacobians(model, S, U, theta, dt, substeps)
     chs = list(ch)
     w = 1.0 / np.asarray(sigma, dtype=float) ** 2
     starts = np.arange(ns) * segment
@@ -990,11 +991,20 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         holdout = fitter.holdout_score()
         cov = None
         cov_msg = ""
+        std_alt: dict[str, list[float]] = {}
         if cfg.covariance and np.all(np.isfinite(theta)) and np.all(theta > 0) and np.all(np.isfinite(S)):
             try:
                 seg = flight.n - 1 if cfg.cov_segment is None else int(round(cfg.cov_segment / flight.dt))
-                cov = output_error_covariance(model, S, flight.U, ch, np.maximum(sig_hat, 1e-12), theta,
-                                              flight.dt, seg, cfg.rk4_substeps)
+                jac = one_step_jacobians(model, S, flight.U, theta, flight.dt, cfg.rk4_substeps)
+                sg = np.maximum(sig_hat, 1e-12)
+                cov = output_error_covariance(model, S, flight.U, ch, sg, theta, flight.dt, seg, cfg.rk4_substeps,
+                                              jacobians=jac)
+                for seg_s in (1.0, 3.0):
+                    ns_ = int(round(seg_s / flight.dt))
+                    if ns_ < flight.n - 1:
+                        c2 = output_error_covariance(model, S, flight.U, ch, sg, theta, flight.dt, ns_,
+                                                     cfg.rk4_substeps, jacobians=jac)
+                        std_alt[f"{seg_s:g}s"] = np.sqrt(np.maximum(np.diag(c2), 0.0)).tolist()
                 if not np.all(np.isfinite(cov)):
                     cov, cov_msg = None, "covariance not finite"
             except (np.linalg.LinAlgError, IdentificationError) as e:
@@ -1051,6 +1061,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         "lbfgs": lb_msg,
         "holdout_mse": holdout,
         "trained": fitter.names,
+        "theta_std_free_segments": std_alt,
         "covariance_method": "output-error Gauss-Newton, free segment initial states (Schur complement), "
                              f"segments of {cfg.cov_segment or flight.duration} s, noise from the fit residuals",
     }
@@ -1128,7 +1139,8 @@ def random_search(flight: Flight, n_trials: int, space: Mapping[str, Any] | None
         key = (0 if res.converged else 1, score)
         if best_key is None or key < best_key:
             best_key, best_cfg, best_res = key, cfg, res
-    assert best_cfg is not None and best_res is not None  # n_trials >= 1 (checked above)
+    if best_cfg is None or best_res is None:  # unreachable: n_trials >= 1 was checked
+        raise IdentificationError("random_search ran no trial")
     final_cfg = best_cfg.with_(holdout=0.0)
     if refit:
         best_res = fit(flight, known=known, bounds=bounds, initial=initial, config=final_cfg)

@@ -59,7 +59,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -301,8 +301,13 @@ class ThrustCurve:
 
 def apply_thrust_curve_option(tc: ThrustCurve, option: Any) -> ThrustCurve:
     """Apply the user's ``thrust_curve`` override: None (the log's own), "pwm", a float expo or a dict."""
-    from dataclasses import replace
+    try:
+        return _apply_option(tc, option)
+    except TypeError as e:
+        raise ConfigError(f"thrust_curve={option!r}: {e}") from None
 
+
+def _apply_option(tc: ThrustCurve, option: Any) -> ThrustCurve:
     if option is None:
         return tc
     if isinstance(option, str):
@@ -330,8 +335,9 @@ class RawLog:
     ``series`` keys (all optional except ``motors``): ``motors`` raw outputs (n, 4) in motor order 1..4,
     ``att`` ZYX Euler NED/FRD [rad] (n, 3), ``rates`` FRD [rad/s], ``pos`` / ``vel`` NED [m, m/s], ``gyro`` FRD
     [rad/s], ``acc`` FRD [m/s^2], ``battery_voltage`` [V] (n, 1), ``volt_ratio`` (n, 1) (ArduPilot
-    MOTB.BatVolt or V / MOT_BAT_VOLT_MAX), ``rotor_speed`` [rad/s] (n, 4), ``armed`` and ``landed`` (n, 1) 0/1 step signals,
-    and ``ref:<name>`` reference signals in thrust-fraction units whose segment median goes into references.
+    MOTB.BatVolt or V / MOT_BAT_VOLT_MAX), ``rotor_speed`` [rad/s] (n, 4), ``armed`` and ``landed`` (n, 1) 0/1
+    step signals, and ``ref:<name>`` reference signals in thrust-fraction units whose segment median goes into
+    references.
     """
 
     path: str

@@ -61,6 +61,8 @@ def detect_kind(path: str | os.PathLike[str]) -> str:
 
     Raises LogReadError when the file is missing, empty or none of the four signatures matches.
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise ConfigError(f"a log path must be a str or os.PathLike, got {type(path).__name__}")
     p = Path(path)
     if not p.is_file():
         raise LogReadError(p, "no such file" if not p.exists() else "not a regular file")

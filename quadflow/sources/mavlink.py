@@ -4,22 +4,27 @@ Each reader extracts a :class:`~quadflow.sources.logcommon.RawLog` in the autopi
 radians, metres) and raw motor outputs in motor order; every conversion to the model convention happens in
 :func:`quadflow.sources.logcommon.build_flights`.
 
-DataFlash (ArduCopter 3.3 .. 4.x): times from ``TimeUS`` [us] or ``TimeMS`` [ms] (messages without one take the
-time of the message before them); ``RCOU`` ``C1..`` (4.x) or ``Ch1..`` (3.3); attitude ``ATT`` [deg]; body rates
-``RATE`` R/P/Y [deg/s; centideg/s in 3.3, told from the IMU gyro], or the IMU gyro when RATE is missing; position/velocity from ``XKF1`` / ``NKF1`` / ``EKF1`` core 0 (PN, PE, PD, VN, VE, VD);
-raw IMU ``IMU`` instance 0 (GyrX.. [rad/s], AccX.. [m/s^2], FRD); battery ``BAT`` / ``CURR`` (centivolts in 3.3);
-``MOTB`` battery ratio; ``CTUN`` ThO / ThH (0..1) or ThrOut (0..1000, converted to the 0..1 demand above
-THR_MIN, see :func:`old_throttle_to_demand`); arming from ``EV`` (10 armed,
-11 disarmed) or ``ARM``; parameters from ``PARM`` Name/Value; firmware, board and frame from ``MSG``.
+DataFlash (ArduCopter 3.3 .. 4.x)
+    Times from ``TimeUS`` [us] or ``TimeMS`` [ms] (messages without one take the time of the message before
+    them). Motors ``RCOU`` ``C1..`` (4.x) or ``Ch1..`` (3.3), output channels of motors 1-4 from
+    SERVOn_FUNCTION 33-36. Attitude ``ATT`` [deg]; body rates ``RATE`` R/P/Y [deg/s; centideg/s in 3.3, told
+    from the IMU gyro], or the IMU gyro when RATE is missing; position/velocity from ``XKF1`` / ``NKF1`` /
+    ``EKF1`` core 0 (PN, PE, PD, VN, VE, VD); raw IMU ``IMU`` instance 0 (GyrX.. [rad/s], AccX.. [m/s^2], FRD);
+    battery ``BAT`` / ``CURR`` (centivolts in 3.3); ``MOTB.BatVolt`` battery ratio; ``CTUN`` ThO / ThH (0..1) or
+    ThrOut (0..1000, converted to the 0..1 demand above THR_MIN, see :func:`old_throttle_to_demand`); arming
+    from ``EV`` (10 armed, 11 disarmed) or ``ARM``; parameters from ``PARM`` Name/Value; firmware, board and
+    frame from ``MSG``.
 
-tlog: the vehicle is the system whose HEARTBEAT is not a GCS (autopilot != MAV_AUTOPILOT_INVALID); only the
-messages of that system are used (any component: a router may answer the parameter requests). Times from ``time_boot_ms`` / ``time_usec`` (boot clock); messages without one (HEARTBEAT,
-SYS_STATUS, PARAM_VALUE...) are placed on the boot clock through the tlog's own 8-byte timestamps; a reboot
-(boot clock jumping back) shifts the later boot to continue after the earlier one. Armed from
-HEARTBEAT ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``; attitude ATTITUDE or ATTITUDE_QUATERNION; LOCAL_POSITION_NED;
-SERVO_OUTPUT_RAW port 0 (or ACTUATOR_OUTPUT_STATUS); PARAM_VALUE (PX4's integer parameters are decoded from
-their byte-wise float encoding); HIGHRES_IMU > SCALED_IMU > RAW_IMU (ArduPilot's RAW_IMU is
-scaled like SCALED_IMU: mG and mrad/s); SYS_STATUS / BATTERY_STATUS voltage [mV]; PARAM_VALUE; VFR_HUD throttle.
+tlog (ArduPilot or PX4)
+    The vehicle is the system whose HEARTBEAT is not a GCS (autopilot != MAV_AUTOPILOT_INVALID); only the
+    messages of that system are used (any component: a router may answer the parameter requests). Times from
+    ``time_boot_ms`` / ``time_usec`` (boot clock); messages without one (HEARTBEAT, SYS_STATUS, PARAM_VALUE...)
+    are placed on the boot clock through the tlog's own 8-byte timestamps; a reboot (boot clock jumping back)
+    shifts the later boot to continue after the earlier one. Armed from HEARTBEAT
+    ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``; attitude ATTITUDE or ATTITUDE_QUATERNION; LOCAL_POSITION_NED;
+    SERVO_OUTPUT_RAW port 0 (or ACTUATOR_OUTPUT_STATUS); PARAM_VALUE (PX4's integer parameters are decoded
+    from their byte-wise float encoding); HIGHRES_IMU > SCALED_IMU > RAW_IMU (ArduPilot's RAW_IMU is scaled
+    like SCALED_IMU: mG and mrad/s); SYS_STATUS / BATTERY_STATUS voltage [mV]; VFR_HUD throttle [%].
 """
 
 from __future__ import annotations
