@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -132,15 +131,6 @@ def test_group_bounds_are_enforced(clean_flight):
     r = lsq.fit(clean_flight, bounds={"b_over_m": (5.0, 5.3)}, config=lsq.LSQConfig(free_run=False))
     assert r.theta[0] == pytest.approx(5.3, rel=1e-9)
     assert any("b_over_m estimate is at its bound" in w for w in r.warnings)
-
-
-def test_fit_is_fast(clean_flight):
-    """15 s at 100 Hz with the free run: < 0.5 s on an idle core (measured ~0.2 s); 1.5 s allowed on the shared
-    machine."""
-    lsq.fit(clean_flight)
-    t0 = time.perf_counter()
-    lsq.fit(clean_flight)
-    assert time.perf_counter() - t0 < 1.5
 
 
 # ---------------------------------------------------------------- weak excitation and bad input

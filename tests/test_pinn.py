@@ -1,6 +1,6 @@
 """PINN identifier: simulate-then-identify, identifiability rules, gamma, determinism, bad input.
 
-Budgets are small (3 s flights, six 0.5 s windows, a few hundred iterations: a few seconds per fit on 2 loaded
+Budgets are small (3 s flights, twelve 0.25 s windows, a few hundred iterations: a few seconds per fit on 2 loaded
 cores). The flight is the paper mission's 6-9 s segment (co-simulation, Table-1 truth, noise 0.05 m / 0.01 rad):
 the first seconds of that mission hover and do not excite the torque groups.
 """
@@ -72,7 +72,7 @@ def test_diagnostics_and_status(result):
         assert key in d
     assert set(d["history"]) >= {"fit", "ramp", "lbfgs"}
     assert d["history"]["lbfgs"].shape[1] == len(d["history_columns"])
-    assert d["n_windows"] == 6
+    assert d["n_windows"] == 12  # 3 s in windows of 0.25 s
     assert d["device"] == "cpu" or d["device"].startswith("cuda")
     assert {"data", "physics", "continuity", "total"} <= set(d["final_losses"])
     assert result.status in ("converged", "not_converged")

@@ -107,8 +107,8 @@ class PINNConfig:
         ``cov_segment`` [s] segment length of the covariance computation.
     """
 
-    window: float | None = 0.5
-    hidden: int = 32
+    window: float | None = 0.25
+    hidden: int = 16
     layers: int = 2
     first_scale: float = 2.0
     residual: str = "integrated"
