@@ -204,9 +204,26 @@ def mission_text(report: MissionReport, *, style: str = "text") -> str:
         parts.append(f"Free-run prediction on the commands alone ({where}, windows of {fr.horizon_s} s re-initialised "
                      f"from the reference):")
         parts.append(format_index_tables({m: v.indices for m, v in report.free_run.items()}, style=style))
+    refs = reference_comparison(report)
+    if refs:
+        parts.append("Hover thrust fraction (u^2 at hover) vs the autopilot's own estimates:\n" + "\n".join(refs))
     for n in report.notes:
         parts.append(f"note: {n}")
     return "\n\n".join(parts) + "\n"
+
+
+def reference_comparison(report: MissionReport) -> list[str]:
+    """Lines comparing each method's identified hover thrust with the autopilot's references in the flight."""
+    refs = {k: v for k, v in report.flight.meta.references.items() if isinstance(v, (int, float))}
+    lines = []
+    for method, r in report.results.items():
+        e = r.derived.get("hover_thrust")
+        if e is None or e.value is None:
+            lines.append(f"  {method}: hover thrust not determined")
+            continue
+        cmp = ", ".join(f"{k} {v:.3f} ({(e.value - v) / v:+.1%})" for k, v in refs.items())
+        lines.append(f"  {method}: {e.value:.4f} ± {e.std or 0:.4f}" + (f"; {cmp}" if cmp else ""))
+    return lines if refs else []
 
 
 def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, figures: bool = True) -> Path:
@@ -273,5 +290,5 @@ def run_demo(out_dir: str | os.PathLike[str] = "quadflow-demo", *, methods: Sequ
     return report, write_mission(report, out_dir, figures=figures)
 
 
-__all__ = ["DEFAULT_METHODS", "MissionReport", "fly_paper_mission_on_fmu", "identify_flight",
+__all__ = ["DEFAULT_METHODS", "MissionReport", "reference_comparison", "fly_paper_mission_on_fmu", "identify_flight",
            "load_source", "mission_text", "run_demo", "write_mission"]

@@ -224,6 +224,9 @@ def derived_figures(theta: np.ndarray, theta_cov: np.ndarray | None, layout: Rot
     funcs = {
         "hover_command": (lambda g: math.sqrt(gravity / (n * g[0])), "1",
                           "equal command on all rotors that holds level hover"),
+        "hover_thrust": (lambda g: gravity / (n * g[0]), "1",
+                         "thrust fraction u^2 at hover (the figure autopilots log: MOT_THST_HOVER, CTUN.ThH, "
+                         "hover_thrust_estimate)"),
         "thrust_to_weight": (lambda g: n * g[0] / gravity, "1", "thrust at full command over weight"),
         "Jy_over_Jx": (lambda g: g[1] / g[2], "1", "pitch over roll inertia"),
         "k_over_db": (lambda g: g[3] * g[4] / g[1], "1/m", "yaw torque coefficient over (arm * thrust coefficient)"),

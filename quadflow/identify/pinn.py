@@ -124,6 +124,7 @@ class PINNConfig:
     ramp_optimizer: str = "lbfgs"
     ramp_levels: int = 4
     ramp_iters: int = 150
+    theta_iters: int = 20
     ramp_start: float = 1.0e-4
     adam_iters: int = 0
     lbfgs_iters: int = 800
@@ -169,7 +170,7 @@ class PINNConfig:
             raise bad("ramp_start", "must lie in (0, 1]")
         if not 0.0 <= num("holdout") < 0.5:
             raise bad("holdout", "must lie in [0, 0.5)")
-        for n, lo in (("hidden", 1), ("layers", 1), ("ramp_levels", 1), ("pretrain_iters", 0), ("ramp_iters", 0), ("adam_iters", 0),
+        for n, lo in (("hidden", 1), ("layers", 1), ("ramp_levels", 1), ("theta_iters", 0), ("pretrain_iters", 0), ("ramp_iters", 0), ("adam_iters", 0),
                       ("lbfgs_iters", 0), ("seed", 0), ("rk4_substeps", 1)):
             integer(n, lo)
         if self.n_collocation is not None:
@@ -687,10 +688,11 @@ class _Fitter:
             if it % 20 == 0 and self._over_time():
                 break
 
-    def _lbfgs(self, stage: str, iters: int, gamma: float, train_theta: bool) -> tuple[bool, str]:
+    def _lbfgs(self, stage: str, iters: int, gamma: float, train_theta: bool,
+               train_nets: bool = True) -> tuple[bool, str]:
         if iters <= 0 or self.stopped_early or self._over_time():
             return True, f"L-BFGS ({stage}) skipped"
-        params = list(self.nets.parameters()) + ([self.logp] if train_theta else [])
+        params = (list(self.nets.parameters()) if train_nets else []) + ([self.logp] if train_theta else [])
         saved = [q.detach().clone() for q in params]
         opt = torch.optim.LBFGS(params, lr=1.0, max_iter=iters, max_eval=int(iters * 1.25) + 10, history_size=50,
                                 tolerance_grad=1e-12, tolerance_change=1e-15, line_search_fn="strong_wolfe")
@@ -746,12 +748,17 @@ class _Fitter:
                 self._adam("ramp", cfg.ramp_iters, lambda it: gamma * cfg.ramp_start ** (1.0 - it / n), 0.0,
                            train_theta=False)
             else:
-                for j in range(1, cfg.ramp_levels + 1):
+                for j in range(0, cfg.ramp_levels + 1):
                     gj = gamma * cfg.ramp_start ** (1.0 - j / cfg.ramp_levels)
-                    ok, msg = self._lbfgs("ramp", cfg.ramp_iters, gj, train_theta=False)
-                    ok_all &= ok
-                    if not ok:
-                        msgs.append(msg)
+                    if j > 0:
+                        ok, msg = self._lbfgs("ramp", cfg.ramp_iters, gj, train_theta=False)
+                        ok_all &= ok
+                        if not ok:
+                            msgs.append(msg)
+                    if cfg.theta_iters > 0:
+                        # block step: the groups alone on the current trajectory (an equation-error estimate
+                        # that corrects a poor initial guess before the trajectory is bent to it)
+                        ok, msg = self._lbfgs("ramp_theta", cfg.theta_iters, gj, train_theta=True, train_nets=False)
         stage_t["ramp"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         self._adam("adam", cfg.adam_iters, lambda it: gamma, 0.0, train_theta=gamma > 0)
