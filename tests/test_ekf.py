@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -385,3 +386,127 @@ def test_config_is_frozen():
     with pytest.raises(Exception):
         cfg.q_vel = 1.0  # type: ignore[misc]
     assert replace(cfg, q_vel=0.1).q_vel == 0.1
+
+
+# ------------------------------------------------------------------------------------------------ real logs
+SHARED_LOGS = Path(__file__).resolve().parents[2] / "shared" / "logs"
+
+
+def _log_flight(name: str, seconds: float) -> Flight:
+    path = SHARED_LOGS / name
+    if not path.is_file():
+        pytest.skip(f"shared log {path} not found")
+    from quadflow.sources.logs import read_log
+
+    f = read_log(path)[0]
+    return f.slice(0.0, seconds) if f.duration > seconds else f
+
+
+@pytest.fixture(scope="module")
+def log16() -> Flight:
+    return _log_flight("16.BIN", 45.0)
+
+
+@pytest.fixture(scope="module")
+def log16_result(log16):
+    return ekf.fit(log16, known={})
+
+
+def test_real_log_honest_result(log16, log16_result):
+    """16.BIN, first 45 s, no anchors (group mode): converged or not_converged with reasons - never 'failed'; each
+    group finite with a std or withheld (None) with a reason; hover thrust within 15 % of CTUN.ThrOut_median
+    (0.663; least squares gives 0.631, -5 %)."""
+    r = log16_result
+    assert log16.meta.noise_estimated
+    assert r.status in ("converged", "not_converged"), r.message
+    if r.status == "not_converged":
+        assert r.message.startswith("EKF did not converge: ") and len(r.message) > 40
+    d = r.diagnostics
+    assert d["estimated"] == list(GROUP_NAMES) and d["flight_kind"] == "log"
+    assert d["channels"] == list(STATE_NAMES)  # every state the log provides
+    assert d["process_noise"]["source"] == "data"
+    assert all(s >= f for s, f in zip(d["meas_sigma"].values(), (0.01,) * 3 + (0.02,) * 3 + (0.002,) * 3
+                                      + (0.01,) * 3))
+    for g in GROUP_NAMES:
+        e = r.groups[g]
+        if e.value is None:
+            assert e.note  # withheld with its reason
+        else:
+            assert math.isfinite(e.value) and e.value > 0 and e.std is not None and math.isfinite(e.std)
+    hov = r.derived["hover_thrust"]
+    ref = log16.meta.references["CTUN.ThrOut_median"]
+    assert hov.value is not None and abs(hov.value - ref) / ref < 0.15, (hov.value, ref)
+    hc = d["hover_check"]
+    assert hc["rel_diff"]["CTUN.ThrOut_median"] == pytest.approx((hov.value - ref) / ref, rel=1e-6)
+    assert "CTUN.ThrOut_median" in r.message and "Hover thrust fraction" in r.message
+    # colored innovations (model error): the reported variances carry the AR(1) factor, >= 1
+    w = d["whiteness"]
+    assert all(-1.0 <= v <= 1.0 for v in w["lag1_autocorrelation"].values())
+    assert len(w["variance_factor"]) == 5 and all(v >= 1.0 for v in w["variance_factor"])
+    # the result is JSON-clean
+    assert r.to_dict()["status"] == r.status
+
+
+def test_real_log_cross_check_enlarges_uncertainty(log16, log16_result):
+    """Where EKF and least squares disagree beyond cross_check_sigma, the reported std covers the difference."""
+    cc = log16_result.diagnostics["lsq_cross_check"]
+    assert set(cc) == set(GROUP_NAMES)
+    for g, c in cc.items():
+        e = log16_result.groups[g]
+        if c["variance_enlarged"] and e.value is not None:
+            assert e.std >= 0.9 * abs(math.log1p(c["rel_diff"])) * e.value, (g, c, e.std)
+
+
+def test_real_log_old_settings_diverge_with_time(log16):
+    """The simulation's settings on a log (reader's noise as R, tiny fixed Q, 6 channels) diverge: the result
+    is 'failed', says when, and prints no number."""
+    cfg = EKFConfig(channels=("x", "y", "z", "phi", "theta", "psi"), process_noise="fixed", r_floor_pos=0.0,
+                    r_floor_vel=0.0, r_floor_att=0.0, r_floor_rate=0.0)
+    r = ekf.fit(log16.slice(0.0, 10.0), known={}, config=cfg)
+    assert r.status == "failed"
+    assert r.message.startswith("EKF diverged at step") and "t=" in r.message and "r_floor" in r.message
+    assert all(e.value is None for e in r.groups.values())
+
+
+def test_defaults_by_flight_kind(flight):
+    """Simulation: 6 channels, fixed Q, meta.noise as R (unchanged). The same flight declared a log
+    (noise_estimated): all available states, data-derived Q, floored R."""
+    pb = ekf.build_problem(flight)
+    cfg = pb.config
+    assert pb.kind == "simulation" and pb.channels == ("x", "y", "z", "phi", "theta", "psi")
+    q = np.array([cfg.q_pos] * 3 + [cfg.q_vel] * 3 + [cfg.q_att] * 3 + [cfg.q_rate] * 3 + [cfg.q_param] * 5)
+    np.testing.assert_array_equal(pb.Qd, q**2 * flight.dt)
+    np.testing.assert_array_equal(pb.sigma, [0.05] * 3 + [0.01] * 3)
+    lg = flight.with_meta(noise_estimated=True, noise={"x": 1e-4, "y": 1e-4, "z": 1e-4, "phi": 0.01,
+                                                       "theta": 0.01, "psi": 0.01})
+    pl = ekf.build_problem(lg, known={})
+    assert pl.kind == "log" and pl.channels == STATE_NAMES
+    assert pl.q_info["source"] == "data" and set(pl.floored) >= {"x", "y", "z", "vx"}
+    assert pl.sigma[0] == cfg.r_floor_pos and pl.sigma[6] == 0.01  # floor only raises
+    # the truth states of a model-exact flight: one-step error ~ RK4 round-off, far below the fixed Q
+    assert np.all(pl.Qd[:12] < q[:12] ** 2 * flight.dt)
+
+
+def test_cross_check_unit():
+    """_cross_check_lsq: a 50 % disagreement of 10 sigma is a reason and enlarges that group's variance; a 1 %
+    one of 10 sigma only enlarges it; agreement changes nothing."""
+    spec = ekf.AugmentedSpec.build({})
+    th = TABLE1.groups()
+    z = np.log(th * np.array([1.5, 1.0, 1.01, 1.0, 1.0]))
+    Cz = np.diag([0.01**2, 0.01**2, 0.0005**2, 0.01**2, 0.01**2])
+    cov_l = np.diag((0.001 * th) ** 2)
+    out, reasons, Cz2 = ekf._cross_check_lsq(spec, z, Cz, (th, cov_l), 4.0, 0.05)
+    assert len(reasons) == 1 and "b_over_m" in reasons[0] and "db_over_Jy" not in reasons[0]
+    assert Cz2[0, 0] == pytest.approx(Cz[0, 0] + math.log(1.5) ** 2)
+    assert Cz2[2, 2] == pytest.approx(Cz[2, 2] + math.log(1.01) ** 2)
+    np.testing.assert_array_equal(np.diag(Cz2)[[1, 3, 4]], np.diag(Cz)[[1, 3, 4]])
+    assert out["b_over_m"]["rel_diff"] == pytest.approx(0.5)
+
+
+def test_log_config_validation():
+    with pytest.raises(ConfigError, match="process_noise"):
+        EKFConfig(process_noise="lsq")
+    with pytest.raises(ConfigError, match="nis_band"):
+        EKFConfig(nis_band=1.0)
+    with pytest.raises(ConfigError, match="r_floor_pos"):
+        EKFConfig(r_floor_pos=-0.1)

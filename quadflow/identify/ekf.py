@@ -35,9 +35,33 @@ reported sigma (RMS error/sigma <= 1.05). A second-order (Hessian) mean correcti
 
 Measurement model: the observed channels are states (``h(x) = H x`` with ``H`` a selection matrix, exact and
 linear): by default ``x y z phi theta psi`` plus the gyro ``w1 w2 w3`` when the flight measures them. ``R`` is
-diagonal from ``flight.meta.noise`` (overrides: ``EKFConfig.meas_noise``). The yaw innovation is wrapped to
-[-pi, pi) so that a measured yaw that wraps around does not look like a 2 pi jump (the state's yaw stays
-continuous).
+diagonal from ``flight.meta.noise`` (overrides: ``EKFConfig.meas_noise``). The roll and yaw innovations are
+wrapped to [-pi, pi) so that a measured angle that wraps around does not look like a 2 pi jump (the state's
+angles stay continuous).
+
+Real logs (``meta.noise_estimated`` True)
+-----------------------------------------
+A log's "observations" are the autopilot's own state estimates: smooth, so the reader's noise estimate (jitter
+of the samples, ~1e-4 m / 1e-4 rad) is far below their error, while the model (no drag, no motor lag, an
+approximate thrust curve, wind) is misspecified. With the simulation's settings the filter trusts both to
+round-off and diverges within seconds (16.BIN: at 0.94 s). The defaults therefore depend on the flight's kind
+(:class:`EKFConfig`; simulations are unchanged):
+
+- channels: every state the log provides (``x y z vx vy vz phi theta psi w1 w2 w3``);
+- ``R``: the reader's estimate, floored per block (``r_floor_*``: 1 cm, 2 cm/s, 0.002 rad, 0.01 rad/s);
+- ``Q``: from the data - the mean square one-step equation error ``s_{k+1} - F(s_k, u_k, theta_lsq)`` of the
+  observed states under the least-squares groups (``process_noise="data"``);
+- the initial parameter std is at least the least-squares relative std;
+- the NIS check is a band (mean NIS within ``[m / nis_band, m * nis_band]``) instead of the exact chi-square
+  test, which assumes known Q and R;
+- each group is cross-checked against least squares: a disagreement beyond ``cross_check_sigma`` enlarges the
+  reported variance by the squared difference, and beyond ``cross_check_rel`` too it is a reason for
+  ``not_converged``;
+- the hover thrust fraction ``g / (4 b/m)`` is compared with the autopilot's references (``meta.references``)
+  in the message and ``diagnostics["hover_check"]``.
+
+On the shared logs the groups' reported uncertainty is dominated by these model-error terms; b/m (hence the
+hover thrust) is the one group that comes out well determined (benchmarks/results/real_logs.json).
 
 Backends
 --------
@@ -89,7 +113,7 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 
 GYRO_CHANNELS: tuple[str, ...] = ("w1", "w2", "w3")
-_WRAP_CHANNELS = ("psi",)
+_WRAP_CHANNELS = ("phi", "psi")  # angles a log reports in [-pi, pi)
 _TWO_PI = 2.0 * math.pi
 
 
@@ -107,9 +131,32 @@ class EKFConfig:
         "rk4" (default: one classical RK4 step per sample, Jacobian exact through the stages) or "euler" (the
         paper's first-order step; biased at 100 Hz, kept for comparison).
     channels
-        Observed state channels; None: ``x y z phi theta psi`` plus ``w1 w2 w3`` where the flight measures them.
+        Observed state channels; None: chosen by the flight's kind. Simulation (``meta.noise_estimated`` False):
+        ``x y z phi theta psi`` plus ``w1 w2 w3`` where the flight measures them. Log (noise estimated): every
+        state the flight provides (``x y z vx vy vz phi theta psi w1 w2 w3`` where available: the autopilot's
+        estimates, or a measurement of the same name).
     meas_noise
-        Measurement noise sigma per channel (channel unit), overriding ``flight.meta.noise``.
+        Measurement noise sigma per channel (channel unit), overriding ``flight.meta.noise`` (used as given, no
+        floor).
+    r_floor_pos, r_floor_vel, r_floor_att, r_floor_rate
+        Logs only (``meta.noise_estimated``): floors of the measurement sigma [m, m/s, rad, rad/s]. The reader's
+        noise estimate measures the sample-to-sample jitter of the autopilot's *smoothed* state estimate
+        (1e-4 m, 1e-4 rad on 16.BIN), not its error as a measurement of the state; used as R it makes the
+        filter trust the log to round-off and the innovation covariance loses positive definiteness within a
+        second. Defaults 0.01 m, 0.02 m/s, 0.002 rad, 0.01 rad/s (centimetre / 0.1 degree level). Simulations
+        keep ``meta.noise`` as the truth.
+    process_noise
+        "auto" (default): "fixed" for simulations, "data" for logs. "fixed": the constant densities
+        ``q_pos .. q_rate`` below. "data": the per-step process noise of each state is the mean square of the
+        one-step equation error ``s_{k+1} - F(s_k, u_k, theta_0)`` of the observed states under the initial
+        guess ``theta_0`` (the least-squares groups), times ``q_data_scale**2``: on a log the model error
+        (drag, motor lag, thrust curve, wind, the autopilot's own filtering) dominates and this measures it
+        where it occurs. Needs all 12 states in the flight; otherwise the fixed densities times
+        ``q_log_fallback`` are used and a warning says so.
+    q_data_scale
+        Multiplier of the data-derived process-noise standard deviations.
+    q_log_fallback
+        Multiplier of the fixed densities for a log that lacks some states (process_noise "data" impossible).
     q_pos, q_vel, q_att, q_rate
         Process-noise densities of position [m/sqrt(s)], velocity [m/s/sqrt(s)], Euler angles [rad/sqrt(s)] and
         body rates [rad/s/sqrt(s)]. They stand for model error (unmodelled forces and torques, discretisation and
@@ -157,6 +204,31 @@ class EKFConfig:
         Stable: over the tail, ``|z(t) - z_final| <= conv_drift_sigma * std(t)`` for every parameter.
     require_nis
         Converged only if the NIS is consistent (chi-square test).
+    nis_band
+        Logs (noise estimated): the chi-square test of the mean NIS assumes R and Q are known, which they are
+        not; the check is then that the mean NIS per channel lies in ``[1/nis_band, nis_band]`` (a gross
+        consistency check: a filter that tracks the data with honest Q and R sits near 1).
+    cross_check_sigma
+        Logs: each group's EKF estimate is compared with the least-squares estimate (when that was the
+        initial guess); a difference larger than ``cross_check_sigma`` combined standard deviations (log
+        scale) means the two methods see the misspecified model differently: the result is ``not_converged``
+        with that reason and the group's reported variance is enlarged by the squared difference (a
+        systematic-error term), so no over-confident number is printed.
+    cross_check_rel
+        ... a difference beyond ``cross_check_sigma`` but below this relative size (default 5 %) only enlarges
+        the variance; it is not a reason for ``not_converged`` (two methods on a misspecified model differ by
+        a percent or so even for the best-determined group, b/m, whose reported sigma is ~0.1 %).
+    whiteness_correction
+        Logs: the filter's parameter covariance assumes white innovations; on a log they are strongly
+        correlated (lag-1 autocorrelation 0.4-1.0 on the shared logs, ~0 on simulations), so each step carries
+        less information than the filter counts. True: each group's reported variance (and the std of its
+        trajectory) is multiplied by the AR(1) effective-sample-size factor ``(1 + rho) / (1 - rho)`` of the
+        innovations that carry it (velocities for b/m, the axis' rate for the torque groups; rho clipped to
+        [0, 0.99]); ``diagnostics["whiteness"]`` lists rho per channel.
+    hover_tolerance
+        Logs: relative difference of the identified hover thrust fraction from the autopilot's references
+        (``meta.references``: MOT_THST_HOVER, CTUN.ThH, ThrOut, MPC_THR_HOVER, ...) above which a warning says
+        none of them agrees. Always reported in ``diagnostics["hover_check"]`` and the message.
     """
 
     discretization: str = "rk4"
@@ -182,6 +254,18 @@ class EKFConfig:
     conv_tail: float = 0.2
     conv_drift_sigma: float = 4.0
     require_nis: bool = True
+    r_floor_pos: float = 0.01
+    r_floor_vel: float = 0.02
+    r_floor_att: float = 0.002
+    r_floor_rate: float = 0.01
+    process_noise: str = "auto"
+    q_data_scale: float = 1.0
+    q_log_fallback: float = 30.0
+    nis_band: float = 3.0
+    cross_check_sigma: float = 3.0
+    cross_check_rel: float = 0.05
+    hover_tolerance: float = 0.15
+    whiteness_correction: bool = True
 
     def __post_init__(self) -> None:
         if self.discretization not in ("rk4", "euler"):
@@ -206,8 +290,17 @@ class EKFConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"EKFConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.process_noise not in ("auto", "fixed", "data"):
+            raise ConfigError(f"EKFConfig.process_noise must be 'auto', 'fixed' or 'data', got {self.process_noise!r}")
+        for name in ("r_floor_pos", "r_floor_vel", "r_floor_att", "r_floor_rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"EKFConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.nis_band, (int, float)) and math.isfinite(self.nis_band) and self.nis_band > 1):
+            raise ConfigError(f"EKFConfig.nis_band must be a finite number > 1, got {self.nis_band!r}")
         for name in ("initial_rel_std", "vel_std0", "rate_std0", "init_window", "conv_max_rel_std",
-                     "conv_drift_sigma"):
+                     "conv_drift_sigma", "q_data_scale", "q_log_fallback", "cross_check_sigma",
+                     "cross_check_rel", "hover_tolerance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"EKFConfig.{name} must be a finite number > 0, got {v!r}")
@@ -655,6 +748,9 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
         for i in range(n):
             if not math.isfinite(x[i]):
                 return k, 1, loglik
+        for i in range(n):
+            if not (P[i, i] >= 0.0 and math.isfinite(P[i, i])):
+                return k, 3, loglik
     Plast[:, :] = P
     return 0, 0, loglik
 
@@ -756,6 +852,9 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
             Pf[k] = P
         if not np.all(np.isfinite(x)):
             return k, 1, loglik
+        dP = np.diag(P)
+        if not (np.all(dP >= 0.0) and np.all(np.isfinite(dP))):
+            return k, 3, loglik
     Plast[:, :] = P
     return 0, 0, loglik
 
@@ -781,6 +880,8 @@ def rts_smoother(Xf: np.ndarray, Pf: np.ndarray, Xp: np.ndarray, Pp: np.ndarray,
 # ====================================================================================================== helpers
 def _resolve_known(flight: Flight, known: Mapping[str, float] | None) -> tuple[dict[str, float], str]:
     if known is not None:
+        if not known:
+            return {}, "no anchors (known={} given): the identifiable groups are estimated"
         return dict(known), "anchors given by the caller"
     if flight.meta.known_params:
         return dict(flight.meta.known_params), "anchors from flight.meta.known_params"
@@ -791,24 +892,83 @@ def _resolve_known(flight: Flight, known: Mapping[str, float] | None) -> tuple[d
     return {}, "no anchors: the identifiable groups are estimated"
 
 
+def _is_log(flight: Flight) -> bool:
+    """A flight whose noise levels were estimated from the data (a log), as opposed to a simulation's known noise."""
+    return bool(flight.meta.noise_estimated)
+
+
 def _channels(flight: Flight, cfg: EKFConfig) -> tuple[str, ...]:
     if cfg.channels is not None:
         return cfg.channels
     meas = set(flight.measurements.columns)
+    if _is_log(flight):
+        avail = set(flight.available_states()) | meas
+        chans = tuple(c for c in STATE_NAMES if c in avail)
+        if chans:
+            return chans
     return OUTPUT_NAMES + tuple(c for c in GYRO_CHANNELS if c in meas)
 
 
-def _meas_sigma(flight: Flight, channels: tuple[str, ...], cfg: EKFConfig) -> np.ndarray:
-    out = []
+def _floor_of(channel: str, cfg: EKFConfig) -> float:
+    j = STATE_NAMES.index(channel)
+    return (cfg.r_floor_pos, cfg.r_floor_vel, cfg.r_floor_att, cfg.r_floor_rate)[j // 3]
+
+
+def _meas_sigma(flight: Flight, channels: tuple[str, ...], cfg: EKFConfig) -> tuple[np.ndarray, list[str]]:
+    """Measurement sigma (m,) per channel and the channels whose log-estimated sigma was raised to its floor."""
+    out, floored = [], []
+    log = _is_log(flight)
     for c in channels:
-        v = cfg.meas_noise.get(c, flight.meta.noise.get(c))
-        if v is None or not (float(v) > 0 and math.isfinite(float(v))):
+        if c in cfg.meas_noise:
+            out.append(float(cfg.meas_noise[c]))
+            continue
+        v = flight.meta.noise.get(c)
+        fl = _floor_of(c, cfg) if log else 0.0
+        if (v is None or not (float(v) > 0 and math.isfinite(float(v)))) and not fl > 0:
             raise IdentificationError(
                 f"flight {flight.meta.source_file or flight.meta.mission!r}: no positive measurement noise for "
                 f"channel {c!r} (meta.noise has {dict(flight.meta.noise)}); give it in "
                 f"EKFConfig(meas_noise={{{c!r}: sigma}})")
-        out.append(float(v))
-    return np.asarray(out)
+        v = float(v) if v is not None and math.isfinite(float(v)) else 0.0
+        if v < fl:
+            floored.append(c)
+            v = fl
+        out.append(v)
+    return np.asarray(out), floored
+
+
+def _data_process_noise(flight: Flight, model: QuadModel, theta: np.ndarray, cfg: EKFConfig
+                        ) -> tuple[np.ndarray | None, dict[str, Any]]:
+    """Per-step process-noise variances (12,) from the one-step equation error of the observed states.
+
+    ``r_k = s_{k+1} - F(s_k, u_k, theta)`` over the record (``F`` the filter's own discretisation, angles
+    wrapped); the variance of state ``i`` is ``q_data_scale**2 * mean(r_i**2)`` (bias included: a systematic
+    misfit is model error too). Returns (None, info) when the flight lacks some of the 12 states.
+    """
+    avail = set(flight.available_states())
+    missing = [c for c in STATE_NAMES if c not in avail]
+    if missing:
+        return None, {"source": "fixed", "reason": f"states {missing} not in the flight"}
+    S = flight.S
+    U = flight.U
+    dt = flight.dt
+    with np.errstate(all="ignore"):
+        if cfg.discretization == "rk4":
+            Sn = model.rk4_step(S[:-1], U[:-1], theta, dt)
+        else:
+            Sn = S[:-1] + dt * model.f(0.0, S[:-1], U[:-1], theta)
+        r = S[1:] - Sn
+    for j in (6, 8):
+        r[:, j] = (r[:, j] + math.pi) % _TWO_PI - math.pi
+    ok = np.all(np.isfinite(r), axis=1)
+    if ok.sum() < 10:
+        return None, {"source": "fixed", "reason": "one-step equation error not finite"}
+    ms = np.mean(r[ok] ** 2, axis=0)
+    qd = np.maximum(cfg.q_data_scale**2 * ms, 1e-16)
+    info = {"source": "data", "one_step_rms": dict(zip(STATE_NAMES, np.sqrt(ms).tolist())),
+            "one_step_mean": dict(zip(STATE_NAMES, np.mean(r[ok], axis=0).tolist())),
+            "density": dict(zip(STATE_NAMES, np.sqrt(qd / dt).tolist()))}
+    return qd, info
 
 
 def _initial_state(Y: np.ndarray, channels: tuple[str, ...], sigma: np.ndarray, dt: float, cfg: EKFConfig
@@ -862,9 +1022,11 @@ def _nominal_groups(flight: Flight, cfg: EKFConfig, model: QuadModel) -> np.ndar
 
 
 def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFConfig, model: QuadModel
-                   ) -> tuple[np.ndarray, str, list[str]]:
-    """Initial log-parameters (p,) and where they came from."""
+                   ) -> tuple[np.ndarray, str, list[str], tuple[np.ndarray, np.ndarray | None] | None]:
+    """Initial log-parameters (p,), where they came from, warnings, and the least-squares (theta, cov) when
+    that baseline ran."""
     warnings: list[str] = []
+    lsq_out: tuple[np.ndarray, np.ndarray | None] | None = None
     given = set(prior.initial)
     if spec.physical:
         needs_base = not set(spec.names) <= given
@@ -880,6 +1042,8 @@ def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFCo
             th = np.asarray(res.theta, dtype=float)
             if th.shape == (5,) and np.all(np.isfinite(th)) and np.all(th > 0):
                 base_theta, source = th, "lsq"
+                cov = None if res.theta_cov is None else np.asarray(res.theta_cov, dtype=float)
+                lsq_out = (th.copy(), cov)
             else:
                 warnings.append("least-squares initial guess unusable (non-finite or non-positive groups); "
                                 "used the nominal guess")
@@ -929,7 +1093,7 @@ def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFCo
                     vv = hi / 2
                 warnings.append(f"initial {nme}={v:.4g} outside bounds {prior.bounds[nme]}; clipped to {vv:.4g}")
                 z[i] = math.log(vv)
-    return z, source, warnings
+    return z, source, warnings, lsq_out
 
 
 def _nis_test(nis: np.ndarray, m: int, alpha: float) -> tuple[float, tuple[float, float], bool]:
@@ -982,6 +1146,10 @@ class EKFProblem:
     initial_source: str
     known_note: str
     warnings: tuple[str, ...]
+    kind: str = "simulation"
+    lsq: tuple[np.ndarray, np.ndarray | None] | None = None
+    q_info: Mapping[str, Any] = field(default_factory=dict)
+    floored: tuple[str, ...] = ()
 
     def transition(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Numpy transition from ``t_k`` (command ``U[k]``): ``(x_next, Phi)``."""
@@ -1035,22 +1203,44 @@ def build_problem(
     warnings = check_flight(flight, channels=channels)
     model = model_for(flight, small_angle=cfg.small_angle)
     Y, _ = flight.observations(channels)
-    sigma = _meas_sigma(flight, channels, cfg)
+    sigma, floored = _meas_sigma(flight, channels, cfg)
     U = np.ascontiguousarray(flight.U)
     dt = flight.dt
-    z0, init_source, w_init = _initial_guess(flight, spec, prior, cfg, model)
+    log = _is_log(flight)
+    kind = "log" if log else "simulation"
+    z0, init_source, w_init, lsq_out = _initial_guess(flight, spec, prior, cfg, model)
     warnings += w_init
     s0, sd0 = _initial_state(Y, channels, sigma, dt, cfg)
     x0 = np.concatenate([s0, z0])
-    P0 = np.diag(np.concatenate([sd0, np.full(spec.n_par, cfg.initial_rel_std)]) ** 2)
+    pstd = np.full(spec.n_par, cfg.initial_rel_std)
+    if log and lsq_out is not None and lsq_out[1] is not None and not spec.physical:
+        # a log: the least-squares spread can exceed the default prior width; never start narrower than it
+        th_l, cov_l = lsq_out
+        rel = np.sqrt(np.clip(np.diag(cov_l), 0.0, None)) / th_l
+        rel = np.where(np.isfinite(rel), rel, 1.0)
+        pstd = np.maximum(pstd, np.minimum(rel, 1.0))
+    P0 = np.diag(np.concatenate([sd0, pstd]) ** 2)
     qs = np.array([cfg.q_pos] * 3 + [cfg.q_vel] * 3 + [cfg.q_att] * 3 + [cfg.q_rate] * 3
                   + [cfg.q_param] * spec.n_par)
+    Qd = qs**2 * dt
+    mode = cfg.process_noise if cfg.process_noise != "auto" else ("data" if log else "fixed")
+    q_info: dict[str, Any] = {"source": "fixed", "mode": mode}
+    if mode == "data":
+        qd, info = _data_process_noise(flight, model, spec.theta(z0), cfg)
+        q_info = {**info, "mode": mode}
+        if qd is not None:
+            Qd[:12] = qd
+        else:
+            Qd[:12] *= cfg.q_log_fallback**2
+            q_info["source"] = f"fixed x {cfg.q_log_fallback:g}"
+            warnings.append(f"process noise from the data impossible ({info['reason']}): used the fixed densities "
+                            f"x {cfg.q_log_fallback:g}")
     obs = np.array([STATE_NAMES.index(c) for c in channels], dtype=np.int64)
     wrap = np.array([c in _WRAP_CHANNELS for c in channels], dtype=np.bool_)
     return EKFProblem(flight=flight, config=cfg, spec=spec, prior=prior, model=model, channels=channels,
-                      sigma=sigma, Y=np.ascontiguousarray(Y), U=U, dt=dt, x0=x0, P0=P0, Qd=qs**2 * dt,
+                      sigma=sigma, Y=np.ascontiguousarray(Y), U=U, dt=dt, x0=x0, P0=P0, Qd=np.ascontiguousarray(Qd),
                       Rd=sigma**2, obs=obs, wrap=wrap, initial_source=init_source, known_note=known_note,
-                      warnings=tuple(warnings))
+                      warnings=tuple(warnings), kind=kind, lsq=lsq_out, q_info=q_info, floored=tuple(floored))
 
 
 def run_filter(pb: EKFProblem, backend: str | None = None) -> FilterOutput:
@@ -1137,7 +1327,15 @@ def fit(
         ``states``: filtered (or smoothed) states, DataFrame ``t`` + 12 states. ``diagnostics``: ``param_history``
         ({name: DataFrame t, value, std} in the quantity's unit), ``innovations`` (DataFrame t + channels),
         ``nis`` (N-1,), ``nis_mean``, ``nis_bounds``, ``nis_consistent``, ``log_likelihood``, ``steps_per_s``,
-        ``filter_s``, ``backend``, ``estimated``, ``initial_source``, ``initial_values``, ``checks``.
+        ``filter_s``, ``backend``, ``estimated``, ``initial_source``, ``initial_values``, ``checks``,
+        ``flight_kind`` ("simulation" or "log"), ``process_noise`` (source and, for "data", the one-step error
+        per state), ``process_noise_std_per_step``, ``meas_sigma``, ``meas_floored``, ``nis_test``; for logs
+        also ``lsq_cross_check`` ({group: ekf, lsq, rel_diff, sigma_units, variance_enlarged}) and
+        ``hover_check`` (hover thrust fraction, std, references, rel_diff, closest, within_tolerance) and
+        ``whiteness`` (lag-1 autocorrelation of the innovations, variance factor per group); on a log the
+        reported covariance, ``param_log_cov`` and the ``param_history`` std include those factors and the
+        cross-check term.
+        A failed (diverged) run says at which step and time, and why.
     """
     t_start = time.perf_counter()
     pb = build_problem(flight, known=known, bounds=bounds, initial=initial, config=config)
@@ -1158,12 +1356,26 @@ def fit(
         "channels": list(channels), "meas_sigma": dict(zip(channels, sigma.tolist())),
         "discretization": cfg.discretization, "filter_s": filter_s, "n_steps": N - 1,
         "steps_per_s": (N - 1) / filter_s if filter_s > 0 else float("inf"), "known_source": known_note,
+        "flight_kind": pb.kind, "process_noise": dict(pb.q_info), "meas_floored": list(pb.floored),
+        "process_noise_std_per_step": dict(zip(STATE_NAMES, np.sqrt(pb.Qd[:12]).tolist())),
     }
     if fail_code:
-        why = ("the state became non-finite" if fail_code == 1
-               else "the innovation covariance lost positive definiteness")
-        msg = (f"EKF diverged at step {fail_k} (t={t[fail_k]:.3f} s): {why}; initial guess from {init_source} "
-               f"(the EKF is sensitive to initial estimates: give a better `initial`, or raise the process noise)")
+        why = {1: "the state became non-finite",
+               2: "the innovation covariance lost positive definiteness",
+               3: "the state covariance lost positive semi-definiteness (round-off)"}.get(fail_code, "unknown")
+        kb = max(fail_k - 1, 1)
+        worst = ""
+        if kb < N:
+            zn = np.abs(Nu[kb]) / sigma
+            if np.all(np.isfinite(zn)) and zn.size:
+                j = int(np.argmax(zn))
+                worst = (f"; the last good step's largest innovation was {channels[j]} at {zn[j]:.3g} "
+                         "measurement sigma")
+        hint = ("raise the measurement-noise floors (EKFConfig.r_floor_*) or q_data_scale: on a log the model "
+                "error, not the reader's noise estimate, sets the scale" if pb.kind == "log" else
+                "give a better `initial`, or raise the process noise")
+        msg = (f"EKF diverged at step {fail_k} (t={t[fail_k]:.3f} s of {t[-1]:.3f} s): {why}{worst}; initial "
+               f"guess from {init_source} (the EKF is sensitive to initial estimates: {hint})")
         last = dict(zip(spec.names, np.exp(X[max(fail_k - 1, 0), 12:]).tolist()))
         states = pd.DataFrame(X[:fail_k, :12], columns=list(STATE_NAMES))
         states.insert(0, "t", t[:fail_k])
@@ -1181,6 +1393,12 @@ def fit(
     nis = NIS[1:]
     nis_mean, nis_bounds, nis_ok = _nis_test(nis, m, cfg.nis_alpha)
     zstd = np.sqrt(np.maximum(Pdiag[:, 12:], 0.0))
+    white: dict[str, Any] = {}
+    if pb.kind == "log" and cfg.whiteness_correction:
+        white = _whiteness(spec, channels, Nu[1:])
+        fac = np.sqrt(np.asarray(white["variance_factor"]))
+        Cz = Cz * np.outer(fac, fac)
+        zstd = zstd * fac
     hist = {}
     for i, nme in enumerate(spec.names):
         val = np.exp(X[:, 12 + i])
@@ -1209,6 +1427,13 @@ def fit(
         if not c_drf:
             reasons.append(f"{nme} still drifting over the last {cfg.conv_tail:.0%} of the record "
                            f"({drift[i]:.1f} sigma > {cfg.conv_drift_sigma:g})")
+    nis_test = "chi-square"
+    if pb.kind == "log":
+        # R and Q are estimated: the exact chi-square region (width ~1 % of m for thousands of steps) would fail
+        # any real log; a gross band around m says whether the filter tracks the data with honest Q and R
+        nis_test = f"band 1/{cfg.nis_band:g}..{cfg.nis_band:g} x channels"
+        nis_bounds = (m / cfg.nis_band, m * cfg.nis_band)
+        nis_ok = bool(nis_bounds[0] <= nis_mean <= nis_bounds[1])
     if not nis_ok:
         side = "too large: innovations exceed what P and R predict (model error, bad initial guess or Q too small)" \
             if nis_mean > nis_bounds[1] else "too small: Q or R larger than the data need"
@@ -1223,16 +1448,38 @@ def fit(
             v = float(np.exp(zf[i]))
             if not (lo <= v <= hi):
                 reasons.append(f"{nme}={v:.4g} outside its bounds {prior.bounds[nme]}")
+    cross: dict[str, Any] = {}
+    if pb.kind == "log" and pb.lsq is not None:
+        cross, extra, Cz = _cross_check_lsq(spec, zf, Cz, pb.lsq, cfg.cross_check_sigma, cfg.cross_check_rel)
+        reasons += extra
+    hover = _hover_check(flight, spec, zf, Cz, pb.model, cfg.hover_tolerance) if pb.kind == "log" else {}
+    tail_note = ""
+    if hover.get("text"):
+        tail_note = " " + hover["text"]
+        if not hover["within_tolerance"] and hover.get("references"):
+            warnings.append(f"hover thrust fraction {hover['hover_thrust']:.3f} differs from every autopilot "
+                            f"reference by more than {cfg.hover_tolerance:.0%} ({hover['text']})")
+    if pb.kind == "log":
+        tail_note += (f" Log: channels {', '.join(channels)}; R from the reader's noise estimate with floors"
+                      f"{' (raised: ' + ', '.join(pb.floored) + ')' if pb.floored else ''}; process noise "
+                      f"{pb.q_info.get('source', 'fixed')}.")
     if reasons:
         status = "not_converged"
-        message = "EKF did not converge: " + "; ".join(reasons) + f". Initial guess from {init_source}; {known_note}."
+        message = ("EKF did not converge: " + "; ".join(reasons) + f". Initial guess from {init_source}; "
+                   f"{known_note}." + tail_note)
     else:
         status = "converged"
         message = (f"EKF converged ({N - 1} steps, {cfg.discretization}, mean NIS {nis_mean:.2f} for {m} channels); "
-                   f"initial guess from {init_source}; {known_note}.")
+                   f"initial guess from {init_source}; {known_note}." + tail_note)
     diag = {**base_diag, "param_history": hist, "innovations": innov, "nis": nis, "nis_mean": nis_mean,
-            "nis_bounds": nis_bounds, "nis_consistent": nis_ok, "log_likelihood": float(loglik), "checks": checks,
-            "smoothed": store, "param_log_cov": Cz}
+            "nis_bounds": nis_bounds, "nis_consistent": nis_ok, "nis_test": nis_test,
+            "log_likelihood": float(loglik), "checks": checks, "smoothed": store, "param_log_cov": Cz}
+    if white:
+        diag["whiteness"] = white
+    if cross:
+        diag["lsq_cross_check"] = cross
+    if hover:
+        diag["hover_check"] = {k: v for k, v in hover.items() if k != "text"}
     # group-level bounds in the physical case
     if spec.physical and prior.bounds:
         th = spec.theta(zf)
@@ -1242,6 +1489,112 @@ def fit(
                 message += f" {g}={th[i]:.4g} outside its bounds {prior.bounds[g]}."
     return _assemble(flight, spec, zf, Cz, Xs[:, :12], t, known=prior.known, status=status, message=message,
                      diagnostics=diag, warnings=warnings, elapsed=time.perf_counter() - t_start, cfg=cfg_dict)
+
+
+# channels whose innovations carry each group's information (groups case), for the whiteness correction
+_GROUP_CHANNELS = {"b_over_m": ("vx", "vy", "vz", "x", "y", "z"), "db_over_Jx": ("w1", "phi"),
+                   "db_over_Jy": ("w2", "theta"), "k_over_Jz": ("w3", "psi"),
+                   "Jz_over_Jx": ("w1", "w2", "w3", "phi", "theta", "psi")}
+_RHO_MAX = 0.99
+
+
+def _whiteness(spec: AugmentedSpec, channels: tuple[str, ...], nu: np.ndarray) -> dict[str, Any]:
+    """Lag-1 autocorrelation of the innovations (K, m) per channel and the variance factor per estimated quantity.
+
+    The filter's covariance assumes white innovations; model error on a log makes them strongly correlated, so
+    each step carries less information than the filter counts. The AR(1) effective-sample-size factor
+    ``(1 + rho) / (1 - rho)`` (``rho`` clipped to [0, 0.99]) of the channels that carry a group's information
+    (rates for the torque groups, velocities for b/m; the first observed of them) multiplies that group's variance;
+    physical parameters (anchored case) get the largest factor.
+    """
+    nu = nu - np.mean(nu, axis=0)
+    rho = {}
+    for j, c in enumerate(channels):
+        a, b = nu[:-1, j], nu[1:, j]
+        den = math.sqrt(float(a @ a) * float(b @ b))
+        rho[c] = float(a @ b) / den if den > 0 else 0.0
+
+    def factor(chs: tuple[str, ...]) -> float:
+        r = [rho[c] for c in chs if c in rho]
+        if not r:
+            r = list(rho.values())
+        rr = min(max(max(r), 0.0), _RHO_MAX)
+        return (1.0 + rr) / (1.0 - rr)
+
+    if spec.physical:
+        f_all = factor(tuple(rho))
+        vf = [f_all] * spec.n_par
+    else:
+        vf = []
+        for g in spec.names:
+            chs = _GROUP_CHANNELS[g]
+            # velocities carry b/m where observed; the torque groups their rate, else the angle
+            first = tuple(c for c in chs if c in rho)
+            prim = first[:3] if g in ("b_over_m", "Jz_over_Jx") else first[:1]
+            vf.append(factor(prim))
+    return {"lag1_autocorrelation": rho, "variance_factor": vf,
+            "note": "reported parameter variances multiplied by the AR(1) effective-sample-size factor"}
+
+
+def _cross_check_lsq(spec: AugmentedSpec, z: np.ndarray, Cz: np.ndarray, lsq_out: tuple[np.ndarray, np.ndarray | None],
+                     nsig: float, rel_tol: float) -> tuple[dict[str, Any], list[str], np.ndarray]:
+    """Compare the EKF's groups with the least-squares groups on the log scale.
+
+    Returns per-group ``{ekf, lsq, rel_diff, sigma_units}``, the reasons for groups that differ by more than
+    ``nsig`` combined sigma *and* more than ``rel_tol`` relatively, and ``Cz`` with the squared log-difference
+    added to the variance of every group beyond ``nsig`` sigma (groups case only: the reported uncertainty then
+    covers the disagreement between the two methods).
+    """
+    th_l, cov_l = lsq_out
+    lg_e = spec.Lu @ z + spec.c
+    C_e = spec.Lu @ Cz @ spec.Lu.T
+    var_l = (np.diag(cov_l) / th_l**2) if cov_l is not None else np.zeros(5)
+    var_l = np.where(np.isfinite(var_l), var_l, np.inf)
+    out: dict[str, Any] = {}
+    reasons: list[str] = []
+    Cz2 = Cz.copy()
+    bad = []
+    for i, g in enumerate(GROUP_NAMES):
+        d = float(lg_e[i] - math.log(th_l[i]))
+        sd = math.sqrt(max(C_e[i, i], 0.0) + var_l[i]) if np.isfinite(var_l[i]) else math.inf
+        zs = abs(d) / sd if sd > 0 else math.inf
+        out[g] = {"ekf": float(math.exp(lg_e[i])), "lsq": float(th_l[i]), "rel_diff": math.expm1(d),
+                  "sigma_units": zs, "variance_enlarged": bool(zs > nsig and not spec.physical)}
+        if zs > nsig:
+            if abs(math.expm1(d)) > rel_tol:
+                bad.append(g)
+            if not spec.physical:
+                Cz2[i, i] += d * d
+    if bad:
+        reasons.append("EKF and least squares disagree on " + ", ".join(
+            f"{g} ({out[g]['ekf']:.4g} vs {out[g]['lsq']:.4g}, {out[g]['rel_diff']:+.0%}, "
+            f"{out[g]['sigma_units']:.1f} sigma)" for g in bad)
+            + ": the misspecified model (drag, motor lag, thrust curve, the autopilot's filtering) is seen "
+            "differently by the two methods" + ("; their uncertainty includes the difference" if not spec.physical
+                                                else ""))
+    return out, reasons, Cz2
+
+
+def _hover_check(flight: Flight, spec: AugmentedSpec, z: np.ndarray, Cz: np.ndarray, model: QuadModel,
+                 tol: float) -> dict[str, Any]:
+    """Hover thrust fraction ``g / (n b/m)`` of the estimate against the autopilot's references."""
+    lg = spec.Lu @ z + spec.c
+    bm = math.exp(lg[0])
+    rel_sd = math.sqrt(max((spec.Lu @ Cz @ spec.Lu.T)[0, 0], 0.0))
+    n = flight.meta.layout.n_rotors
+    hov = model.gravity / (n * bm)
+    refs = {k: float(v) for k, v in flight.meta.references.items()
+            if isinstance(v, (int, float)) and math.isfinite(float(v)) and float(v) > 0}
+    rel = {k: (hov - v) / v for k, v in refs.items()}
+    closest = min(rel, key=lambda k: abs(rel[k])) if rel else None
+    within = bool(closest is not None and abs(rel[closest]) <= tol)
+    if rel:
+        text = (f"Hover thrust fraction {hov:.3f} (+-{hov * rel_sd:.3f}) vs references: "
+                + ", ".join(f"{k} {refs[k]:.3f} ({rel[k]:+.0%})" for k in refs) + ".")
+    else:
+        text = f"Hover thrust fraction {hov:.3f} (+-{hov * rel_sd:.3f}); the log has no autopilot reference."
+    return {"hover_thrust": hov, "std": hov * rel_sd, "references": refs, "rel_diff": rel, "closest": closest,
+            "within_tolerance": within, "tolerance": tol, "text": text}
 
 
 def _assemble(flight: Flight, spec: AugmentedSpec, z: np.ndarray, Cz: np.ndarray | None, S: np.ndarray,
