@@ -30,13 +30,13 @@ import importlib.util  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.control import PAPER, Controller  # noqa: E402
 from quadflow.params import PLUS_PAPER, TABLE1  # noqa: E402
 from quadflow.sources.cosim import PythonPlant, fly  # noqa: E402
@@ -130,12 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     res["machine"]["loadavg_after"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     res["note"] = ("shared machine (2 cores, several engineers running tests): numbers are lower bounds; "
                    "fly() timings include building the reference, the Flight and its validation")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".cosim.", suffix=".json.tmp", dir=args.out.parent)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(res, fh, indent=2)
-        fh.write("\n")
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, json.dumps(res, indent=2) + "\n")
     print(f"controller.command: {res['controller']['us_per_call']:.2f} us/call")
     for key in ("null_plant", "python_plant", "fmu_plant_1_substep", "fmu_plant_default_1ms_substeps"):
         r = res.get(key)

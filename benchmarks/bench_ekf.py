@@ -35,7 +35,6 @@ import datetime  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -44,6 +43,7 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.identify import ekf  # noqa: E402
 from quadflow.identify.ekf import EKFConfig  # noqa: E402
 from quadflow.params import PLUS_PAPER, PX4_QUAD_X, TABLE1, QuadParams  # noqa: E402
@@ -142,18 +142,6 @@ def filterpy_run(pb: ekf.EKFProblem):
         f.update(pb.Y[k][:, None], HJacobian=hj, Hx=hx, residual=resid)
         X[k] = f.x[:, 0]
     return X, f.P, time.perf_counter() - t0
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -296,8 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     print("speed", {k: (round(v, 1) if isinstance(v, float) else v) for k, v in speed.items()}, flush=True)
     out["total_s"] = time.perf_counter() - t_all
 
-    _write_atomic(a.out, json.dumps(out, indent=1, default=float))
-    _write_atomic(a.out.with_suffix(".md"), _markdown(out))
+    atomic_write_text(a.out, json.dumps(out, indent=1, default=float))
+    atomic_write_text(a.out.with_suffix(".md"), _markdown(out))
     print(f"wrote {a.out} and {a.out.with_suffix('.md')} in {out['total_s']:.0f} s")
     return 0
 

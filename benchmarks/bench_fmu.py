@@ -26,6 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.model import QuadModel  # noqa: E402
 from quadflow.params import PX4_QUAD_X, TABLE1  # noqa: E402
 from quadflow.sources.fmu import FmuPlant, build_fmu  # noqa: E402
@@ -136,17 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         "numpy_model_step_for_context": numpy_runs,
         "closed_loop_fly": closed_loop,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{args.out.name}.", suffix=".tmp", dir=args.out.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(result, fh, indent=2)
-            fh.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, args.out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     return 0
 

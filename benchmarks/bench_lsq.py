@@ -6,8 +6,9 @@ co-simulation default), no anchors. For every seed: relative error of each group
 deviation, the z-score (error / reported std). Summary: mean and RMS relative error, RMS z-score and 2-sigma
 coverage per group, the noiseless error, and the fit time (median, with and without the free-run simulation).
 
-Run: ``python benchmarks/bench_lsq.py [--seeds 10] [--seed0 0] [--out benchmarks/results/lsq.json]``. The LSQ
-window defaults were chosen on seeds 0-19; ``--seed0 100`` gives an out-of-sample check.
+Run: ``python benchmarks/bench_lsq.py [--seeds 10] [--seed0 100] [--out benchmarks/results/lsq.json]``. The LSQ
+window defaults were chosen on seeds 0-19; the default ``--seed0 100`` is an out-of-sample check
+(``--seed0 0`` reproduces the tuning seeds).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,28 +26,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.identify import lsq  # noqa: E402
 from quadflow.metrics import free_run_prediction  # noqa: E402
 from quadflow.model import OUTPUT_NAMES, QuadModel  # noqa: E402
 from quadflow.params import GROUP_NAMES, TABLE1  # noqa: E402
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--seed0", type=int, default=0, help="first noise seed (the defaults were tuned on 0-19)")
+    ap.add_argument("--seed0", type=int, default=100,
+                    help="first noise seed (default 100: out of sample; the defaults were tuned on 0-19)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "lsq.json")
     args = ap.parse_args(argv)
     try:
@@ -103,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                     "note": "shared 2-core machine with other engineers' jobs running: timings are pessimistic"},
         "per_seed": per_seed,
     }
-    _write_atomic(args.out, json.dumps(doc, indent=2))
+    atomic_write_text(args.out, json.dumps(doc, indent=2))
     for g in GROUP_NAMES:
         s = summary[g]
         print(f"{g:12s} rms {s['rms_rel_error_pct']:.3f}%  mean {s['mean_rel_error_pct']:+.3f}%  "

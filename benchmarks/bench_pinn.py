@@ -47,6 +47,15 @@ TARGET_GROUPS = {"b_over_m": 0.001, "db_over_Jx": 0.01, "db_over_Jy": 0.01, "k_o
 TARGET_PARAMS = {"Jx": 0.01, "Jy": 0.01, "Jz": 0.01, "k": 0.01, "b": 0.001}
 TARGET_MAE = {"position_m": 0.004, "angle_rad": 0.001}
 KNOWN = {"m": TABLE1.m, "d": TABLE1.d}
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "pointwise residual (collocation, autograd)": {"residual": "pointwise"},
+    "no continuity terms": {"continuity": 0.0},
+    "no scaling of time and outputs": {"scale": False},
+    "windows of 1 s": {"window": 1.0},
+    "Xavier-scale first layer (0.35)": {"first_scale": 0.35},
+    "no equation-error steps on the groups in the ramp": {"theta_iters": 0},
+    "nominal initial guess instead of least squares": {"init": "nominal"},
+}
 
 
 def random_vehicle(rng: np.random.Generator) -> QuadParams:
@@ -84,6 +93,8 @@ def _summary(res: Any, flight: Any) -> dict[str, Any]:
         "mae_per_state": dict(zip(flight.states.columns, mae.tolist())),
         "final_losses": res.diagnostics.get("final_losses"), "timing_s": res.diagnostics.get("timing_s"),
         "init_source": res.diagnostics.get("init_source"), "device": res.diagnostics.get("device"),
+        "rel_std_free_segments": {k: dict(zip(GROUP_NAMES, (np.asarray(v) / tg).tolist()))
+                                  for k, v in (res.diagnostics.get("theta_std_free_segments") or {}).items()},
     }
 
 
@@ -133,6 +144,10 @@ def _verdict(agg: dict[str, Any], factor: float = 1.0, with_params: bool = False
     return out
 
 
+def _pct(row: dict[str, Any]) -> str:
+    return str(np.round(100 * np.array(list(row["rel_error"].values())), 3))
+
+
 def _write_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -158,6 +173,7 @@ def markdown(report: dict[str, Any]) -> str:
              f"Scenario: {report['scenario']}", ""]
     for key, title in (("ours_told_nothing", "Ours (default config), told nothing"),
                        ("ours_known_m_d", "Ours, m and d known"),
+                       ("ours_30pct_off", "Ours, told nothing, initial guess 30 % off (+30/-30/+30/-30/+30)"),
                        ("paper_told_nothing", "Paper configuration (4x80 tanh over the record, 2nd-order residual)"),
                        ("random_vehicles", "Random plausible quadrotors (ours, told nothing; targets x2)")):
         agg = report["aggregate"].get(key)
@@ -183,6 +199,15 @@ def markdown(report: dict[str, Any]) -> str:
         if key in report.get("verdict", {}):
             ok = report["verdict"][key]
             lines += ["- targets met: " + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in ok.items()), ""]
+    if report.get("ablations"):
+        lines += ["## Ablations (seed 0, one change to the default at a time)", "",
+                  "| change | " + " | ".join(GROUP_NAMES) + " | pos MAE [m] | angle MAE [rad] | time [s] |",
+                  "|---|" + "---|" * (len(GROUP_NAMES) + 3)]
+        for label, r in report["ablations"].items():
+            errs = " | ".join(f"{100 * r['rel_error'][g]:+.2f} %" for g in GROUP_NAMES)
+            lines.append(f"| {label} | {errs} | {r['mae_position_m']:.4f} | {r['mae_angle_rad']:.5f} | "
+                         f"{r['elapsed_s']:.1f} |")
+        lines.append("")
     return "\n".join(lines) + "\n"
 
 
@@ -191,6 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=10, help="noise seeds of the paper scenario (default 10)")
     ap.add_argument("--paper-seeds", type=int, default=3, help="seeds also fitted with PINNConfig.paper()")
     ap.add_argument("--vehicles", type=int, default=5, help="random quadrotors (default 5)")
+    ap.add_argument("--offstart", type=int, default=1,
+                    help="seeds also fitted from an initial guess 30 %% off the truth (default 1)")
+    ap.add_argument("--ablations", action="store_true",
+                    help="also fit seed 0 with one choice of the default changed at a time")
     ap.add_argument("--no-known", action="store_true", help="skip the m, d known fits")
     ap.add_argument("--load-note", default="", help="free text on the machine load, recorded in the results")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "pinn.json")
@@ -198,24 +227,38 @@ def main(argv: list[str] | None = None) -> int:
     if a.seeds < 0 or a.paper_seeds < 0 or a.vehicles < 0:
         ap.error("counts must be >= 0")
     cfg = PINNConfig()
-    runs: dict[str, list[dict[str, Any]]] = {"ours_told_nothing": [], "ours_known_m_d": [], "paper_told_nothing": [],
-                                             "random_vehicles": []}
+    runs: dict[str, list[dict[str, Any]]] = {"ours_told_nothing": [], "ours_known_m_d": [], "ours_30pct_off": [],
+                                             "paper_told_nothing": [], "random_vehicles": []}
     t0 = time.time()
     load0 = os.getloadavg()
     for s in range(a.seeds):
         fl = cosim.fly(mission="paper", seed=s)
         r = pinn.fit(fl, config=cfg)
         runs["ours_told_nothing"].append({"seed": s, **_summary(r, fl)})
-        print(f"seed {s} ours: {np.round(100 * np.array(list(runs['ours_told_nothing'][-1]['rel_error'].values())), 3)}"
+        print(f"seed {s} ours: {_pct(runs['ours_told_nothing'][-1])}"
               f" % in {r.elapsed_s:.1f} s ({r.status})", flush=True)
         if not a.no_known:
             rk = pinn.fit(fl, known=KNOWN, config=cfg)
             runs["ours_known_m_d"].append({"seed": s, **_summary(rk, fl)})
+        if s < a.offstart:
+            off = dict(zip(GROUP_NAMES, (TABLE1.groups() * np.array([1.3, 0.7, 1.3, 0.7, 1.3])).tolist()))
+            ro = pinn.fit(fl, initial=off, config=cfg)
+            runs["ours_30pct_off"].append({"seed": s, **_summary(ro, fl)})
+            print(f"seed {s} 30% off: {_pct(runs['ours_30pct_off'][-1])}"
+                  f" % in {ro.elapsed_s:.1f} s ({ro.status})", flush=True)
         if s < a.paper_seeds:
             rp = pinn.fit(fl, config=PINNConfig.paper())
             runs["paper_told_nothing"].append({"seed": s, **_summary(rp, fl)})
-            print(f"seed {s} paper: {np.round(100 * np.array(list(runs['paper_told_nothing'][-1]['rel_error'].values())), 2)}"
+            print(f"seed {s} paper: {_pct(runs['paper_told_nothing'][-1])}"
                   f" % in {rp.elapsed_s:.1f} s ({rp.status})", flush=True)
+    ablations = {}
+    if a.ablations:
+        fl = cosim.fly(mission="paper", seed=0)
+        for label, changes in ABLATIONS.items():
+            r = pinn.fit(fl, config=cfg.with_(**changes))
+            ablations[label] = {"changes": changes, **_summary(r, fl)}
+            print(f"ablation {label}: {_pct(ablations[label])}"
+                  f" % in {r.elapsed_s:.1f} s ({r.status})", flush=True)
     rng = np.random.default_rng(2024)
     for v in range(a.vehicles):
         params = random_vehicle(rng)
@@ -226,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         r = pinn.fit(fl, config=cfg)
         runs["random_vehicles"].append({"vehicle": params.as_dict(), **_summary(r, fl)})
-        print(f"vehicle {v} {params}: {np.round(100 * np.array(list(runs['random_vehicles'][-1]['rel_error'].values())), 3)}"
+        print(f"vehicle {v} {params}: {_pct(runs['random_vehicles'][-1])}"
               f" % in {r.elapsed_s:.1f} s ({r.status})", flush=True)
     load1 = os.getloadavg()
     flown = {k: [r for r in v if "rel_error" in r] for k, v in runs.items()}
@@ -236,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         verdict["ours_told_nothing"] = _verdict(agg["ours_told_nothing"])
     if agg["ours_known_m_d"]:
         verdict["ours_known_m_d"] = _verdict(agg["ours_known_m_d"], with_params=True)
+    if agg["ours_30pct_off"]:
+        verdict["ours_30pct_off"] = _verdict(agg["ours_30pct_off"])
     if agg["paper_told_nothing"]:
         verdict["paper_told_nothing"] = _verdict(agg["paper_told_nothing"])
     if agg["random_vehicles"]:
@@ -249,13 +294,14 @@ def main(argv: list[str] | None = None) -> int:
                    f"{platform.python_version()}",
         "torch": torch.__version__, "torch_threads": cfg.num_threads, "load_note": note,
         "wall_s": time.time() - t0,
-        "args": {"seeds": a.seeds, "paper_seeds": a.paper_seeds, "vehicles": a.vehicles, "known": not a.no_known},
+        "args": {"seeds": a.seeds, "paper_seeds": a.paper_seeds, "vehicles": a.vehicles, "offstart": a.offstart,
+                 "known": not a.no_known},
         "scenario": "Table-1 truth, cosim.fly(mission='paper'), 15 s at 100 Hz, measured x y z phi theta psi with "
                     "sigma 0.05 m / 0.01 rad, noise seed = run seed; random vehicles on seeds 100+",
         "config_ours": cfg.to_dict(), "config_paper": PINNConfig.paper().to_dict(),
         "targets": {"groups": TARGET_GROUPS, "params_with_m_d": TARGET_PARAMS, "mae": TARGET_MAE,
                     "random_vehicles": "twice the tolerance"},
-        "aggregate": agg, "verdict": verdict, "runs": runs,
+        "aggregate": agg, "verdict": verdict, "ablations": ablations, "runs": runs,
     }
     _write_atomic(a.out, json.dumps(report, indent=1, default=float) + "\n")
     _write_atomic(a.out.with_suffix(".md"), markdown(report))

@@ -20,6 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.errors import QuadflowError  # noqa: E402
 from quadflow.identify import fit  # noqa: E402
 from quadflow.params import GROUP_NAMES  # noqa: E402
@@ -87,10 +88,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{path.name} seg {i + 1}: {m} {r.status} hover {row['methods'][m]['hover_thrust']} "
                       f"refs {f.meta.references}", flush=True)
             rows.append(row)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "real_logs", "methods": methods, "rows": rows}, indent=2,
-                              default=lambda o: None))
+    doc = {"benchmark": "real_logs", "methods": methods, "rows": rows}
+    out = atomic_write_text(args.out, json.dumps(doc, indent=2, default=lambda o: None))
     print(f"written {out}")
     return 0
 

@@ -39,8 +39,36 @@ def _methods(text: str) -> list[str]:
     ms = [m.strip() for m in text.split(",") if m.strip()]
     bad = [m for m in ms if m not in METHODS]
     if bad or not ms:
-        raise ConfigError(f"--methods: unknown method(s) {bad or text!r}; choose from {list(METHODS)}")
+        raise argparse.ArgumentTypeError(f"unknown method(s) {bad or text!r}; choose from {list(METHODS)}")
     return ms
+
+
+def _known(text: str) -> dict[str, float]:
+    from .identify.base import Prior
+
+    try:
+        return dict(Prior.build(_kv_floats(text, "--known"), None, None).known)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _noise(text: str) -> dict[str, float]:
+    try:
+        return _kv_floats(text, "--noise")
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _fraction(lo: float, hi: float) -> Any:
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (lo <= v <= hi):
+            raise argparse.ArgumentTypeError(f"must be within [{lo}, {hi}], got {v}")
+        return v
+    return parse
 
 
 def _pinn_config(args: argparse.Namespace) -> Any:
@@ -62,7 +90,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .params import TABLE1, get_layout
     from .sources.cosim import DEFAULT_NOISE, fly
 
-    noise = dict(DEFAULT_NOISE) if args.noise is None else _kv_floats(args.noise, "--noise")
+    noise = dict(DEFAULT_NOISE) if args.noise is None else args.noise
     params = TABLE1 if not args.params else TABLE1.replace(**_kv_floats(args.params, "--params"))
     layout = get_layout(args.layout)
     kw = dict(params=params, layout=layout, dt=args.dt, duration=args.duration, noise=noise, seed=args.seed)
@@ -97,55 +125,43 @@ def cmd_info(args: argparse.Namespace) -> int:
 def cmd_ingest(args: argparse.Namespace) -> int:
     from .sources.logs import ingest
 
-    paths = ingest(args.log, args.output, **({"rate": args.rate} if args.rate else {}))
+    paths = ingest(args.log, args.output, **({"rate": args.rate} if args.rate is not None else {}))
     for p in paths:
         print(p)
-    if not paths:
-        print(f"{args.log}: no airborne segment found", file=sys.stderr)
-        return EXIT_FAILED
     return EXIT_OK
 
 
 def _identify_and_write(flights: list[Any], args: argparse.Namespace, out_root: Path | None) -> int:
-    from .pipeline import identify_flight, mission_text, write_mission
+    from .pipeline import identify_and_report, mission_text
 
-    known = _kv_floats(args.known, "--known") if args.known else None
     configs = {}
     pc = _pinn_config(args)
     if pc is not None:
         configs["pinn"] = pc
+    done = identify_and_report(flights, out_root, figures=not args.no_figures, methods=args.methods,
+                               known=args.known or None, configs=configs, convention=args.convention,
+                               holdout=args.holdout)
     failed = 0
-    summaries = []
-    for i, flight in enumerate(flights):
-        rep = identify_flight(flight, methods=_methods(args.methods), known=known, configs=configs,
-                              convention=args.convention, holdout=args.holdout)
+    for rep, where in done:
         print(mission_text(rep))
         if rep.failures or not rep.results:
             failed += 1
-        if out_root is not None:
-            sub = out_root if len(flights) == 1 else out_root / f"segment{i + 1}"
-            d = write_mission(rep, sub, figures=not args.no_figures)
-            print(f"report written to {d}")
-            summaries.append(str(d / "report.json"))
-    if args.json and summaries:
-        print(json.dumps({"reports": summaries}))
+        if where is not None:
+            print(f"report written to {where}")
+    if args.json:
+        print(json.dumps({"reports": [str(w / "report.json") for _, w in done if w is not None]}))
     return EXIT_FAILED if failed else EXIT_OK
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
     from .pipeline import load_source
 
-    _methods(args.methods)  # validate the options before any work
-    if args.known:
-        from .identify.base import Prior
-
-        Prior.build(_kv_floats(args.known, "--known"), None, None)
-    if args.source is None and args.mission is None:
-        raise ConfigError("identify: give a SOURCE (Flight file or log) or --mission NAME for a co-simulation run")
+    if (args.source is None) == (args.mission is None):
+        print("quadflow identify: error: give either a SOURCE (Flight file or log) or --mission NAME",
+              file=sys.stderr)
+        return EXIT_USAGE
     if args.source is not None:
         flights = load_source(args.source)
-        if not flights:
-            raise ConfigError(f"{args.source}: no airborne segment to identify")
     else:
         from .sources.cosim import fly
 
@@ -170,15 +186,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- parser
 def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | None) -> None:
-    p.add_argument("--methods", default="lsq,ekf,pinn", help="comma-separated methods (lsq, ekf, pinn)")
-    p.add_argument("--known", default="", help="known parameters, e.g. m=0.65,d=0.165 (default: each method's "
+    p.add_argument("--methods", type=_methods, default="lsq,ekf,pinn",
+                   help="comma-separated methods (lsq, ekf, pinn)")
+    p.add_argument("--known", type=_known, default={}, help="known parameters, e.g. m=0.65,d=0.165 (default: each method's "
                    "own: the EKF takes m and d from a simulation's truth, as in the paper; the PINN is told nothing)")
-    p.add_argument("--gamma", type=float, default=None, help="PINN physics weight in [0, 1]")
+    p.add_argument("--gamma", type=_fraction(0.0, 1.0), default=None, help="PINN physics weight in [0, 1]")
     p.add_argument("--budget", choices=("test", "small", "default", "long"), default=None,
                    help="PINN training budget preset")
     p.add_argument("--convention", choices=("integral", "paper"), default="integral",
                    help="index convention: true integrals (default) or the paper's sums over samples")
-    p.add_argument("--holdout", type=float, default=0.2,
+    p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
                    help="fraction of the flight held out for the free-run prediction (0..0.5, default 0.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the co-simulation measurement noise")
     p.add_argument("-o", "--output", default=default_output, help="report directory")
@@ -206,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mapping", default=None, help="variable-name mapping JSON for another quadrotor FMU")
     p.add_argument("--layout", default="plus", help="rotor layout preset (plus, px4_quad_x, ardupilot_quad_x, ...)")
     p.add_argument("--params", default="", help="override Table 1 parameters, e.g. m=1.2,b=8")
-    p.add_argument("--noise", default=None, help="noise sigma per channel, e.g. x=0.05,phi=0.01 (default: paper)")
+    p.add_argument("--noise", type=_noise, default=None, help="noise sigma per channel, e.g. x=0.05,phi=0.01 (default: paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dt", type=float, default=0.01, help="communication step [s]")
     p.add_argument("--duration", type=float, default=None, help="flight length [s] (default: the mission's)")
@@ -244,6 +261,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except QuadflowError as e:
         print(f"quadflow {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as e:  # a file system problem outside quadflow's own writers
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"quadflow {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

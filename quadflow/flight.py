@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ._atomic import atomic_write
 from .errors import ConfigError, FlightError
 from .model import INPUT_NAMES, OUTPUT_NAMES, STATE_NAMES, STATE_UNITS
 from .params import PARAM_NAMES, PLUS_PAPER, QuadParams, RotorLayout, check_names
@@ -180,10 +180,18 @@ class Flight:
         self._states = _frame(states, STATE_NAMES, n, "states", allow_missing=True)
         if measurements is None:
             meas = pd.DataFrame(index=range(n))
-        elif isinstance(measurements, pd.DataFrame):
-            meas = measurements.reset_index(drop=True).astype(np.float64)
         else:
-            meas = pd.DataFrame({k: np.asarray(v, dtype=np.float64) for k, v in measurements.items()})
+            items = measurements.items()
+            cols = {}
+            for k, v in items:
+                try:
+                    arr = np.asarray(v, dtype=np.float64).reshape(-1)
+                except (TypeError, ValueError):
+                    raise FlightError(f"measurement column {k!r} is not numeric") from None
+                if arr.shape[0] != n:
+                    raise FlightError(f"measurement column {k!r} has {arr.shape[0]} rows but t has {n} samples")
+                cols[str(k)] = arr
+            meas = pd.DataFrame(cols, index=range(n))
         self._meas = meas
         units = {**{c: "1" for c in INPUT_NAMES}, **STATE_UNITS}
         if meta.input_kind == "rotor_speed":
@@ -363,19 +371,7 @@ class Flight:
             "measurements": self._meas.to_numpy(dtype=np.float64).reshape(self.n, len(self._meas.columns)),
             "header": np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8),
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Flight:

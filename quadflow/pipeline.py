@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ from typing import Any
 
 import pandas as pd
 
+from ._atomic import commit_directory, staged_directory
 from .errors import ConfigError, QuadflowError
 from .flight import Flight
 from .identify import METHODS
@@ -149,7 +149,6 @@ def identify_flight(
     failures: dict[str, str] = {}
     indices: dict[str, pd.DataFrame] = {}
     free: dict[str, FreeRunResult] = {}
-    model = model_for(flight)
     for method in methods:
         try:
             r = fit_method(train, method, known=known, config=configs.get(method))
@@ -166,6 +165,7 @@ def identify_flight(
             except QuadflowError as e:
                 failures[f"{method} indices"] = str(e)
         if r.theta is not None and r.status != "failed":
+            model = model_for(flight, small_angle=bool(r.config.get("small_angle", False)))
             try:
                 free[method] = free_run_prediction(model, flight, r.theta, t_split=t_split, horizon_s=horizon_s,
                                                    convention=convention, label=method)
@@ -214,7 +214,10 @@ def mission_text(report: MissionReport, *, style: str = "text") -> str:
 
 def reference_comparison(report: MissionReport) -> list[str]:
     """Lines comparing each method's identified hover thrust with the autopilot's references in the flight."""
-    refs = {k: v for k, v in report.flight.meta.references.items() if isinstance(v, (int, float))}
+    if report.flight.meta.thrust_curve.get("u_mode", "sqrt_thrust") == "pwm":
+        return ["  (commands are PWM fractions, not sqrt(thrust): hover thrust not comparable with the autopilot's)"]
+    refs = {k: float(v) for k, v in report.flight.meta.references.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and float(v) > 0}
     lines = []
     for method, r in report.results.items():
         e = r.derived.get("hover_thrust")
@@ -237,8 +240,7 @@ def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, fig
     from .report import write_json
 
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    stage = staged_directory(out)
     try:
         meta = {"mission": report.name, "source_file": report.flight.meta.source_file,
                 "source_kind": report.flight.meta.source_kind, "duration_s": report.flight.duration,
@@ -257,17 +259,36 @@ def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, fig
             from .viz import mission_figures
 
             mission_figures(report.train, report.results, stage / "figures")
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(stage, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(stage, out)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(stage, ignore_errors=True)
+        if isinstance(e, OSError):
+            raise QuadflowError(f"{out}: cannot write the report ({e.strerror or e})") from None
         raise
-    return out
+    return commit_directory(stage, out)
+
+
+def identify_and_report(
+    flights: Sequence[Flight],
+    out_root: str | os.PathLike[str] | None,
+    *,
+    figures: bool = True,
+    **identify_options: Any,
+) -> list[tuple[MissionReport, Path | None]]:
+    """Identify each flight (e.g. each airborne segment of a log) and write its report.
+
+    One report directory per flight: ``out_root`` itself for a single flight, ``out_root/segment<N>`` for
+    several; None writes nothing. A flight whose identification fails in every method still gets its report
+    (with the failures); ``identify_options`` go to :func:`identify_flight`.
+    """
+    done = []
+    for i, flight in enumerate(flights):
+        rep = identify_flight(flight, **identify_options)
+        where = None
+        if out_root is not None:
+            root = Path(out_root)
+            where = write_mission(rep, root if len(flights) == 1 else root / f"segment{i + 1}", figures=figures)
+        done.append((rep, where))
+    return done
 
 
 def fly_paper_mission_on_fmu(*, seed: int = 0, fmu_path: str | os.PathLike[str] | None = None) -> Flight:
@@ -286,9 +307,12 @@ def run_demo(out_dir: str | os.PathLike[str] = "quadflow-demo", *, methods: Sequ
     """The main job: build quadflow's FMU, fly the paper mission on it in closed loop, identify with each
     method, and write the mission report into ``out_dir``."""
     flight = fly_paper_mission_on_fmu(seed=seed)
-    report = identify_flight(flight, methods=methods, configs=configs, convention=convention, holdout=holdout)
-    return report, write_mission(report, out_dir, figures=figures)
+    ((report, where),) = identify_and_report([flight], out_dir, figures=figures, methods=methods, configs=configs,
+                                             convention=convention, holdout=holdout)
+    assert where is not None
+    return report, where
 
 
-__all__ = ["DEFAULT_METHODS", "MissionReport", "reference_comparison", "fly_paper_mission_on_fmu", "identify_flight",
+__all__ = ["DEFAULT_METHODS", "MissionReport", "fly_paper_mission_on_fmu", "identify_and_report", "identify_flight",
+           "reference_comparison",
            "load_source", "mission_text", "run_demo", "write_mission"]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ._atomic import atomic_write_text
 from .errors import ConfigError
 from .identify.base import Estimate, IdentificationResult
 from .metrics import INDEX_NAMES
@@ -373,16 +373,5 @@ def to_json(*, results: IdentificationResult | Sequence[IdentificationResult] | 
 
 
 def write_json(path: str | os.PathLike[str], **kwargs: Any) -> Path:
-    """Write :func:`to_json` (same keyword arguments) to ``path`` atomically (temp file + os.replace)."""
-    path = Path(path)
-    text = to_json(**kwargs)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write :func:`to_json` (same keyword arguments) to ``path`` atomically (:func:`quadflow._atomic.atomic_write_text`)."""
+    return atomic_write_text(path, to_json(**kwargs))

@@ -19,13 +19,25 @@ from .model import OUTPUT_NAMES, STATE_UNITS
 _LABELS = {"x": "x", "y": "y", "z": "z", "phi": "roll φ", "theta": "pitch θ", "psi": "yaw ψ"}
 
 
-def _mpl() -> Any:
-    import matplotlib
+def _figure(figsize: tuple[float, float], nrows: int = 1, sharex: bool = False) -> tuple[Any, Any]:
+    """A matplotlib Figure with an Agg canvas, outside pyplot: no global backend or figure registry touched."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, 1, sharex=sharex)
+    return fig, axes
 
-    return plt
+
+def _save(fig: Any, path: Path) -> Path:
+    import io
+
+    from ._atomic import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def reference_of(flight: Flight, name: str) -> tuple[np.ndarray, str]:
@@ -44,8 +56,7 @@ def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], nam
     ``axes``: two matplotlib axes (trajectory, error), created when None.
     """
     if axes is None:
-        plt = _mpl()
-        _, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+        _, axes = _figure((7, 5), 2, sharex=True)
     ref, kind = reference_of(flight, name)
     t = flight.t
     ax0, ax1 = axes
@@ -71,8 +82,7 @@ def plot_param_history(result: IdentificationResult, ax: Any = None) -> Any:
     """EKF parameter trajectories with their +-1 sigma band, relative to the final estimate (or the truth)."""
     hist = result.diagnostics.get("param_history")
     if ax is None:
-        plt = _mpl()
-        _, ax = plt.subplots(figsize=(7, 4))
+        _, ax = _figure((7, 4))
     if hist is None:
         ax.text(0.5, 0.5, "no parameter history", ha="center", transform=ax.transAxes)
         return ax
@@ -97,8 +107,7 @@ def plot_loss_history(result: IdentificationResult, ax: Any = None) -> Any:
     """PINN (or any method with ``diagnostics['loss_history']``) loss curves on a log scale."""
     hist = result.diagnostics.get("loss_history")
     if ax is None:
-        plt = _mpl()
-        _, ax = plt.subplots(figsize=(7, 4))
+        _, ax = _figure((7, 4))
     if hist is None:
         ax.text(0.5, 0.5, "no loss history", ha="center", transform=ax.transAxes)
         return ax
@@ -116,36 +125,23 @@ def plot_loss_history(result: IdentificationResult, ax: Any = None) -> Any:
 def mission_figures(flight: Flight, results: Mapping[str, IdentificationResult], out_dir: str | Path,
                     outputs: Sequence[str] = OUTPUT_NAMES) -> list[Path]:
     """Write the paper's Figures 3-8 (one PNG per output) and the diagnostics figures into ``out_dir``."""
-    plt = _mpl()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for i, name in enumerate(outputs):
-        fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+        fig, axes = _figure((7, 5), 2, sharex=True)
         plot_output(flight, results, name, axes)
         fig.suptitle(f"Figure {3 + i}: {_LABELS.get(name, name)} and its error")
         fig.tight_layout()
-        p = out / f"fig{3 + i}_{name}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(_save(fig, out / f"fig{3 + i}_{name}.png"))
     for method, r in results.items():
-        if "param_history" in r.diagnostics:
-            fig, ax = plt.subplots(figsize=(7, 4))
-            plot_param_history(r, ax)
-            ax.set_title(f"{method.upper()} parameter estimates ±1σ")
-            fig.tight_layout()
-            p = out / f"{method}_param_history.png"
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            paths.append(p)
-        if "loss_history" in r.diagnostics:
-            fig, ax = plt.subplots(figsize=(7, 4))
-            plot_loss_history(r, ax)
-            ax.set_title(f"{method.upper()} training loss")
-            fig.tight_layout()
-            p = out / f"{method}_loss.png"
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            paths.append(p)
+        for key, draw, title, suffix in (("param_history", plot_param_history, "parameter estimates ±1σ",
+                                          "param_history"),
+                                         ("loss_history", plot_loss_history, "training loss", "loss")):
+            if key in r.diagnostics:
+                fig, ax = _figure((7, 4))
+                draw(r, ax)
+                ax.set_title(f"{method.upper()} {title}")
+                fig.tight_layout()
+                paths.append(_save(fig, out / f"{method}_{suffix}.png"))
     return paths

@@ -72,14 +72,23 @@ def test_bad_inputs_give_clear_errors(tmp_path, capsys):
     junk.write_bytes(b"\x00" * 100)
     assert main(["identify", str(junk), "--methods", "lsq"]) == 1
     assert "junk.bin" in capsys.readouterr().err
-    assert main(["identify", str(junk), "--methods", "magic"]) == 1
-    assert "magic" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # usage errors exit 2 before any work
+        main(["identify", str(junk), "--methods", "magic"])
+    assert e.value.code == 2 and "magic" in capsys.readouterr().err
     assert main(["simulate", "--plant", "python", "--mission", "loop-the-loop", "-o", str(tmp_path / "x.npz")]) == 1
     assert "loop-the-loop" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
     assert main(["simulate", "--plant", "python", "--dt", "0", "-o", str(tmp_path / "y.npz")]) == 1
     assert not (tmp_path / "y.npz").exists()
-    assert main(["identify", str(junk), "--known", "mass=1"]) == 1
+    for bad, word in ((["--known", "mass=1"], "mass"), (["--holdout", "0.9"], "0.5"), (["--gamma", "2"], "[0.0, 1.0]")):
+        with pytest.raises(SystemExit) as e:
+            main(["identify", str(junk), *bad])
+        assert e.value.code == 2 and word in capsys.readouterr().err
+    assert main(["identify"]) == 2
+    blocker = tmp_path / "blocker"
+    blocker.write_text("")
+    assert main(["simulate", "--plant", "python", "--duration", "1", "-o", str(blocker / "x.npz")]) == 1
+    assert "cannot write" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         main(["frobnicate"])
     assert e.value.code == 2

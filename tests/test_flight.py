@@ -166,3 +166,20 @@ def test_load_rejects_tampered_header(tmp_path):
     np.savez(bad, **arrays)
     with pytest.raises(FlightError, match="colour"):
         Flight.load(bad)
+
+
+def test_measurement_columns_must_match_time_base():
+    f = make_flight()
+    with pytest.raises(FlightError, match="'x' has 150 rows"):
+        Flight(f.t, f.inputs, f.states, {"x": np.zeros(150)})
+    with pytest.raises(FlightError, match="'x' is not numeric"):
+        Flight(f.t, f.inputs, f.states, {"x": ["a"] * 200})
+
+
+def test_save_to_unwritable_place_is_a_clear_error(tmp_path):
+    from quadflow.errors import QuadflowError
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(QuadflowError, match="cannot write"):
+        make_flight().save(blocker / "sub" / "a.npz")

@@ -88,3 +88,31 @@ def test_prior_validation():
         Prior.build({"d": -0.1}, None, None)
     p = Prior.build({"m": 0.65}, {"b_over_m": (1.0, 10.0)}, {"b_over_m": 5.0})
     assert p.known == {"m": 0.65}
+
+
+def test_no_uncertainty_is_never_labelled_identified():
+    th = TABLE1.groups()
+    r = make_result("x", _flight(), th, None, np.zeros((50, 12)), known={}, status="converged", message="")
+    assert r.groups["b_over_m"].status == "no uncertainty" and r.groups["b_over_m"].value is not None
+    assert r.groups["Jz_over_Jx"].value is None  # weak by nature: withheld without an uncertainty
+    assert all(e.status != "identified" for e in r.estimates().values())
+
+
+def test_inconsistent_anchors_are_flagged():
+    th = TABLE1.groups().copy()
+    th[0] *= 1.2  # the data say b/m is 20 % higher than the anchors m, b imply
+    r = make_result("x", _flight(), th, np.diag((0.001 * th) ** 2), np.zeros((50, 12)),
+                    known={"m": 0.65, "d": 0.165, "b": 3.5}, status="converged", message="")
+    assert any("inconsistent" in w and "b_over_m" in w for w in r.warnings)
+    ok = make_result("x", _flight(), TABLE1.groups(), np.diag((0.001 * TABLE1.groups()) ** 2), np.zeros((50, 12)),
+                     known={"m": 0.65, "d": 0.165, "b": 3.5}, status="converged", message="")
+    assert not any("inconsistent" in w for w in ok.warnings)
+
+
+def test_prior_rejects_malformed_bounds():
+    with pytest.raises(ConfigError, match="pair"):
+        Prior.build(None, {"m": 1.0}, None)
+    with pytest.raises(ConfigError, match="bounds for m"):
+        Prior.build(None, {"m": ("a", 2.0)}, None)
+    with pytest.raises(ConfigError, match="must be a number"):
+        Prior.build({"m": True}, None, None)

@@ -44,6 +44,8 @@ STATUS_WEAK = "weak"
 STATUS_KNOWN = "known"
 STATUS_UNIDENTIFIABLE = "unidentifiable"
 STATUS_UNDETERMINED = "not determined"
+STATUS_NO_STD = "no uncertainty"
+"""An estimate whose identifier gave no uncertainty: printed, but never labelled identified."""
 
 WEAK_REL_STD = 0.05
 """Relative standard deviation above which an estimate is flagged weak."""
@@ -112,7 +114,13 @@ class Prior:
     def build(cls, known: Mapping[str, float] | None, bounds: Mapping[str, tuple[float, float]] | None,
               initial: Mapping[str, float] | None) -> Prior:
         known = dict(known or {})
-        bounds = {k: tuple(v) for k, v in (bounds or {}).items()}
+        given = dict(bounds or {})
+        bounds = {}
+        for k, v in given.items():
+            try:
+                bounds[k] = tuple(v)
+            except TypeError:
+                raise ConfigError(f"bounds for {k} must be a pair (lo, hi), got {v!r}") from None
         initial = dict(initial or {})
         check_names(known, PARAM_NAMES, what="known parameter")
         check_names(bounds, PARAM_NAMES + GROUP_NAMES, what="bounded parameter")
@@ -120,8 +128,12 @@ class Prior:
         for k, v in known.items():
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"known {k}={v!r}: must be a finite number > 0 ({PARAM_UNITS[k]})")
+        for k, v in known.items():
+            if isinstance(v, bool):
+                raise ConfigError(f"known {k}={v!r}: must be a number ({PARAM_UNITS[k]})")
         for k, b in bounds.items():
-            if len(b) != 2 or not (0 <= b[0] < b[1]) or not all(math.isfinite(x) for x in b):
+            if (len(b) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in b)
+                    or not all(math.isfinite(x) for x in b) or not (0 <= b[0] < b[1])):
                 raise ConfigError(f"bounds for {k} must be (lo, hi) with 0 <= lo < hi, finite; got {b!r}")
             if k in known and not (b[0] <= known[k] <= b[1]):
                 raise ConfigError(f"known {k}={known[k]} lies outside its bounds {b}")
@@ -193,9 +205,35 @@ def physical_from_groups(theta: np.ndarray, theta_cov: np.ndarray | None,
     return vals, stds
 
 
+def anchor_conflicts(theta: np.ndarray, theta_cov: np.ndarray | None, known: Mapping[str, float],
+                     *, rel_tol: float = 0.05, n_sigma: float = 3.0) -> list[str]:
+    """Warnings for known values that over-determine a group and disagree with the data's estimate of it.
+
+    With more anchors than the two scale symmetries need (e.g. m, d and b), some groups are fixed by the
+    anchors alone; a group whose anchor value differs from the identified one by more than ``rel_tol`` and
+    ``n_sigma`` standard deviations is reported.
+    """
+    kn = [p for p in PARAM_NAMES if p in known]
+    if len(kn) < 3:
+        return []
+    out = []
+    for i, g in enumerate(GROUP_NAMES):
+        row = LOG_GROUPS[i]
+        used = [PARAM_NAMES[j] for j in np.flatnonzero(row)]
+        if not all(p in known for p in used):
+            continue
+        anchor = float(np.exp(sum(row[PARAM_NAMES.index(p)] * math.log(known[p]) for p in used)))
+        rel = (theta[i] - anchor) / anchor
+        sd = math.sqrt(theta_cov[i, i]) / anchor if theta_cov is not None else 0.0
+        if abs(rel) > rel_tol and abs(rel) > n_sigma * sd:
+            out.append(f"known {', '.join(used)} give {g} = {anchor:.5g} but the data give {theta[i]:.5g} "
+                       f"({rel:+.1%}): the anchors are inconsistent with the flight; derived parameters mix them")
+    return out
+
+
 def _status(value: float, std: float | None) -> str:
     if std is None:
-        return STATUS_IDENTIFIED
+        return STATUS_NO_STD
     rel = abs(std / value) if value != 0 else math.inf
     if rel > UNDETERMINED_REL_STD:
         return STATUS_UNDETERMINED
@@ -229,7 +267,7 @@ def derived_figures(theta: np.ndarray, theta_cov: np.ndarray | None, layout: Rot
                          "hover_thrust_estimate)"),
         "thrust_to_weight": (lambda g: n * g[0] / gravity, "1", "thrust at full command over weight"),
         "Jy_over_Jx": (lambda g: g[1] / g[2], "1", "pitch over roll inertia"),
-        "k_over_db": (lambda g: g[3] * g[4] / g[1], "1/m", "yaw torque coefficient over (arm * thrust coefficient)"),
+        "k_over_db": (lambda g: g[3] * g[4] / g[1], "1", "yaw torque coefficient over (arm * thrust coefficient)"),
     }
     out = {}
     for name, (fn, unit, desc) in funcs.items():
@@ -385,10 +423,13 @@ def make_result(
         note = ""
         if g == "Jz_over_Jx":
             note = "enters only through the gyroscopic coupling terms: weakly identifiable"
+            if sd is None:
+                st = STATUS_UNDETERMINED  # weak by nature: without an uncertainty it is not reported
         if st == STATUS_UNDETERMINED:
+            why = ("no uncertainty was estimated" if sd is None else
+                   f"relative std {sd / abs(theta[i]):.0%} > {UNDETERMINED_REL_STD:.0%}")
             groups[g] = Estimate(g, None, None, GROUP_UNITS[g], st,
-                                 (note + "; " if note else "") + f"relative std {sd / abs(theta[i]):.0%} > "
-                                 f"{UNDETERMINED_REL_STD:.0%}: the data do not determine it", tv)
+                                 (note + "; " if note else "") + f"{why}: the data do not determine it", tv)
         else:
             groups[g] = Estimate(g, float(theta[i]), sd, GROUP_UNITS[g], st, note, tv)
 
@@ -399,6 +440,7 @@ def make_result(
                 for p in vals}
     elif finite:
         vals, stds = physical_from_groups(theta, theta_cov, known)
+        warnings.extend(anchor_conflicts(theta, theta_cov, known))
     else:
         vals, stds = {}, {}
     undetermined_groups = {g for g, e in groups.items() if e.value is None}

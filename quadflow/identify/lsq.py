@@ -76,6 +76,11 @@ from ..errors import ConfigError, IdentificationError
 from ..flight import Flight
 from ..model import OUTPUT_NAMES, STATE_NAMES, QuadModel
 from ..params import GROUP_NAMES
+from ..numerics import H_MAX_S, H_MIN_S, SMOOTH_COEF, estimate_noise, smooth_states, smoothing_window
+from ..numerics import rates_from_euler as _rates_from_euler
+from ..numerics import samples as _samples
+from ..numerics import sg_len as _sg_len
+from ..numerics import window_rule as _rule
 from .base import IdentificationResult, Prior, check_flight, make_result, model_for, theta_from_prior
 
 __all__ = ["LINEAR_NAMES", "LSQConfig", "choose_windows", "estimate_noise", "fit", "smooth_states"]
@@ -135,10 +140,10 @@ class LSQConfig:
     smooth_window_trans_s: float | None = None
     smooth_polyorder: int = 3
     window_coef: float = 15.0
-    smooth_coef: float = 4.5
+    smooth_coef: float = SMOOTH_COEF
     smooth_coef_trans: float = 3.0
-    h_min_s: float = 0.05
-    h_max_s: float = 2.0
+    h_min_s: float = H_MIN_S
+    h_max_s: float = H_MAX_S
     small_angle: bool = False
     max_condition: float = 1e8
     warn_condition: float = 1e4
@@ -177,22 +182,7 @@ def _is_num(v: Any) -> bool:
 
 
 # ====================================================================== noise and windows
-
-
-def estimate_noise(y: np.ndarray) -> np.ndarray:
-    """Noise sigma of each column of ``y`` (N, k) from the MAD of third differences (white noise: var = 20 s^2).
-
-    Smooth signals sampled fast contribute ~dt^3 y''' (negligible), so this estimates the measurement noise.
-    """
-    d3 = np.diff(np.asarray(y, dtype=float), 3, axis=0)
-    mad = np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0)
-    return 1.4826 * mad / math.sqrt(20.0)
-
-
-def _rule(sigma: float, dt: float, coef: float, lo: float, hi: float) -> float:
-    if sigma <= 0:
-        return lo
-    return float(min(hi, max(lo, coef * (sigma * sigma * dt) ** 0.2)))
+# estimate_noise (MAD of third differences) and the width rule: quadflow.numerics
 
 
 def choose_windows(sigma_pos: float, sigma_ang: float, dt: float, config: LSQConfig | None = None,
@@ -209,8 +199,9 @@ def choose_windows(sigma_pos: float, sigma_ang: float, dt: float, config: LSQCon
         cfg = replace(cfg, h_max_s=max(cfg.h_min_s * 1.0001, min(cfg.h_max_s, duration / 6.0)))
     h_t = cfg.kernel_halfwidth_trans_s or _rule(sigma_pos, dt, cfg.window_coef, cfg.h_min_s, cfg.h_max_s)
     h_r = cfg.kernel_halfwidth_rot_s or _rule(sigma_ang, dt, cfg.window_coef, cfg.h_min_s, cfg.h_max_s)
-    sw = cfg.smooth_window_s or 2.0 * _rule(sigma_ang, dt, cfg.smooth_coef, cfg.h_min_s, cfg.h_max_s)
-    swt = cfg.smooth_window_trans_s or 2.0 * _rule(sigma_ang, dt, cfg.smooth_coef_trans, cfg.h_min_s, cfg.h_max_s)
+    sw = cfg.smooth_window_s or smoothing_window(sigma_ang, dt, cfg.smooth_coef, cfg.h_min_s, cfg.h_max_s)
+    swt = cfg.smooth_window_trans_s or smoothing_window(sigma_ang, dt, cfg.smooth_coef_trans, cfg.h_min_s,
+                                                        cfg.h_max_s)
     return {"h_trans": float(h_t), "h_rot": float(h_r), "smooth_window": float(sw), "smooth_window_trans": float(swt)}
 
 
@@ -236,55 +227,8 @@ def _kernel(J: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return c2, c1, w
 
 
-def _samples(window_s: float, dt: float, minimum: int) -> int:
-    return max(minimum, int(round(window_s / dt)))
-
-
 # ====================================================================== smoothing
-
-
-def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int = 3,
-                  model: QuadModel | None = None) -> np.ndarray:
-    """Smoothed 12-state trajectory (N, 12) from the six outputs ``Y`` (N, 6) = x y z [m], phi theta psi [rad].
-
-    Savitzky-Golay over ``window_s`` [s] (odd number of samples, at least polyorder + 3): positions and angles
-    smoothed, velocities = first derivative of the positions, body rates ``w = M(alpha)^-1 alpha'`` from the
-    smoothed Euler angles and their derivative (``w = alpha'`` for a small-angle model). Yaw is unwrapped.
-    """
-    Y = np.array(Y, dtype=float)
-    Y[:, 5] = np.unwrap(Y[:, 5])
-    dt = float(t[1] - t[0])
-    n = Y.shape[0]
-    win = _sg_len(window_s, dt, polyorder, n)
-    if win <= polyorder:
-        raise IdentificationError(f"flight of {n} samples is too short to smooth with a cubic window")
-    ys = savgol_filter(Y, win, polyorder, deriv=0, axis=0, mode="interp")
-    yd = savgol_filter(Y, win, polyorder, deriv=1, delta=dt, axis=0, mode="interp")
-    S = np.empty((n, 12))
-    S[:, 0:3] = ys[:, 0:3]
-    S[:, 3:6] = yd[:, 0:3]
-    S[:, 6:9] = ys[:, 3:6]
-    small = model.small_angle if model is not None else False
-    S[:, 9:12] = yd[:, 3:6] if small else _rates_from_euler(ys[:, 3:6], yd[:, 3:6])
-    return S
-
-
-def _sg_len(window_s: float, dt: float, polyorder: int, n: int) -> int:
-    """Odd Savitzky-Golay window length in samples for ``window_s`` [s], at least polyorder + 3, at most n."""
-    win = _samples(window_s, dt, polyorder + 3)
-    win += 1 - win % 2
-    return min(win, n - (1 - n % 2))
-
-
-def _rates_from_euler(a: np.ndarray, ad: np.ndarray) -> np.ndarray:
-    """Body rates w = M(alpha)^-1 alpha' (ZYX), a and ad (N, 3). M^-1 = [[1,0,-s_th],[0,c_ph,s_ph c_th],
-    [0,-s_ph,c_ph c_th]] is the inverse of the model's Euler-rate matrix (checked against QuadModel.f in the tests)."""
-    ph, th = a[:, 0], a[:, 1]
-    sph, cph, sth, cth = np.sin(ph), np.cos(ph), np.sin(th), np.cos(th)
-    w1 = ad[:, 0] - sth * ad[:, 2]
-    w2 = cph * ad[:, 1] + sph * cth * ad[:, 2]
-    w3 = -sph * ad[:, 1] + cph * cth * ad[:, 2]
-    return np.column_stack([w1, w2, w3])
+# smooth_states, the Savitzky-Golay window length and the Euler-rate inverse live in quadflow.numerics
 
 
 # ====================================================================== regressors from the model
@@ -526,6 +470,7 @@ def fit(
     # reported with an uninformative variance (make_result then withholds it as "not determined")
     col_scale = np.max([np.linalg.norm(X, axis=0) for X in Xs], axis=0)
     unexcited: list[str] = []
+    dropped = np.zeros(7, dtype=bool)  # linear parameters whose regressor column was dropped (no excitation)
     for i in range(3):
         L, X = Ls[i], Xs[i]
         keep = np.linalg.norm(X, axis=0) > 1e-8 * np.maximum(col_scale, 1e-300)
@@ -535,6 +480,7 @@ def fit(
             unexcited.append(gnames[i])
         if not keep[1]:
             unexcited.append(f"c{i + 1}")
+        dropped[idx_all[~keep]] = True
         lo, hi = bnd.get(gnames[i], (-np.inf, np.inf))
         b_i = np.array([1.0, 0.0])  # placeholders for dropped columns (uninformative variance below)
         C = np.diag([_NO_INFO**2, _NO_INFO**2])
@@ -614,7 +560,7 @@ def fit(
         "noise_estimated": dict(zip(OUTPUT_NAMES, sig_data.tolist())),
         "noise_used": dict(zip(OUTPUT_NAMES, sig.tolist())),
         "linear_names": list(LINEAR_NAMES),
-        "linear_estimate": beta.tolist(),
+        "linear_estimate": np.where(dropped, np.nan, beta).tolist(),  # NaN: not determined (dropped column)
         "linear_cov": cov.tolist(),
         "eiv_var_b_over_m": float(eiv_t),
         "condition": conds,

@@ -18,8 +18,13 @@ Default configuration (:class:`PINNConfig`, what identifies the paper's mission;
   truncation (``QuadModel.rk4_step``, the one dynamics definition);
 - continuity of the states between consecutive windows is a loss term of its own;
 - the five identifiable groups (``quadflow.params.GROUP_NAMES``) are the trained physical quantities;
-- training in stages: fit the data (with weak physics and the smoothed-derivative pseudo data for unmeasured
-  states), raise gamma geometrically while the groups train (Adam), then L-BFGS on the full loss.
+- training in stages: fit the data (Adam, weak physics, smoothed-derivative pseudo data for the unmeasured
+  states), raise gamma geometrically (L-BFGS on the networks, each level followed by a few L-BFGS steps on the
+  groups alone), then L-BFGS on everything at the final gamma.
+
+Defaults (windows of 0.25 s, 2 x 16 tanh per window, physics_weight 1e4, first-layer weights of scale 2) were
+chosen on the paper mission (benchmarks/bench_pinn.py); windows of 1 s or Xavier-scaled first layers (nearly
+linear features in tau) miss the torque groups by 2-15 %.
 
 ``PINNConfig.paper()`` is the paper's own configuration, kept as a baseline: one 4 x 80 tanh network of time over
 the whole record, six outputs (x y z phi theta psi), second-order residuals (translational and rotational
@@ -34,12 +39,17 @@ h / scale_c`` (pointwise) with ``h`` the time scale (half the window), and multi
 Uncertainty (``theta_cov``): the Gauss-Newton (Cramer-Rao) covariance of the *output-error* problem that the
 PINN approximates as gamma -> hard: the record is cut into segments of ``cov_segment`` seconds, each segment's
 initial state (12 values, taken from the reconstructed trajectory) is a free nuisance parameter, the measured
-outputs of each segment are simulated with the identified groups (RK4, held commands), their exact sensitivities
-to the groups and the segment's initial state come from forward-mode differentiation, the noise variance of each
-channel from the data residuals of the fit, and the initial states are eliminated by the Schur complement. The
-states are thus allowed to adapt to the parameters (unlike a Hessian with the networks held fixed, which is far
-too optimistic); treating each segment's start as free discards the continuity between segments, which makes the
-estimate slightly conservative.
+outputs of each segment are propagated with the identified groups (held-command RK4) and their exact
+sensitivities to the groups and the segment's initial state are chained from the analytic one-step Jacobians
+along the reconstructed trajectory; the noise variance of each channel comes from the data residuals of the
+fit, and the initial states are eliminated by the Schur complement. The states are thus allowed to adapt to the
+parameters (unlike a Hessian of the loss with the networks held fixed, which is far too optimistic).
+
+Which segment length is honest was measured, not assumed (benchmarks/results/pinn.md): with the whole record as
+one segment this is the bound of an *exact* output-error fit, and the PINN, whose trajectory satisfies the
+dynamics only to its residual, misses by 1.5-5 times that bound (k/Jz worst). Freeing the state every 3 s (the
+default) discards the information carried across segments and gives standard deviations of the size of the
+errors actually seen; ``diagnostics["theta_std_free_segments"]`` holds the 1 s, 3 s and whole-record values.
 """
 
 from __future__ import annotations
@@ -94,17 +104,25 @@ class PINNConfig:
         baseline, falling back to "nominal" if it is unavailable or fails) or "nominal" (b/m from the mean
         thrust, the torque groups of the paper's Table 1).
     Training
-        ``pretrain_iters`` (stage 1: data and pseudo data, weak physics, groups frozen), ``ramp_iters`` (stage
-        2: gamma raised geometrically from ``gamma * ramp_start`` to ``gamma``, groups trained), ``adam_iters``
-        (stage 3: Adam at full gamma), ``lbfgs_iters`` (stage 4: L-BFGS, strong-Wolfe line search); ``lr``
-        (network weights) and ``lr_params`` (log of the physical quantities) for Adam; ``seed`` for the
-        weight initialisation and collocation points (a local torch.Generator; no global state);
-        ``time_limit_s``: stop training when exceeded (the result is then "not_converged").
+        ``pretrain_iters`` (stage "fit", Adam: data, smoothed-derivative pseudo data for the unmeasured states,
+        physics at ``gamma * ramp_start``; groups frozen). Stage "ramp": gamma raised geometrically from
+        ``gamma * ramp_start`` to ``gamma`` in ``ramp_levels`` L-BFGS runs of ``ramp_iters`` iterations on the
+        networks (``ramp_optimizer="lbfgs"``), each followed by ``theta_iters`` L-BFGS iterations on the groups
+        alone (an equation-error step on the current trajectory, which corrects a poor initial guess), or one
+        Adam run of ``ramp_iters`` iterations (``ramp_optimizer="adam"``, groups frozen). ``adam_iters``
+        (stage "adam": Adam at full gamma, everything trained), ``lbfgs_iters`` (stage "lbfgs": L-BFGS with
+        strong-Wolfe line search on everything at gamma); ``lr`` (network weights) and ``lr_params`` (logs of
+        the physical quantities) for Adam; ``first_scale``: standard deviation of the first-layer weights and
+        half-range of its biases (the input is tau in [-1, 1]); ``seed`` for the weight initialisation,
+        collocation points and hold-out draw (a local torch.Generator; no global state); ``time_limit_s``:
+        stop training when exceeded (checked in Adam and between L-BFGS runs; the result is then
+        "not_converged").
     Runtime
         ``device``: "auto" (CUDA when present, else CPU), "cpu" or "cuda"; ``dtype``; ``num_threads``: torch
-        CPU threads during the fit (restored afterwards; None leaves the setting alone); ``small_angle``: the
-        model's M = I option; ``rk4_substeps`` per sample interval; ``covariance``: compute ``theta_cov``;
-        ``cov_segment`` [s] segment length of the covariance computation.
+        CPU threads during the fit (default 1: the batched networks are small and intra-op threads only add
+        contention; restored afterwards; None leaves torch's setting alone); ``small_angle``: the model's M = I
+        option; ``rk4_substeps`` per sample interval; ``covariance``: compute ``theta_cov``; ``cov_segment``
+        [s] segment length of the covariance computation (None: the whole record, one segment).
     """
 
     window: float | None = 0.25
@@ -115,6 +133,7 @@ class PINNConfig:
     n_collocation: int | None = None
     continuity: float = 1.0
     scale: bool = True
+    output_scale: str = "record"
     gamma: float = 1.0
     physics_weight: float = 1.0e4
     holdout: float = 0.0
@@ -127,7 +146,7 @@ class PINNConfig:
     theta_iters: int = 20
     ramp_start: float = 1.0e-4
     adam_iters: int = 0
-    lbfgs_iters: int = 800
+    lbfgs_iters: int = 1500
     lr: float = 3.0e-3
     lr_params: float = 3.0e-3
     seed: int = 0
@@ -138,7 +157,7 @@ class PINNConfig:
     small_angle: bool = False
     rk4_substeps: int = 1
     covariance: bool = True
-    cov_segment: float | None = None
+    cov_segment: float | None = 3.0
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> ConfigError:
@@ -170,7 +189,8 @@ class PINNConfig:
             raise bad("ramp_start", "must lie in (0, 1]")
         if not 0.0 <= num("holdout") < 0.5:
             raise bad("holdout", "must lie in [0, 0.5)")
-        for n, lo in (("hidden", 1), ("layers", 1), ("ramp_levels", 1), ("theta_iters", 0), ("pretrain_iters", 0), ("ramp_iters", 0), ("adam_iters", 0),
+        for n, lo in (("hidden", 1), ("layers", 1), ("ramp_levels", 1), ("theta_iters", 0), ("pretrain_iters", 0),
+                      ("ramp_iters", 0), ("adam_iters", 0),
                       ("lbfgs_iters", 0), ("seed", 0), ("rk4_substeps", 1)):
             integer(n, lo)
         if self.n_collocation is not None:
@@ -179,7 +199,9 @@ class PINNConfig:
             integer("num_threads", 1)
         if self.time_limit_s is not None and num("time_limit_s") <= 0:
             raise bad("time_limit_s", "must be > 0 or None")
-        for n, allowed in (("residual", _RESIDUALS), ("ramp_optimizer", ("lbfgs", "adam")), ("parameterisation", _PARAMETERISATIONS), ("init", _INITS),
+        for n, allowed in (("residual", _RESIDUALS), ("ramp_optimizer", ("lbfgs", "adam")),
+                           ("parameterisation", _PARAMETERISATIONS), ("init", _INITS),
+                           ("output_scale", ("record", "window")),
                            ("device", _DEVICES), ("dtype", _DTYPES)):
             if getattr(self, n) not in allowed:
                 raise bad(n, f"must be one of {list(allowed)}")
@@ -480,7 +502,10 @@ class _Fitter:
         ch = [STATE_NAMES.index(c) for c in self.chans]
         pseudo = _pseudo_states(fl, self.chans, Y_np, cfg.small_angle)
         # scales of the 12 states: spread of the (pseudo) trajectory, floored by the noise and a small absolute
-        sc12 = np.std(pseudo, axis=0)
+        if cfg.output_scale == "window" and nw > 1:
+            sc12 = np.median(np.stack([pseudo[idx[w][valid[w]]].std(axis=0) for w in range(nw)]), axis=0)
+        else:
+            sc12 = np.std(pseudo, axis=0)
         floor = np.array([0.05] * 3 + [0.05] * 3 + [0.01] * 3 + [0.02] * 3)
         for i, c in enumerate(ch):
             floor[c] = max(floor[c], 3.0 * sig_np[i])
@@ -716,7 +741,8 @@ class _Fitter:
         after = float(self.losses(gamma, 0.0)["total"].detach())
         if not math.isfinite(after) or after > before * (1 + 1e-9):
             self._restore(params, saved)
-            return False, f"L-BFGS ({stage}) did not decrease the loss ({before:.4g} -> {after:.4g}); previous state kept"
+            return False, (f"L-BFGS ({stage}) did not decrease the loss ({before:.4g} -> {after:.4g}); previous "
+                           "state kept")
         st = opt.state[opt._params[0]]
         n_iter = int(st.get("n_iter", 0))
         return True, f"L-BFGS ({stage}) {n_iter} iterations, {n_eval[0]} evaluations"
@@ -1006,12 +1032,12 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
                 sg = np.maximum(sig_hat, 1e-12)
                 cov = output_error_covariance(model, S, flight.U, ch, sg, theta, flight.dt, seg, cfg.rk4_substeps,
                                               jacobians=jac)
-                for seg_s in (1.0, 3.0):
-                    ns_ = int(round(seg_s / flight.dt))
-                    if ns_ < flight.n - 1:
+                for label, ns_ in (("1s", int(round(1.0 / flight.dt))), ("3s", int(round(3.0 / flight.dt))),
+                                   ("record", flight.n - 1)):
+                    if ns_ <= flight.n - 1:
                         c2 = output_error_covariance(model, S, flight.U, ch, sg, theta, flight.dt, ns_,
                                                      cfg.rk4_substeps, jacobians=jac)
-                        std_alt[f"{seg_s:g}s"] = np.sqrt(np.maximum(np.diag(c2), 0.0)).tolist()
+                        std_alt[label] = np.sqrt(np.maximum(np.diag(c2), 0.0)).tolist()
                 if not np.all(np.isfinite(cov)):
                     cov, cov_msg = None, "covariance not finite"
             except (np.linalg.LinAlgError, IdentificationError) as e:
@@ -1068,7 +1094,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         "lbfgs": lb_msg,
         "holdout_mse": holdout,
         "trained": fitter.names,
-        "theta_std_free_segments": std_alt,
+        "theta_std_free_segments": std_alt,  # the same covariance with 1 s, 3 s and whole-record segments
         "covariance_method": "output-error Gauss-Newton, free segment initial states (Schur complement), "
                              f"segments of {cfg.cov_segment or flight.duration} s, noise from the fit residuals",
     }

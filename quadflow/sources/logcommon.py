@@ -67,11 +67,9 @@ import pandas as pd
 
 from ..errors import ConfigError, LogReadError
 from ..flight import Flight, FlightMeta
+from ..frames import T_FLIP, euler_ned_to_zup, rotation_zyx, vec_ned_to_zup
 from ..model import STATE_NAMES
 from ..params import RotorLayout
-
-T_FLIP = np.diag([1.0, -1.0, -1.0])
-"""Rotation by pi about x: NED -> North-West-Up and FRD -> FLU (its own inverse)."""
 
 NICE_RATES: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 5.0, 10.0, 20.0, 25.0, 50.0, 100.0, 200.0, 250.0, 400.0,
                                  500.0, 1000.0)
@@ -80,27 +78,7 @@ MAX_GRID_SAMPLES = 4_000_000
 
 
 # ---------------------------------------------------------------------------------------------------- frames
-def rotation_zyx(phi: float, theta: float, psi: float) -> np.ndarray:
-    """ZYX (3-2-1) rotation matrix body -> world, ``Rz(psi) Ry(theta) Rx(phi)``, shape (3, 3)."""
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cf, -sf], [0.0, sf, cf]])
-    return rz @ ry @ rx
-
-
-def vec_ned_to_zup(v: np.ndarray) -> np.ndarray:
-    """World vectors (..., 3) NED -> North-West-Up, or body vectors FRD -> FLU: ``(a, -b, -c)``."""
-    v = np.asarray(v, dtype=np.float64)
-    return v * np.array([1.0, -1.0, -1.0])
-
-
-def euler_ned_to_zup(e: np.ndarray) -> np.ndarray:
-    """ZYX Euler angles (..., 3) [rad] of FRD-in-NED -> FLU-in-NWU: ``(phi, -theta, -psi)``."""
-    e = np.asarray(e, dtype=np.float64)
-    return e * np.array([1.0, -1.0, -1.0])
+# rotation_zyx, vec_ned_to_zup, euler_ned_to_zup, T_FLIP: quadflow.frames (one definition for readers, writers, FMU)
 
 
 def quat_to_euler_zyx(q: np.ndarray) -> np.ndarray:
@@ -651,7 +629,7 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
     if r_mot < rate / 1.5:
         notes.append(f"motor outputs logged at only {r_mot:.3g} Hz: commands are piecewise constant over "
                      f"{rate / max(r_mot, 1e-9):.1f} grid samples; fast dynamics are not identifiable from them")
-    notes.append("u = sqrt(thrust fraction) from the log's thrust model (see meta.thrust_curve); F_i = b u_i^2")
+    notes.append(tc.describe()["u_definition"] + " (see meta.thrust_curve)")
     notes.append("noise estimated from second differences of the raw samples (an upper bound at low rates)")
     refs = segment_references(raw, seg)
     hover = hover_summary(raw, seg)
