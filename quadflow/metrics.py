@@ -38,6 +38,7 @@ import pandas as pd
 from .errors import ConfigError
 from .flight import Flight
 from .model import OUTPUT_NAMES, STATE_NAMES, QuadModel
+from .numerics import estimate_noise, smooth_states, smoothing_window, wrap_angle_error
 
 __all__ = [
     "CONVENTIONS", "FreeRunResult", "INDEX_NAMES", "PAPER_TABLES", "free_run_prediction", "indices_from_result_states",
@@ -239,7 +240,8 @@ def free_run_prediction(
     theta
         (5,) identified groups (GROUP_NAMES order).
     t_split, fraction
-        Start of the held-out segment: time [s] or fraction of the flight (default fraction 0.7: the last 30 %).
+        Start of the held-out segment: time [s] or fraction of the flight (default fraction 0.8: the last 20 %, as
+        the pipeline holds out).
         Give at most one.
     horizon_s
         Length [s] of each free-run window, re-initialised from the reference state at its start (default 1 s;
@@ -251,7 +253,7 @@ def free_run_prediction(
     reference
         "states" (the flight's 12 states, e.g. simulation truth or autopilot estimate), "observations"
         (``flight.observations(names)``, initial states from the least-squares Savitzky-Golay smoothing of the
-        six outputs, :func:`quadflow.identify.lsq.smooth_states`) or
+        six outputs, :func:`quadflow.numerics.smooth_states`) or
         "auto" (states when all 12 are available).
     substeps
         RK4 substeps per sample.
@@ -265,7 +267,7 @@ def free_run_prediction(
     if t_split is not None and fraction is not None:
         raise ConfigError("give t_split or fraction, not both")
     if fraction is None and t_split is None:
-        fraction = 0.7
+        fraction = 0.8
     if fraction is not None and not (isinstance(fraction, (int, float)) and 0.0 <= fraction < 1.0):
         raise ConfigError(f"fraction must be in [0, 1), got {fraction!r}")
     if t_split is None:
@@ -298,11 +300,9 @@ def free_run_prediction(
         S_ref = flight.S
         Y_ref = S_ref[:, [STATE_NAMES.index(c) for c in names]]
     else:
-        from .identify.lsq import choose_windows, estimate_noise, smooth_states  # numerical helpers, no I/O
-
         Y6, sig = flight.observations(OUTPUT_NAMES)
         sig = np.where(sig > 0, sig, estimate_noise(Y6))
-        window = choose_windows(float(sig[:3].max()), float(sig[3:].max()), flight.dt)["smooth_window"]
+        window = smoothing_window(float(sig[3:].max()), flight.dt)  # the LSQ's default smoothing window
         S_ref = smooth_states(t, Y6, window, 3, model)
         Y_ref, _ = flight.observations(names)
     U = flight.U
@@ -322,10 +322,7 @@ def free_run_prediction(
     idx = [STATE_NAMES.index(c) for c in names]
     yp = pred[:, idx]
     yr = Y_ref[i0:]
-    if "psi" in names:  # compare yaw modulo 2 pi
-        j = names.index("psi")
-        yr = yr.copy()
-        yr[:, j] = yp[:, j] + np.angle(np.exp(1j * (yr[:, j] - yp[:, j])))
+    yr = _wrap_yaw(yr, yp, names)
     ind = performance_indices(t[i0:], yr, yp, names=names, convention=convention,
                               label=label or f"free run, windows of {horizon_s} s from t={t[i0]:.2f} s")
     ind.attrs.update({"horizon_s": horizon_s, "t_split": float(t[i0]), "reference": reference})
@@ -334,13 +331,26 @@ def free_run_prediction(
                          diverged_windows=n_div, names=names)
 
 
+def _wrap_yaw(ref: np.ndarray, pred: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """``ref`` (N, k) with its yaw column (if ``"psi"`` is in ``names``) moved by whole turns next to ``pred``
+    (N, k), so that yaw is compared modulo 2 pi; a copy when changed."""
+    names = tuple(names)
+    if "psi" not in names:
+        return ref
+    j = names.index("psi")
+    ref = np.array(ref, dtype=float)
+    ref[:, j] = wrap_angle_error(ref[:, j], pred[:, j])
+    return ref
+
+
 def indices_from_result_states(flight: Flight, states: pd.DataFrame | np.ndarray, *,
                                names: Sequence[str] = OUTPUT_NAMES, convention: str = "integral",
                                reference: str = "auto", label: str = "") -> pd.DataFrame:
     """Indices of an identifier's reconstructed states (``IdentificationResult.states``) against the flight.
 
     ``reference``: "states" (the flight's states), "observations" (the measured outputs) or "auto" (states when
-    the flight has them all). This is how the paper's Tables 2-7 compare the EKF and the PINN.
+    the flight has them all). This is how the paper's Tables 2-7 compare the EKF and the PINN. ``states`` must
+    have one row per flight sample (ConfigError otherwise); yaw is compared modulo 2 pi.
     """
     names = tuple(names)
     if isinstance(states, pd.DataFrame):
@@ -364,6 +374,9 @@ def indices_from_result_states(flight: Flight, states: pd.DataFrame | np.ndarray
         R, _ = flight.observations(names)
     else:
         raise ConfigError(f"reference must be 'auto', 'states' or 'observations', got {reference!r}")
-    n = min(len(Y), len(R))
-    return performance_indices(flight.t[:n], R[:n], Y[:n], names=names, convention=convention, label=label)
+    if len(Y) != len(R):
+        raise ConfigError(f"states hold {len(Y)} rows but the flight has {len(R)} samples; give one state row per "
+                          "flight sample")
+    R = _wrap_yaw(R, Y, names)
+    return performance_indices(flight.t, R, Y, names=names, convention=convention, label=label)
 

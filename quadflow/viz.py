@@ -67,8 +67,9 @@ def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], nam
         if name not in r.states.columns:
             continue
         y = r.states[name].to_numpy()[: len(t)]
-        ax0.plot(t[: len(y)], y, lw=1.0, label=method.upper())
-        ax1.plot(t[: len(y)], y - ref[: len(y)], lw=0.9, label=method.upper())
+        lab = method.upper() + (" (free run)" if r.states_kind == "free_run" else "")
+        ax0.plot(t[: len(y)], y, lw=1.0, label=lab)
+        ax1.plot(t[: len(y)], y - ref[: len(y)], lw=0.9, label=lab)
     unit = STATE_UNITS.get(name, "")
     ax0.set_ylabel(f"{_LABELS.get(name, name)} [{unit}]")
     ax1.set_ylabel(f"error [{unit}]")
@@ -79,26 +80,29 @@ def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], nam
 
 
 def plot_param_history(result: IdentificationResult, ax: Any = None) -> Any:
-    """EKF parameter trajectories with their +-1 sigma band, relative to the final estimate (or the truth)."""
+    """Parameter trajectories (EKF) with their +-1 sigma band, relative to the truth (or the final estimate).
+
+    ``result.diagnostics["param_history"]``: ``{name: DataFrame with columns t, value, std}``.
+    """
     hist = result.diagnostics.get("param_history")
     if ax is None:
         _, ax = _figure((7, 4))
-    if hist is None:
+    if not hist:
         ax.text(0.5, 0.5, "no parameter history", ha="center", transform=ax.transAxes)
         return ax
-    t = np.asarray(hist["t"])
-    for col in hist.columns:
-        if col == "t" or col.endswith("_std"):
-            continue
-        v = np.asarray(hist[col], dtype=float)
-        sd = np.asarray(hist.get(f"{col}_std", np.zeros_like(v)), dtype=float)
-        est = result.estimates().get(col)
+    truth_used = False
+    for name, df in hist.items():
+        t = np.asarray(df["t"], dtype=float)
+        v = np.asarray(df["value"], dtype=float)
+        sd = np.asarray(df["std"], dtype=float)
+        est = result.estimates().get(name)
         scale = est.truth if est is not None and est.truth else (v[-1] if v[-1] != 0 else 1.0)
-        line = ax.plot(t, v / scale, lw=1.0, label=col)[0]
+        truth_used |= bool(est is not None and est.truth)
+        line = ax.plot(t, v / scale, lw=1.0, label=name)[0]
         ax.fill_between(t, (v - sd) / scale, (v + sd) / scale, color=line.get_color(), alpha=0.2)
     ax.axhline(1.0, color="k", lw=0.5)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("estimate / truth" if any(e.truth for e in result.params.values()) else "estimate / final")
+    ax.set_ylabel("estimate / truth" if truth_used else "estimate / final estimate")
     ax.legend(fontsize=8, ncol=3)
     return ax
 

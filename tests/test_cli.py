@@ -99,3 +99,17 @@ def test_load_source_reads_flight_files_and_logs(paper_flight, tmp_path):
     assert load_source(p)[0].n == paper_flight.n
     with pytest.raises(Exception, match="folder"):
         load_source(tmp_path)
+
+
+def test_demo_main_job_on_the_fmu(tmp_path, capsys):
+    """The README's main job (PINN left out here for time: it has its own tests)."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--methods", "lsq,ekf", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "Flight(fmu paper" in text and "ekf: converged" in text
+    doc = json.loads((out / "report.json").read_text())
+    ekf = doc["parameters"]["ekf"]
+    assert doc["meta"]["source_kind"] == "fmu"
+    assert ekf["m"]["status"] == "known" and abs(ekf["Jx"]["rel_error"]) < 0.02  # paper default: m, d known
+    names = {p.name for p in (out / "figures").iterdir()}
+    assert {"fig3_x.png", "fig8_psi.png", "ekf_param_history.png"} <= names

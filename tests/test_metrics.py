@@ -155,3 +155,22 @@ def test_free_run_reference_observations_for_logs(rng):
     fr = free_run_prediction(QuadModel(), g, TABLE1.groups(), fraction=0.5, horizon_s=0.5)
     assert fr.reference == "observations"
     assert fr.indices.loc["x", "MAE"] < 0.05 and fr.indices.loc["phi", "MAE"] < 0.01
+
+
+def test_free_run_default_holds_out_last_20_percent():
+    """Default split: fraction 0.8 (the pipeline's 20 % held out): 6 s flight -> t_split 4.8 s, 120 samples."""
+    f = _flight()
+    fr = free_run_prediction(QuadModel(), f, TABLE1.groups())
+    assert fr.t_split == pytest.approx(0.8 * f.duration, abs=DT)
+    assert fr.y_pred.shape[0] == f.n - int(np.searchsorted(f.t, fr.t_split - 1e-9))
+    assert abs(fr.y_pred.shape[0] - 0.2 * f.n) <= 2
+
+
+def test_indices_from_result_states_wraps_yaw_and_checks_length():
+    f = _flight(2.0)
+    S = f.S.copy()
+    S[:, 8] += 2.0 * np.pi  # the same yaw, one turn away: no error
+    tab = indices_from_result_states(f, S, convention="paper")
+    assert tab.loc["psi"].to_numpy().max() < 1e-9
+    with pytest.raises(ConfigError, match="rows"):
+        indices_from_result_states(f, f.S[:-3])

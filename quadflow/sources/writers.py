@@ -71,16 +71,17 @@ import math
 import os
 import re
 import struct
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .._atomic import atomic_write_bytes
 from ..errors import ConfigError
 from ..flight import Flight
-from ..model import GRAVITY, STATE_NAMES
+from ..frames import NED_TO_ZUP_SIGN, rotation_zyx, vec_ned_to_zup
+from ..model import GRAVITY, STATE_NAMES, QuadModel
 from ..params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PX4_QUAD_X, RotorLayout
 
 __all__ = [
@@ -280,16 +281,9 @@ def _specific_force_frd(t: np.ndarray, v: np.ndarray, e: np.ndarray) -> np.ndarr
         a[:-1] = np.diff(v, axis=0) / np.diff(t)[:, None]
         a[-1] = a[-2]
     f_world = a + np.array([0.0, 0.0, GRAVITY])
-    ph, th, ps = e[:, 0], e[:, 1], e[:, 2]
-    cf, sf, ct, st, cp, sp = np.cos(ph), np.sin(ph), np.cos(th), np.sin(th), np.cos(ps), np.sin(ps)
-    # rows of R^T for R = Rz(psi) Ry(theta) Rx(phi) (body -> world)
-    r00, r10, r20 = ct * cp, ct * sp, -st
-    r01, r11, r21 = sf * st * cp - cf * sp, sf * st * sp + cf * cp, sf * ct
-    r02, r12, r22 = cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct
-    fx, fy, fz = f_world[:, 0], f_world[:, 1], f_world[:, 2]
-    b = np.column_stack([r00 * fx + r10 * fy + r20 * fz, r01 * fx + r11 * fy + r21 * fz,
-                         r02 * fx + r12 * fy + r22 * fz])
-    return b * np.array([1.0, -1.0, -1.0])
+    R = rotation_zyx(e[:, 0], e[:, 1], e[:, 2])  # (N, 3, 3) body -> world
+    b = (R * f_world[:, :, None]).sum(axis=1)  # R^T f
+    return vec_ned_to_zup(b)  # FLU -> FRD
 
 
 def _check_path(path: str | os.PathLike[str], suffixes: tuple[str, ...], what: str) -> Path:
@@ -339,16 +333,15 @@ def _prepare(flight: Flight, values: str, boot_time_s: float, what: str) -> _Tra
         raise ConfigError(f"{what}: the Flight lacks states {missing}; a log needs all of {list(STATE_NAMES)}")
     t = flight.t
     t_us = np.rint((boot_time_s + (t - t[0])) * 1e6).astype(np.int64)
-    pos = np.column_stack([cols["x"], -cols["y"], -cols["z"]])
-    vel = np.column_stack([cols["vx"], -cols["vy"], -cols["vz"]])
-    euler = np.column_stack([cols["phi"], -cols["theta"], _wrap_pi(-cols["psi"])])
-    rates = np.column_stack([cols["w1"], -cols["w2"], -cols["w3"]])
-    acc = _specific_force_frd(t, np.column_stack([cols["vx"], cols["vy"], cols["vz"]]),
-                              np.column_stack([cols["phi"], cols["theta"], cols["psi"]]))
+    s_zup = np.column_stack([cols[c] for c in STATE_NAMES])
+    s_ned = s_zup * NED_TO_ZUP_SIGN  # z-up/FLU -> NED/FRD (the flip is its own inverse)
+    pos, vel, euler, rates = s_ned[:, 0:3], s_ned[:, 3:6], s_ned[:, 6:9].copy(), s_ned[:, 9:12]
+    euler[:, 2] = _wrap_pi(euler[:, 2])
+    acc = _specific_force_frd(t, s_zup[:, 3:6], s_zup[:, 6:9])
     thrust = np.mean(u * u, axis=1)
     tp = m.true_params
     if tp is not None:
-        hover = tp.m * GRAVITY / (m.layout.n_rotors * tp.b)
+        hover = QuadModel(m.layout).hover_command(tp.groups()) ** 2  # m g / (n b)
     else:
         hover = float(np.mean(thrust))
     if "battery_voltage" in meas.columns and np.all(np.isfinite(meas["battery_voltage"].to_numpy())):
@@ -420,25 +413,6 @@ def _i16(x: np.ndarray, what: str, field: str) -> np.ndarray:
     if np.any(v < -32768) or np.any(v > 32767):
         raise ConfigError(f"{what}: {field} exceeds the int16 range of its log field")
     return v
-
-
-def _atomic_write(path: Path, data: bytes) -> Path:
-    """Write ``data`` to a temporary file beside ``path``, then ``os.replace`` it there (no partial file ever).
-
-    The file gets the mode of the file it replaces, else 0o644 (mkstemp's 0o600 would hide a log from others).
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mode = (path.stat().st_mode & 0o777) if path.is_file() else 0o644
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 # ====================================================================== MAVLink .tlog
@@ -577,7 +551,7 @@ def write_tlog(
         else:
             emit(tu, mav.highres_imu_encode(tu, *[float(v) for v in tr.acc[k]], *[float(v) for v in tr.rates[k]],
                                             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0b111111, 0))
-    return _atomic_write(p, bytes(out))
+    return atomic_write_bytes(p, bytes(out))
 
 
 # ====================================================================== ArduPilot DataFlash .bin
@@ -706,7 +680,7 @@ def write_dataflash(
              imu_hz, imu_hz)
         emit("CTUN", tu, float(tr.thrust[k]), 0.0, float(tr.thrust[k]), float(tr.hover_thrust), float(up[k]),
              float(up[k]), int(round(up[k] * 100.0)), 0.0, 0, 0.0, 0, int(crt[k]))
-    return _atomic_write(p, bytes(out))
+    return atomic_write_bytes(p, bytes(out))
 
 
 # ====================================================================== PX4 ULog .ulg
@@ -867,4 +841,4 @@ def write_ulog(
                  _VEHICLE_TYPE_ROTARY_WING, False)
             data("hover_thrust_estimate", tu, tu, float(tr.hover_thrust), 0.0, True)
             data("battery_status", tu, True, float(tr.voltage[k]), 0.0, 1.0)
-    return _atomic_write(p, bytes(out))
+    return atomic_write_bytes(p, bytes(out))
