@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 
 import numpy as np
@@ -207,12 +206,27 @@ def test_python_plant_validates():
         assert len(s) == 12 and all(type(v) is float for v in s)
 
 
-# ---------------------------------------------------------------- FMU plant (when the FMU engineer's module exists)
+@pytest.mark.parametrize("bad", STATE_NAMES)
+def test_divergence_in_any_state_is_caught(bad: str):
+    """A plant whose state `bad` (any of the 12, velocities included) turns NaN stops the co-simulation."""
 
-_HAVE_FMU_MODULE = importlib.util.find_spec("quadflow.sources.fmu") is not None
+    class Diverging(PythonPlant):
+        k = 0
+
+        def step(self, u, dt):
+            s = list(super().step(u, dt))
+            self.k += 1
+            if self.k == 5:
+                s[STATE_NAMES.index(bad)] = math.nan
+            return s
+
+    with pytest.raises(QuadflowError, match="diverged at t=0.0500 s"):
+        fly("hover_steps", plant=Diverging(), duration=0.5)
 
 
-@pytest.mark.skipif(not _HAVE_FMU_MODULE, reason="quadflow/sources/fmu.py (FmuPlant) is not in this tree")
+# ---------------------------------------------------------------- FMU plant
+
+
 def test_fmu_plant_matches_python_plant():
     """Closed loop on the FMU equals closed loop on the Python model to 1e-9 (states and commands) with the same
     integrator: the FMU with one RK4 substep per 0.01 s step vs PythonPlant(); the FMU's default 1 ms substeps vs

@@ -60,6 +60,28 @@ def test_flip_maps_zyx_rotation(rng: np.random.Generator) -> None:
         np.testing.assert_allclose(lhs, rotation_zyx(*e), atol=1e-12)
 
 
+def test_rotation_third_column_is_model_thrust_direction(rng: np.random.Generator) -> None:
+    """Ties the frame tests to the model's R: QuadModel.f's acceleration + g e3 is R[:, 2] (b/m) sum(u^2)
+    (exact up to rounding: rtol 1e-12, atol 1e-12 m/s^2), and the vectorised call equals the scalar one."""
+    from quadflow.model import QuadModel
+    from quadflow.params import TABLE1
+
+    model, theta = QuadModel(), TABLE1.groups()
+    angles = np.column_stack([rng.uniform(-math.pi, math.pi, 50), rng.uniform(-1.5, 1.5, 50),
+                              rng.uniform(-math.pi, math.pi, 50)])
+    R_all = rotation_zyx(angles[:, 0], angles[:, 1], angles[:, 2])
+    assert R_all.shape == (50, 3, 3)
+    for k, (phi, theta_, psi) in enumerate(angles):
+        s = rng.normal(size=12)
+        s[6:9] = phi, theta_, psi
+        u = rng.uniform(0.2, 1.0, 4)
+        acc = model.f(0.0, s, u, theta)[3:6] + np.array([0.0, 0.0, model.gravity])
+        R = rotation_zyx(phi, theta_, psi)
+        np.testing.assert_allclose(acc, R[:, 2] * theta[0] * np.sum(u * u), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(R_all[k], R, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
 def test_vectors_and_rates_flip() -> None:
     np.testing.assert_array_equal(vec_ned_to_zup(np.array([[1.0, 2.0, 3.0]])), [[1.0, -2.0, -3.0]])
 
@@ -432,10 +454,24 @@ def test_format_info_and_ingest(tmp_path: Path) -> None:
     text = format_info(info)
     assert "tlog" in text and "segments    1 airborne" in text and "MOT_THST_HOVER" in text
     paths = ingest(LOGS / "mav.tlog", tmp_path / "out")
-    assert [p.name for p in paths] == ["mav_seg1.flight.npz"]
+    assert [p.name for p in paths] == ["mav_tlog_seg1.flight.npz"]
     back = Flight.load(paths[0])
     np.testing.assert_array_equal(back.U, flights[0].U)
     assert back.meta.mission == "segment 1"
+
+
+def test_ingest_logs_differing_only_in_extension_do_not_collide(tmp_path: Path) -> None:
+    """a.log and a.tlog ingested into one folder give a_log_seg1 and a_tlog_seg1 (the extension is in the name)."""
+    src = tmp_path / "src"
+    src.mkdir()
+    text = _text_log(src / "a.log")
+    shutil.copy(_need("mav.tlog"), src / "a.tlog")
+    out = tmp_path / "out"
+    p_log = ingest(text, out)
+    p_tlog = ingest(src / "a.tlog", out)
+    assert [p.name for p in p_log] == ["a_log_seg1.flight.npz"]
+    assert [p.name for p in p_tlog] == ["a_tlog_seg1.flight.npz"]
+    assert Flight.load(p_log[0]).meta.source_kind != Flight.load(p_tlog[0]).meta.source_kind
 
 
 @pytest.mark.parametrize("name", ["16.BIN", "dataflash-sample-1.bin"])

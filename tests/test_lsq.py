@@ -11,10 +11,11 @@ from quadflow.flight import Flight, FlightMeta
 from quadflow.identify import lsq
 from quadflow.model import OUTPUT_NAMES, QuadModel
 from quadflow.params import GROUP_NAMES, PARAM_NAMES, TABLE1
-
-cosim = pytest.importorskip("quadflow.sources.cosim")
+from quadflow.sources import cosim
 
 TRUTH = TABLE1.groups()
+HELD_OUT_SEEDS = range(1000, 1004)
+"""Noise seeds for the accuracy tests: not the seeds 0-19 that the LSQConfig defaults were tuned on."""
 ZERO_NOISE = {c: 0.0 for c in OUTPUT_NAMES}
 
 
@@ -25,8 +26,8 @@ def clean_flight() -> Flight:
 
 @pytest.fixture(scope="module")
 def noisy_flights() -> list[Flight]:
-    # the paper scenario: 15 s at 100 Hz, sigma 0.05 m on positions, 0.01 rad on angles
-    return [cosim.fly("paper", seed=s) for s in range(4)]
+    # the paper scenario: 15 s at 100 Hz, sigma 0.05 m on positions, 0.01 rad on angles; held-out seeds
+    return [cosim.fly("paper", seed=s) for s in HELD_OUT_SEEDS]
 
 
 @pytest.fixture(scope="module")
@@ -153,6 +154,11 @@ def test_no_rotational_excitation_is_not_converged():
         assert r.groups[g].value is None and r.groups[g].std is None, g  # withheld, never a placeholder number
     assert r.derived["hover_command"].value is not None and r.derived["Jy_over_Jx"].value is None
     assert np.isfinite(r.theta[0]) and np.all(np.isnan(r.theta[1:]))  # no placeholder numbers in the raw vector
+    lin = dict(zip(r.diagnostics["linear_names"], r.diagnostics["linear_estimate"]))
+    assert lin["b_over_m"] == pytest.approx(TRUTH[0], rel=1e-3)
+    for name in r.diagnostics["unexcited"]:  # dropped regressor columns: NaN, not the 1.0 / 0 placeholders
+        assert np.isnan(lin[name]), name
+    assert {"db_over_Jx", "db_over_Jy", "k_over_Jz"} <= set(r.diagnostics["unexcited"])
 
 
 def test_bad_input_errors(clean_flight):

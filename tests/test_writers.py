@@ -13,7 +13,6 @@ Tolerances are the formats' own quantisation:
 from __future__ import annotations
 
 import collections
-import importlib.util
 import math
 import struct
 from pathlib import Path
@@ -22,7 +21,7 @@ import numpy as np
 import pytest
 
 from quadflow import TABLE1, Flight, FlightMeta, QuadModel
-from quadflow.errors import ConfigError
+from quadflow.errors import ConfigError, QuadflowError
 from quadflow.params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PLUS_PAPER, PX4_QUAD_X, RotorLayout
 from quadflow.sources import writers as W
 
@@ -62,8 +61,8 @@ def flight() -> Flight:
 
 @pytest.fixture(scope="module")
 def cosim_flight() -> Flight:
-    cosim = pytest.importorskip("quadflow.sources.cosim")
     from quadflow.control import Excitation
+    from quadflow.sources import cosim
 
     return cosim.fly("paper", layout=ARDUPILOT_QUAD_X, dt=0.02, duration=15.0, noise={},
                      excitation=Excitation(amplitude=0.02, f_max=8.0), seed=3)
@@ -463,7 +462,7 @@ def test_failed_write_leaves_old_file_and_no_temp(flight: Flight, tmp_path: Path
         raise OSError("disk full (simulated)")
 
     monkeypatch.setattr(W.os, "replace", boom)
-    with pytest.raises(OSError, match="simulated"):
+    with pytest.raises(QuadflowError, match="simulated"):  # quadflow._atomic: OSError -> QuadflowError
         W.write_dataflash(flight, path, params={"MOT_PWM_MIN": 1100.0})
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin"]
@@ -479,8 +478,6 @@ def test_measured_values_written(tmp_path: Path, rng: np.random.Generator) -> No
 
 
 # ---------------------------------------------------------------------------------------------------- round trip
-HAVE_READER = importlib.util.find_spec("quadflow.sources.logs") is not None
-needs_reader = pytest.mark.skipif(not HAVE_READER, reason="quadflow.sources.logs (read_log) not present yet")
 
 
 def _compare(orig: Flight, back: Flight, *, angle_tol: float, u_tol: float, what: str) -> dict[str, float]:
@@ -505,7 +502,6 @@ def _compare(orig: Flight, back: Flight, *, angle_tol: float, u_tol: float, what
     return err
 
 
-@needs_reader
 @pytest.mark.parametrize("fmt", ["tlog", "bin", "ulg"])
 def test_round_trip_through_read_log(fmt: str, cosim_flight: Flight, flight: Flight, tmp_path: Path) -> None:
     from quadflow.sources.logs import read_log
@@ -539,7 +535,6 @@ def test_round_trip_through_read_log(fmt: str, cosim_flight: Flight, flight: Fli
     print(fmt, errors)
 
 
-@needs_reader
 @pytest.mark.parametrize("fmt", ["tlog", "bin"])
 def test_round_trip_paper_plus_remapped(fmt: str, tmp_path: Path) -> None:
     """The paper's '+' written as ArduPilot quad + reads back as that frame, u in ArduPilot's numbering."""
@@ -555,10 +550,6 @@ def test_round_trip_paper_plus_remapped(fmt: str, tmp_path: Path) -> None:
     assert np.abs(back.U[:n] - fl.U[:n][:, [3, 1, 0, 2]]).max() <= 0.5 / 800 / 0.6 + 1e-9
 
 
-@needs_reader
-@pytest.mark.xfail(strict=True, reason="reader bug (reported): quadflow.sources.mavlink reads PX4 PARAM_VALUE int32 "
-                   "parameters as C-cast floats, but PX4 sends them byte-wise (SYS_AUTOSTART 4001 reads as 0); "
-                   "remove this marker when fixed")
 def test_round_trip_px4_tlog(tmp_path: Path) -> None:
     from quadflow.sources.logs import read_log
 
@@ -573,19 +564,17 @@ def test_make_samples_script(tmp_path: Path) -> None:
     """logs/make_samples.py writes the three sample logs (short flight here), each below 1 MB."""
     import importlib.util as iu
 
-    pytest.importorskip("quadflow.sources.cosim")
     script = Path(__file__).resolve().parents[1] / "logs" / "make_samples.py"
     spec = iu.spec_from_file_location("make_samples", script)
     mod = iu.module_from_spec(spec)
     spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    args = ["--out", str(tmp_path), "--rate", "50", "--duration", "6"] + (["--check"] if HAVE_READER else [])
+    args = ["--out", str(tmp_path), "--rate", "50", "--duration", "6", "--check"]
     assert mod.main(args) == 0
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == ["sample_ardupilot.bin", "sample_ardupilot.tlog", "sample_px4.ulg"]
     assert all(0 < (tmp_path / nm).stat().st_size < mod.MAX_BYTES for nm in names)
 
 
-@needs_reader
 def test_round_trip_reader_applies_thrust_curve(flight: Flight, tmp_path: Path) -> None:
     """With ArduPilot's default MOT_THST_EXPO = 0.65 only a reader that applies the thrust curve gets u back."""
     from quadflow.sources.logs import read_log
@@ -596,13 +585,12 @@ def test_round_trip_reader_applies_thrust_curve(flight: Flight, tmp_path: Path) 
     assert np.abs(back.U[:n] - flight.U[:n]).max() < 1.5e-3
 
 
-@needs_reader
 @pytest.mark.parametrize("fmt", ["tlog", "bin", "ulg"])
 def test_identification_from_written_log(fmt: str, cosim_flight: Flight, tmp_path: Path) -> None:
     """End to end: the log, read back, still obeys the model's physics with Table 1. Equation-error least
     squares on it recovers the identifiable groups to 1 % (measured <= 0.17 %; the Flight itself gives <= 0.11 %),
     which a sign or motor-numbering error anywhere between writer and reader would break."""
-    lsq = pytest.importorskip("quadflow.identify.lsq")
+    from quadflow.identify import lsq
     from quadflow.sources.logs import read_log
 
     fl = cosim_flight if fmt != "ulg" else cosim_flight.with_meta(layout=PX4_QUAD_X)

@@ -92,7 +92,10 @@ class PINNConfig:
         "second_order" (the paper's: 6 outputs, accelerations at collocation points); ``n_collocation``
         collocation points in all for the pointwise residuals (None: one per data sample); ``continuity``
         weight of the continuity terms between windows (0 switches them off); ``scale``: scale time and outputs
-        to O(1) (False: time in seconds and states in SI units straight out of the network).
+        to O(1) (False: time in seconds and states in SI units straight out of the network); ``output_scale``:
+        the scale of each state is its spread over the whole record ("record", default) or the median of its
+        spread within the windows ("window"; both floored by 3 sigma of a measured channel); it also normalises
+        the physics residual of that state.
     Loss
         ``gamma`` in [0, 1] (eq. 17); ``physics_weight`` internal normaliser of the physics term (> 0);
         ``holdout`` fraction of the data samples left out of the data term and scored afterwards (random
@@ -239,7 +242,7 @@ class PINNConfig:
     @classmethod
     def fast(cls, **changes: Any) -> PINNConfig:
         """Small budgets for tests and quick looks (a few seconds on a 3 s flight)."""
-        base = cls(pretrain_iters=200, ramp_levels=3, ramp_iters=60, lbfgs_iters=300)
+        base = cls(pretrain_iters=200, ramp_levels=3, ramp_iters=60, lbfgs_iters=500)
         return base.with_(**changes)
 
 
@@ -602,7 +605,8 @@ class _Fitter:
         lp[self.free] = lv
         return groups_from_params(torch.exp(lp))
 
-    def _to_si(self, outs: list[torch.Tensor], off: bool = True) -> list[torch.Tensor]:
+    def _to_si(self, outs: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Network units -> SI: value ``offset + scale * n``, j-th time derivative ``scale * n^(j) / h^j``."""
         p = self.prob
         res = [p.offset + p.sc * outs[0]]
         for j, d in enumerate(outs[1:], start=1):

@@ -264,7 +264,7 @@ def fly(
                 n_sat += 1
             inputs[k] = u
             s = step(u, dt)
-            if not isfinite(s[0] + s[1] + s[2] + s[6] + s[7] + s[8] + s[9] + s[10] + s[11]):
+            if not isfinite(sum(s)):  # any of the 12 states NaN or infinite
                 raise QuadflowError(f"co-simulation of mission {m.name!r} diverged at t={(k + 1) * dt:.4f} s: "
                                     f"non-finite state {list(s)}")
     finally:

@@ -30,7 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .._atomic import atomic_write, atomic_write_text
 from ..errors import ConfigError, FMUError, MappingError
+from ..frames import NED_TO_ZUP_SIGN_BY_NAME  # NED/FRD -> z-up/FLU sign per state (DESIGN.md 7)
 from ..model import INPUT_NAMES, STATE_NAMES, STATE_UNITS
 from ..params import PARAM_NAMES, PARAM_UNITS, QuadParams, RotorLayout
 
@@ -58,10 +60,6 @@ FRAMES: dict[str, str] = {
     "flu": "world z up (x, y, z as in the model), body Front-Left-Up: no conversion",
     "ned": "world North-East-Down, body Front-Right-Down: converted by a rotation of pi about x (DESIGN.md 7)",
 }
-
-# NED/FRD -> z-up/FLU (DESIGN.md 7): positions/velocities (x, -y, -z), rates (p, -q, -r), Euler (phi, -theta, -psi)
-_NED_SIGN: dict[str, float] = {n: 1.0 for n in STATE_NAMES} | {
-    "y": -1.0, "z": -1.0, "vy": -1.0, "vz": -1.0, "theta": -1.0, "psi": -1.0, "w2": -1.0, "w3": -1.0}
 
 # unit name -> (dimension, factor to the SI-coherent unit of that dimension)
 _UNITS: dict[str, tuple[str, float]] = {
@@ -150,23 +148,19 @@ def build_fmu(output_dir: Path | str | None = None, *, force: bool = False) -> P
                            f"{res.stdout}{res.stderr}".rstrip())
         info = {"source_sha256": digest, "command": cmd[:1] + list(CFLAGS) + ["-I", "include", "src/*.c", "-lm"],
                 "platform": fmpy.platform, "compiler_output": (res.stdout + res.stderr).strip()}
-        fd, tmp_fmu = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=out_dir)
-        try:
-            with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
-                zf.write(md, "modelDescription.xml")
-                zf.write(so, f"binaries/{fmpy.platform}/{lib_name}")
-                for p in [*c_files, *headers]:
-                    zf.write(p, f"sources/{p.name}")
-                zf.writestr("documentation/build.json", json.dumps(info, indent=1))
-            problems = validate_fmu(tmp_fmu)
-            if problems:
-                raise FMUError(f"the built FMU does not validate ({FMU_SOURCE_DIR / 'modelDescription.xml'}): "
-                               + "; ".join(problems))
-            os.chmod(tmp_fmu, 0o644)  # mkstemp makes 0600; the FMU is meant to be shared
-            os.replace(tmp_fmu, target)
-        except BaseException:
-            Path(tmp_fmu).unlink(missing_ok=True)
-            raise
+        staged = Path(tmp) / target.name  # assembled and validated in the build folder, then written atomically
+        with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
+            zf.write(md, "modelDescription.xml")
+            zf.write(so, f"binaries/{fmpy.platform}/{lib_name}")
+            for p in [*c_files, *headers]:
+                zf.write(p, f"sources/{p.name}")
+            zf.writestr("documentation/build.json", json.dumps(info, indent=1))
+        problems = validate_fmu(str(staged))
+        if problems:
+            raise FMUError(f"the built FMU does not validate ({FMU_SOURCE_DIR / 'modelDescription.xml'}): "
+                           + "; ".join(problems))
+        with staged.open("rb") as src:
+            atomic_write(target, lambda fh: shutil.copyfileobj(src, fh))
     return target
 
 
@@ -375,18 +369,7 @@ class FmuMapping:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the mapping as JSON (atomic)."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(self.to_dict(), fh, indent=2)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return p
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2))
 
 
 # ---------------------------------------------------------------------- resolving a mapping against an FMU
@@ -564,13 +547,13 @@ class FmuPlant:
         variables = {v.name: v for v in md.modelVariables}
         self._variables = variables
         src, fmu = mapping.source, self.fmu_path
-        ned = mapping.frame == "ned"
+        sign = NED_TO_ZUP_SIGN_BY_NAME if mapping.frame == "ned" else dict.fromkeys(STATE_NAMES, 1.0)
         self._in = [_resolve(v, n, variables, ("input",), "input", src, fmu)
                     for n, v in zip(INPUT_NAMES, mapping.inputs)]
-        self._out = [_resolve(v, n, variables, ("output", "local"), "state", src, fmu, _NED_SIGN[n] if ned else 1.0)
+        self._out = [_resolve(v, n, variables, ("output", "local"), "state", src, fmu, sign[n])
                      for n, v in zip(STATE_NAMES, mapping.states)]
-        self._init = [_resolve(v, n, variables, ("parameter", "input"), "initial state", src, fmu,
-                               _NED_SIGN[n] if ned else 1.0) for n, v in zip(STATE_NAMES, mapping.initial_state)]
+        self._init = [_resolve(v, n, variables, ("parameter", "input"), "initial state", src, fmu, sign[n])
+                      for n, v in zip(STATE_NAMES, mapping.initial_state)]
         self._par = {n: _resolve(v, n, variables, ("parameter",), "parameter", src, fmu)
                      for n, v in mapping.parameters.items()}
         self._start_values: dict[str, Any] = {}

@@ -67,8 +67,9 @@ import pandas as pd
 
 from ..errors import ConfigError, LogReadError
 from ..flight import Flight, FlightMeta
-from ..frames import T_FLIP, euler_ned_to_zup, rotation_zyx, vec_ned_to_zup
+from ..frames import T_FLIP, euler_ned_to_zup, rotation_zyx, vec_ned_to_zup  # noqa: F401 (re-exported)
 from ..model import STATE_NAMES
+from ..numerics import estimate_noise
 from ..params import RotorLayout
 
 NICE_RATES: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 5.0, 10.0, 20.0, 25.0, 50.0, 100.0, 200.0, 250.0, 400.0,
@@ -432,27 +433,7 @@ def split_on_gaps(seg: tuple[float, float], series: Sequence[Series], split_gap:
 
 
 # ---------------------------------------------------------------------------------------------------- noise
-def estimate_noise(v: np.ndarray) -> np.ndarray:
-    """Noise standard deviation per column of ``v`` (n, k) from the second difference of the raw samples.
-
-    White noise of sigma gives a second difference of variance 6 sigma^2; a robust scale (1.4826 MAD) keeps
-    manoeuvres from dominating. At low sample rates real motion leaks in: the value is then an upper bound.
-    A channel whose estimate is 0 (quantised, e.g. a voltage in 10 mV steps) gets its rounding noise,
-    ``smallest step / sqrt(12)``.
-    """
-    v = np.asarray(v, dtype=np.float64)
-    if v.shape[0] < 5:
-        return np.full(v.shape[1], np.nan)
-    d2 = v[2:] - 2.0 * v[1:-1] + v[:-2]
-    med = np.median(d2, axis=0)
-    sig = 1.4826 * np.median(np.abs(d2 - med), axis=0) / math.sqrt(6.0)
-    # a quantised, slowly varying channel gives 0: its noise is at least the rounding, step/sqrt(12)
-    for j in np.flatnonzero(sig == 0):
-        steps = np.abs(np.diff(v[:, j]))
-        steps = steps[steps > 0]
-        if steps.size:
-            sig[j] = float(steps.min()) / math.sqrt(12.0)
-    return sig
+# estimate_noise: quadflow.numerics (MAD of third differences, rounding noise for quantised channels)
 
 
 # ---------------------------------------------------------------------------------------------------- flights
@@ -630,7 +611,7 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         notes.append(f"motor outputs logged at only {r_mot:.3g} Hz: commands are piecewise constant over "
                      f"{rate / max(r_mot, 1e-9):.1f} grid samples; fast dynamics are not identifiable from them")
     notes.append(tc.describe()["u_definition"] + " (see meta.thrust_curve)")
-    notes.append("noise estimated from second differences of the raw samples (an upper bound at low rates)")
+    notes.append("noise estimated from third differences of the raw samples (an upper bound at low rates)")
     refs = segment_references(raw, seg)
     hover = hover_summary(raw, seg)
     gaps_sorted = tuple(sorted(set(gaps)))

@@ -350,17 +350,24 @@ def format_info(info: LogInfo) -> str:
 
 
 def ingest(path: str | os.PathLike[str], out_dir: str | os.PathLike[str], **read_options: Any) -> list[Path]:
-    """Read ``path`` and write each airborne segment as ``<stem>_seg<N>.flight.npz`` into ``out_dir``.
+    """Read ``path`` and write each airborne segment as ``<name>_seg<N>.flight.npz`` into ``out_dir``.
 
-    ``read_options`` go to :func:`read_log`. Files are written atomically (Flight.save); returns their paths.
+    ``<name>`` is the file name with its extension, dots and other characters outside ``[A-Za-z0-9_-]`` turned
+    into ``_`` (``a.bin`` -> ``a_bin_seg1.flight.npz``, ``a.tlog`` -> ``a_tlog_seg1.flight.npz``), so logs that
+    differ only in their extension do not overwrite each other. ``read_options`` go to :func:`read_log`. Files
+    are written atomically (Flight.save); a name that this call has already written is refused (ConfigError)
+    rather than overwritten. Returns the paths.
     """
     flights = read_log(path, **read_options)
     out = Path(out_dir)
-    stem = Path(path).name.split(".")[0] or "log"
-    stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in stem)
-    paths = []
+    stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(path).name) or "log"
+    paths: list[Path] = []
     for i, f in enumerate(flights, start=1):
-        paths.append(f.save(out / f"{stem}_seg{i}.flight.npz"))
+        target = out / f"{stem}_seg{i}.flight.npz"
+        if target in paths:
+            raise ConfigError(f"ingest({str(path)!r}): {target} was already written by this call; refusing to "
+                              "overwrite it")
+        paths.append(f.save(target))
     return paths
 
 

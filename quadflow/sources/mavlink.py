@@ -477,12 +477,18 @@ _TLOG_KEEP = {"HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NE
 def read_tlog(path: str | Path) -> RawLog:
     """Extract a RawLog from a MAVLink telemetry log (ArduPilot or PX4)."""
     from pymavlink import mavutil
+    from pymavlink.dialects.v20 import ardupilotmega as dialect
 
     path = Path(path)
     raw = RawLog(path=str(path), kind="tlog", motor_looked_for=MOTOR_LOOKED_FOR_TLOG)
     try:
-        mavutil.set_dialect("ardupilotmega")
         log = mavutil.mavlogfile(str(path), robust_parsing=True)
+        # the ardupilotmega dialect given explicitly (no mavutil.set_dialect: that changes pymavlink's global
+        # state). Its MAVLink 2 parser reads MAVLink 1 and 2 frames; declaring the connection 2.0 also stops
+        # pymavlink's protocol auto-switch, which would call set_dialect and replace this parser.
+        log.mav = dialect.MAVLink(log, srcSystem=log.source_system, srcComponent=log.source_component)
+        log.mav.robust_parsing = True
+        log.WIRE_PROTOCOL_VERSION = dialect.WIRE_PROTOCOL_VERSION
     except Exception as e:
         raise LogReadError(path, f"pymavlink cannot open it as a tlog ({type(e).__name__}: {e})") from None
     msgs: list[tuple[str, int, int, float, float, Any]] = []  # type, sys, comp, tlog time, boot time, msg
