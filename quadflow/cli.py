@@ -72,17 +72,12 @@ def _fraction(lo: float, hi: float) -> Any:
 
 
 def _pinn_config(args: argparse.Namespace) -> Any:
-    if args.gamma is None and args.budget is None:
+    if args.gamma is None and args.pinn == "default":
         return None
     from .identify.pinn import PINNConfig
 
-    kw: dict[str, Any] = {}
-    if args.gamma is not None:
-        kw["gamma"] = args.gamma
-    base = PINNConfig() if args.budget is None else PINNConfig.budget(args.budget)
-    from dataclasses import replace
-
-    return replace(base, **kw)
+    base = {"default": PINNConfig, "fast": PINNConfig.fast, "paper": PINNConfig.paper}[args.pinn]()
+    return base if args.gamma is None else base.with_(gamma=args.gamma)
 
 
 # ---------------------------------------------------------------------------------------------- commands
@@ -191,8 +186,9 @@ def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | N
     p.add_argument("--known", type=_known, default={}, help="known parameters, e.g. m=0.65,d=0.165 (default: each method's "
                    "own: the EKF takes m and d from a simulation's truth, as in the paper; the PINN is told nothing)")
     p.add_argument("--gamma", type=_fraction(0.0, 1.0), default=None, help="PINN physics weight in [0, 1]")
-    p.add_argument("--budget", choices=("test", "small", "default", "long"), default=None,
-                   help="PINN training budget preset")
+    p.add_argument("--pinn", choices=("default", "fast", "paper"), default="default",
+                   help="PINN configuration: default (windowed, integrated residual), fast (small budget), "
+                   "paper (the paper's one 4x80 tanh network over the record, as a baseline)")
     p.add_argument("--convention", choices=("integral", "paper"), default="integral",
                    help="index convention: true integrals (default) or the paper's sums over samples")
     p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
