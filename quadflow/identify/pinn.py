@@ -22,9 +22,11 @@ Default configuration (:class:`PINNConfig`, what identifies the paper's mission;
   states), raise gamma geometrically (L-BFGS on the networks, each level followed by a few L-BFGS steps on the
   groups alone), then L-BFGS on everything at the final gamma.
 
-Defaults (windows of 0.25 s, 2 x 16 tanh per window, physics_weight 1e4, first-layer weights of scale 2) were
-chosen on the paper mission (benchmarks/bench_pinn.py); windows of 1 s or Xavier-scaled first layers (nearly
-linear features in tau) miss the torque groups by 2-15 %.
+Defaults (windows of 0.25 s, 2 x 16 tanh per window, physics_weight 1e4, first-layer weights of scale 2,
+1500 final L-BFGS iterations) were chosen on the paper mission (benchmarks/bench_pinn.py and its ablations):
+windows of 1 s miss d*b/Jy by ~40 %, windows of 0.5 s by 2-16 % (the larger figure with Xavier-scaled first
+layers, whose features are nearly linear in tau); with 0.25 s windows the first-layer scale matters little.
+Without continuity terms the groups miss by up to 33 %, without scaling by ~100 %.
 
 ``PINNConfig.paper()`` is the paper's own configuration, kept as a baseline: one 4 x 80 tanh network of time over
 the whole record, six outputs (x y z phi theta psi), second-order residuals (translational and rotational
