@@ -167,7 +167,12 @@ def cmd_identify(args: argparse.Namespace) -> int:
                 flights = [fly(args.mission, plant=plant, seed=args.seed)]
         else:
             flights = [fly(args.mission, seed=args.seed)]
-    return _identify_and_write(flights, args, Path(args.output) if args.output else None)
+    if args.output:
+        out = Path(args.output)
+    else:
+        stem = Path(args.source).name.replace(".", "_") if args.source else f"cosim_{args.mission}"
+        out = Path("quadflow-reports") / stem
+    return _identify_and_write(flights, args, out)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -194,7 +199,8 @@ def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | N
     p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
                    help="fraction of the flight held out for the free-run prediction (0..0.5, default 0.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the co-simulation measurement noise")
-    p.add_argument("-o", "--output", default=default_output, help="report directory")
+    p.add_argument("-o", "--output", default=default_output,
+                   help="report directory" + ("" if default_output else " (default: quadflow-reports/<source>)"))
     p.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     p.add_argument("--json", action="store_true", help="print the report paths as JSON at the end")
 
