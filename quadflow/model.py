@@ -15,7 +15,10 @@ Equations::
 
 The same lines run on numpy arrays and torch tensors (:func:`_ns` picks the namespace), batched over leading
 dimensions: the EKF, the least-squares regressors, the PINN residual and the FMU reference all call
-:meth:`QuadModel.f`. Rotor gyroscopic torque (paper eq. 7-8) is neglected: it needs rotor inertia and speeds.
+:meth:`QuadModel.f`. Its one-sample plain-code form (:func:`deriv_into`, :func:`jacobians_into`: ``math`` on
+scalars, compilable by numba) shares the expressions (``_rhs``) and is what the compiled EKF runs; the exact
+Jacobians of :meth:`QuadModel.jacobians` are :func:`jacobians_into`. Rotor gyroscopic torque (paper eq. 7-8)
+is neglected: it needs rotor inertia and speeds.
 """
 
 from __future__ import annotations
@@ -73,11 +76,15 @@ class QuadModel:
     small_angle: bool = False
     gravity: float = GRAVITY
     _mix: tuple[tuple[float, ...], ...] = field(init=False, repr=False, compare=False)
+    _mix_array: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gravity) and self.gravity > 0):
             raise ConfigError(f"gravity must be finite and > 0, got {self.gravity!r}")
-        object.__setattr__(self, "_mix", tuple(tuple(r) for r in self.layout.mixer_matrix().tolist()))
+        mix = np.ascontiguousarray(self.layout.mixer_matrix(), dtype=float)
+        mix.setflags(write=False)
+        object.__setattr__(self, "_mix", tuple(tuple(r) for r in mix.tolist()))
+        object.__setattr__(self, "_mix_array", mix)
 
     # ------------------------------------------------------------------ mixer
     def mix(self, u: Any) -> tuple[Any, Any, Any, Any]:
@@ -106,34 +113,10 @@ class QuadModel:
         """State derivative ``s'`` (..., 12) at time ``t`` [s] (unused: time-invariant), state ``s`` (..., 12),
         commands ``u`` (..., 4) and groups ``theta`` (..., 5). numpy or torch, broadcasting leading dims."""
         xp = _ns(s, u, theta)
-        bm, gx, gy, gz, rz = (theta[..., i] for i in range(5))
-        vx, vy, vz = s[..., 3], s[..., 4], s[..., 5]
         ph, th, ps = s[..., 6], s[..., 7], s[..., 8]
-        w1, w2, w3 = s[..., 9], s[..., 10], s[..., 11]
-        sph, cph = xp.sin(ph), xp.cos(ph)
-        sth, cth = xp.sin(th), xp.cos(th)
-        sps, cps = xp.sin(ps), xp.cos(ps)
-        U, tx, ty, tz = self.mix(u)
-        a = bm * U
-        ax = (cph * sth * cps + sph * sps) * a
-        ay = (cph * sth * sps - sph * cps) * a
-        az = cph * cth * a - self.gravity
-        if self.small_angle:
-            dph, dth, dps = w1, w2, w3
-        else:
-            tth = sth / cth
-            q = sph * w2 + cph * w3
-            dph = w1 + tth * q
-            dth = cph * w2 - sph * w3
-            dps = q / cth
-        jy_jx = gx / gy  # Jy/Jx
-        c1 = jy_jx - rz  # (Jy - Jz)/Jx
-        c2 = (rz - 1.0) / jy_jx  # (Jz - Jx)/Jy
-        c3 = (1.0 - jy_jx) / rz  # (Jx - Jy)/Jz
-        dw1 = c1 * w2 * w3 + gx * tx
-        dw2 = c2 * w1 * w3 + gy * ty
-        dw3 = c3 * w1 * w2 + gz * tz
-        return xp.stack([vx, vy, vz, ax, ay, az, dph, dth, dps, dw1, dw2, dw3])
+        trig = (xp.sin(ph), xp.cos(ph), xp.sin(th), xp.cos(th), xp.sin(ps), xp.cos(ps))
+        return xp.stack(list(_rhs([s[..., i] for i in range(12)], [theta[..., i] for i in range(5)], trig,
+                                  self.mix(u), self.small_angle, self.gravity)))
 
     def f_params(self, t: Any, s: Any, u: Any, params: QuadParams | Any) -> Any:
         """:meth:`f` with physical parameters: a :class:`QuadParams` or an array (..., 7) (numpy or torch)."""
@@ -145,63 +128,10 @@ class QuadModel:
 
         Returns ``(A, G)``: ``A = df/ds`` shape (12, 12) and ``G = df/dtheta`` shape (12, 5).
         """
-        bm, gx, gy, gz, rz = (float(v) for v in theta)
-        ph, th, ps = float(s[6]), float(s[7]), float(s[8])
-        w1, w2, w3 = float(s[9]), float(s[10]), float(s[11])
-        sph, cph = math.sin(ph), math.cos(ph)
-        sth, cth = math.sin(th), math.cos(th)
-        sps, cps = math.sin(ps), math.cos(ps)
-        U, tx, ty, tz = (float(v) for v in self.mix(np.asarray(u, dtype=float)))
-        a = bm * U
-        A = np.zeros((12, 12))
-        G = np.zeros((12, 5))
-        A[0, 3] = A[1, 4] = A[2, 5] = 1.0
-        r0 = cph * sth * cps + sph * sps
-        r1 = cph * sth * sps - sph * cps
-        r2 = cph * cth
-        A[3, 6] = (-sph * sth * cps + cph * sps) * a
-        A[3, 7] = cph * cth * cps * a
-        A[3, 8] = (-cph * sth * sps + sph * cps) * a
-        A[4, 6] = (-sph * sth * sps - cph * cps) * a
-        A[4, 7] = cph * cth * sps * a
-        A[4, 8] = (cph * sth * cps + sph * sps) * a
-        A[5, 6] = -sph * cth * a
-        A[5, 7] = -cph * sth * a
-        G[3, 0], G[4, 0], G[5, 0] = r0 * U, r1 * U, r2 * U
-        if self.small_angle:
-            A[6, 9] = A[7, 10] = A[8, 11] = 1.0
-        else:
-            tth = sth / cth
-            q = sph * w2 + cph * w3
-            dq = cph * w2 - sph * w3  # dq/dphi
-            A[6, 6] = tth * dq
-            A[6, 7] = q / cth**2
-            A[6, 9] = 1.0
-            A[6, 10] = sph * tth
-            A[6, 11] = cph * tth
-            A[7, 6] = -sph * w2 - cph * w3
-            A[7, 10] = cph
-            A[7, 11] = -sph
-            A[8, 6] = dq / cth
-            A[8, 7] = q * sth / cth**2
-            A[8, 10] = sph / cth
-            A[8, 11] = cph / cth
-        jy_jx = gx / gy
-        c1 = jy_jx - rz
-        c2 = (rz - 1.0) / jy_jx
-        c3 = (1.0 - jy_jx) / rz
-        A[9, 10], A[9, 11] = c1 * w3, c1 * w2
-        A[10, 9], A[10, 11] = c2 * w3, c2 * w1
-        A[11, 9], A[11, 10] = c3 * w2, c3 * w1
-        # d c / d theta
-        dc1 = (1.0 / gy, -gx / gy**2, -1.0)  # wrt gx, gy, rz
-        dc2 = (-(rz - 1.0) * gy / gx**2, (rz - 1.0) / gx, gy / gx)
-        dc3 = (-1.0 / (gy * rz), gx / (gy**2 * rz), -(1.0 - jy_jx) / rz**2)
-        p23, p13, p12 = w2 * w3, w1 * w3, w1 * w2
-        G[9, 1], G[9, 2], G[9, 4] = dc1[0] * p23 + tx, dc1[1] * p23, dc1[2] * p23
-        G[10, 1], G[10, 2], G[10, 4] = dc2[0] * p13, dc2[1] * p13 + ty, dc2[2] * p13
-        G[11, 1], G[11, 2], G[11, 4] = dc3[0] * p12, dc3[1] * p12, dc3[2] * p12
-        G[11, 3] = tz
+        A = np.empty((12, 12))
+        G = np.empty((12, 5))
+        jacobians_into(A, G, np.asarray(s, dtype=float).tolist(), np.asarray(u, dtype=float).tolist(),
+                       np.asarray(theta, dtype=float).tolist(), self._mix_array, self.small_angle)
         return A, G
 
     # ------------------------------------------------------------------ integration
@@ -247,11 +177,146 @@ class QuadModel:
         return self.layout.n_rotors * float(theta[0]) / self.gravity
 
 
+# ------------------------------------------------------------------------------------------ one sample, plain code
+# The functions below are the scalar form of the same equations: ONE sample, ``math`` on scalars, plain indexing,
+# no objects, so that a compiler (numba, in quadflow.identify.ekf) can compile them unchanged. ``_rhs`` and
+# ``_gyro_coefs`` also run on numpy arrays / torch tensors: QuadModel.f calls them, so the equations are written
+# once. A compiler must compile the helpers too (:data:`KERNEL_HELPERS`).
+
+
+def _sincos(s: Any) -> tuple[float, float, float, float, float, float]:
+    """``(sin phi, cos phi, sin theta, cos theta, sin psi, cos psi)`` of ONE state ``s`` (12,) [rad]."""
+    return math.sin(s[6]), math.cos(s[6]), math.sin(s[7]), math.cos(s[7]), math.sin(s[8]), math.cos(s[8])
+
+
+def _mixed(u: Any, mix: np.ndarray) -> tuple[float, float, float, float]:
+    """:meth:`QuadModel.mix` for ONE command ``u`` (4,) through ``mix`` (4, 4) float
+    (:meth:`quadflow.params.RotorLayout.mixer_matrix`): ``(U, tx, ty, tz)``, same sums in the same order."""
+    U = tx = ty = tz = 0.0
+    for i in range(4):
+        q = u[i] * u[i]
+        U += mix[0, i] * q
+        tx += mix[1, i] * q
+        ty += mix[2, i] * q
+        tz += mix[3, i] * q
+    return U, tx, ty, tz
+
+
+def _gyro_coefs(gx: Any, gy: Any, rz: Any) -> tuple[Any, Any, Any, Any]:
+    """From the groups ``dbJx``, ``dbJy``, ``JzJx``: ``(Jy/Jx, (Jy - Jz)/Jx, (Jz - Jx)/Jy, (Jx - Jy)/Jz)``.
+    Scalars or arrays."""
+    jy_jx = gx / gy
+    return jy_jx, jy_jx - rz, (rz - 1.0) / jy_jx, (1.0 - jy_jx) / rz
+
+
+def _rhs(s: Any, theta: Any, trig: Any, mixed: Any, small_angle: bool, gravity: float) -> tuple[Any, ...]:
+    """The 12 components of ``s'`` (module docstring's equations), for scalars or arrays alike.
+
+    ``s``: the 12 state components (indexable), ``theta``: the 5 groups, ``trig``: :func:`_sincos` of the angles,
+    ``mixed``: ``(U, tx, ty, tz)`` of :meth:`QuadModel.mix`; ``gravity`` [m/s^2].
+    """
+    bm, gx, gy, gz, rz = theta[0], theta[1], theta[2], theta[3], theta[4]
+    w1, w2, w3 = s[9], s[10], s[11]
+    sph, cph, sth, cth, sps, cps = trig
+    U, tx, ty, tz = mixed
+    a = bm * U
+    ax = (cph * sth * cps + sph * sps) * a
+    ay = (cph * sth * sps - sph * cps) * a
+    az = cph * cth * a - gravity
+    if small_angle:
+        dph, dth, dps = w1, w2, w3
+    else:
+        tth = sth / cth
+        q = sph * w2 + cph * w3
+        dph = w1 + tth * q
+        dth = cph * w2 - sph * w3
+        dps = q / cth
+    _, c1, c2, c3 = _gyro_coefs(gx, gy, rz)
+    dw1 = c1 * w2 * w3 + gx * tx
+    dw2 = c2 * w1 * w3 + gy * ty
+    dw3 = c3 * w1 * w2 + gz * tz
+    return s[3], s[4], s[5], ax, ay, az, dph, dth, dps, dw1, dw2, dw3
+
+
+def deriv_into(out: np.ndarray, s: Any, u: Any, theta: Any, mix: np.ndarray, small_angle: bool,
+               gravity: float) -> None:
+    """State derivative of ONE sample into ``out`` (12,): :meth:`QuadModel.f` of ``s`` (12,), ``u`` (4,),
+    ``theta`` (5,) for the layout whose :meth:`~quadflow.params.RotorLayout.mixer_matrix` is ``mix`` (4, 4),
+    ``gravity`` [m/s^2]. Plain code: numba-compilable (with :data:`KERNEL_HELPERS`)."""
+    r = _rhs(s, theta, _sincos(s), _mixed(u, mix), small_angle, gravity)
+    for i in range(12):
+        out[i] = r[i]
+
+
+def jacobians_into(A: np.ndarray, G: np.ndarray, s: Any, u: Any, theta: Any, mix: np.ndarray,
+                   small_angle: bool) -> None:
+    """Exact Jacobians of :meth:`QuadModel.f` for ONE sample into ``A = df/ds`` (12, 12) and ``G = df/dtheta``
+    (12, 5) (both overwritten): ``s`` (12,), ``u`` (4,), ``theta`` (5,), ``mix`` (4, 4) as in :func:`deriv_into`.
+    Plain code: numba-compilable (with :data:`KERNEL_HELPERS`)."""
+    bm, gx, gy, gz, rz = theta[0], theta[1], theta[2], theta[3], theta[4]
+    w1, w2, w3 = s[9], s[10], s[11]
+    sph, cph, sth, cth, sps, cps = _sincos(s)
+    U, tx, ty, tz = _mixed(u, mix)
+    a = bm * U
+    A[:, :] = 0.0
+    G[:, :] = 0.0
+    A[0, 3] = A[1, 4] = A[2, 5] = 1.0
+    r0 = cph * sth * cps + sph * sps
+    r1 = cph * sth * sps - sph * cps
+    r2 = cph * cth
+    A[3, 6] = (-sph * sth * cps + cph * sps) * a
+    A[3, 7] = cph * cth * cps * a
+    A[3, 8] = (-cph * sth * sps + sph * cps) * a
+    A[4, 6] = (-sph * sth * sps - cph * cps) * a
+    A[4, 7] = cph * cth * sps * a
+    A[4, 8] = (cph * sth * cps + sph * sps) * a
+    A[5, 6] = -sph * cth * a
+    A[5, 7] = -cph * sth * a
+    G[3, 0], G[4, 0], G[5, 0] = r0 * U, r1 * U, r2 * U
+    if small_angle:
+        A[6, 9] = A[7, 10] = A[8, 11] = 1.0
+    else:
+        tth = sth / cth
+        q = sph * w2 + cph * w3
+        dq = cph * w2 - sph * w3  # dq/dphi
+        A[6, 6] = tth * dq
+        A[6, 7] = q / cth**2
+        A[6, 9] = 1.0
+        A[6, 10] = sph * tth
+        A[6, 11] = cph * tth
+        A[7, 6] = -sph * w2 - cph * w3
+        A[7, 10] = cph
+        A[7, 11] = -sph
+        A[8, 6] = dq / cth
+        A[8, 7] = q * sth / cth**2
+        A[8, 10] = sph / cth
+        A[8, 11] = cph / cth
+    jy_jx, c1, c2, c3 = _gyro_coefs(gx, gy, rz)
+    A[9, 10], A[9, 11] = c1 * w3, c1 * w2
+    A[10, 9], A[10, 11] = c2 * w3, c2 * w1
+    A[11, 9], A[11, 10] = c3 * w2, c3 * w1
+    # d c / d theta
+    dc1 = (1.0 / gy, -gx / gy**2, -1.0)  # wrt gx, gy, rz
+    dc2 = (-(rz - 1.0) * gy / gx**2, (rz - 1.0) / gx, gy / gx)
+    dc3 = (-1.0 / (gy * rz), gx / (gy**2 * rz), -(1.0 - jy_jx) / rz**2)
+    p23, p13, p12 = w2 * w3, w1 * w3, w1 * w2
+    G[9, 1], G[9, 2], G[9, 4] = dc1[0] * p23 + tx, dc1[1] * p23, dc1[2] * p23
+    G[10, 1], G[10, 2], G[10, 4] = dc2[0] * p13, dc2[1] * p13 + ty, dc2[2] * p13
+    G[11, 1], G[11, 2], G[11, 4] = dc3[0] * p12, dc3[1] * p12, dc3[2] * p12
+    G[11, 3] = tz
+
+
+KERNEL_HELPERS = (_sincos, _mixed, _gyro_coefs, _rhs)
+"""The plain functions :func:`deriv_into` and :func:`jacobians_into` call: a compiler compiling those two must be
+able to compile these too (``numba.extending.register_jitable``)."""
+
+
 def theta_from(params: QuadParams) -> np.ndarray:
     """The group vector (5,) of physical parameters (shortcut for ``params.groups()``)."""
     return params.groups()
 
 
 __all__ = [
-    "GRAVITY", "GROUP_NAMES", "INPUT_NAMES", "OUTPUT_NAMES", "QuadModel", "STATE_NAMES", "STATE_UNITS", "theta_from",
+    "GRAVITY", "GROUP_NAMES", "INPUT_NAMES", "KERNEL_HELPERS", "OUTPUT_NAMES", "QuadModel", "STATE_NAMES",
+    "STATE_UNITS", "deriv_into", "jacobians_into", "theta_from",
 ]

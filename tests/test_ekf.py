@@ -101,6 +101,28 @@ def test_kernel_dynamics_equal_quadmodel(layout, small_angle, rng):
         np.testing.assert_allclose(G, G0, rtol=0, atol=1e-12 * (1 + np.abs(G0).max()))
 
 
+def test_kernel_cache_key_follows_model_code(monkeypatch):
+    """numba's on-disk cache of the kernel is keyed on model.py's kernel code too (numba alone keys it on ekf.py):
+    the key is stable, and changes when a kernel function of model.py changes, even by one constant."""
+    from quadflow import model
+
+    k0 = ekf._model_code_key()
+    assert k0 == ekf._model_code_key()
+
+    def helper_a(x):
+        return 2.0 * x
+
+    def helper_b(x):
+        return 3.0 * x
+
+    monkeypatch.setattr(model, "KERNEL_HELPERS", (*model.KERNEL_HELPERS, helper_a))
+    ka = ekf._model_code_key()
+    monkeypatch.setattr(model, "KERNEL_HELPERS", (*model.KERNEL_HELPERS[:-1], helper_b))
+    assert len({k0, ka, ekf._model_code_key()}) == 3
+    if ekf.HAVE_NUMBA and ekf._ModelKeyedCache is not None:
+        assert isinstance(ekf._k_filter._cache, ekf._ModelKeyedCache)
+
+
 @pytest.mark.parametrize("disc", ["rk4", "euler"])
 @pytest.mark.parametrize("known", [{"m": 0.65, "d": 0.165}, {}, {"m": 0.65, "d": 0.165, "Jz": 0.045}])
 def test_transition_jacobian_exact(disc, known, rng):

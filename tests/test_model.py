@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from quadflow.errors import ConfigError
-from quadflow.model import STATE_NAMES, QuadModel
+from quadflow.model import STATE_NAMES, QuadModel, deriv_into, jacobians_into
 from quadflow.params import ARDUPILOT_QUAD_X, LAYOUTS, PLUS_PAPER, TABLE1, QuadParams, groups_from_params
 
 LAYOUT_LIST = list(LAYOUTS.values())
@@ -100,6 +100,28 @@ def test_jacobian_matches_torch_autograd(rng):
                                             torch.tensor(th))
     np.testing.assert_allclose(A, At.numpy(), atol=1e-12)
     np.testing.assert_allclose(G, Gt.numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("layout", LAYOUT_LIST, ids=lambda lay: lay.name)
+@pytest.mark.parametrize("small_angle", [False, True])
+def test_deriv_into_equals_f(rng, layout, small_angle):
+    """The one-sample plain-code derivative (what the compiled EKF runs) is QuadModel.f: to 1e-12 (relative to
+    scale), on random states up to large angles and rates, with gravity other than the default."""
+    model = QuadModel(layout=layout, small_angle=small_angle, gravity=9.7)
+    mix = np.ascontiguousarray(layout.mixer_matrix())
+    out = np.full(12, np.nan)
+    for _ in range(20):
+        s = rng.normal(size=12) * np.r_[np.ones(6), 0.5, 0.5, 2.0, np.full(3, 3.0)]
+        u = rng.uniform(0.0, 1.0, size=4)
+        th = TABLE1.groups() * rng.uniform(0.5, 1.5, size=5)
+        deriv_into(out, s, u, th, mix, small_angle, model.gravity)
+        ref = model.f(0.0, s, u, th)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12 * (1 + np.abs(ref).max()))
+        A, G = np.full((12, 12), np.nan), np.full((12, 5), np.nan)  # overwritten entirely, zeros included
+        jacobians_into(A, G, s, u, th, mix, small_angle)
+        A0, G0 = model.jacobians(s, u, th)
+        np.testing.assert_array_equal(A, A0)
+        np.testing.assert_array_equal(G, G0)
 
 
 def test_torque_free_conserves_energy_and_angular_momentum():

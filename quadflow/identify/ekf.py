@@ -67,14 +67,18 @@ Backends
 --------
 The whole filter loop runs in one compiled function when numba is installed (``backend="auto"`` or ``"numba"``);
 otherwise (or with ``backend="numpy"``) a pure-numpy loop that calls :meth:`QuadModel.f` / :meth:`QuadModel.jacobians`
-themselves runs the same algorithm. Both give the same estimates to round-off (tests hold them to 1e-9) and the
-numba kernel's dynamics are held equal to :class:`QuadModel` to 1e-12 by the tests.
+themselves runs the same algorithm. Both give the same estimates to round-off (tests hold them to 1e-9). The
+kernel has no dynamics of its own: it compiles :func:`quadflow.model.deriv_into` and
+:func:`quadflow.model.jacobians_into`, the one-sample plain-code form of :class:`QuadModel` (the tests hold them
+equal to :class:`QuadModel` to 1e-12).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
+import types
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -84,6 +88,7 @@ import pandas as pd
 import scipy.linalg as sla
 from scipy import stats
 
+from .. import model as _model
 from ..errors import ConfigError, IdentificationError
 from ..flight import Flight
 from ..model import OUTPUT_NAMES, STATE_NAMES, QuadModel
@@ -99,17 +104,65 @@ from .base import (
     physical_from_groups,
 )
 
+
+def _model_code_key() -> str:
+    """Fingerprint (sha256 hex) of the model.py code the kernel compiles: bytecode, constants and names of
+    :func:`quadflow.model.deriv_into`, :func:`quadflow.model.jacobians_into` and :data:`quadflow.model.KERNEL_HELPERS`.
+
+    numba keys a cached function on its own source file only ("Cache invalidation fails to recognize changes in
+    functions defined in a different file", numba docs on ``cache=True``), so without this key an edit of the
+    dynamics in model.py would leave the EKF running the old compiled dynamics from ``__pycache__``.
+    """
+    h = hashlib.sha256()
+
+    def add(code: types.CodeType) -> None:
+        h.update(code.co_code)
+        h.update(repr((code.co_names, code.co_varnames)).encode())
+        for c in code.co_consts:
+            if isinstance(c, types.CodeType):
+                add(c)
+            else:
+                h.update(repr(c).encode())
+
+    for fn in (_model.deriv_into, _model.jacobians_into, *_model.KERNEL_HELPERS):
+        add(fn.__code__)
+    return h.hexdigest()
+
+
 try:  # optional accelerator: the same algorithm compiled; pure-numpy fallback below
     import numba as _numba
+    import numba.extending  # noqa: F401  (register_jitable)
 
     HAVE_NUMBA = True
-    _jit = _numba.njit(cache=True, nogil=True)
 except ImportError:  # pragma: no cover - depends on the environment
     _numba = None
     HAVE_NUMBA = False
 
-    def _jit(fn: Any) -> Any:
+_ModelKeyedCache: Any = None
+if HAVE_NUMBA:
+    try:  # numba's on-disk cache, keyed on the model code too (numba.core.caching is not public API)
+        from numba.core.caching import FunctionCache as _FunctionCache
+
+        _MODEL_KEY = _model_code_key()
+
+        class _ModelKeyedCache(_FunctionCache):  # type: ignore[no-redef]
+            def _index_key(self, sig: Any, codegen: Any) -> Any:
+                return (*super()._index_key(sig, codegen), _MODEL_KEY)
+
+    except (ImportError, AttributeError):  # pragma: no cover - other numba versions: compile per process
+        _ModelKeyedCache = None
+
+
+def _jit(fn: Any, inline: str = "never") -> Any:
+    """``numba.njit(nogil=True)`` with the on-disk cache keyed on the source file and on the model code
+    (:func:`_model_code_key`); without the cache class, no on-disk cache (correct, compiled once per process).
+    Without numba: ``fn`` itself."""
+    if not HAVE_NUMBA:
         return fn
+    disp = _numba.njit(nogil=True, inline=inline)(fn)
+    if _ModelKeyedCache is not None:
+        disp._cache = _ModelKeyedCache(disp.py_func)  # what njit(cache=True) does, with the model-aware key
+    return disp
 
 
 GYRO_CHANNELS: tuple[str, ...] = ("w1", "w2", "w3")
@@ -370,134 +423,21 @@ class AugmentedSpec:
 
 
 # ====================================================================================================== numba kernel
-# The dynamics below mirror QuadModel.f and QuadModel.jacobians line by line (same expressions, same order) so
-# that the compiled filter is the same algorithm; tests/test_ekf.py holds them equal to 1e-12.
+# The dynamics are model.py's own plain-code functions (deriv_into, jacobians_into and the helpers they call),
+# compiled here: the kernel has no copy of the equations. tests/test_ekf.py holds _k_fjac equal to QuadModel.
+if HAVE_NUMBA:
+    for _helper in _model.KERNEL_HELPERS:  # let compiled code call model.py's plain helpers
+        _numba.extending.register_jitable(_helper)
+# inlined into _k_fjac at numba IR level: measurably faster than two compiled calls per RK4 stage
+_k_deriv = _jit(_model.deriv_into, inline="always")
+_k_jacobians = _jit(_model.jacobians_into, inline="always")
+
+
 @_jit
 def _k_fjac(s, u, th, mix, gravity, small_angle, fo, A, G):  # pragma: no cover - compiled
-    bm = th[0]
-    gx = th[1]
-    gy = th[2]
-    gz = th[3]
-    rz = th[4]
-    vx = s[3]
-    vy = s[4]
-    vz = s[5]
-    ph = s[6]
-    th_ = s[7]
-    ps = s[8]
-    w1 = s[9]
-    w2 = s[10]
-    w3 = s[11]
-    sph = math.sin(ph)
-    cph = math.cos(ph)
-    sth = math.sin(th_)
-    cth = math.cos(th_)
-    sps = math.sin(ps)
-    cps = math.cos(ps)
-    mixed = np.zeros(4)
-    for r in range(4):
-        acc = 0.0
-        for i in range(4):
-            c = mix[r, i]
-            qi = u[i] * u[i]
-            if c == 1.0:
-                acc = acc + qi
-            elif c == -1.0:
-                acc = acc - qi
-            elif c != 0.0:
-                acc = acc + c * qi
-        mixed[r] = acc
-    U = mixed[0]
-    tx = mixed[1]
-    ty = mixed[2]
-    tz = mixed[3]
-    a = bm * U
-    r0 = cph * sth * cps + sph * sps
-    r1 = cph * sth * sps - sph * cps
-    r2 = cph * cth
-    fo[0] = vx
-    fo[1] = vy
-    fo[2] = vz
-    fo[3] = r0 * a
-    fo[4] = r1 * a
-    fo[5] = cph * cth * a - gravity
-    A[:, :] = 0.0
-    G[:, :] = 0.0
-    A[0, 3] = 1.0
-    A[1, 4] = 1.0
-    A[2, 5] = 1.0
-    A[3, 6] = (-sph * sth * cps + cph * sps) * a
-    A[3, 7] = cph * cth * cps * a
-    A[3, 8] = (-cph * sth * sps + sph * cps) * a
-    A[4, 6] = (-sph * sth * sps - cph * cps) * a
-    A[4, 7] = cph * cth * sps * a
-    A[4, 8] = (cph * sth * cps + sph * sps) * a
-    A[5, 6] = -sph * cth * a
-    A[5, 7] = -cph * sth * a
-    G[3, 0] = r0 * U
-    G[4, 0] = r1 * U
-    G[5, 0] = r2 * U
-    if small_angle:
-        fo[6] = w1
-        fo[7] = w2
-        fo[8] = w3
-        A[6, 9] = 1.0
-        A[7, 10] = 1.0
-        A[8, 11] = 1.0
-    else:
-        tth = sth / cth
-        q = sph * w2 + cph * w3
-        fo[6] = w1 + tth * q
-        fo[7] = cph * w2 - sph * w3
-        fo[8] = q / cth
-        dq = cph * w2 - sph * w3
-        A[6, 6] = tth * dq
-        A[6, 7] = q / cth**2
-        A[6, 9] = 1.0
-        A[6, 10] = sph * tth
-        A[6, 11] = cph * tth
-        A[7, 6] = -sph * w2 - cph * w3
-        A[7, 10] = cph
-        A[7, 11] = -sph
-        A[8, 6] = dq / cth
-        A[8, 7] = q * sth / cth**2
-        A[8, 10] = sph / cth
-        A[8, 11] = cph / cth
-    jy_jx = gx / gy
-    c1 = jy_jx - rz
-    c2 = (rz - 1.0) / jy_jx
-    c3 = (1.0 - jy_jx) / rz
-    fo[9] = c1 * w2 * w3 + gx * tx
-    fo[10] = c2 * w1 * w3 + gy * ty
-    fo[11] = c3 * w1 * w2 + gz * tz
-    A[9, 10] = c1 * w3
-    A[9, 11] = c1 * w2
-    A[10, 9] = c2 * w3
-    A[10, 11] = c2 * w1
-    A[11, 9] = c3 * w2
-    A[11, 10] = c3 * w1
-    d1x = 1.0 / gy
-    d1y = -gx / gy**2
-    d1z = -1.0
-    d2x = -(rz - 1.0) * gy / gx**2
-    d2y = (rz - 1.0) / gx
-    d2z = gy / gx
-    d3x = -1.0 / (gy * rz)
-    d3y = gx / (gy**2 * rz)
-    d3z = -(1.0 - jy_jx) / rz**2
-    p23 = w2 * w3
-    p13 = w1 * w3
-    p12 = w1 * w2
-    G[9, 1] = d1x * p23 + tx
-    G[9, 2] = d1y * p23
-    G[9, 4] = d1z * p23
-    G[10, 1] = d2x * p13
-    G[10, 2] = d2y * p13 + ty
-    G[10, 4] = d2z * p13
-    G[11, 1] = d3x * p12
-    G[11, 2] = d3y * p12
-    G[11, 4] = d3z * p12
-    G[11, 3] = tz
+    """``fo = f(s, u, th)`` (12,), ``A = df/ds`` (12, 12), ``G = df/dth`` (12, 5) of ONE sample (model.py's code)."""
+    _k_deriv(fo, s, u, th, mix, small_angle, gravity)
+    _k_jacobians(A, G, s, u, th, mix, small_angle)
 
 
 @_jit
