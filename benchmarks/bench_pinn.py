@@ -12,6 +12,8 @@ Usage::
 
     python benchmarks/bench_pinn.py --seeds 10 --paper-seeds 3 --vehicles 5
     python benchmarks/bench_pinn.py --seeds 2 --paper-seeds 1 --vehicles 0 --out /tmp/pinn.json
+    python benchmarks/bench_pinn.py --paper-seeds 0 --keep-previous   # skip the slow paper fits, keep their
+                                                                       # previous numbers (labelled as such)
 
 Writes ``benchmarks/results/pinn.json`` and ``pinn.md`` (atomically). Timings are wall-clock on whatever the
 machine is doing: say in the report whether it was loaded.
@@ -179,7 +181,12 @@ def markdown(report: dict[str, Any]) -> str:
         agg = report["aggregate"].get(key)
         if not agg:
             continue
-        lines += [f"## {title} — {agg['n']} run(s)", "", "| quantity | RMS rel. error | target | mean rel. std |",
+        old = report.get("carried_over", {}).get(key)
+        lines += [f"## {title} — {agg['n']} run(s)", ""]
+        if old:
+            lines += [f"**From the previous run ({old.get('date_utc')}), with that run's code and default "
+                      "configuration; not re-run this time.**", ""]
+        lines += [ "| quantity | RMS rel. error | target | mean rel. std |",
                   "|---|---|---|---|"]
         factor = 2.0 if key == "random_vehicles" else 1.0
         for g in GROUP_NAMES:
@@ -200,7 +207,12 @@ def markdown(report: dict[str, Any]) -> str:
             ok = report["verdict"][key]
             lines += ["- targets met: " + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in ok.items()), ""]
     if report.get("ablations"):
-        lines += ["## Ablations (seed 0, one change to the default at a time)", "",
+        old = report.get("carried_over", {}).get("ablations")
+        lines += ["## Ablations (seed 0, one change to the default at a time)", ""]
+        if old:
+            lines += [f"**From the previous run ({old.get('date_utc')}), changes relative to that run's default "
+                      "configuration; not re-run this time.**", ""]
+        lines += [
                   "| change | " + " | ".join(GROUP_NAMES) + " | pos MAE [m] | angle MAE [rad] | time [s] |",
                   "|---|" + "---|" * (len(GROUP_NAMES) + 3)]
         for label, r in report["ablations"].items():
@@ -209,6 +221,38 @@ def markdown(report: dict[str, Any]) -> str:
                          f"{r['elapsed_s']:.1f} |")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _carry_previous(report: dict[str, Any], path: Path) -> None:
+    """Copy the sections this run skipped from the previous results file ``path`` (if any) into ``report``,
+    recording under ``report["carried_over"]`` which ones and from which run (they were made with that run's
+    code and default configuration, not this one's)."""
+    if not path.is_file():
+        return
+    try:
+        prev = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        print(f"--keep-previous: {path} unreadable ({e}); nothing carried over", file=sys.stderr)
+        return
+    src = {"date_utc": prev.get("date_utc"), "config_ours": prev.get("config_ours")}
+    carried: dict[str, Any] = dict(prev.get("carried_over") or {})
+    for key in report["aggregate"]:
+        if report["aggregate"][key] or not (prev.get("aggregate") or {}).get(key):
+            carried.pop(key, None)
+            continue
+        report["aggregate"][key] = prev["aggregate"][key]
+        report["runs"][key] = prev.get("runs", {}).get(key, [])
+        if key in prev.get("verdict", {}):
+            report["verdict"][key] = prev["verdict"][key]
+        carried[key] = carried.get(key) or src
+        if key == "paper_told_nothing" and prev.get("config_paper") is not None:
+            report["config_paper"] = prev["config_paper"]  # the configuration those carried numbers were made with
+    if not report["ablations"] and prev.get("ablations"):
+        report["ablations"] = prev["ablations"]
+        carried["ablations"] = carried.get("ablations") or src
+    elif report["ablations"]:
+        carried.pop("ablations", None)
+    report["carried_over"] = carried
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -223,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-known", action="store_true", help="skip the m, d known fits")
     ap.add_argument("--load-note", default="", help="free text on the machine load, recorded in the results")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "pinn.json")
+    ap.add_argument("--keep-previous", action="store_true",
+                    help="sections not run this time (count 0, --no-known, no --ablations) keep their numbers from "
+                         "the existing --out file, labelled as from that previous run")
     a = ap.parse_args(argv)
     if a.seeds < 0 or a.paper_seeds < 0 or a.vehicles < 0:
         ap.error("counts must be >= 0")
@@ -303,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
                     "random_vehicles": "twice the tolerance"},
         "aggregate": agg, "verdict": verdict, "ablations": ablations, "runs": runs,
     }
+    if a.keep_previous:
+        _carry_previous(report, a.out)
     _write_atomic(a.out, json.dumps(report, indent=1, default=float) + "\n")
     _write_atomic(a.out.with_suffix(".md"), markdown(report))
     print(markdown(report))

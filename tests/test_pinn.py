@@ -137,6 +137,7 @@ def test_paper_preset_runs(flight):
     assert cfg.window is None and cfg.hidden == 80 and cfg.layers == 4 and cfg.residual == "second_order"
     r = pinn.fit(flight, config=cfg)
     assert r.diagnostics["n_windows"] == 1
+    assert cfg.refit_iters == 0 and "refit" not in r.diagnostics["timing_s"]  # the paper has no refit stage
     assert r.states.shape == (flight.n, 13)
     assert np.all(np.isfinite(r.theta))
 
@@ -228,3 +229,30 @@ def test_flight_error_type_is_quadflow():
     # a malformed Flight is rejected before the identifier sees it
     with pytest.raises(FlightError):
         Flight([0.0, 0.0], np.zeros((2, 4)))
+
+
+def test_refit_stage_stiffens_physics_and_holds_groups_when_asked(flight, result):
+    """The stiffening refit (default on) must leave a trajectory closer to the dynamics than the fit without it;
+    with refit_theta=False it must not move the groups at all (only the networks are trained)."""
+    assert "refit" in result.diagnostics["timing_s"]
+    assert "L-BFGS (refit)" in result.diagnostics["lbfgs"]
+    base = pinn.fit(flight, config=FAST.with_(refit_iters=0, covariance=False))
+    held = pinn.fit(flight, config=FAST.with_(refit_theta=False, covariance=False))
+    assert "refit" not in base.diagnostics["timing_s"]
+    np.testing.assert_array_equal(held.theta, base.theta)
+    # implied drift over a window of the one-step equation error: the refit (10x, 100x physics) must lower it
+    d_ref = np.asarray(result.diagnostics["physics_drift_per_window"])
+    d_base = np.asarray(base.diagnostics["physics_drift_per_window"])
+    assert np.all(d_ref < d_base), (d_ref, d_base)
+    # and it must not make the reconstruction worse against the truth (tolerance: 10 % of the no-refit MAE)
+    cols = list(flight.states.columns)
+    mae = lambda r: np.mean(np.abs(r.states[cols].to_numpy() - flight.S), axis=0)[[0, 1, 2, 6, 7, 8]]  # noqa: E731
+    assert np.mean(mae(result)) <= 1.1 * np.mean(mae(base)), (mae(result), mae(base))
+    assert np.mean(mae(held)) <= 1.1 * np.mean(mae(base)), (mae(held), mae(base))
+
+
+@pytest.mark.parametrize("field,value", [("refit_factor", 0.5), ("refit_iters", -1), ("refit_levels", 0),
+                                         ("refit_theta", "yes")])
+def test_bad_refit_values(field, value):
+    with pytest.raises(ConfigError, match=field):
+        PINNConfig(**{field: value})

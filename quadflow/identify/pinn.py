@@ -20,13 +20,20 @@ Default configuration (:class:`PINNConfig`, what identifies the paper's mission;
 - the five identifiable groups (``quadflow.params.GROUP_NAMES``) are the trained physical quantities;
 - training in stages: fit the data (Adam, weak physics, smoothed-derivative pseudo data for the unmeasured
   states), raise gamma geometrically (L-BFGS on the networks, each level followed by a few L-BFGS steps on the
-  groups alone), then L-BFGS on everything at the final gamma.
+  groups alone), then L-BFGS on everything at the final gamma, then a stiffening refit: L-BFGS on everything
+  with the physics weight raised 10x and 100x (stage "refit").
 
 Defaults (windows of 0.25 s, 2 x 16 tanh per window, physics_weight 1e4, first-layer weights of scale 2,
 1500 final L-BFGS iterations) were chosen on the paper mission (benchmarks/bench_pinn.py and its ablations):
 windows of 1 s miss d*b/Jy by ~40 %, windows of 0.5 s by 2-16 % (the larger figure with Xavier-scaled first
 layers, whose features are nearly linear in tau); with 0.25 s windows the first-layer scale matters little.
 Without continuity terms the groups miss by up to 33 %, without scaling by ~100 %.
+The refit stage (``refit_iters=300``, ``refit_levels=2``, ``refit_factor=100``, ``refit_theta=True``) was chosen on
+validation seeds 50-54 (never the benchmark's 0-9): at the final gamma alone the reconstruction still follows part
+of the noise (state MAE mean z 3.1 mm, psi 0.99 mrad; worst 4.1 mm, 1.09 mrad: over the targets 4 mm / 1 mrad);
+the refit brings it to 2.3 mm / 0.57 mrad (worst 3.6 mm (y), 0.64 mrad) and k/Jz from 0.22 % to 0.05 % RMS, the
+other groups unchanged within their spread. A factor 10^4 stiffens the problem beyond what L-BFGS resolves in the
+budget (psi worse); holding the groups (``refit_theta=False``) gives psi 0.66 mrad and leaves k/Jz where it was.
 
 ``PINNConfig.paper()`` is the paper's own configuration, kept as a baseline: one 4 x 80 tanh network of time over
 the whole record, six outputs (x y z phi theta psi), second-order residuals (translational and rotational
@@ -116,8 +123,11 @@ class PINNConfig:
         alone (an equation-error step on the current trajectory, which corrects a poor initial guess), or one
         Adam run of ``ramp_iters`` iterations (``ramp_optimizer="adam"``, groups frozen). ``adam_iters``
         (stage "adam": Adam at full gamma, everything trained), ``lbfgs_iters`` (stage "lbfgs": L-BFGS with
-        strong-Wolfe line search on everything at gamma); ``lr`` (network weights) and ``lr_params`` (logs of
-        the physical quantities) for Adam; ``first_scale``: standard deviation of the first-layer weights and
+        strong-Wolfe line search on everything at gamma), ``refit_iters`` (stage "refit", after "lbfgs":
+        ``refit_levels`` L-BFGS runs of ``refit_iters`` iterations with the physics and continuity weight raised
+        geometrically to ``refit_factor`` x; 0 skips it), ``refit_theta`` (the refit trains the groups as well as
+        the networks; False holds the groups); ``lr`` (network weights) and ``lr_params`` (logs of the physical
+        quantities) for Adam; ``first_scale``: standard deviation of the first-layer weights and
         half-range of its biases (the input is tau in [-1, 1]); ``seed`` for the weight initialisation,
         collocation points and hold-out draw (a local torch.Generator; no global state); ``time_limit_s``:
         stop training when exceeded (checked in Adam and between L-BFGS runs; the result is then
@@ -152,6 +162,10 @@ class PINNConfig:
     ramp_start: float = 1.0e-4
     adam_iters: int = 0
     lbfgs_iters: int = 1500
+    refit_iters: int = 300
+    refit_levels: int = 2
+    refit_factor: float = 100.0
+    refit_theta: bool = True
     lr: float = 3.0e-3
     lr_params: float = 3.0e-3
     seed: int = 0
@@ -185,6 +199,8 @@ class PINNConfig:
             raise bad("window", "must be > 0 seconds, or None for one network over the record")
         if self.cov_segment is not None and num("cov_segment") <= 0:
             raise bad("cov_segment", "must be > 0 seconds or None (the whole record)")
+        if num("refit_factor") < 1:
+            raise bad("refit_factor", "must be >= 1 (the refit stiffens the physics, never relaxes it)")
         for n in ("physics_weight", "lr", "lr_params", "first_scale"):
             if num(n) <= 0:
                 raise bad(n, "must be > 0")
@@ -196,7 +212,7 @@ class PINNConfig:
             raise bad("holdout", "must lie in [0, 0.5)")
         for n, lo in (("hidden", 1), ("layers", 1), ("ramp_levels", 1), ("theta_iters", 0), ("pretrain_iters", 0),
                       ("ramp_iters", 0), ("adam_iters", 0),
-                      ("lbfgs_iters", 0), ("seed", 0), ("rk4_substeps", 1)):
+                      ("lbfgs_iters", 0), ("refit_iters", 0), ("refit_levels", 1), ("seed", 0), ("rk4_substeps", 1)):
             integer(n, lo)
         if self.n_collocation is not None:
             integer("n_collocation", 1)
@@ -210,7 +226,7 @@ class PINNConfig:
                            ("device", _DEVICES), ("dtype", _DTYPES)):
             if getattr(self, n) not in allowed:
                 raise bad(n, f"must be one of {list(allowed)}")
-        for n in ("scale", "small_angle", "covariance"):
+        for n in ("scale", "small_angle", "covariance", "refit_theta"):
             if not isinstance(getattr(self, n), bool):
                 raise bad(n, "must be True or False")
 
@@ -232,13 +248,14 @@ class PINNConfig:
     def paper(cls, **changes: Any) -> PINNConfig:
         """The paper's configuration (Section 4.2): one network of 4 hidden layers x 80 tanh neurons over the
         whole record, six outputs x y z phi theta psi, second-order residuals at random collocation points,
-        all physical parameters trained (log-parameterised), no windows hence no continuity terms.
+        all physical parameters trained (log-parameterised), no windows hence no continuity terms, no stiffening
+        refit (ours, not the paper's).
 
         Time and outputs are still scaled to O(1) (the paper does not say; without scaling it does worse)."""
         base = cls(window=None, hidden=80, layers=4, residual="second_order", continuity=0.0,
                    parameterisation="physical", physics_weight=1.0, ramp_start=1.0e-3, pretrain_iters=1000,
                    ramp_optimizer="adam", ramp_iters=2000, adam_iters=1000, lbfgs_iters=500, lr=1.0e-3,
-                   lr_params=3.0e-3)
+                   lr_params=3.0e-3, refit_iters=0)
         return base.with_(**changes)
 
     @classmethod
@@ -763,7 +780,8 @@ class _Fitter:
         """Stages: "fit" (Adam: data, pseudo data, weak physics; groups frozen), "ramp" (gamma raised
         geometrically from gamma * ramp_start to gamma with the groups frozen: ``ramp_levels`` L-BFGS runs of
         ``ramp_iters`` iterations, or one Adam run of ``ramp_iters`` iterations), "adam" (Adam, groups trained),
-        "lbfgs" (L-BFGS on everything at gamma)."""
+        "lbfgs" (L-BFGS on everything at gamma), "refit" (L-BFGS at gamma x refit_factor^(j/refit_levels),
+        j = 1..refit_levels; groups trained if refit_theta)."""
         cfg = self.cfg
         gamma = cfg.gamma
         stage_t: dict[str, float] = {}
@@ -800,6 +818,21 @@ class _Fitter:
             ok, msg = self._lbfgs("lbfgs", cfg.lbfgs_iters, gamma, train_theta=True)
             ok_all &= ok
             msgs.append(msg)
+            if cfg.refit_iters > 0:
+                # stiffening refit: the physics (and continuity) weight raised geometrically to refit_factor x,
+                # L-BFGS on the networks (and the groups unless refit_theta=False): the trajectory moves towards
+                # the model-consistent (output-error) reconstruction, which averages the noise over many samples
+                # instead of partly following it within each window. Started from the converged fit at gamma,
+                # the stiffer problem stays within what L-BFGS resolves in a few hundred iterations
+                t1 = time.perf_counter()
+                stage_t["lbfgs"] = t1 - t0
+                for j in range(1, cfg.refit_levels + 1):
+                    gj = gamma * cfg.refit_factor ** (j / cfg.refit_levels)
+                    ok, msg = self._lbfgs("refit", cfg.refit_iters, gj, train_theta=cfg.refit_theta)
+                    msgs.append(msg)
+                    # a refit run that does not lower its loss keeps the previous state (see _lbfgs): not a failure
+                stage_t["refit"] = time.perf_counter() - t1
+                return ok_all, "; ".join(msgs), stage_t
         else:
             msgs.append("gamma = 0: the physical quantities receive no gradient and stay at their initial guess")
         stage_t["lbfgs"] = time.perf_counter() - t0
