@@ -105,45 +105,6 @@ def random_vehicle(rng: np.random.Generator) -> QuadParams:
     return QuadParams(m=m, d=d, Jx=jx, Jy=jy, Jz=jz, b=b, k=k)
 
 
-def filterpy_run(pb: ekf.EKFProblem):
-    """filterpy's ExtendedKalmanFilter on the same transition, Jacobian, Q, R, x0, P0 (Joseph-form update)."""
-    from filterpy.kalman import ExtendedKalmanFilter
-
-    N, m = pb.Y.shape
-    n = pb.x0.size
-
-    class _EKF(ExtendedKalmanFilter):
-        def predict_x(self, u=0):
-            xn, self.F = pb.transition(self.x[:, 0], u)
-            self.x = xn[:, None]
-
-    f = _EKF(dim_x=n, dim_z=m)
-    f.x, f.P, f.Q, f.R = pb.x0[:, None].copy(), pb.P0.copy(), np.diag(pb.Qd), np.diag(pb.Rd)
-    H = np.zeros((m, n))
-    H[np.arange(m), pb.obs] = 1.0
-    wrap = pb.wrap
-
-    def resid(a, b):
-        r = a - b
-        r[wrap] = (r[wrap] + np.pi) % (2 * np.pi) - np.pi
-        return r
-
-    def hj(x):
-        return H
-
-    def hx(x):
-        return H @ x
-
-    X = np.zeros((N, n))
-    X[0] = pb.x0
-    t0 = time.perf_counter()
-    for k in range(1, N):
-        f.predict(u=k - 1)
-        f.update(pb.Y[k][:, None], HJacobian=hj, Hx=hx, residual=resid)
-        X[k] = f.x[:, 0]
-    return X, f.P, time.perf_counter() - t0
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
@@ -266,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         times["numpy"].append(o.filter_s)
         outs["numpy"] = o
         if have_fp:
-            X_ref, P_ref, ts = filterpy_run(pb)
+            X_ref, P_ref, ts = ekf.run_filterpy_reference(pb)
             times["filterpy"].append(ts)
     nstep = speed["n_steps"]
     for k, v in times.items():

@@ -232,35 +232,12 @@ def test_numpy_equals_numba(flight):
 
 def test_numpy_equals_filterpy(flight):
     """filterpy's ExtendedKalmanFilter on the same transition and Jacobian: same estimates to 1e-9."""
-    kalman = pytest.importorskip("filterpy.kalman")
+    pytest.importorskip("filterpy.kalman")
     pb = ekf.build_problem(flight.slice(0.0, 3.0))
     ours = ekf.run_filter(pb, "numpy")
-    N, m = pb.Y.shape
-    n = pb.x0.size
-
-    class _EKF(kalman.ExtendedKalmanFilter):
-        def predict_x(self, u=0):
-            xn, self.F = pb.transition(self.x[:, 0], u)
-            self.x = xn[:, None]
-
-    f = _EKF(dim_x=n, dim_z=m)
-    f.x, f.P, f.Q, f.R = pb.x0[:, None].copy(), pb.P0.copy(), np.diag(pb.Qd), np.diag(pb.Rd)
-    H = np.zeros((m, n))
-    H[np.arange(m), pb.obs] = 1.0
-
-    def resid(a, b):
-        r = a - b
-        r[pb.wrap] = (r[pb.wrap] + np.pi) % (2 * np.pi) - np.pi
-        return r
-
-    X = np.zeros((N, n))
-    X[0] = pb.x0
-    for k in range(1, N):
-        f.predict(u=k - 1)
-        f.update(pb.Y[k][:, None], HJacobian=lambda x: H, Hx=lambda x: H @ x, residual=resid)
-        X[k] = f.x[:, 0]
+    X, P, _ = ekf.run_filterpy_reference(pb)
     np.testing.assert_allclose(ours.X, X, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(ours.Plast, f.P, rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(ours.Plast, P, rtol=1e-8, atol=1e-14)
 
 
 def test_smoother(flight, result):

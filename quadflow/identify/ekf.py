@@ -1235,6 +1235,52 @@ def warm_up() -> None:
 
 
 # ====================================================================================================== fit
+def run_filterpy_reference(pb: EKFProblem) -> tuple[np.ndarray, np.ndarray, float]:
+    """filterpy's ExtendedKalmanFilter on the same problem (transition, Jacobian, Q, R, x0, P0), for checking and
+    timing :func:`run_filter` against an independent filter. Returns ``(X (N, n), P_last, seconds)``.
+
+    filterpy is optional (a test dependency): without it this raises ConfigError.
+    """
+    try:
+        from filterpy.kalman import ExtendedKalmanFilter
+    except ImportError:
+        raise ConfigError("run_filterpy_reference needs filterpy (pip install filterpy)") from None
+
+    N, m = pb.Y.shape
+    n = pb.x0.size
+
+    class _EKF(ExtendedKalmanFilter):
+        def predict_x(self, u=0):
+            xn, self.F = pb.transition(self.x[:, 0], u)
+            self.x = xn[:, None]
+
+    f = _EKF(dim_x=n, dim_z=m)
+    f.x, f.P, f.Q, f.R = pb.x0[:, None].copy(), pb.P0.copy(), np.diag(pb.Qd), np.diag(pb.Rd)
+    H = np.zeros((m, n))
+    H[np.arange(m), pb.obs] = 1.0
+    wrap = pb.wrap
+
+    def resid(a, b):
+        r = a - b
+        r[wrap] = (r[wrap] + np.pi) % (2 * np.pi) - np.pi
+        return r
+
+    def hj(x):
+        return H
+
+    def hx(x):
+        return H @ x
+
+    X = np.zeros((N, n))
+    X[0] = pb.x0
+    t0 = time.perf_counter()
+    for k in range(1, N):
+        f.predict(u=k - 1)
+        f.update(pb.Y[k][:, None], HJacobian=hj, Hx=hx, residual=resid)
+        X[k] = f.x[:, 0]
+    return X, f.P, time.perf_counter() - t0
+
+
 def fit(
     flight: Flight,
     *,
