@@ -309,24 +309,40 @@ class Flight:
     def available_states(self) -> tuple[str, ...]:
         return tuple(c for c in STATE_NAMES if not np.all(np.isnan(self._states[c].to_numpy())))
 
+    def observed_channels(self) -> tuple[str, ...]:
+        """State names for which the flight holds data an identifier may fit, in model order.
+
+        A channel is observed when it is measured (a column of ``measurements`` named like the state), or when the
+        states are the source's own estimate (``meta.state_source == "autopilot_estimate"``: a log) and the state
+        column holds data. The states of a simulation are its truth: they are never observations.
+        """
+        states_are_data = self.meta.state_source == "autopilot_estimate"
+        avail = set(self.available_states()) if states_are_data else set()
+        meas = {c for c in self._meas.columns if c in STATE_NAMES
+                and not np.all(np.isnan(self._meas[c].to_numpy(dtype=np.float64)))}
+        return tuple(c for c in STATE_NAMES if c in meas or c in avail)
+
     def observations(self, channels: Sequence[str] = OUTPUT_NAMES) -> tuple[np.ndarray, np.ndarray]:
         """The data an identifier fits: ``(Y, sigma)``, Y (N, k) and noise sigma (k,) for ``channels`` (state names).
 
-        Each channel comes from ``measurements`` when measured there, else from ``states`` (the autopilot's
-        estimate in a log). Sigma is ``meta.noise`` of that channel, 0 when unknown. Raises FlightError when a
-        channel is in neither.
+        Each channel comes from ``measurements`` when measured there, else from ``states`` when those are the
+        source's own estimate (a log's autopilot estimate; see :meth:`observed_channels`). A simulation's states
+        are its truth and are never returned. Sigma is ``meta.noise`` of that channel, 0 when unknown. Raises
+        FlightError when a channel is not observed.
         """
         cols, sig = [], []
+        observed = self.observed_channels()
         for c in channels:
             if c not in STATE_NAMES:
                 raise FlightError(f"observation channel {c!r} is not a state name {STATE_NAMES}")
             if c in self._meas.columns:
                 cols.append(self._meas[c].to_numpy(dtype=np.float64))
-            elif c in self.available_states():
+            elif c in observed:
                 cols.append(self._states[c].to_numpy(dtype=np.float64))
             else:
-                raise FlightError(f"flight has no data for {c!r} (measured: {list(self._meas.columns)}, states: "
-                                  f"{list(self.available_states())})")
+                what = ("a simulation's states are its truth, not data" if self.meta.state_source == "truth"
+                        else f"states available: {list(self.available_states())}")
+                raise FlightError(f"flight has no data for {c!r} (measured: {list(self._meas.columns)}; {what})")
             sig.append(float(self.meta.noise.get(c, 0.0)))
         return np.column_stack(cols), np.asarray(sig)
 

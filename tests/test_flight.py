@@ -12,7 +12,7 @@ import pytest
 
 from quadflow.errors import FlightError
 from quadflow.flight import Flight, FlightMeta
-from quadflow.model import QuadModel
+from quadflow.model import STATE_NAMES, QuadModel
 from quadflow.params import ARDUPILOT_QUAD_X, TABLE1
 
 
@@ -43,10 +43,20 @@ def test_basic_accessors():
     assert f.n == 200 and f.dt == pytest.approx(0.01) and f.meta.sample_rate == pytest.approx(100.0)
     assert f.U.shape == (200, 4) and f.S.shape == (200, 12)
     assert f.meta.units["x"] == "m" and f.meta.units["u1"] == "1" and f.meta.units["battery_voltage"] == "V"
-    Y, sig = f.observations(["x", "phi"])  # x measured, phi from states
+    # a simulation's states are its truth: never observations; only measured channels are
+    assert f.observed_channels() == ("x", "y", "z")
+    Y, sig = f.observations(["x"])
     np.testing.assert_array_equal(Y[:, 0], f.measurements["x"].to_numpy())
-    np.testing.assert_array_equal(Y[:, 1], f.S[:, 6])
+    np.testing.assert_array_equal(sig, [0.01])
+    with pytest.raises(FlightError, match="truth, not data"):
+        f.observations(["x", "phi"])
+    # a log's states are the autopilot's estimate: those are data
+    g = make_flight(state_source="autopilot_estimate")
+    Y, sig = g.observations(["x", "phi"])  # x measured, phi from the autopilot's estimate
+    np.testing.assert_array_equal(Y[:, 0], g.measurements["x"].to_numpy())
+    np.testing.assert_array_equal(Y[:, 1], g.S[:, 6])
     np.testing.assert_array_equal(sig, [0.01, 0.0])
+    assert g.observed_channels() == tuple(STATE_NAMES)
 
 
 def test_save_load_roundtrip_keeps_everything(tmp_path):

@@ -116,3 +116,84 @@ def test_prior_rejects_malformed_bounds():
         Prior.build(None, {"m": ("a", 2.0)}, None)
     with pytest.raises(ConfigError, match="must be a number"):
         Prior.build({"m": True}, None, None)
+
+
+# ------------------------------------------------------------------ statuses, truth, cross-check
+from quadflow.identify.base import (  # noqa: E402
+    RELIABLE_STATUSES,
+    EstimateStatus,
+    FitStatus,
+    cross_check,
+    saturation_fraction,
+)
+
+
+def _res(method: str, theta: np.ndarray, rel_sd: float, status: str = "converged", known=None):
+    cov = np.diag((rel_sd * theta) ** 2)
+    return make_result(method, _flight(), theta, cov, np.zeros((50, 12)), known=known or {}, status=status,
+                       message="test fit")
+
+
+def test_status_is_typed_and_compares_with_strings():
+    r = _res("lsq", TABLE1.groups(), 0.01)
+    assert r.status is FitStatus.CONVERGED and r.status == "converged" and r.converged
+    assert r.groups["b_over_m"].status is EstimateStatus.IDENTIFIED
+    assert json.loads(json.dumps(r.to_dict()))["status"] == "converged"
+    with pytest.raises(ValueError, match="bad status"):
+        _res("lsq", TABLE1.groups(), 0.01, status="nearly")
+
+
+def test_not_converged_fit_labels_nothing_identified():
+    r = _res("pinn", TABLE1.groups(), 0.001, status="not_converged", known={"m": 0.65, "d": 0.165})
+    labels = {e.status for e in r.estimates().values()}
+    assert EstimateStatus.IDENTIFIED not in labels and EstimateStatus.WEAK not in labels
+    assert r.groups["db_over_Jx"].status is EstimateStatus.UNRELIABLE
+    assert r.groups["db_over_Jx"].value is not None  # shown, labelled
+    assert "did not converge" in r.groups["db_over_Jx"].note
+    assert r.params["m"].status is EstimateStatus.KNOWN  # anchors stay what they are
+    assert not any(e.status in RELIABLE_STATUSES - {EstimateStatus.KNOWN} for e in r.estimates().values())
+
+
+def test_make_result_never_reads_the_truth():
+    f = _flight()
+    th = TABLE1.groups() * 1.02
+    a = make_result("lsq", f, th, np.diag((0.01 * th) ** 2), np.zeros((50, 12)), known={}, status="converged",
+                    message="")
+    other = TABLE1.replace(m=2.0, Jx=0.5)
+    b = make_result("lsq", f.with_meta(true_params=other), th, np.diag((0.01 * th) ** 2), np.zeros((50, 12)),
+                    known={}, status="converged", message="")
+    assert all(e.truth is None for e in a.estimates().values())
+    assert {k: (e.value, e.std, e.status) for k, e in a.estimates().items()} == \
+        {k: (e.value, e.std, e.status) for k, e in b.estimates().items()}
+    scored = a.with_truth(TABLE1)
+    assert scored.groups["b_over_m"].rel_error == pytest.approx(0.02)
+    assert scored.derived["hover_thrust"].truth == pytest.approx(0.65 * 9.81 / (4 * 3.5))
+
+
+def test_cross_check_flags_disagreeing_methods():
+    th = TABLE1.groups()
+    far = th.copy()
+    far[1] *= 1.10  # d*b/Jx 10 % off, sigmas 1 %: ~7 combined sigma
+    rs = {"lsq": _res("lsq", th, 0.01, known={"m": 0.65, "d": 0.165}),
+          "ekf": _res("ekf", far, 0.01, known={"m": 0.65, "d": 0.165})}
+    out, notes = cross_check(rs)
+    assert len(notes) == 1 and "db_over_Jx" in notes[0] and "lsq" in notes[0] and "ekf" in notes[0]
+    for m in out:
+        assert out[m].groups["db_over_Jx"].status is EstimateStatus.DISAGREE
+        assert out[m].params["Jx"].status is EstimateStatus.DISAGREE  # derived from the disputed group
+        assert out[m].groups["b_over_m"].status is EstimateStatus.IDENTIFIED
+    # agreement within the combined sigma: nothing relabelled
+    close = th.copy()
+    close[1] *= 1.02
+    out, notes = cross_check({"lsq": _res("lsq", th, 0.01), "ekf": _res("ekf", close, 0.01)})
+    assert notes == [] and out["ekf"].groups["db_over_Jx"].status is EstimateStatus.IDENTIFIED
+    # a method that did not converge takes no part
+    out, notes = cross_check({"lsq": _res("lsq", th, 0.01), "pinn": _res("pinn", far, 0.01, "not_converged")})
+    assert notes == [] and out["lsq"].groups["db_over_Jx"].status is EstimateStatus.IDENTIFIED
+
+
+def test_saturation_fraction_counts_rows_at_the_limits():
+    U = np.full((100, 4), 0.5)
+    U[:7, 2] = 1.0
+    U[10:13, 0] = 0.0
+    assert saturation_fraction(U) == pytest.approx(0.10)

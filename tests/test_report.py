@@ -36,7 +36,8 @@ def _results(truth: bool = True):
                          message="ok")
     r_anch = make_result("ekf", f, TH, cov, np.zeros((50, 12)), known={"m": 0.65, "d": 0.165},
                          status="converged", message="ok")
-    return [r_free, r_anch]
+    # identifiers never see the truth; the pipeline attaches it for scoring
+    return [r.with_truth(f.meta.true_params) for r in (r_free, r_anch)]
 
 
 def _row(text: str, name: str) -> str:

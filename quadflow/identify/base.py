@@ -16,9 +16,11 @@ anything else is reported with ``value=None`` and the reason.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -39,13 +41,51 @@ from ..params import (
     groups_jacobian,
 )
 
-STATUS_IDENTIFIED = "identified"
-STATUS_WEAK = "weak"
-STATUS_KNOWN = "known"
-STATUS_UNIDENTIFIABLE = "unidentifiable"
-STATUS_UNDETERMINED = "not determined"
-STATUS_NO_STD = "no uncertainty"
-"""An estimate whose identifier gave no uncertainty: printed, but never labelled identified."""
+class FitStatus(StrEnum):
+    """Outcome of one identifier's fit (compares equal to its string value)."""
+
+    CONVERGED = "converged"
+    """The method's own convergence checks passed."""
+    NOT_CONVERGED = "not_converged"
+    """An estimate exists but the method's checks failed: its values are unreliable and labelled so."""
+    FAILED = "failed"
+    """No usable estimate."""
+
+
+class EstimateStatus(StrEnum):
+    """What a reported quantity is worth (compares equal to its string value)."""
+
+    IDENTIFIED = "identified"
+    """Converged method, calibrated sigma small, excited by the data, no disagreement between methods."""
+    WEAK = "weak"
+    """Converged, but the relative sigma is above WEAK_REL_STD."""
+    KNOWN = "known"
+    """Given by the caller as an anchor."""
+    UNIDENTIFIABLE = "unidentifiable"
+    """Not determined by motion data with the anchors given (scaling symmetry)."""
+    UNDETERMINED = "not determined"
+    """The data do not determine it (relative sigma above UNDETERMINED_REL_STD, or the estimate failed)."""
+    NO_STD = "no uncertainty"
+    """An estimate whose identifier gave no uncertainty: printed, never labelled identified."""
+    UNRELIABLE = "unreliable"
+    """The method did not converge: the value is shown, with the reason, and never enters a summary."""
+    DISAGREE = "methods disagree"
+    """Converged methods disagree by more than their combined 3 sigma: none of them is called identified."""
+
+
+STATUS_IDENTIFIED = EstimateStatus.IDENTIFIED
+STATUS_WEAK = EstimateStatus.WEAK
+STATUS_KNOWN = EstimateStatus.KNOWN
+STATUS_UNIDENTIFIABLE = EstimateStatus.UNIDENTIFIABLE
+STATUS_UNDETERMINED = EstimateStatus.UNDETERMINED
+STATUS_NO_STD = EstimateStatus.NO_STD
+STATUS_UNRELIABLE = EstimateStatus.UNRELIABLE
+STATUS_DISAGREE = EstimateStatus.DISAGREE
+RELIABLE_STATUSES = frozenset({EstimateStatus.IDENTIFIED, EstimateStatus.WEAK, EstimateStatus.KNOWN})
+"""Statuses whose value may enter a summary as a result (weak ones flagged)."""
+
+DISAGREE_N_SIGMA = 3.0
+"""Two converged methods whose estimates differ by more than this many combined sigmas disagree."""
 
 WEAK_REL_STD = 0.05
 """Relative standard deviation above which an estimate is flagged weak."""
@@ -326,10 +366,44 @@ class IdentificationResult:
     elapsed_s: float = 0.0
     config: Mapping[str, Any] = field(default_factory=dict)
     states_kind: str = "reconstruction"
+    layout: RotorLayout | None = None
+    gravity: float = GRAVITY
 
     @property
     def converged(self) -> bool:
-        return self.status == "converged"
+        return self.status == FitStatus.CONVERGED
+
+    def with_truth(self, truth: QuadParams | None) -> IdentificationResult:
+        """A copy whose estimates carry ``truth`` (the simulation's true parameters) for scoring and reports.
+
+        Identifiers never see the truth; the pipeline attaches it after the fit so that reports can print the
+        error of each estimate.
+        """
+        if truth is None:
+            return self
+        tg = truth.groups()
+        true_der = derived_figures(tg, None, self.layout, self.gravity) if self.layout is not None else {}
+
+        def attach(ests: Mapping[str, Estimate], values: Mapping[str, float]) -> dict[str, Estimate]:
+            return {k: dataclasses.replace(e, truth=values.get(k)) for k, e in ests.items()}
+
+        return dataclasses.replace(
+            self,
+            groups=attach(self.groups, {g: float(tg[i]) for i, g in enumerate(GROUP_NAMES)}),
+            params=attach(self.params, {p: float(getattr(truth, p)) for p in PARAM_NAMES}),
+            derived=attach(self.derived, {k: float(v[0]) for k, v in true_der.items()}),
+        )
+
+    def relabel(self, name: str, status: EstimateStatus, note: str) -> IdentificationResult:
+        """A copy in which estimate ``name`` (group, parameter or derived figure) has ``status`` and ``note``
+        prepended to its note (used by the cross-method check)."""
+        def fix(ests: Mapping[str, Estimate]) -> dict[str, Estimate]:
+            out = dict(ests)
+            if name in out:
+                e = out[name]
+                out[name] = dataclasses.replace(e, status=status, note=f"{note}; {e.note}" if e.note else note)
+            return out
+        return dataclasses.replace(self, groups=fix(self.groups), params=fix(self.params), derived=fix(self.derived))
 
     def estimates(self) -> dict[str, Estimate]:
         """Groups, physical parameters and derived figures in one mapping."""
@@ -387,11 +461,12 @@ def make_result(
     (all 7, known included) and ``param_cov`` (7, 7, zeros for known rows); the groups and their covariance are
     then derived from them and ``theta``/``theta_cov`` may be None.
     """
-    if status not in ("converged", "not_converged", "failed"):
-        raise ValueError(f"bad status {status!r}")
+    try:
+        status = FitStatus(status)
+    except ValueError:
+        raise ValueError(f"bad status {status!r}; one of {[s.value for s in FitStatus]}") from None
     warnings = list(warnings)
-    truth = flight.meta.true_params
-    true_theta = truth.groups() if truth is not None else None
+    # The truth of a simulation is never read here: scoring attaches it afterwards (IdentificationResult.with_truth).
     if param_values is not None:
         pv = np.array([param_values[p] for p in PARAM_NAMES], dtype=float)
         theta = groups_from_params(pv)
@@ -404,8 +479,8 @@ def make_result(
     if theta_cov is not None:
         theta_cov = np.asarray(theta_cov, dtype=float)
     finite = bool(np.all(np.isfinite(theta)) and np.all(theta > 0))
-    if not finite and status == "converged":
-        status, message = "failed", message + " (non-positive or non-finite group estimate)"
+    if not finite and status == FitStatus.CONVERGED:
+        status, message = FitStatus.FAILED, message + " (non-positive or non-finite group estimate)"
 
     def _std(cov: np.ndarray | None, i: int) -> float | None:
         if cov is None or not np.isfinite(cov[i, i]):
@@ -414,7 +489,7 @@ def make_result(
 
     groups = {}
     for i, g in enumerate(GROUP_NAMES):
-        tv = None if true_theta is None else float(true_theta[i])
+        tv = None
         if not finite:
             groups[g] = Estimate(g, None, None, GROUP_UNITS[g], STATUS_UNDETERMINED, "estimate failed", tv)
             continue
@@ -446,7 +521,7 @@ def make_result(
     undetermined_groups = {g for g, e in groups.items() if e.value is None}
     params = {}
     for p in PARAM_NAMES:
-        tv = None if truth is None else float(getattr(truth, p))
+        tv = None
         if p in known:
             params[p] = Estimate(p, float(known[p]), 0.0, PARAM_UNITS[p], STATUS_KNOWN, "given as known", tv)
         elif not det[p]:
@@ -471,15 +546,16 @@ def make_result(
                 params[p] = Estimate(p, vals[p], sd, PARAM_UNITS[p], st, note, tv)
 
     derived = {}
-    true_der = derived_figures(true_theta, None, flight.meta.layout, gravity) if true_theta is not None else {}
     if finite:
         for name, (v, sd, unit, desc) in derived_figures(theta, theta_cov, flight.meta.layout, gravity).items():
             st = _status(v, sd)
-            tv = true_der[name][0] if name in true_der else None
+            tv = None
             if st == STATUS_UNDETERMINED:
                 derived[name] = Estimate(name, None, None, unit, st, desc + "; the data do not determine it", tv)
             else:
                 derived[name] = Estimate(name, v, sd, unit, st, desc, tv)
+    if status != FitStatus.CONVERGED:
+        groups, params, derived = (_mark_unreliable(d, status, message) for d in (groups, params, derived))
     for e in list(groups.values()) + list(params.values()):
         if e.status == STATUS_WEAK:
             warnings.append(f"{e.name} is weakly determined (relative std {e.std / abs(e.value):.1%})")
@@ -493,8 +569,21 @@ def make_result(
         method=method, theta=theta, theta_cov=theta_cov, groups=groups, params=params, derived=derived,
         states=states, diagnostics=dict(diagnostics or {}), status=status, message=message,
         warnings=tuple(dict.fromkeys(warnings)), known=dict(known), elapsed_s=float(elapsed_s),
-        config=dict(config or {}), states_kind=states_kind,
+        config=dict(config or {}), states_kind=states_kind, layout=flight.meta.layout, gravity=gravity,
     )
+
+
+def _mark_unreliable(ests: Mapping[str, Estimate], status: FitStatus, message: str) -> dict[str, Estimate]:
+    """Relabel every estimate a non-converged fit produced as unreliable (known anchors stay known)."""
+    out = {}
+    why = f"the method did not converge ({status.value}: {message})" if message else \
+        f"the method did not converge ({status.value})"
+    for k, e in ests.items():
+        if e.value is not None and e.status not in (STATUS_KNOWN, STATUS_UNIDENTIFIABLE, STATUS_UNDETERMINED):
+            note = f"{why}; {e.note}" if e.note else why
+            e = dataclasses.replace(e, status=STATUS_UNRELIABLE, note=note)
+        out[k] = e
+    return out
 
 
 def _depends_on(p: str, known: Mapping[str, float]) -> set[str]:
@@ -546,6 +635,10 @@ def check_flight(flight: Flight, *, min_duration: float = 1.0, channels: tuple[s
             c = channels[int(np.argwhere(bad)[0][1])]
             raise IdentificationError(f"flight {flight.meta.source_file or flight.meta.mission!r}: observation "
                                       f"{c!r} holds NaN; drop the gap or split the segment")
+    sat = saturation_fraction(U)
+    if sat > 0.01:
+        warnings.append(f"motor saturation: a command sits at 0 or 1 on {sat:.1%} of the samples; the thrust model "
+                        "F = b u^2 is then unobserved there (estimates lean on the unsaturated part)")
     if flight.meta.gaps:
         warnings.append(f"the flight has {len(flight.meta.gaps)} data gap(s) where values were held")
     if flight.meta.sample_rate < 20:
@@ -560,6 +653,61 @@ def model_for(flight: Flight, *, small_angle: bool = False) -> QuadModel:
 
 
 __all__ = [
-    "Estimate", "IdentificationResult", "Prior", "check_flight", "derived_figures", "determined", "make_result",
-    "model_for", "physical_from_groups", "theta_from_prior",
+    "DISAGREE_N_SIGMA", "RELIABLE_STATUSES", "Estimate", "EstimateStatus", "FitStatus", "IdentificationResult",
+    "Prior", "check_flight", "cross_check", "derived_figures", "determined", "make_result", "model_for",
+    "physical_from_groups", "saturation_fraction", "theta_from_prior",
 ]
+
+
+def cross_check(results: Mapping[str, IdentificationResult], *, n_sigma: float = DISAGREE_N_SIGMA
+                ) -> tuple[dict[str, IdentificationResult], list[str]]:
+    """Compare the methods that converged, group by group (and derived figure by derived figure).
+
+    Where two converged methods' estimates of a quantity differ by more than ``n_sigma`` combined standard
+    deviations, every such method's estimate is relabelled :attr:`EstimateStatus.DISAGREE` (none of them is
+    called identified) and a note says by how much. Physical parameters derived from a disputed group are
+    relabelled too. Returns the new results and the notes.
+    """
+    out = dict(results)
+    notes: list[str] = []
+    ok = {m: r for m, r in results.items() if r.status == FitStatus.CONVERGED}
+    names = list(GROUP_NAMES) + ["hover_thrust"]
+    for name in names:
+        vals = {}
+        for m, r in ok.items():
+            e = r.estimates().get(name)
+            if e is not None and e.value is not None and e.std is not None and e.status in RELIABLE_STATUSES:
+                vals[m] = (e.value, e.std)
+        worst = None
+        ms = list(vals)
+        for i in range(len(ms)):
+            for j in range(i + 1, len(ms)):
+                (va, sa), (vb, sb) = vals[ms[i]], vals[ms[j]]
+                comb = math.hypot(sa, sb)
+                k = abs(va - vb) / comb if comb > 0 else (math.inf if va != vb else 0.0)
+                if k > n_sigma and (worst is None or k > worst[0]):
+                    worst = (k, ms[i], ms[j], va, vb)
+        if worst is None:
+            continue
+        k, ma, mb, va, vb = worst
+        note = (f"methods disagree on {name}: {ma} {va:.5g} vs {mb} {vb:.5g} "
+                f"({(vb - va) / abs(va):+.1%}, {k:.1f} combined sigma > {n_sigma:g})")
+        notes.append(note)
+        for m in vals:
+            r = out[m].relabel(name, STATUS_DISAGREE, note)
+            if name in GROUP_NAMES:
+                for p in PARAM_NAMES:
+                    pe = r.params.get(p)
+                    if (pe is not None and pe.status in RELIABLE_STATUSES and pe.status != STATUS_KNOWN
+                            and name in _depends_on(p, r.known)):
+                        r = r.relabel(p, STATUS_DISAGREE, f"derived from {name}, on which the methods disagree")
+            out[m] = r
+    return out, notes
+
+
+def saturation_fraction(U: np.ndarray, *, eps: float = 1e-6) -> float:
+    """Fraction of samples (rows of the commands ``U`` (N, n_rotors) in [0, 1]) with a rotor at 0 or 1."""
+    U = np.asarray(U, dtype=float)
+    if U.size == 0:
+        return 0.0
+    return float(np.mean(np.any((U <= eps) | (U >= 1.0 - eps), axis=1)))
