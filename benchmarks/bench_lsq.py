@@ -1,105 +1,239 @@
-"""Least-squares benchmark: accuracy over noise seeds on the paper scenario, and time per fit.
+"""Least-squares benchmark on the user's path: simulated flights written as logs, read back, identified blind.
 
-Scenario: Table 1 vehicle, the paper-like 15 s mission at 100 Hz flown in closed loop by
-:func:`quadflow.sources.cosim.fly`, measurement noise 0.05 m on positions and 0.01 rad on angles (the
-co-simulation default), no anchors. For every seed: relative error of each group, its reported standard
-deviation, the z-score (error / reported std). Summary: mean and RMS relative error, RMS z-score and 2-sigma
-coverage per group, the noiseless error, and the fit time (median, with and without the free-run simulation).
+Every case flies the paper mission (15 s at 100 Hz) in closed loop, writes it as a log (the format rotates with the
+seed: quadflow's tlog, a tlog encoded with pymavlink directly, DataFlash .bin, ULog), reads it back with
+``quadflow.pipeline.load_source`` exactly as a user's log, and fits ``lsq`` with nothing known (``known=None``; the
+noise comes from the reader's estimate). The truth is used only for scoring (``benchmarks/logpath.py``).
 
-Run: ``python benchmarks/bench_lsq.py [--seeds 10] [--seed0 100] [--out benchmarks/results/lsq.json]``. The LSQ
-window defaults were chosen on seeds 0-19; the default ``--seed0 100`` is an out-of-sample check
-(``--seed0 0`` reproduces the tuning seeds).
+Groups (the brief of issue 7): the Table 1 vehicle on noise seeds 0-9 and random plausible vehicles 0-5 (seed =
+vehicle), each with noisy velocity channels (white noise on every state channel) and with smooth ones (noise-free
+velocities, as an autopilot's estimate). Per group and identifiable group: RMS relative error, RMS z (error / sigma)
+and the coverage of the 95 % interval.
+
+Stress variants (beyond the brief, to check that sigma stays honest when the model or the noise is not what least
+squares assumes), 8 flights each, paper and random vehicles alternating:
+
+- ``drag``: the plant has linear drag 0.3 1/s on the velocities (the model has none);
+- ``lag``: the rotors follow their commands with a 30 ms first-order lag (the model has none);
+- ``coloured``: the measurement noise is AR(1) with coefficient 0.8 per sample (same marginal sigma): correlated
+  errors, as a filtered estimate has.
+
+Run: ``python benchmarks/bench_lsq.py [--paper 10] [--random 6] [--stress 8] [--out benchmarks/results/lsq.json]``;
+``--lsq-file F`` scores another implementation of ``quadflow/identify/lsq.py`` on the same cases (e.g. ``git show
+46912d3:quadflow/identify/lsq.py > /tmp/lsq_old.py`` for the numbers before issue 7).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import math
 import os
 import platform
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import logpath as lp  # noqa: E402
 from quadflow._atomic import atomic_write_text  # noqa: E402
-from quadflow.identify import lsq  # noqa: E402
-from quadflow.metrics import free_run_prediction  # noqa: E402
-from quadflow.model import OUTPUT_NAMES, QuadModel  # noqa: E402
-from quadflow.params import GROUP_NAMES, TABLE1  # noqa: E402
+from quadflow.flight import Flight  # noqa: E402
+from quadflow.params import ARDUPILOT_QUAD_X, GROUP_NAMES, PLUS_PAPER, PX4_QUAD_X, TABLE1  # noqa: E402
+from quadflow.sources.cosim import PythonPlant, fly  # noqa: E402
+
+Z95 = 1.959963984540054
+
+
+class LagDragPlant(PythonPlant):
+    """The model as a plant plus what it lacks: linear drag ``-cd v`` on the velocities and a first-order rotor lag
+    ``tau`` [s] on the commands (RK4 with the commands held over each step)."""
+
+    def __init__(self, cd: float = 0.0, tau: float = 0.0) -> None:
+        super().__init__()
+        self.cd, self.tau = float(cd), float(tau)
+        self._u: np.ndarray | None = None
+
+    @property
+    def description(self) -> str:
+        return f"quadflow model + linear drag {self.cd} 1/s + rotor lag {self.tau} s (RK4)"
+
+    def reset(self, s0: Any, params: Any, layout: Any) -> None:
+        super().reset(s0, params, layout)
+        self._u = None
+
+    def step(self, u: Any, dt: float) -> list[float]:
+        u = np.asarray(u, dtype=np.float64)
+        if self.tau > 0:
+            self._u = u.copy() if self._u is None else self._u + (1.0 - math.exp(-dt / self.tau)) * (u - self._u)
+            u = self._u
+        m, th, cd, s = self._model, self._theta, self.cd, self._s
+
+        def f(x: np.ndarray) -> np.ndarray:
+            d = np.array(m.f(0.0, x, u, th), dtype=np.float64)
+            d[3:6] -= cd * x[3:6]
+            return d
+
+        k1 = f(s)
+        k2 = f(s + 0.5 * dt * k1)
+        k3 = f(s + 0.5 * dt * k2)
+        k4 = f(s + dt * k3)
+        self._s = s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return self._s.tolist()
+
+
+def _ar1(rng: np.random.Generator, n: int, sigma: float, rho: float) -> np.ndarray:
+    e = rng.standard_normal(n)
+    x = np.empty(n)
+    x[0] = e[0]
+    c = math.sqrt(1.0 - rho * rho)
+    for i in range(1, n):
+        x[i] = rho * x[i - 1] + c * e[i]
+    return sigma * x
+
+
+def stress_case(seed: int, fmt: str, folder: Path, variant: str, vehicle: str) -> lp.Case:
+    """One stress flight (``drag``, ``lag`` or ``coloured``) written as a log of format ``fmt``."""
+    params = TABLE1 if vehicle == "paper" else lp.random_vehicle(np.random.default_rng(1000 + seed))
+    layout = PX4_QUAD_X if fmt == "ulg" else ARDUPILOT_QUAD_X if fmt == "tlog-pymavlink" else (
+        PLUS_PAPER if vehicle == "paper" else ARDUPILOT_QUAD_X)
+    plant = {"drag": LagDragPlant(cd=0.3), "lag": LagDragPlant(tau=0.03)}.get(variant)
+    f = fly("paper", params=params, layout=layout, noise=lp.NOISY, seed=seed, plant=plant)
+    if variant == "coloured":
+        rng = np.random.default_rng(5000 + seed)
+        meas = f.measurements
+        for c in meas.columns:
+            meas[c] = f.states[c].to_numpy() + _ar1(rng, f.n, lp.NOISY[c], 0.8)
+        f = Flight(f.t, f.inputs, f.states, meas, f.meta)
+    return lp.write_case(f, params, fmt, folder, f"{variant}-{vehicle}-s{seed}-{fmt.replace('-', '_')}", "noisy")
+
+
+def _load_lsq(path: Path | None) -> Any:
+    if path is None:
+        from quadflow.identify import lsq
+
+        return lsq
+    spec = importlib.util.spec_from_file_location("quadflow.identify._lsq_alt", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run_one(case: lp.Case, lsq: Any) -> dict[str, Any]:
+    from quadflow.pipeline import load_source
+
+    flights = load_source(case.path)
+    fl = flights[0]
+    t0 = time.perf_counter()
+    r = lsq.fit(fl)
+    elapsed = time.perf_counter() - t0
+    sc = lp.score(r, case, fl)
+    return {"case": case.name, "fmt": case.fmt, "status": str(getattr(r.status, "value", r.status)),
+            "message": r.message, "fit_s": elapsed, "saturation": case.saturation,
+            "groups": {g: {k: sc.groups[g][k] for k in ("value", "std", "truth", "rel", "z")} for g in GROUP_NAMES},
+            "drag": (r.diagnostics.get("drag") or {}).get("value"),
+            "noise_method": dict(fl.meta.noise_method) if hasattr(fl.meta, "noise_method") else {}}
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {"n": len(rows), "statuses": sorted({r["status"] for r in rows})}
+    for g in GROUP_NAMES:
+        rel = [r["groups"][g]["rel"] for r in rows if r["groups"][g]["rel"] is not None]
+        z = [r["groups"][g]["z"] for r in rows if r["groups"][g]["z"] is not None]
+        sd = [r["groups"][g]["std"] / r["groups"][g]["truth"] for r in rows if r["groups"][g]["std"]]
+        out[g] = {"rms_rel_error_pct": 100 * lp.rms(rel), "max_abs_rel_error_pct": 100 * max(map(abs, rel)),
+                  "mean_rel_std_pct": 100 * float(np.mean(sd)) if sd else None, "rms_z": lp.rms(z),
+                  "max_abs_z": max(map(abs, z)) if z else None,
+                  "coverage_95": float(np.mean([abs(x) <= Z95 for x in z])) if z else None, "n": len(z)}
+    return out
+
+
+def _md(doc: dict[str, Any]) -> str:
+    lines = [f"# Least squares on the log path ({doc['implementation']})", "",
+             doc["scenario"], "", "Targets (issue 7, item 3): RMS z per group in [0.5, 2] and 95 % coverage >= 85 %.",
+             "", "| set | n | group | RMS error % | mean sigma % | RMS z | max abs z | 95 % coverage |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, s in list(doc["summary"].items()) + list(doc["summary_stress"].items()):
+        for g in GROUP_NAMES:
+            e = s[g]
+            lines.append(f"| {name} | {e['n']} | {g} | {e['rms_rel_error_pct']:.3f} | "
+                         f"{(e['mean_rel_std_pct'] or float('nan')):.3f} | {e['rms_z']:.2f} | "
+                         f"{(e['max_abs_z'] or float('nan')):.2f} | {100 * (e['coverage_95'] or 0):.0f} % |")
+    lines += ["", f"Pooled over the brief's groups: RMS z {doc['pooled']['rms_z']:.2f}, coverage "
+              f"{100 * doc['pooled']['coverage_95']:.0f} % ({doc['pooled']['n']} group estimates); "
+              f"targets met: {doc['targets_met']}.", "",
+              f"Fit time (median over cases, log already read): {doc['time_per_fit_s']['median']:.2f} s "
+              f"(max {doc['time_per_fit_s']['max']:.2f} s) on {doc['machine']['cpu_count']} shared cores.", ""]
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--seed0", type=int, default=100,
-                    help="first noise seed (default 100: out of sample; the defaults were tuned on 0-19)")
+    ap.add_argument("--paper", type=int, default=10, help="paper-vehicle noise seeds 0..N-1")
+    ap.add_argument("--random", type=int, default=6, help="random vehicles 0..N-1")
+    ap.add_argument("--stress", type=int, default=8, help="flights per stress variant (0: none)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "lsq.json")
+    ap.add_argument("--lsq-file", type=Path, default=None, help="score this lsq.py instead of quadflow's")
     args = ap.parse_args(argv)
-    try:
-        from quadflow.sources.cosim import fly
-    except ImportError as e:  # the co-simulation is another engineer's module
-        print(f"quadflow.sources.cosim.fly is not available ({e}); benchmark not run", file=sys.stderr)
-        return 1
-
-    truth = TABLE1.groups()
+    lsq = _load_lsq(args.lsq_file)
     load0 = os.getloadavg()
-    per_seed = []
-    times_full, times_fast = [], []
-    for seed in range(args.seed0, args.seed0 + args.seeds):
-        f = fly("paper", seed=seed)
-        t0 = time.perf_counter()
-        r = lsq.fit(f)
-        times_full.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        lsq.fit(f, config=lsq.LSQConfig(free_run=False))
-        times_fast.append(time.perf_counter() - t0)
-        sd = np.sqrt(np.diag(r.theta_cov))
-        fr = free_run_prediction(QuadModel(layout=f.meta.layout), f, r.theta, fraction=0.7, horizon_s=1.0)
-        per_seed.append({
-            "seed": seed, "status": r.status,
-            "rel_error_pct": dict(zip(GROUP_NAMES, (100 * (r.theta - truth) / truth).tolist())),
-            "rel_std_pct": dict(zip(GROUP_NAMES, (100 * sd / truth).tolist())),
-            "z": dict(zip(GROUP_NAMES, ((r.theta - truth) / sd).tolist())),
-            "free_run_divergence_s": r.diagnostics["free_run_divergence_s"],
-            "heldout_free_run_1s_MAE": {v: float(fr.indices.loc[v, "MAE"]) for v in OUTPUT_NAMES},
-        })
-        print(f"seed {seed}: " + " ".join(f"{g} {per_seed[-1]['rel_error_pct'][g]:+.3f}%" for g in GROUP_NAMES))
-    E = np.array([[s["rel_error_pct"][g] for g in GROUP_NAMES] for s in per_seed])
-    Z = np.array([[s["z"][g] for g in GROUP_NAMES] for s in per_seed])
-    SD = np.array([[s["rel_std_pct"][g] for g in GROUP_NAMES] for s in per_seed])
-    clean = fly("paper", seed=0, noise={c: 0.0 for c in OUTPUT_NAMES})
-    rc = lsq.fit(clean)
-    summary = {
-        g: {"mean_rel_error_pct": float(E[:, i].mean()), "rms_rel_error_pct": float(np.sqrt((E[:, i] ** 2).mean())),
-            "max_abs_rel_error_pct": float(np.abs(E[:, i]).max()), "mean_reported_std_pct": float(SD[:, i].mean()),
-            "rms_z": float(np.sqrt((Z[:, i] ** 2).mean())), "coverage_2sigma": float((np.abs(Z[:, i]) < 2).mean()),
-            "noiseless_rel_error_pct": float(100 * (rc.theta[i] - truth[i]) / truth[i])}
-        for i, g in enumerate(GROUP_NAMES)}
+    rows: dict[str, list[dict[str, Any]]] = {}
+    stress: dict[str, list[dict[str, Any]]] = {}
+    with tempfile.TemporaryDirectory(prefix="bench_lsq_") as tmp:
+        folder = Path(tmp)
+        for vel in ("noisy", "smooth"):
+            for vehicle, count in (("paper", args.paper), ("random", args.random)):
+                key = f"{vehicle}/{vel}"
+                for seed in range(count):
+                    fmt = lp.FORMATS[seed % len(lp.FORMATS)]
+                    case = lp.make_case(seed, fmt, folder, vehicle=vehicle, velocities=vel)
+                    row = run_one(case, lsq)
+                    rows.setdefault(key, []).append(row)
+                    print(f"{key:13s} s{seed} {fmt:15s} {row['status']:13s} " + " ".join(
+                        f"{100 * d['rel']:+.3f}%/{d['z']:+.1f}" if d["z"] is not None else "--"
+                        for d in row["groups"].values()), flush=True)
+        for variant in ("drag", "lag", "coloured") if args.stress else ():
+            for seed in range(args.stress):
+                fmt = lp.FORMATS[seed % len(lp.FORMATS)]
+                vehicle = "paper" if seed % 2 == 0 else "random"
+                case = stress_case(seed, fmt, folder, variant, vehicle)
+                row = run_one(case, lsq)
+                stress.setdefault(variant, []).append(row)
+                print(f"{variant:13s} s{seed} {fmt:15s} {row['status']:13s} " + " ".join(
+                    f"{100 * d['rel']:+.3f}%/{d['z']:+.1f}" if d["z"] is not None else "--"
+                    for d in row["groups"].values()), flush=True)
+    summary = {k: summarise(v) for k, v in rows.items()}
+    summary_stress = {k: summarise(v) for k, v in stress.items()}
+    allz = [r["groups"][g]["z"] for v in rows.values() for r in v for g in GROUP_NAMES if r["groups"][g]["z"] is not None]
+    pooled = {"rms_z": lp.rms(allz), "coverage_95": float(np.mean([abs(z) <= Z95 for z in allz])), "n": len(allz)}
+    met = all(0.5 <= s[g]["rms_z"] <= 2.0 and s[g]["coverage_95"] >= 0.85 for s in summary.values() for g in GROUP_NAMES)
+    times = [r["fit_s"] for v in list(rows.values()) + list(stress.values()) for r in v]
     doc = {
-        "benchmark": "lsq", "scenario": "paper mission 15 s @ 100 Hz, Table 1, noise 0.05 m / 0.01 rad, known={}",
-        "seeds": list(range(args.seed0, args.seed0 + args.seeds)), "summary": summary,
-        "time_per_fit_s": {"median_with_free_run": float(np.median(times_full)),
-                           "median_without_free_run": float(np.median(times_fast)),
-                           "max_with_free_run": float(np.max(times_full))},
-        "windows_s_noisy": r.diagnostics["windows_s"],
-        "windows_s_noiseless": rc.diagnostics["windows_s"],
-        "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
-                    "loadavg_start": list(load0), "loadavg_end": list(os.getloadavg()),
+        "benchmark": "lsq (log path)",
+        "implementation": str(args.lsq_file) if args.lsq_file else "quadflow/identify/lsq.py",
+        "scenario": ("paper mission 15 s @ 100 Hz flown in closed loop, written as tlog / pymavlink tlog / DataFlash / "
+                     "ULog (rotating with the seed), read with load_source, lsq.fit(known=None); noise from the "
+                     "reader; paper vehicle seeds 0-%d, random vehicles 0-%d; noisy: white noise 0.05 m, 0.05 m/s, "
+                     "0.01 rad, 0.01 rad/s on every channel; smooth: velocities noise-free"
+                     % (args.paper - 1, args.random - 1)),
+        "summary": summary, "summary_stress": summary_stress, "pooled": pooled, "targets_met": bool(met),
+        "time_per_fit_s": {"median": float(np.median(times)), "max": float(np.max(times))},
+        "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(), "loadavg_start": list(load0),
+                    "loadavg_end": list(os.getloadavg()),
                     "note": "shared 2-core machine with other engineers' jobs running: timings are pessimistic"},
-        "per_seed": per_seed,
+        "cases": rows, "stress_cases": stress,
     }
-    atomic_write_text(args.out, json.dumps(doc, indent=2))
-    for g in GROUP_NAMES:
-        s = summary[g]
-        print(f"{g:12s} rms {s['rms_rel_error_pct']:.3f}%  mean {s['mean_rel_error_pct']:+.3f}%  "
-              f"std {s['mean_reported_std_pct']:.3f}%  rmsZ {s['rms_z']:.2f}  cov2s {s['coverage_2sigma']:.0%}  "
-              f"noiseless {s['noiseless_rel_error_pct']:+.4f}%")
-    print(f"time per fit: {doc['time_per_fit_s']}; wrote {args.out}")
+    atomic_write_text(args.out, json.dumps(doc, indent=2, default=float))
+    atomic_write_text(args.out.with_suffix(".md"), _md(doc))
+    print(_md(doc))
     return 0
 
 

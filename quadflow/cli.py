@@ -71,6 +71,16 @@ def _fraction(lo: float, hi: float) -> Any:
     return parse
 
 
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {n}")
+    return n
+
+
 def _pinn_config(args: argparse.Namespace) -> Any:
     if args.gamma is None and args.pinn == "default":
         return None
@@ -80,23 +90,37 @@ def _pinn_config(args: argparse.Namespace) -> Any:
     return base if args.gamma is None else base.with_(gamma=args.gamma)
 
 
+def _add_fmu_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fmu", default=None, help="FMU file to fly (default: build quadflow's own)")
+    p.add_argument("--mapping", default=None, help="variable mapping JSON for another quadrotor FMU (fmu/mappings/)")
+    p.add_argument("--params", default="", help="parameters to set, e.g. m=1.2,b=8 (the FMU's own values are kept "
+                   "otherwise; the Python model's are Table 1's)")
+
+
+def _cosim_flight(args: argparse.Namespace, mission: str, **kw: Any) -> Any:
+    """Fly ``mission`` on the FMU (``--fmu``/``--mapping``/``--params``) or the Python model (``--plant python``)."""
+    from .params import TABLE1
+    from .sources.cosim import fly, fly_fmu
+
+    given = _kv_floats(args.params, "--params") if getattr(args, "params", "") else {}
+    if getattr(args, "plant", "fmu") == "python":
+        return fly(mission, params=TABLE1.replace(**given), **kw)
+    return fly_fmu(mission, fmu=getattr(args, "fmu", None), mapping=getattr(args, "mapping", None),
+                   params=given or None, **kw)
+
+
 # ---------------------------------------------------------------------------------------------- commands
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from .params import TABLE1, get_layout
-    from .sources.cosim import DEFAULT_NOISE, fly
+    from ._atomic import check_file_replaceable
+    from .params import get_layout
+    from .sources.cosim import DEFAULT_NOISE
+
+    check_file_replaceable(args.output, force=args.force)  # before flying: an existing non-Flight file is kept
 
     noise = dict(DEFAULT_NOISE) if args.noise is None else args.noise
-    params = TABLE1 if not args.params else TABLE1.replace(**_kv_floats(args.params, "--params"))
-    layout = get_layout(args.layout)
-    kw = dict(params=params, layout=layout, dt=args.dt, duration=args.duration, noise=noise, seed=args.seed)
-    if args.plant == "python":
-        flight = fly(args.mission, **kw)
-    else:
-        from .sources.fmu import FmuPlant, build_fmu
-
-        path = Path(args.fmu) if args.fmu else build_fmu()
-        with FmuPlant(path, mapping=args.mapping) as plant:
-            flight = fly(args.mission, plant=plant, **kw)
+    layout = get_layout(args.layout) if args.layout else None  # None: the FMU's own (Python model: plus)
+    flight = _cosim_flight(args, args.mission, layout=layout, dt=args.dt, duration=args.duration, noise=noise,
+                           seed=args.seed)
     out = flight.save(args.output)
     print(f"{flight}\nwritten to {out}")
     return EXIT_OK
@@ -120,7 +144,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 def cmd_ingest(args: argparse.Namespace) -> int:
     from .sources.logs import ingest
 
-    paths = ingest(args.log, args.output, **({"rate": args.rate} if args.rate is not None else {}))
+    paths = ingest(args.log, args.output, force=args.force, **({"rate": args.rate} if args.rate is not None else {}))
     for p in paths:
         print(p)
     return EXIT_OK
@@ -133,19 +157,36 @@ def _identify_and_write(flights: list[Any], args: argparse.Namespace, out_root: 
     pc = _pinn_config(args)
     if pc is not None:
         configs["pinn"] = pc
-    done = identify_and_report(flights, out_root, figures=not args.no_figures, methods=args.methods,
-                               known=args.known or None, configs=configs, convention=args.convention,
-                               holdout=args.holdout)
-    failed = 0
+    done = identify_and_report(flights, out_root, figures=not args.no_figures, force=args.force,
+                               methods=args.methods, known=args.known or None, configs=configs,
+                               convention=args.convention, holdout=args.holdout)
+    failed = []
     for rep, where in done:
         print(mission_text(rep))
-        if rep.failures or not rep.results:
-            failed += 1
+        # a mission fails when any requested method failed: raised (failures) or returned no estimate
+        if rep.failures or not rep.results or any(r.status == "failed" for r in rep.results.values()):
+            failed.append(rep.name)
         if where is not None:
             print(f"report written to {where}")
     if args.json:
         print(json.dumps({"reports": [str(w / "report.json") for _, w in done if w is not None]}))
-    return EXIT_FAILED if failed else EXIT_OK
+    if not done:
+        print(f"quadflow {args.command}: error: no mission to identify", file=sys.stderr)
+        return EXIT_FAILED
+    if failed:
+        print(f"quadflow {args.command}: error: identification failed in {len(failed)} of {len(done)} mission(s) "
+              f"({', '.join(failed)}); see the failures above", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def _report_folder(args: argparse.Namespace, default: Path) -> Path:
+    """The report folder (``-o`` or ``default``), checked before any work: see quadflow._atomic."""
+    from ._atomic import check_report_folder
+
+    out = Path(args.output) if args.output else default
+    check_report_folder(out, force=args.force)
+    return out
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
@@ -155,41 +196,84 @@ def cmd_identify(args: argparse.Namespace) -> int:
         print("quadflow identify: error: give either a SOURCE (Flight file or log) or --mission NAME",
               file=sys.stderr)
         return EXIT_USAGE
+    stem = Path(args.source).name.replace(".", "_") if args.source else f"cosim_{args.mission}"
+    out = _report_folder(args, Path("quadflow-reports") / stem)
     if args.source is not None:
         flights = load_source(args.source)
     else:
-        from .sources.cosim import fly
-
-        if args.plant == "fmu":
-            from .sources.fmu import FmuPlant, build_fmu
-
-            with FmuPlant(build_fmu()) as plant:
-                flights = [fly(args.mission, plant=plant, seed=args.seed)]
-        else:
-            flights = [fly(args.mission, seed=args.seed)]
-    if args.output:
-        out = Path(args.output)
-    else:
-        stem = Path(args.source).name.replace(".", "_") if args.source else f"cosim_{args.mission}"
-        out = Path("quadflow-reports") / stem
+        flights = [_cosim_flight(args, args.mission, seed=args.seed)]
     return _identify_and_write(flights, args, out)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from .pipeline import fly_paper_mission_on_fmu
 
-    print("building quadflow's FMU and flying the paper mission in closed loop (fmpy co-simulation) ...")
-    flight = fly_paper_mission_on_fmu(seed=args.seed)
+    out = _report_folder(args, Path("quadflow-demo"))
+    foreign = bool(args.fmu or args.mapping or args.params)
+    if foreign:  # another FMU or other parameters: Table 1's m and d are no anchors for it
+        print(f"flying the paper mission on {args.fmu or 'quadflow FMU'} in closed loop (fmpy co-simulation) ...")
+        flight = _cosim_flight(args, "paper", seed=args.seed)
+    else:
+        print("building quadflow's FMU and flying the paper mission in closed loop (fmpy co-simulation) ...")
+        flight = fly_paper_mission_on_fmu(seed=args.seed)
     print(flight)
-    return _identify_and_write([flight], args, Path(args.output))
+    if not args.known and not foreign:
+        from .pipeline import DEMO_KNOWN
+
+        args.known = dict(DEMO_KNOWN)
+        print("anchors: m and d of the paper's Table 1 are given as known (--known overrides), as the paper's EKF "
+              "is told; the other methods get them too")
+    return _identify_and_write([flight], args, out)
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    """``quadflow batch FOLDER -o DIR``: every log under FOLDER -> a report per mission and a summary
+    (:func:`quadflow.batch.run_batch`)."""
+    from .batch import BatchSettings, run_batch
+
+    src = Path(args.folder).expanduser()
+    if not src.exists():
+        print(f"quadflow batch: error: {src}: no such folder or file", file=sys.stderr)
+        return EXIT_USAGE
+    configs = {}
+    pc = _pinn_config(args)
+    if pc is not None:
+        configs["pinn"] = pc
+    settings = BatchSettings(methods=tuple(args.methods), known=args.known or {}, configs=configs,
+                             convention=args.convention, holdout=args.holdout, figures=not args.no_figures,
+                             read_options={"rate": args.rate} if args.rate is not None else {})
+    where = f"the Dask cluster at {args.scheduler}" if args.scheduler else (
+        "this process" if args.workers == 0 else f"{args.workers or 'one per core,'} local worker process(es)")
+    if not args.quiet:
+        print(f"quadflow batch: {src} -> {args.output} on {where}", file=sys.stderr)
+    res = run_batch(src, args.output, settings=settings, workers=args.workers, scheduler=args.scheduler,
+                    force=args.force, progress=False if args.quiet else None)
+    bad = res.failed
+    print(f"{res.n_missions} mission(s) from {res.n_logs} log(s): {len(res.rows) - len(bad)} ok, {len(bad)} not ok"
+          f" ({res.n_resumed} resumed from an earlier run) in {res.elapsed_s:.1f} s")
+    for r in bad[:50]:
+        what = r["source"] + (f" {r['mission']}" if r.get("mission") else "")
+        reason = str(r.get("reason", ""))
+        print(f"  {what}: {r.get('outcome')}: {reason[:300]}{'...' if len(reason) > 300 else ''}")
+    if len(bad) > 50:
+        print(f"  ... and {len(bad) - 50} more: see {res.summary_csv}")
+    print(f"summary: {res.summary_html} and {res.summary_csv}")
+    if args.json:
+        print(json.dumps({"summary_html": str(res.summary_html), "summary_csv": str(res.summary_csv),
+                          "missions": res.n_missions, "logs": res.n_logs, "not_ok": len(bad),
+                          "resumed": res.n_resumed}))
+    if not res.rows:
+        print(f"quadflow batch: error: no log found under {src}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK if res.ok else EXIT_FAILED
 
 
 # ---------------------------------------------------------------------------------------------- parser
 def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | None) -> None:
     p.add_argument("--methods", type=_methods, default="lsq,ekf,pinn",
                    help="comma-separated methods (lsq, ekf, pinn)")
-    p.add_argument("--known", type=_known, default={}, help="known parameters, e.g. m=0.65,d=0.165 (default: each method's "
-                   "own: the EKF takes m and d from a simulation's truth, as in the paper; the PINN is told nothing)")
+    p.add_argument("--known", type=_known, default={}, help="known parameters (anchors), e.g. m=0.65,d=0.165 (default: none for identify; "
+                   "the demo passes Table 1's m and d, as the paper's EKF is told)")
     p.add_argument("--gamma", type=_fraction(0.0, 1.0), default=None, help="PINN physics weight in [0, 1]")
     p.add_argument("--pinn", choices=("default", "fast", "paper"), default="default",
                    help="PINN configuration: default (windowed, integrated residual), fast (small budget), "
@@ -200,7 +284,10 @@ def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | N
                    help="fraction of the flight held out for the free-run prediction (0..0.5, default 0.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the co-simulation measurement noise")
     p.add_argument("-o", "--output", default=default_output,
-                   help="report directory" + ("" if default_output else " (default: quadflow-reports/<source>)"))
+                   help="report folder" + ("" if default_output else " (default: quadflow-reports/<source>)")
+                   + ": new, empty, or one quadflow made (its quadflow-manifest.json); others are refused")
+    p.add_argument("--force", action="store_true", help="write the report into a folder that holds other files "
+                   "too: only quadflow's own report files are replaced, the others are left untouched")
     p.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     p.add_argument("--json", action="store_true", help="print the report paths as JSON at the end")
 
@@ -215,21 +302,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="main job: fly the paper mission on quadflow's FMU, identify, report")
     _add_identify_options(p, default_output="quadflow-demo")
+    _add_fmu_options(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("simulate", help="fly a mission in closed-loop co-simulation and save the Flight")
     p.add_argument("--mission", default="paper", help="paper, hover_steps, or a trajectory CSV (t,x,y,z[,psi])")
     p.add_argument("--plant", choices=("fmu", "python"), default="fmu",
                    help="step an FMU with fmpy (default) or the Python model")
-    p.add_argument("--fmu", default=None, help="FMU file (default: build quadflow's own)")
-    p.add_argument("--mapping", default=None, help="variable-name mapping JSON for another quadrotor FMU")
-    p.add_argument("--layout", default="plus", help="rotor layout preset (plus, px4_quad_x, ardupilot_quad_x, ...)")
-    p.add_argument("--params", default="", help="override Table 1 parameters, e.g. m=1.2,b=8")
+    _add_fmu_options(p)
+    p.add_argument("--layout", default=None, help="rotor layout preset (plus, px4_quad_x, ardupilot_quad_x, ...; "
+                   "default: the FMU's own, plus for the Python model)")
     p.add_argument("--noise", type=_noise, default=None, help="noise sigma per channel, e.g. x=0.05,phi=0.01 (default: paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dt", type=float, default=0.01, help="communication step [s]")
     p.add_argument("--duration", type=float, default=None, help="flight length [s] (default: the mission's)")
-    p.add_argument("-o", "--output", required=True, help="output Flight file (.npz)")
+    p.add_argument("-o", "--output", required=True, help="output Flight file (.npz); an existing file is only "
+                   "replaced when it is a quadflow Flight file")
+    p.add_argument("--force", action="store_true", help="replace an existing output file that is not a Flight file")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("identify", help="identify a Flight file, a log, or a co-simulation run")
@@ -237,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission", default=None, help="instead of SOURCE: fly this mission in co-simulation")
     p.add_argument("--plant", choices=("fmu", "python"), default="fmu", help="plant for --mission")
     _add_identify_options(p, default_output=None)
+    _add_fmu_options(p)
     p.set_defaults(func=cmd_identify)
 
     p = sub.add_parser("info", help="what a log holds: messages, rates, airborne segments, references")
@@ -245,14 +335,43 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("ingest", help="read a log and write each airborne segment as a Flight file")
     p.add_argument("log")
-    p.add_argument("-o", "--output", default=".", help="output folder")
+    p.add_argument("-o", "--output", default=".", help="output folder (files <log>_seg<N>.flight.npz; an existing "
+                   "one is only replaced when it is a quadflow Flight file)")
+    p.add_argument("--force", action="store_true", help="replace existing output files that are not Flight files")
     p.add_argument("--rate", type=float, default=None, help="resampling rate [Hz] (default: from the data)")
     p.set_defaults(func=cmd_ingest)
 
     p = sub.add_parser("build-fmu", help="build quadflow's quadrotor FMU from its C sources")
     p.add_argument("-o", "--output", default=None, help="output folder (default: build/fmu)")
-    p.add_argument("--force", action="store_true", help="rebuild even when up to date")
+    p.add_argument("--force", action="store_true", help="rebuild even when up to date, and replace a "
+                   "quadflow_quadrotor.fmu there that quadflow did not build")
     p.set_defaults(func=cmd_build_fmu)
+
+    p = sub.add_parser("batch", help="every log under a folder: a report per airborne mission and a fleet summary "
+                       "(process pool or Dask cluster)")
+    p.add_argument("folder", help="folder searched recursively for logs (.tlog .bin .log .ulg, Flight .npz), or one log")
+    p.add_argument("-o", "--output", required=True, help="batch output folder: new, empty or an earlier batch's "
+                   "(index.html, summary.csv, one folder per log)")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="local worker processes (default: the number of cores; 0: run in this process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on an existing Dask distributed cluster, e.g. tcp://host:8786 (its workers must see "
+                   "the same paths)")
+    p.add_argument("--force", action="store_true", help="redo missions already done with the same log content "
+                   "and settings, and write into a folder holding other files (only quadflow's are replaced)")
+    p.add_argument("--methods", type=_methods, default="lsq,ekf,pinn", help="comma-separated methods (lsq, ekf, pinn)")
+    p.add_argument("--known", type=_known, default={}, help="known parameters (anchors) for every mission, e.g. "
+                   "m=1.2,d=0.25 (default: none)")
+    p.add_argument("--gamma", type=_fraction(0.0, 1.0), default=None, help="PINN physics weight in [0, 1]")
+    p.add_argument("--pinn", choices=("default", "fast", "paper"), default="default", help="PINN configuration")
+    p.add_argument("--convention", choices=("integral", "paper"), default="integral", help="index convention")
+    p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
+                   help="fraction of each mission held out for the free-run prediction (default 0.2)")
+    p.add_argument("--rate", type=float, default=None, help="log resampling rate [Hz] (default: from the data)")
+    p.add_argument("--no-figures", action="store_true", help="do not draw the per-mission figures")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary paths and counts as JSON at the end")
+    p.set_defaults(func=cmd_batch)
     return parser
 
 

@@ -17,6 +17,9 @@ Controller (:class:`Controller`, configured by the frozen :class:`ControllerConf
    (yaw demand is also capped at ``yaw_accel_fraction`` of the yaw authority), then the squares are clipped to
    [0, 1] and ``u_i = sqrt(.)``.
 
+:class:`SetpointController` runs loop 1 alone (plus a yaw angle or yaw-rate set-point) for FMUs that take
+thrust and attitude set-points and close their own attitude loop.
+
 Gains are scaled to the vehicle: the attitude bandwidth follows from the control authority (angular
 acceleration available around hover, per axis, from the nominal parameters and the layout), the position
 bandwidth is a fixed fraction of it. The per-step path (:meth:`Controller.command`) runs on plain Python floats
@@ -48,8 +51,8 @@ from .model import GRAVITY
 from .params import PLUS_PAPER, QuadParams, RotorLayout
 
 __all__ = [
-    "DEFAULT_EXCITATION_NOTE", "HOVER_STEPS", "MISSIONS", "PAPER", "Controller", "ControllerConfig", "Excitation",
-    "Mission", "Reference",
+    "DEFAULT_EXCITATION_NOTE", "DEFAULT_SETPOINT_POS_BANDWIDTH", "DEFAULT_SETPOINT_YAW_BANDWIDTH", "HOVER_STEPS",
+    "MISSIONS", "PAPER", "Controller", "ControllerConfig", "Excitation", "Mission", "Reference", "SetpointController",
     "get_mission", "load_trajectory_csv", "mission_names", "random_quadrotor", "wrap_angle",
 ]
 
@@ -729,6 +732,129 @@ class Controller:
         for qb, qy in ((q0, y0), (q1, y1), (q2, y2), (q3, y3)):
             v = qb + k * qy
             out.append(0.0 if v <= 0.0 else (1.0 if v >= 1.0 else math.sqrt(v)))
+        return out[0], out[1], out[2], out[3]
+
+
+DEFAULT_SETPOINT_POS_BANDWIDTH = 1.5
+"""Position-loop bandwidth [rad/s] of :class:`SetpointController` when ``ControllerConfig.pos_bandwidth`` is None:
+the FMU's own attitude loop is unknown to quadflow, so the outer loop stays slow (a first-order attitude response
+of 0.125 s costs it 11 deg of phase)."""
+
+DEFAULT_SETPOINT_YAW_BANDWIDTH = 2.0
+"""Yaw-loop gain [1/s] of :class:`SetpointController` for yaw-rate set-points when ``yaw_bandwidth`` is None."""
+
+
+class SetpointController:
+    """The outer loops of :class:`Controller` alone, for a plant that closes its own attitude loop.
+
+    The position loop (PD + integral on z, reference feed-forward, tilt limit; the same law as
+    :meth:`Controller.command`) gives the desired specific force; from it come the collective thrust command along
+    the current body z axis and the roll/pitch set-points in the current heading. Yaw is passed as the reference
+    angle (``yaw_mode="angle"``) or as a yaw-rate set-point ``k (psi_ref - psi) + psi_ref'`` (``"rate"``).
+
+    Parameters
+    ----------
+    config
+        :class:`ControllerConfig`; ``pos_bandwidth`` (default :data:`DEFAULT_SETPOINT_POS_BANDWIDTH`),
+        ``yaw_bandwidth`` (default :data:`DEFAULT_SETPOINT_YAW_BANDWIDTH`), ``damping``, ``z_integral``,
+        ``max_tilt`` and ``min_thrust_accel`` are used; ``nominal`` is not (no rotor-level model is needed).
+    dt
+        Control period [s] (the z integrator).
+    hover_thrust
+        The thrust command that holds the vehicle in hover (the mapping's ``hover_thrust`` or found by trimming);
+        for a thrust input in newtons, the weight m g.
+    thrust_curve
+        ``"linear"``: thrust proportional to the command (command = hover * f / g); ``"quadratic"``: thrust
+        proportional to its square (command = hover * sqrt(f / g)); ``f`` the specific thrust asked for.
+    yaw_mode
+        ``"angle"`` or ``"rate"``.
+    bounds
+        Optional (low, high) per output (thrust, phi, theta, yaw) in the plant's model units; outputs are clamped.
+    """
+
+    def __init__(self, config: ControllerConfig | None = None, dt: float = 0.01, *, hover_thrust: float,
+                 thrust_curve: str = "linear", yaw_mode: str = "angle",
+                 bounds: Sequence[tuple[float, float]] | None = None) -> None:
+        cfg = config if config is not None else ControllerConfig()
+        if not isinstance(cfg, ControllerConfig):
+            raise ConfigError(f"controller config must be a ControllerConfig, got {type(cfg).__name__}")
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise ConfigError(f"dt must be finite and > 0, got {dt!r}")
+        if not (isinstance(hover_thrust, (int, float)) and math.isfinite(hover_thrust) and hover_thrust > 0):
+            raise ConfigError(f"hover_thrust must be a finite number > 0, got {hover_thrust!r}")
+        if thrust_curve not in ("linear", "quadratic"):
+            raise ConfigError(f"thrust_curve must be 'linear' or 'quadratic', got {thrust_curve!r}")
+        if yaw_mode not in ("angle", "rate"):
+            raise ConfigError(f"yaw_mode must be 'angle' or 'rate', got {yaw_mode!r}")
+        self.config = cfg
+        self.dt = float(dt)
+        self.hover_thrust = float(hover_thrust)
+        self.thrust_curve = thrust_curve
+        self.yaw_mode = yaw_mode
+        b = list(bounds) if bounds is not None else [(-math.inf, math.inf)] * 4
+        if len(b) != 4:
+            raise ConfigError(f"bounds must give (low, high) for 4 outputs, got {len(b)}")
+        self.bounds = [(float(lo), float(hi)) for lo, hi in b]
+        wp = cfg.pos_bandwidth if cfg.pos_bandwidth is not None else min(DEFAULT_SETPOINT_POS_BANDWIDTH, cfg.pos_max)
+        wy = cfg.yaw_bandwidth if cfg.yaw_bandwidth is not None else DEFAULT_SETPOINT_YAW_BANDWIDTH
+        self._gains = {"pos_bandwidth": wp, "yaw_bandwidth": wy, "hover_thrust": self.hover_thrust}
+        self._kp = wp * wp
+        self._kd = 2.0 * cfg.damping * wp
+        self._ki_z = cfg.z_integral * wp ** 3
+        self._k_yaw = wy
+        self._tan_tilt = math.tan(cfg.max_tilt)
+        self._iz = 0.0
+        self._iz_max = 0.5 * GRAVITY
+
+    def gains(self) -> dict[str, float]:
+        """Position and yaw bandwidths [rad/s] and the hover thrust command in use."""
+        return dict(self._gains)
+
+    def reset(self) -> None:
+        """Clear the z integrator."""
+        self._iz = 0.0
+
+    def command(self, s: Sequence[float], r: Sequence[float]) -> tuple[float, float, float, float]:
+        """``(thrust, phi_sp, theta_sp, yaw_sp)`` for state ``s`` (12, model convention) and reference row ``r``
+        (see :meth:`Reference.rows`); clamped to :attr:`bounds`. Advances the z integrator by ``dt``."""
+        x, y, z, vx, vy, vz, ph, th, ps, _w1, _w2, _w3 = s
+        rx, ry, rz, rvx, rvy, rvz, rax, ray, raz, rpsi, rdpsi, _rddpsi = r
+        kp, kd = self._kp, self._kd
+        ez = rz - z
+        evz = rvz - vz
+        iz = self._iz
+        # integrate only near the reference (a slowly varying thrust error: battery, drag, the trim's miss), so a
+        # step of the reference does not wind it up
+        if -0.1 < evz < 0.1 and -0.1 < ez < 0.1:
+            iz += self._ki_z * ez * self.dt
+        iz = min(max(iz, -self._iz_max), self._iz_max)
+        self._iz = iz
+        fx = rax + kp * (rx - x) + kd * (rvx - vx)
+        fy = ray + kp * (ry - y) + kd * (rvy - vy)
+        fz = raz + kp * ez + kd * evz + iz + GRAVITY
+        fz = max(fz, self.config.min_thrust_accel * GRAVITY)
+        fh = math.sqrt(fx * fx + fy * fy)
+        fhmax = fz * self._tan_tilt
+        if fh > fhmax:
+            fx *= fhmax / fh
+            fy *= fhmax / fh
+        sph, cph = math.sin(ph), math.cos(ph)
+        sth, cth = math.sin(th), math.cos(th)
+        sps, cps = math.sin(ps), math.cos(ps)
+        f = max(fx * (cph * sth * cps + sph * sps) + fy * (cph * sth * sps - sph * cps) + fz * cph * cth, 0.0)
+        ratio = f / GRAVITY
+        thrust = self.hover_thrust * (ratio if self.thrust_curve == "linear" else math.sqrt(ratio))
+        fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+        a = (fx * sps - fy * cps) / fn
+        phd = math.asin(a if -1.0 < a < 1.0 else (1.0 if a > 0 else -1.0))
+        thd = math.atan2(fx * cps + fy * sps, fz)
+        if self.yaw_mode == "angle":
+            yaw = rpsi
+        else:
+            yaw = self._k_yaw * ((rpsi - ps + math.pi) % (2.0 * math.pi) - math.pi) + rdpsi
+        out = []
+        for v, (lo, hi) in zip((thrust, phd, thd, yaw), self.bounds):
+            out.append(lo if v < lo else (hi if v > hi else v))
         return out[0], out[1], out[2], out[3]
 
 

@@ -45,7 +45,7 @@ KNOWN_UNITS: frozenset[str] = frozenset({
 SOURCE_KINDS: frozenset[str] = frozenset({
     "fmu", "python_model", "tlog", "dataflash_bin", "dataflash_log", "ulog", "flight_file", "synthetic",
 })
-INPUT_KINDS: frozenset[str] = frozenset({"normalized", "rotor_speed"})
+INPUT_KINDS: frozenset[str] = frozenset({"normalized", "rotor_speed", "setpoint"})
 STATE_SOURCES: frozenset[str] = frozenset({"truth", "autopilot_estimate", "none"})
 
 FRAME_DESCRIPTION = (
@@ -69,7 +69,8 @@ class FlightMeta:
     layout
         The rotor layout the commands u1..u4 refer to.
     input_kind
-        "normalized" (command in [0, 1]) or "rotor_speed" (rad/s).
+        "normalized" (command in [0, 1]), "rotor_speed" (rad/s) or "setpoint" (thrust command and attitude
+        set-points of an FMU that closes its own attitude loop; units in ``units``).
     sample_rate
         [Hz], ``1/dt``.
     units
@@ -78,6 +79,10 @@ class FlightMeta:
         Measurement noise standard deviation per measured channel, in that channel's unit.
     noise_estimated
         True when ``noise`` was estimated from the data (logs), False when known (simulation).
+    noise_method
+        How each estimated sigma of ``noise`` was obtained, per channel (e.g. "third differences (white)",
+        "floor: float32 resolution, channel smooth (...)", "rounding: 0.01 step"; see
+        :func:`quadflow.numerics.noise_estimates`); empty when the noise is known.
     known_params
         Parameters the user or source asserts as known (names of :data:`quadflow.params.PARAM_NAMES`).
     true_params
@@ -111,6 +116,7 @@ class FlightMeta:
     units: Mapping[str, str] = field(default_factory=dict)
     noise: Mapping[str, float] = field(default_factory=dict)
     noise_estimated: bool = False
+    noise_method: Mapping[str, str] = field(default_factory=dict)
     known_params: Mapping[str, float] = field(default_factory=dict)
     true_params: QuadParams | None = None
     segment: tuple[float, float] = (0.0, 0.0)
@@ -129,6 +135,7 @@ class FlightMeta:
         d["true_params"] = None if self.true_params is None else self.true_params.as_dict()
         d["units"] = dict(self.units)
         d["noise"] = {k: float(v) for k, v in self.noise.items()}
+        d["noise_method"] = {str(k): str(v) for k, v in self.noise_method.items()}
         d["known_params"] = {k: float(v) for k, v in self.known_params.items()}
         d["thrust_curve"] = dict(self.thrust_curve)
         d["references"] = dict(self.references)
@@ -264,6 +271,12 @@ class Flight:
                 raise FlightError(f"meta.noise names channel {k!r}, which is neither a measurement nor a state")
             if not (math.isfinite(float(v)) and float(v) >= 0):
                 raise FlightError(f"meta.noise[{k!r}] must be finite and >= 0, got {v!r}")
+        for k, v in m.noise_method.items():
+            if k not in self._meas.columns and k not in STATE_NAMES:
+                raise FlightError(f"meta.noise_method names channel {k!r}, which is neither a measurement nor a "
+                                  "state")
+            if not isinstance(v, str):
+                raise FlightError(f"meta.noise_method[{k!r}] must be a string, got {type(v).__name__}")
 
     # ------------------------------------------------------------------ accessors
     @property

@@ -7,14 +7,14 @@ keyword-only options, returning result objects. Identifiers never open files; th
 - :func:`identify_flight` fits each requested method on the training part of a flight (one failing method
   does not stop the others), computes the paper's indices of each reconstruction and the free-run prediction
   of each identified model on the held-out part, and returns a :class:`MissionReport`.
-- :func:`write_mission` writes a mission's report directory atomically (staged, then renamed into place).
+- :func:`write_mission` writes a mission's report directory safely: only into a new, empty or quadflow-made
+  folder (see :mod:`quadflow._atomic`), staged, then committed.
 - :func:`run_demo` is the main job: fly the paper mission on quadflow's FMU, identify, report.
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -23,15 +23,17 @@ from typing import Any
 
 import pandas as pd
 
-from ._atomic import commit_directory, staged_directory
+from ._atomic import ReportFolder, check_report_folder
 from .errors import ConfigError, QuadflowError
 from .flight import Flight
 from .identify import METHODS
 from .identify import fit as fit_method
-from .identify.base import IdentificationResult, model_for
+from .identify.base import FitStatus, IdentificationResult, cross_check, model_for
 from .metrics import CONVENTIONS, FreeRunResult, free_run_prediction, indices_from_result_states
 
 DEFAULT_METHODS: tuple[str, ...] = ("lsq", "ekf", "pinn")
+DEMO_KNOWN: dict[str, float] = {"m": 0.65, "d": 0.165}
+"""Anchors the demo passes explicitly: m and d of the paper's Table 1 (its EKF is told them)."""
 
 
 @dataclass(frozen=True)
@@ -81,18 +83,12 @@ class MissionReport:
 def load_source(source: str | os.PathLike[str], **read_options: Any) -> list[Flight]:
     """Flights from ``source``: a Flight file (``.npz`` written by :meth:`Flight.save`) or a flight log
     (.tlog, .bin, .log, .ulg, detected by content): one Flight per airborne segment."""
-    path = Path(source)
-    if not path.exists():
-        raise ConfigError(f"{path}: no such file")
-    if path.is_dir():
-        raise ConfigError(f"{path} is a folder; give one Flight file or log (batch processing of folders comes "
-                          "with the batch issue)")
-    with path.open("rb") as fh:
-        head = fh.read(4)
-    if head == b"PK\x03\x04":
-        return [Flight.load(path)]
-    from .sources.logs import read_log
+    from .sources.logs import check_regular_file, read_head, read_log
 
+    # a missing file, a folder, a FIFO (which would block forever), a device, a symlink loop: refused before opening
+    path = check_regular_file(source)
+    if read_head(path, 4) == b"PK\x03\x04":
+        return [Flight.load(path)]
     return read_log(path, **read_options)
 
 
@@ -113,8 +109,8 @@ def identify_flight(
     methods
         Subset of :data:`quadflow.identify.METHODS`.
     known
-        Known physical parameters for every method; None lets each method use its default (the EKF: m and d
-        as in the paper, when the flight carries them; the PINN and least squares: nothing).
+        Known physical parameters (anchors) for every method; None or {}: nothing is known (the methods estimate
+        the identifiable groups). Anchors come only from here: no method reads a simulation's truth.
     configs
         Method name -> that method's config object (or mapping of its fields).
     convention
@@ -149,13 +145,25 @@ def identify_flight(
     failures: dict[str, str] = {}
     indices: dict[str, pd.DataFrame] = {}
     free: dict[str, FreeRunResult] = {}
+    known = dict(known or {})
+    if known:
+        notes.append("anchors given by the caller: " + ", ".join(f"{k} = {v:g}" for k, v in known.items()))
+    truth = flight.meta.true_params
+    if truth is None and flight.meta.extra.get("truth_note"):  # e.g. an FMU that does not expose b, d, k, J
+        notes.append(str(flight.meta.extra["truth_note"]))
     for method in methods:
         try:
             r = fit_method(train, method, known=known, config=configs.get(method))
         except QuadflowError as e:
             failures[method] = str(e)
             continue
-        results[method] = r
+        # scoring only: the truth of a simulation is attached after the fit, never given to the identifier
+        results[method] = r.with_truth(truth)
+    results, disagreements = cross_check(results)
+    notes.extend(disagreements)
+    for method, r in results.items():
+        if r.status == FitStatus.FAILED:
+            continue  # no estimate: its states are not a reconstruction worth scoring, and no model to free-run
         if r.states_kind != "reconstruction":
             notes.append(f"{method}: its states are a free run of the identified model over the whole fitted part "
                          "(an open-loop quadrotor drifts away in seconds); see the windowed free-run tables")
@@ -164,7 +172,7 @@ def identify_flight(
                 indices[method] = indices_from_result_states(train, r.states, convention=convention, label=method)
             except QuadflowError as e:
                 failures[f"{method} indices"] = str(e)
-        if r.theta is not None and r.status != "failed":
+        if r.theta is not None and r.status != FitStatus.FAILED:
             model = model_for(flight, small_angle=bool(r.config.get("small_angle", False)))
             try:
                 free[method] = free_run_prediction(model, flight, r.theta, t_split=t_split, horizon_s=horizon_s,
@@ -204,12 +212,27 @@ def mission_text(report: MissionReport, *, style: str = "text") -> str:
         parts.append(f"Free-run prediction on the commands alone ({where}, windows of {fr.horizon_s} s re-initialised "
                      f"from the reference):")
         parts.append(format_index_tables({m: v.indices for m, v in report.free_run.items()}, style=style))
+    noise = noise_lines(report.flight)
+    if noise:
+        parts.append("Measurement noise per channel (sigma, how it was obtained):\n" + "\n".join(noise))
     refs = reference_comparison(report)
     if refs:
         parts.append("Hover thrust fraction (u^2 at hover) vs the autopilot's own estimates:\n" + "\n".join(refs))
     for n in report.notes:
         parts.append(f"note: {n}")
     return "\n\n".join(parts) + "\n"
+
+
+def noise_lines(flight: Flight) -> list[str]:
+    """One line per channel of ``flight.meta.noise``: sigma with its unit and how it was obtained."""
+    m = flight.meta
+    how = dict(getattr(m, "noise_method", {}) or {})
+    default = "estimated from the data" if m.noise_estimated else "known (simulation setting)"
+    lines = []
+    for ch, sig in m.noise.items():
+        unit = m.units.get(ch, "")
+        lines.append(f"  {ch}: {sig:.4g} {unit}".rstrip() + f"  ({how.get(ch, default)})")
+    return lines
 
 
 def reference_comparison(report: MissionReport) -> list[str]:
@@ -229,42 +252,44 @@ def reference_comparison(report: MissionReport) -> list[str]:
     return lines if refs else []
 
 
-def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, figures: bool = True) -> Path:
-    """Write a mission's report directory: ``report.json``, ``report.txt``, ``report.md``, one CSV of
-    reconstructed states per method, the flight itself (``flight.npz``) and, with ``figures``, the paper's
-    Figures 3-8 and the identifier diagnostics as PNG.
-
-    The directory is staged next to ``out_dir`` and renamed into place: an interrupted write leaves any
-    previous report intact and no half-written directory under the final name.
-    """
+def _write_mission_files(report: MissionReport, folder: Path, *, figures: bool) -> None:
+    """Write the files of one mission report into ``folder`` (a staging folder of :class:`ReportFolder`)."""
     from .report import write_json
 
-    out = Path(out_dir)
-    stage = staged_directory(out)
-    try:
-        meta = {"mission": report.name, "source_file": report.flight.meta.source_file,
-                "source_kind": report.flight.meta.source_kind, "duration_s": report.flight.duration,
-                "sample_rate_hz": report.flight.meta.sample_rate, "layout": report.flight.meta.layout.name,
-                "convention": report.convention, "holdout": report.holdout, "failures": dict(report.failures),
-                "elapsed_s": report.elapsed_s, "notes": list(report.notes)}
-        write_json(stage / "report.json", results=list(report.results.values()) or None,
-                   labels=list(report.results) or None, indices=report.indices or None,
-                   free_run=report.free_run or None, meta=meta)
-        (stage / "report.txt").write_text(mission_text(report), encoding="utf-8")
-        (stage / "report.md").write_text(mission_text(report, style="markdown"), encoding="utf-8")
-        for method, r in report.results.items():
-            r.states.to_csv(stage / f"states_{method}.csv", index=False)
-        report.flight.save(stage / "flight.npz")
-        if figures:
-            from .viz import mission_figures
+    meta = {"mission": report.name, "source_file": report.flight.meta.source_file,
+            "source_kind": report.flight.meta.source_kind, "duration_s": report.flight.duration,
+            "sample_rate_hz": report.flight.meta.sample_rate, "layout": report.flight.meta.layout.name,
+            "convention": report.convention, "holdout": report.holdout, "failures": dict(report.failures),
+            "elapsed_s": report.elapsed_s, "notes": list(report.notes)}
+    write_json(folder / "report.json", results=list(report.results.values()) or None,
+               labels=list(report.results) or None, indices=report.indices or None,
+               free_run=report.free_run or None, meta=meta)
+    (folder / "report.txt").write_text(mission_text(report), encoding="utf-8")
+    (folder / "report.md").write_text(mission_text(report, style="markdown"), encoding="utf-8")
+    for method, r in report.results.items():
+        r.states.to_csv(folder / f"states_{method}.csv", index=False)
+    report.flight.save(folder / "flight.npz")
+    if figures:
+        from .viz import mission_figures
 
-            mission_figures(report.train, report.results, stage / "figures")
-    except BaseException as e:
-        shutil.rmtree(stage, ignore_errors=True)
-        if isinstance(e, OSError):
-            raise QuadflowError(f"{out}: cannot write the report ({e.strerror or e})") from None
-        raise
-    return commit_directory(stage, out)
+        mission_figures(report.train, report.results, folder / "figures")
+
+
+def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, figures: bool = True,
+                  force: bool = False) -> Path:
+    """Write a mission's report directory: ``report.json``, ``report.txt``, ``report.md``, one CSV of
+    reconstructed states per method, the flight itself (``flight.npz``), with ``figures`` the paper's
+    Figures 3-8 and the identifier diagnostics as PNG, and ``quadflow-manifest.json`` listing them.
+
+    ``out_dir`` may be new, an empty folder or a report folder quadflow made (its manifest says so); a folder
+    holding anything else is refused (:class:`QuadflowError`) unless ``force``, which replaces only quadflow's
+    own files there; an existing file is always refused. The files are staged and committed by
+    :class:`quadflow._atomic.ReportFolder`: an interrupted write leaves any previous report intact and nothing
+    else behind. Returns the folder (resolved).
+    """
+    with ReportFolder(out_dir, force=force, kind="mission-report") as rf:
+        _write_mission_files(report, rf.path, figures=figures)
+    return rf.final
 
 
 def identify_and_report(
@@ -272,23 +297,28 @@ def identify_and_report(
     out_root: str | os.PathLike[str] | None,
     *,
     figures: bool = True,
+    force: bool = False,
     **identify_options: Any,
 ) -> list[tuple[MissionReport, Path | None]]:
     """Identify each flight (e.g. each airborne segment of a log) and write its report.
 
-    One report directory per flight: ``out_root`` itself for a single flight, ``out_root/segment<N>`` for
-    several; None writes nothing. A flight whose identification fails in every method still gets its report
-    (with the failures); ``identify_options`` go to :func:`identify_flight`.
+    One report directory per flight: ``out_root`` itself for a single flight (:func:`write_mission`); for
+    several, ``out_root`` becomes a report set (its own manifest, kind ``mission-report-set``) holding
+    ``segment<N>`` report folders, each with its own manifest, all written and committed together. The folder
+    rules of :func:`write_mission` (and ``force``) apply to ``out_root``, checked before any fitting; None writes
+    nothing. A flight whose identification fails in every method still gets its report (with the failures);
+    ``identify_options`` go to :func:`identify_flight`.
     """
-    done = []
-    for i, flight in enumerate(flights):
-        rep = identify_flight(flight, **identify_options)
-        where = None
-        if out_root is not None:
-            root = Path(out_root)
-            where = write_mission(rep, root if len(flights) == 1 else root / f"segment{i + 1}", figures=figures)
-        done.append((rep, where))
-    return done
+    root = check_report_folder(out_root, force=force) if out_root is not None else None
+    reports = [identify_flight(flight, **identify_options) for flight in flights]
+    if root is None or not reports:
+        return [(rep, None) for rep in reports]
+    if len(reports) == 1:
+        return [(reports[0], write_mission(reports[0], root, figures=figures, force=force))]
+    with ReportFolder(root, force=force, kind="mission-report-set") as rf:
+        for i, rep in enumerate(reports, start=1):
+            _write_mission_files(rep, rf.subreport(f"segment{i}"), figures=figures)
+    return [(rep, rf.final / f"segment{i}") for i, rep in enumerate(reports, start=1)]
 
 
 def fly_paper_mission_on_fmu(*, seed: int = 0, fmu_path: str | os.PathLike[str] | None = None) -> Flight:
@@ -303,16 +333,22 @@ def fly_paper_mission_on_fmu(*, seed: int = 0, fmu_path: str | os.PathLike[str] 
 
 def run_demo(out_dir: str | os.PathLike[str] = "quadflow-demo", *, methods: Sequence[str] = DEFAULT_METHODS,
              seed: int = 0, convention: str = "integral", holdout: float = 0.2, figures: bool = True,
-             configs: Mapping[str, Any] | None = None) -> tuple[MissionReport, Path]:
+             configs: Mapping[str, Any] | None = None, known: Mapping[str, float] | None = None,
+             force: bool = False) -> tuple[MissionReport, Path]:
     """The main job: build quadflow's FMU, fly the paper mission on it in closed loop, identify with each
-    method, and write the mission report into ``out_dir``."""
+    method, and write the mission report into ``out_dir``. ``known`` (default :data:`DEMO_KNOWN`, Table 1's m
+    and d) are the anchors, passed explicitly; the report's notes say so. The folder rules and ``force`` are
+    those of :func:`write_mission`, checked before the flight."""
+    check_report_folder(out_dir, force=force)
     flight = fly_paper_mission_on_fmu(seed=seed)
-    ((report, where),) = identify_and_report([flight], out_dir, figures=figures, methods=methods, configs=configs,
-                                             convention=convention, holdout=holdout)
+    ((report, where),) = identify_and_report([flight], out_dir, figures=figures, force=force, methods=methods,
+                                             configs=configs,
+                                             convention=convention, holdout=holdout,
+                                             known=DEMO_KNOWN if known is None else known)
     assert where is not None
     return report, where
 
 
-__all__ = ["DEFAULT_METHODS", "MissionReport", "fly_paper_mission_on_fmu", "identify_and_report", "identify_flight",
+__all__ = ["DEFAULT_METHODS", "DEMO_KNOWN", "MissionReport", "fly_paper_mission_on_fmu", "identify_and_report", "identify_flight",
            "reference_comparison",
            "load_source", "mission_text", "run_demo", "write_mission"]

@@ -130,7 +130,8 @@ def test_save_roundtrip(tmp_path):
         ({"controller_params": {"gain": 1}}, "unknown controller setting"),
         ({"controller_params": 3}, "controller_params"),
         ({"excitation": "multisine"}, "excitation"),
-        ({"params": {"m": 1}}, "params"),
+        ({"params": {"mass": 1}}, "unknown parameter"),
+        ({"params": 3}, "params"),
         ({"plant": object()}, "plant"),
     ],
 )

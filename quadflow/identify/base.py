@@ -619,7 +619,8 @@ def check_flight(flight: Flight, *, min_duration: float = 1.0, channels: tuple[s
     if flight.meta.input_kind != "normalized":
         raise IdentificationError(
             f"flight {flight.meta.source_file or flight.meta.mission!r}: input kind {flight.meta.input_kind!r}; the "
-            "identifiers model normalised commands (F = b u^2 with u in [0, 1])")
+            "identifiers model normalised commands (F = b u^2 with u in [0, 1])"
+            + (f"; {flight.meta.extra['identifiability']}" if flight.meta.extra.get("identifiability") else ""))
     if flight.duration < min_duration:
         raise IdentificationError(f"flight {flight.meta.source_file or flight.meta.mission!r} lasts "
                                   f"{flight.duration:.2f} s; at least {min_duration} s is needed")

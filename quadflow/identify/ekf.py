@@ -1,86 +1,98 @@
-"""Extended Kalman filter identification (paper Section 3.1, eqs. 10-14; DESIGN.md §3).
+"""Extended Kalman filter identification (paper Section 3.1, eqs. 10-14; DESIGN.md §3, §8).
 
 The filter runs on an *augmented* state ``x = [s, z]`` (shape (12 + p,)): the 12 model states ``s``
-(:data:`quadflow.model.STATE_NAMES`, world z-up / body FLU, SI units) and ``p`` unknown parameters as random walks,
-estimated as logarithms ``z = log(param)`` so that they stay positive by construction.
+(:data:`quadflow.model.STATE_NAMES`, world z-up / body FLU, SI units) and ``p`` unknown parameters, constant over
+the record, estimated as logarithms ``z = log(param)`` so that they stay positive by construction.
 
-What is estimated
------------------
-- **Anchored (the paper's case)**: when the known parameters determine every physical parameter (m and d known,
+What is estimated (anchors only from ``known=``)
+-------------------------------------------------
+- **Anchored** (the paper's case): when ``known`` determines every physical parameter (m and d known,
   :func:`quadflow.identify.base.determined`), ``z`` holds the logs of the unknown physical parameters (with m, d
   known: Jx, Jy, Jz, b, k, a 17-state filter). The groups follow exactly: ``log(theta) = L_u z + L_k log(known)``
   with the constant exponent matrix of :data:`quadflow.params.GROUP_NAMES` (``theta = b/m, d b/Jx, ...``).
-- **No anchors**: ``z`` holds the logs of the five identifiable groups (17 states too); physical parameters are
-  reported only where the anchors determine them (``make_result`` applies the identifiability rules).
+- **No anchors** (``known`` None or ``{}``): ``z`` holds the logs of the five identifiable groups; physical
+  parameters are reported only where anchors determine them (``make_result`` applies the identifiability rules).
 
-Default anchors: ``known`` if given; else ``flight.meta.known_params``; else, for a simulation with
-``meta.true_params``, m and d from the truth as in the paper (the result message says so).
+Nothing is ever taken from ``flight.meta.true_params`` (the truth of a simulation, for scoring only) nor from
+``flight.meta.known_params``: a user's anchors are the ``known`` argument (``--known m=..,d=..``).
 
 Transition and Jacobians
 ------------------------
 ``s_{k+1} = F(s_k, u_k, theta(z_k))`` with the command ``u_k`` held over ``[t_k, t_k + dt)``. ``F`` is one classical
 RK4 step of :meth:`quadflow.model.QuadModel.f` (default) or the paper's first-order (explicit Euler) step
-(``EKFConfig(discretization="euler")``). The transition Jacobian ``Phi = dF/dx`` (n, n) is *exact*: the analytic
-``A = df/ds`` and ``G = df/dtheta`` of :meth:`QuadModel.jacobians` are chained through the four RK4 stages
-(``dk_i/dx = A_i (E + c_i h dk_{i-1}/dx) + G_i dtheta/dz``) - no finite differences anywhere in the loop.
-First-order Euler at 100 Hz biases the estimates (its local error is O(dt^2) against data from a smooth plant):
-on the paper scenario the mean Jy error is 0.42 % (RK4: 0.17 %) at the default process noise, and Jx, Jy, Jz, k are
-off by 1.1-1.5 % once the process noise is small enough not to hide it (benchmarks/results/ekf.md; the verdict then
-says not_converged through the NIS test), which is why RK4 is the default.
+(``EKFConfig(discretization="euler")``; biased at 100 Hz). The transition Jacobian ``Phi = dF/dx`` (n, n) is
+*exact*: the analytic ``A = df/ds`` and ``G = df/dtheta`` of :meth:`QuadModel.jacobians` chained through the four
+RK4 stages - no finite differences anywhere in the loop.
 
-Known limitation: a first-order EKF propagates the mean of the bilinear gyroscopic terms as ``w_i w_j`` instead of
-``E[w_i w_j]``; on aggressive flights with 0.01 rad angle noise this biases ``Jz/Jx`` (and so Jz, k) by up to ~0.5 %,
-several reported sigma (it vanishes with 0.002 rad noise). On the paper mission the errors are consistent with the
-reported sigma (RMS error/sigma <= 1.05). A second-order (Hessian) mean correction would remove it.
+Noise model
+-----------
+Measurement model: the observed channels are states (``h(x) = H x``, ``H`` a selection), by default every state
+a log provides (``x y z vx vy vz phi theta psi w1 w2 w3``), or ``x y z phi theta psi`` plus the gyro for an
+in-memory simulation. Yaw and roll innovations are wrapped to [-pi, pi).
 
-Measurement model: the observed channels are states (``h(x) = H x`` with ``H`` a selection matrix, exact and
-linear): by default ``x y z phi theta psi`` plus the gyro ``w1 w2 w3`` when the flight measures them. ``R`` is
-diagonal from ``flight.meta.noise`` (overrides: ``EKFConfig.meas_noise``). The roll and yaw innovations are
-wrapped to [-pi, pi) so that a measured angle that wraps around does not look like a 2 pi jump (the state's
-angles stay continuous).
+- ``R`` (diagonal): the flight's noise levels (``meta.noise``). For a log (levels estimated by the reader) they
+  are first raised to floors (``r_floor_*``), then refined by *covariance matching* on the filter's own
+  innovations (``R_c <- R_c + mean(nu_c^2 - S_cc)``, kept within ``[r_min_*, 10 x start]``), so that a channel the
+  reader saw as noisier or smoother than it is (an autopilot's smooth velocity) is weighted as it behaves.
+- ``Q`` (per step) has two parts. (1) The *command resolution*: a logged command is quantised (PWM in whole
+  microseconds: 1/800 of the range with ArduPilot's defaults), and the quantisation error acts through the
+  model's input Jacobian: ``Q_u = dt^2 B diag(4 u_i^2 sigma_u,i^2) B'``, ``B = df/d(u^2)`` (exact: the model is
+  affine in ``u_i^2``), ``sigma_u`` the local step of the recorded levels over ``sqrt(12)``. Its correlation
+  across states (one rotor's error moves thrust and three torques) matters for calibrated sigma on Jz and k.
+  (2) Diagonal densities per block (positions, velocities, angles, rates) for everything else the model misses.
+  Both are chosen by *maximum likelihood*: a few cyclic one-dimensional searches over the decade factors of the
+  four densities and of ``sigma_u`` (within ``q_bounds`` / ``input_bounds``), each point one filter run on the
+  first ``adapt_max_steps`` samples. The base densities ``q_*`` are the smallest that keep the linearised filter
+  consistent on model-exact simulations; factors below 1 are allowed down to ``10**q_bounds[0]``.
+  A fixed Q (the base densities, ``process_noise="fixed"``) is still available.
 
-Real logs (``meta.noise_estimated`` True)
------------------------------------------
-A log's "observations" are the autopilot's own state estimates: smooth, so the reader's noise estimate (jitter
-of the samples, ~1e-4 m / 1e-4 rad) is far below their error, while the model (no drag, no motor lag, an
-approximate thrust curve, wind) is misspecified. With the simulation's settings the filter trusts both to
-round-off and diverges within seconds (16.BIN: at 0.94 s). The defaults therefore depend on the flight's kind
-(:class:`EKFConfig`; simulations are unchanged):
+Parameters carry no random walk by default (``q_param = 0``): the final covariance of ``z`` is the filter's
+information about constant parameters. It is reported as the parameter covariance, multiplied by
+``max(1, mean NIS / m)``; for a log also by the AR(1) factor of coloured innovations
+(``whiteness_correction``) and widened by a disagreement with least squares when the innovations show model error.
 
-- channels: every state the log provides (``x y z vx vy vz phi theta psi w1 w2 w3``);
-- ``R``: the reader's estimate, floored per block (``r_floor_*``: 1 cm, 2 cm/s, 0.002 rad, 0.01 rad/s);
-- ``Q``: from the data - the mean square one-step equation error ``s_{k+1} - F(s_k, u_k, theta_lsq)`` of the
-  observed states under the least-squares groups (``process_noise="data"``);
-- the initial parameter std is at least the least-squares relative std;
-- the NIS check is a band (mean NIS within ``[m / nis_band, m * nis_band]``) instead of the exact chi-square
-  test, which assumes known Q and R;
-- each group is cross-checked against least squares: a disagreement beyond ``cross_check_sigma`` enlarges the
-  reported variance by the squared difference, and beyond ``cross_check_rel`` too it is a reason for
-  ``not_converged``;
-- the hover thrust fraction ``g / (4 b/m)`` is compared with the autopilot's references (``meta.references``)
-  in the message and ``diagnostics["hover_check"]``.
+States: the Rauch-Tung-Striebel smoother runs after the filter by default (``smoother=True``); the reported
+states are the smoothed ones.
 
-On the shared logs the groups' reported uncertainty is dominated by these model-error terms; b/m (hence the
-hover thrust) is the one group that comes out well determined (benchmarks/results/real_logs.json).
+Verdict
+-------
+``converged`` only when: the mean NIS lies in the chi-square region of ``m (N - 1)`` degrees of freedom widened by
+``nis_tol`` (the noise levels are estimated; the region narrows as ``sqrt(2 / (m N))``); every channel's mean
+normalised innovation square and lag-1 autocorrelation are consistent (tolerances ``3 sqrt(2/N) + nis_channel_tol``
+and ``3 / sqrt(N) + white_tol``); no process-noise factor sits at its upper bound; each estimated parameter's
+relative std is below ``conv_max_rel_std``, shrank below ``conv_shrink`` of its prior and did not drift over the
+last ``conv_tail`` of the record; and the estimates lie within their bounds. The message names every failed check.
 
-Backends
---------
-The whole filter loop runs in one compiled function when numba is installed (``backend="auto"`` or ``"numba"``);
+Real logs (model error: drag, motor lag, thrust curve, wind, the autopilot's own filtering): the same machinery
+raises Q and the whiteness check fails (lag-1 autocorrelation 0.4-1.0): such a fit is ``not_converged`` with that
+reason, its variances carry the AR(1) factor and the least-squares disagreement, and the hover thrust is compared
+with the autopilot's references (``diagnostics["hover_check"]``).
+
+Backends and compilation
+------------------------
+The filter loop runs in one compiled function when numba is installed (``backend="auto"`` or ``"numba"``);
 otherwise (or with ``backend="numpy"``) a pure-numpy loop that calls :meth:`QuadModel.f` / :meth:`QuadModel.jacobians`
-themselves runs the same algorithm. Both give the same estimates to round-off (tests hold them to 1e-9). The
-kernel has no dynamics of its own: it compiles :func:`quadflow.model.deriv_into` and
-:func:`quadflow.model.jacobians_into`, the one-sample plain-code form of :class:`QuadModel` (the tests hold them
-equal to :class:`QuadModel` to 1e-12).
+themselves runs the same algorithm (tests hold them equal to 1e-9). The kernel has no dynamics of its own: it
+compiles :func:`quadflow.model.deriv_into` and :func:`quadflow.model.jacobians_into`.
+
+The compiled entry points use numba's on-disk cache (``cache=True``), compiled once per installation: the cache
+lives in the user cache folder (``NUMBA_CACHE_DIR`` is set to ``<user cache>/quadflow/numba`` when this module is
+imported, unless it is already set or numba was imported before; ``QUADFLOW_CACHE_DIR`` moves it). numba keys a
+cached function on its own source file only, so each entry point is a closure over a fingerprint of model.py's
+kernel code (:func:`_model_code_key`): numba's cache index includes the closure's values, and an edited model
+recompiles.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
+import os
+import sys
 import time
 import types
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -105,13 +117,36 @@ from .base import (
 )
 
 
+# ====================================================================================================== compile cache
+def user_cache_dir() -> str:
+    """Folder of quadflow's numba cache: ``$QUADFLOW_CACHE_DIR/numba`` if set, else the platform's user cache
+    folder (``$XDG_CACHE_HOME`` or ``~/.cache`` on Linux, ``~/Library/Caches`` on macOS, ``%LOCALAPPDATA%`` on
+    Windows) + ``quadflow/numba``."""
+    base = os.environ.get("QUADFLOW_CACHE_DIR")
+    if base:
+        return os.path.join(base, "numba")
+    if sys.platform == "win32":
+        root = os.environ.get("LOCALAPPDATA") or os.path.join(os.path.expanduser("~"), "AppData", "Local")
+    elif sys.platform == "darwin":
+        root = os.path.join(os.path.expanduser("~"), "Library", "Caches")
+    else:
+        root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "quadflow", "numba")
+
+
+if "NUMBA_CACHE_DIR" not in os.environ and "numba" not in sys.modules:
+    # numba reads NUMBA_CACHE_DIR once, at import; if the folder cannot be created numba falls back to its own
+    # locations (the package's __pycache__, then its user-wide cache)
+    os.environ["NUMBA_CACHE_DIR"] = user_cache_dir()
+
+
 def _model_code_key() -> str:
     """Fingerprint (sha256 hex) of the model.py code the kernel compiles: bytecode, constants and names of
     :func:`quadflow.model.deriv_into`, :func:`quadflow.model.jacobians_into` and :data:`quadflow.model.KERNEL_HELPERS`.
 
     numba keys a cached function on its own source file only ("Cache invalidation fails to recognize changes in
     functions defined in a different file", numba docs on ``cache=True``), so without this key an edit of the
-    dynamics in model.py would leave the EKF running the old compiled dynamics from ``__pycache__``.
+    dynamics in model.py would leave the EKF running the old compiled dynamics from the cache.
     """
     h = hashlib.sha256()
 
@@ -138,36 +173,23 @@ except ImportError:  # pragma: no cover - depends on the environment
     _numba = None
     HAVE_NUMBA = False
 
-_ModelKeyedCache: Any = None
-if HAVE_NUMBA:
-    try:  # numba's on-disk cache, keyed on the model code too (numba.core.caching is not public API)
-        from numba.core.caching import FunctionCache as _FunctionCache
-
-        _MODEL_KEY = _model_code_key()
-
-        class _ModelKeyedCache(_FunctionCache):  # type: ignore[no-redef]
-            def _index_key(self, sig: Any, codegen: Any) -> Any:
-                return (*super()._index_key(sig, codegen), _MODEL_KEY)
-
-    except (ImportError, AttributeError):  # pragma: no cover - other numba versions: compile per process
-        _ModelKeyedCache = None
+_MODEL_KEY = _model_code_key()
+_MODEL_KEY_INT = int(_MODEL_KEY[:15], 16)  # a plain int: numba hashes a closure's cell values into its cache key
 
 
 def _jit(fn: Any, inline: str = "never") -> Any:
-    """``numba.njit(nogil=True)`` with the on-disk cache keyed on the source file and on the model code
-    (:func:`_model_code_key`); without the cache class, no on-disk cache (correct, compiled once per process).
-    Without numba: ``fn`` itself."""
+    """``numba.njit(nogil=True)`` (not cached itself: compiled into the cached entry points); without numba,
+    ``fn`` itself."""
     if not HAVE_NUMBA:
         return fn
-    disp = _numba.njit(nogil=True, inline=inline)(fn)
-    if _ModelKeyedCache is not None:
-        disp._cache = _ModelKeyedCache(disp.py_func)  # what njit(cache=True) does, with the model-aware key
-    return disp
+    return _numba.njit(nogil=True, inline=inline)(fn)
 
 
 GYRO_CHANNELS: tuple[str, ...] = ("w1", "w2", "w3")
 _WRAP_CHANNELS = ("phi", "psi")  # angles a log reports in [-pi, pi)
 _TWO_PI = 2.0 * math.pi
+Q_BLOCKS: tuple[str, ...] = ("pos", "vel", "att", "rate")
+"""The state blocks with one process-noise density each (3 states each, in STATE_NAMES order)."""
 
 
 # ====================================================================================================== config
@@ -176,112 +198,92 @@ class EKFConfig:
     """Settings of the EKF identifier (frozen; unknown keywords are errors).
 
     Process noise is continuous-time white noise, given as a standard deviation per square-root second on each
-    state block; the per-step covariance is ``Q = diag(q**2) * dt``.
+    state block; the per-step covariance is ``Q = diag(q**2) * dt`` (plus the command-resolution term).
 
     Attributes
     ----------
     discretization
-        "rk4" (default: one classical RK4 step per sample, Jacobian exact through the stages) or "euler" (the
-        paper's first-order step; biased at 100 Hz, kept for comparison).
+        "rk4" (default) or "euler" (the paper's first-order step; biased at 100 Hz, kept for comparison).
     channels
-        Observed state channels; None: chosen by the flight's kind. Simulation (``meta.noise_estimated`` False):
-        ``x y z phi theta psi`` plus ``w1 w2 w3`` where the flight measures them. Log (noise estimated): every
-        state the flight provides (``x y z vx vy vz phi theta psi w1 w2 w3`` where available: the autopilot's
-        estimates, or a measurement of the same name).
+        Observed state channels; None: by the flight's kind. Log (``meta.noise_estimated``): every state the
+        flight provides. Simulation: ``x y z phi theta psi`` plus ``w1 w2 w3`` where measured.
     meas_noise
-        Measurement noise sigma per channel (channel unit), overriding ``flight.meta.noise`` (used as given, no
-        floor).
-    r_floor_pos, r_floor_vel, r_floor_att, r_floor_rate
-        Logs only (``meta.noise_estimated``): floors of the measurement sigma [m, m/s, rad, rad/s]. The reader's
-        noise estimate measures the sample-to-sample jitter of the autopilot's *smoothed* state estimate
-        (1e-4 m, 1e-4 rad on 16.BIN), not its error as a measurement of the state; used as R it makes the
-        filter trust the log to round-off and the innovation covariance loses positive definiteness within a
-        second. Defaults 0.01 m, 0.02 m/s, 0.002 rad, 0.01 rad/s (centimetre / 0.1 degree level). Simulations
-        keep ``meta.noise`` as the truth.
-    process_noise
-        "auto" (default): "fixed" for simulations, "data" for logs. "fixed": the constant densities
-        ``q_pos .. q_rate`` below. "data": the per-step process noise of each state is the mean square of the
-        one-step equation error ``s_{k+1} - F(s_k, u_k, theta_0)`` of the observed states under the initial
-        guess ``theta_0`` (the least-squares groups), times ``q_data_scale**2``: on a log the model error
-        (drag, motor lag, thrust curve, wind, the autopilot's own filtering) dominates and this measures it
-        where it occurs. Needs all 12 states in the flight; otherwise the fixed densities times
-        ``q_log_fallback`` are used and a warning says so.
-    q_data_scale
-        Multiplier of the data-derived process-noise standard deviations.
-    q_log_fallback
-        Multiplier of the fixed densities for a log that lacks some states (process_noise "data" impossible).
+        Measurement noise sigma per channel (channel unit), overriding ``flight.meta.noise``; used as given (no
+        floor, not adapted).
     q_pos, q_vel, q_att, q_rate
-        Process-noise densities of position [m/sqrt(s)], velocity [m/s/sqrt(s)], Euler angles [rad/sqrt(s)] and
-        body rates [rad/s/sqrt(s)]. They stand for model error (unmodelled forces and torques, discretisation and
-        linearisation error). Defaults: ``q_vel = q_rate = 1e-3``, a white acceleration of about 0.01 m/s^2
-        (rad/s^2) RMS over the 50 Hz band of 100 Hz data; position and angle only integrate velocity and rate
-        (1e-4). Chosen as the *smallest* density for which the parameter errors stay consistent with the
-        reported sigma (normalised-error RMS <= 1) on model-exact simulations held out from the benchmark
-        (seeds 100-109 of the paper mission): 1e-4 makes the filter over-confident (error/sigma RMS 1.4-2.6,
-        linearisation error), 1e-2 wastes information (errors ~2x larger). Real logs (wind, drag, motor lag)
-        need larger values: the NIS check says when they are too small.
+        Base process-noise densities of position [m/sqrt(s)], velocity [m/s/sqrt(s)], Euler angles [rad/sqrt(s)]
+        and body rates [rad/s/sqrt(s)]: the fixed Q (``process_noise="fixed"``) and the reference of the adapted
+        factors. 1e-3 on velocities and rates is a white acceleration of about 0.01 m/s^2 (rad/s^2) RMS over the
+        50 Hz band of 100 Hz data; the smallest density for which the parameter errors stay consistent with the
+        reported sigma on model-exact simulations (linearisation error).
     q_param
-        Random-walk density of the log-parameters [1/sqrt(s)]. The physical parameters are constant over a
-        mission; the random walk only keeps the filter from becoming over-confident through linearisation
-        error. 1e-4 allows a 0.04 % drift over 15 s, well below what 15 s of data determine.
+        Random-walk density of the log-parameters [1/sqrt(s)]; default 0 (constant parameters: the final
+        covariance is the information of the whole record).
+    process_noise
+        "auto" / "adaptive" (default): maximum-likelihood decade factors of the four densities and of the
+        command-resolution term (module docstring). "fixed": the base densities (and the resolution term as
+        measured).
+    q_bounds
+        Range of the adapted density factors, in decades of the standard deviation relative to the base.
+    input_noise
+        "auto": the command-resolution term from the recorded levels of each command (zero when the commands
+        are not quantised); "off": none.
+    input_bounds
+        Range of the adapted factor of the command-resolution sigma [decades].
+    adapt_meas_noise
+        "auto": covariance matching of R for logs (noise estimated), R as given for simulations (noise known);
+        "on" / "off".
+    adapt_max_steps
+        Samples (from the start) used by each likelihood evaluation of the adaptation.
+    adapt_sweeps, adapt_tol
+        At most this many cyclic sweeps over the factors; stop when a sweep gains less than ``adapt_tol``
+        in log-likelihood.
+    r_floor_pos, r_floor_vel, r_floor_att, r_floor_rate
+        Logs: floors of the reader's noise estimate [m, m/s, rad, rad/s] before covariance matching. A reader's
+        estimate of a smooth channel (an autopilot's estimate) can be ~1e-5: used as R from the start it makes
+        the filter trust the log to round-off and diverge; matching then finds the level the innovations show.
+    r_min_pos, r_min_vel, r_min_att, r_min_rate
+        Logs: lowest sigma covariance matching may reach (float32/centidegree resolution is far below).
     initial_rel_std
-        Relative standard deviation of the initial parameter guess (std of the log-parameter), default 0.3 (30 %).
+        Relative standard deviation of the initial parameter guess (std of the log-parameter), default 0.3.
     vel_std0, rate_std0
-        Initial standard deviation of velocities [m/s] and body rates [rad/s] (estimated from the first
-        measurements).
+        Initial std of unobserved velocities [m/s] and body rates [rad/s].
     init_window
-        Duration [s] of the start of the record used to initialise velocities and rates (a straight-line fit).
+        Duration [s] of the start of the record used to initialise unobserved velocities and rates.
     use_lsq
-        Take the initial parameter guess from the least-squares baseline (:mod:`quadflow.identify.lsq`) where
-        ``initial`` does not give it; fall back to ``nominal`` if that is unavailable or fails.
+        Take the initial parameter guess from the least-squares baseline where ``initial`` does not give it.
     nominal
-        Fallback initial guess (physical names or group names); None: the paper's Table 1 groups with ``b/m``
-        replaced by the hover value ``g / mean(sum u_i^2)`` of the flight.
+        Fallback initial guess (physical or group names); None: the paper's Table 1 groups with ``b/m`` from the
+        flight's mean command (``g / mean(sum u_i^2)``).
     smoother
-        Run a Rauch-Tung-Striebel smoother after the filter (offline use): the reported states are smoothed.
-        The parameter estimate is the final filtered one, which is also the smoothed estimate at the last
-        sample (for constant parameters the smoothed parameter trajectory is flat at that value).
+        Report the RTS-smoothed states (default True); False: the filtered ones.
     backend
         "auto" (numba when installed, else numpy), "numba" or "numpy".
     small_angle
         Use the model's small-angle kinematics (M = I).
     nis_alpha
-        Significance level of the two-sided chi-square test of the mean NIS.
-    conv_max_rel_std
-        Converged only if every estimated parameter's final relative std is below this.
-    conv_shrink
-        ... and has shrunk below this fraction of its initial std (the data informed it).
-    conv_tail
-        Fraction of the record at the end whose parameter trajectory must be stable.
-    conv_drift_sigma
-        Stable: over the tail, ``|z(t) - z_final| <= conv_drift_sigma * std(t)`` for every parameter.
-    require_nis
-        Converged only if the NIS is consistent (chi-square test).
-    nis_band
-        Logs (noise estimated): the chi-square test of the mean NIS assumes R and Q are known, which they are
-        not; the check is then that the mean NIS per channel lies in ``[1/nis_band, nis_band]`` (a gross
-        consistency check: a filter that tracks the data with honest Q and R sits near 1).
-    cross_check_sigma
-        Logs: each group's EKF estimate is compared with the least-squares estimate (when that was the
-        initial guess); a difference larger than ``cross_check_sigma`` combined standard deviations (log
-        scale) means the two methods see the misspecified model differently: the result is ``not_converged``
-        with that reason and the group's reported variance is enlarged by the squared difference (a
-        systematic-error term), so no over-confident number is printed.
-    cross_check_rel
-        ... a difference beyond ``cross_check_sigma`` but below this relative size (default 5 %) only enlarges
-        the variance; it is not a reason for ``not_converged`` (two methods on a misspecified model differ by
-        a percent or so even for the best-determined group, b/m, whose reported sigma is ~0.1 %).
+        Significance of the two-sided chi-square region of the mean NIS.
+    nis_tol
+        Allowance added to both ends of that region (relative to m): the noise levels are estimated.
+    nis_channel_tol, white_tol
+        Per channel: allowed ``|mean(nu^2/S) - 1|`` beyond ``3 sqrt(2/N)``, allowed ``|lag-1 autocorrelation|``
+        of ``nu/sqrt(S)`` beyond ``3/sqrt(N)``.
+    require_nis, require_white
+        Make the NIS / whiteness checks reasons for not_converged (else warnings).
+    conv_max_rel_std, conv_shrink, conv_tail, conv_drift_sigma
+        Converged only if each estimated parameter's final relative std <= ``conv_max_rel_std``, <=
+        ``conv_shrink`` x its prior std, and over the last ``conv_tail`` of the record ``|z(t) - z_final| <=
+        conv_drift_sigma * std(t)``.
+    cross_check_sigma, cross_check_rel
+        Logs: a group differing from least squares by more than ``cross_check_sigma`` combined sigma *and*
+        ``cross_check_rel`` relatively is a reason for not_converged; when the innovations are coloured (model
+        error) the squared difference is added to that group's variance (groups case).
     whiteness_correction
-        Logs: the filter's parameter covariance assumes white innovations; on a log they are strongly
-        correlated (lag-1 autocorrelation 0.4-1.0 on the shared logs, ~0 on simulations), so each step carries
-        less information than the filter counts. True: each group's reported variance (and the std of its
-        trajectory) is multiplied by the AR(1) effective-sample-size factor ``(1 + rho) / (1 - rho)`` of the
-        innovations that carry it (velocities for b/m, the axis' rate for the torque groups; rho clipped to
-        [0, 0.99]); ``diagnostics["whiteness"]`` lists rho per channel.
+        Logs: multiply each group's reported variance by the AR(1) factor ``(1 + rho) / (1 - rho)`` of the
+        innovations that carry it (``rho`` clipped to [0, 0.99]).
     hover_tolerance
-        Logs: relative difference of the identified hover thrust fraction from the autopilot's references
-        (``meta.references``: MOT_THST_HOVER, CTUN.ThH, ThrOut, MPC_THR_HOVER, ...) above which a warning says
-        none of them agrees. Always reported in ``diagnostics["hover_check"]`` and the message.
+        Logs: relative difference of the identified hover thrust from the autopilot's references above which a
+        warning says none agrees.
     """
 
     discretization: str = "rk4"
@@ -291,30 +293,42 @@ class EKFConfig:
     q_vel: float = 1e-3
     q_att: float = 1e-4
     q_rate: float = 1e-3
-    q_param: float = 1e-4
+    q_param: float = 0.0
+    process_noise: str = "auto"
+    q_bounds: tuple[float, float] = (-1.0, 3.0)
+    input_noise: str = "auto"
+    input_bounds: tuple[float, float] = (0.0, 2.0)
+    adapt_meas_noise: str = "auto"
+    adapt_max_steps: int = 1000
+    adapt_sweeps: int = 2
+    adapt_tol: float = 1.0
+    r_floor_pos: float = 0.01
+    r_floor_vel: float = 0.02
+    r_floor_att: float = 0.002
+    r_floor_rate: float = 0.01
+    r_min_pos: float = 1e-4
+    r_min_vel: float = 1e-4
+    r_min_att: float = 1e-5
+    r_min_rate: float = 1e-4
     initial_rel_std: float = 0.3
     vel_std0: float = 0.5
     rate_std0: float = 0.5
     init_window: float = 0.1
     use_lsq: bool = True
     nominal: Mapping[str, float] | None = None
-    smoother: bool = False
+    smoother: bool = True
     backend: str = "auto"
     small_angle: bool = False
     nis_alpha: float = 0.01
+    nis_tol: float = 0.1
+    nis_channel_tol: float = 0.3
+    white_tol: float = 0.1
+    require_nis: bool = True
+    require_white: bool = True
     conv_max_rel_std: float = 0.1
     conv_shrink: float = 0.5
     conv_tail: float = 0.2
     conv_drift_sigma: float = 4.0
-    require_nis: bool = True
-    r_floor_pos: float = 0.01
-    r_floor_vel: float = 0.02
-    r_floor_att: float = 0.002
-    r_floor_rate: float = 0.01
-    process_noise: str = "auto"
-    q_data_scale: float = 1.0
-    q_log_fallback: float = 30.0
-    nis_band: float = 3.0
     cross_check_sigma: float = 3.0
     cross_check_rel: float = 0.05
     hover_tolerance: float = 0.15
@@ -339,21 +353,36 @@ class EKFConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"EKFConfig.meas_noise[{k!r}] must be a finite number > 0, got {v!r}")
         object.__setattr__(self, "meas_noise", dict(self.meas_noise))
-        for name in ("q_pos", "q_vel", "q_att", "q_rate", "q_param"):
+        if self.process_noise not in ("auto", "adaptive", "fixed"):
+            raise ConfigError(f"EKFConfig.process_noise must be 'auto', 'adaptive' or 'fixed', got "
+                              f"{self.process_noise!r}")
+        if self.input_noise not in ("auto", "off"):
+            raise ConfigError(f"EKFConfig.input_noise must be 'auto' or 'off', got {self.input_noise!r}")
+        if self.adapt_meas_noise not in ("auto", "on", "off"):
+            raise ConfigError(f"EKFConfig.adapt_meas_noise must be 'auto', 'on' or 'off', got "
+                              f"{self.adapt_meas_noise!r}")
+        for name in ("q_bounds", "input_bounds"):
+            b = tuple(getattr(self, name))
+            if len(b) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in b) or b[0] > b[1]:
+                raise ConfigError(f"EKFConfig.{name} must be (lo, hi) decades with lo <= hi, got {b!r}")
+            object.__setattr__(self, name, (float(b[0]), float(b[1])))
+        for name in ("q_pos", "q_vel", "q_att", "q_rate", "q_param", "adapt_tol", "nis_tol", "nis_channel_tol",
+                     "white_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"EKFConfig.{name} must be a finite number >= 0, got {v!r}")
-        if self.process_noise not in ("auto", "fixed", "data"):
-            raise ConfigError(f"EKFConfig.process_noise must be 'auto', 'fixed' or 'data', got {self.process_noise!r}")
-        for name in ("r_floor_pos", "r_floor_vel", "r_floor_att", "r_floor_rate"):
+        for name in ("r_floor_pos", "r_floor_vel", "r_floor_att", "r_floor_rate", "r_min_pos", "r_min_vel",
+                     "r_min_att", "r_min_rate"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"EKFConfig.{name} must be a finite number >= 0, got {v!r}")
-        if not (isinstance(self.nis_band, (int, float)) and math.isfinite(self.nis_band) and self.nis_band > 1):
-            raise ConfigError(f"EKFConfig.nis_band must be a finite number > 1, got {self.nis_band!r}")
+        for name in ("adapt_max_steps", "adapt_sweeps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (20 if name == "adapt_max_steps" else 0)):
+                raise ConfigError(f"EKFConfig.{name} must be an integer >= "
+                                  f"{20 if name == 'adapt_max_steps' else 0}, got {v!r}")
         for name in ("initial_rel_std", "vel_std0", "rate_std0", "init_window", "conv_max_rel_std",
-                     "conv_drift_sigma", "q_data_scale", "q_log_fallback", "cross_check_sigma",
-                     "cross_check_rel", "hover_tolerance"):
+                     "conv_drift_sigma", "cross_check_sigma", "cross_check_rel", "hover_tolerance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"EKFConfig.{name} must be a finite number > 0, got {v!r}")
@@ -371,7 +400,13 @@ class EKFConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["channels"] = None if self.channels is None else list(self.channels)
+        d["q_bounds"], d["input_bounds"] = list(self.q_bounds), list(self.input_bounds)
         return d
+
+    @property
+    def base_q(self) -> np.ndarray:
+        """Base densities (4,) of :data:`Q_BLOCKS`."""
+        return np.array([self.q_pos, self.q_vel, self.q_att, self.q_rate], dtype=float)
 
 
 # ====================================================================================================== spec
@@ -428,97 +463,16 @@ class AugmentedSpec:
 if HAVE_NUMBA:
     for _helper in _model.KERNEL_HELPERS:  # let compiled code call model.py's plain helpers
         _numba.extending.register_jitable(_helper)
-# inlined into _k_fjac at numba IR level: measurably faster than two compiled calls per RK4 stage
+# inlined into the callers at numba IR level: measurably faster than compiled calls per RK4 stage
 _k_deriv = _jit(_model.deriv_into, inline="always")
 _k_jacobians = _jit(_model.jacobians_into, inline="always")
 
 
 @_jit
-def _k_fjac(s, u, th, mix, gravity, small_angle, fo, A, G):  # pragma: no cover - compiled
+def _fjac_impl(s, u, th, mix, gravity, small_angle, fo, A, G):  # pragma: no cover - compiled
     """``fo = f(s, u, th)`` (12,), ``A = df/ds`` (12, 12), ``G = df/dth`` (12, 5) of ONE sample (model.py's code)."""
     _k_deriv(fo, s, u, th, mix, small_angle, gravity)
     _k_jacobians(A, G, s, u, th, mix, small_angle)
-
-
-@_jit
-def _k_transition(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi):  # pragma: no cover - compiled
-    """Augmented transition: xn = F(x), Phi = dF/dx (exact)."""
-    n = x.shape[0]
-    npar = n - 12
-    th = np.empty(5)
-    for i in range(5):
-        acc = cvec[i]
-        for j in range(npar):
-            acc += Lu[i, j] * x[12 + j]
-        th[i] = math.exp(acc)
-    Gz = np.empty((5, npar))
-    for i in range(5):
-        for j in range(npar):
-            Gz[i, j] = th[i] * Lu[i, j]
-    s = x[:12].copy()
-    fo = np.empty(12)
-    A = np.empty((12, 12))
-    G = np.empty((12, 5))
-    GG = np.empty((12, npar))
-    Phi[:, :] = 0.0
-    for i in range(n):
-        Phi[i, i] = 1.0
-    if not rk4:
-        _k_fjac(s, u, th, mix, gravity, small_angle, fo, A, G)
-        _k_mm(G, Gz, GG)
-        for i in range(12):
-            xn[i] = s[i] + dt * fo[i]
-            for j in range(12):
-                Phi[i, j] += dt * A[i, j]
-            for j in range(npar):
-                Phi[i, 12 + j] = dt * GG[i, j]
-        for j in range(npar):
-            xn[12 + j] = x[12 + j]
-        return
-    h = dt
-    ksum = np.zeros(12)
-    Dsum = np.zeros((12, n))
-    Dprev = np.zeros((12, n))
-    Ds = np.zeros((12, n))
-    st = s.copy()
-    coef = (0.0, 0.5, 0.5, 1.0)
-    wgt = (1.0, 2.0, 2.0, 1.0)
-    kprev = np.zeros(12)
-    for stage in range(4):
-        cst = coef[stage]
-        if stage > 0:
-            for i in range(12):
-                st[i] = s[i] + cst * h * kprev[i]
-            # dS/dx = E + c h Dprev
-            for i in range(12):
-                for j in range(n):
-                    Ds[i, j] = cst * h * Dprev[i, j]
-                Ds[i, i] += 1.0
-        _k_fjac(st, u, th, mix, gravity, small_angle, fo, A, G)
-        _k_mm(G, Gz, GG)
-        if stage == 0:
-            for i in range(12):
-                for j in range(12):
-                    Dprev[i, j] = A[i, j]
-                for j in range(npar):
-                    Dprev[i, 12 + j] = GG[i, j]
-        else:
-            _k_mm(A, Ds, Dprev)  # Ds was built from the previous Dprev above
-            for i in range(12):
-                for j in range(npar):
-                    Dprev[i, 12 + j] += GG[i, j]
-        w = wgt[stage]
-        for i in range(12):
-            kprev[i] = fo[i]
-            ksum[i] += w * fo[i]
-            for j in range(n):
-                Dsum[i, j] += w * Dprev[i, j]
-    for i in range(12):
-        xn[i] = s[i] + (h / 6.0) * ksum[i]
-        for j in range(n):
-            Phi[i, j] += (h / 6.0) * Dsum[i, j]
-    for j in range(npar):
-        xn[12 + j] = x[12 + j]
 
 
 @_jit
@@ -586,12 +540,119 @@ def _k_cho_solve(L, B, X):  # pragma: no cover - compiled
 
 
 @_jit
-def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small_angle, rk4, store,
-              X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast):  # pragma: no cover - compiled
+def _transition_impl(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi):  # pragma: no cover - compiled
+    """Augmented transition: xn = F(x), Phi = dF/dx (exact)."""
+    n = x.shape[0]
+    npar = n - 12
+    th = np.empty(5)
+    for i in range(5):
+        acc = cvec[i]
+        for j in range(npar):
+            acc += Lu[i, j] * x[12 + j]
+        th[i] = math.exp(acc)
+    Gz = np.empty((5, npar))
+    for i in range(5):
+        for j in range(npar):
+            Gz[i, j] = th[i] * Lu[i, j]
+    s = x[:12].copy()
+    fo = np.empty(12)
+    A = np.empty((12, 12))
+    G = np.empty((12, 5))
+    GG = np.empty((12, npar))
+    Phi[:, :] = 0.0
+    for i in range(n):
+        Phi[i, i] = 1.0
+    if not rk4:
+        _fjac_impl(s, u, th, mix, gravity, small_angle, fo, A, G)
+        _k_mm(G, Gz, GG)
+        for i in range(12):
+            xn[i] = s[i] + dt * fo[i]
+            for j in range(12):
+                Phi[i, j] += dt * A[i, j]
+            for j in range(npar):
+                Phi[i, 12 + j] = dt * GG[i, j]
+        for j in range(npar):
+            xn[12 + j] = x[12 + j]
+        return
+    h = dt
+    ksum = np.zeros(12)
+    Dsum = np.zeros((12, n))
+    Dprev = np.zeros((12, n))
+    Ds = np.zeros((12, n))
+    st = s.copy()
+    coef = (0.0, 0.5, 0.5, 1.0)
+    wgt = (1.0, 2.0, 2.0, 1.0)
+    kprev = np.zeros(12)
+    for stage in range(4):
+        cst = coef[stage]
+        if stage > 0:
+            for i in range(12):
+                st[i] = s[i] + cst * h * kprev[i]
+            # dS/dx = E + c h Dprev
+            for i in range(12):
+                for j in range(n):
+                    Ds[i, j] = cst * h * Dprev[i, j]
+                Ds[i, i] += 1.0
+        _fjac_impl(st, u, th, mix, gravity, small_angle, fo, A, G)
+        _k_mm(G, Gz, GG)
+        if stage == 0:
+            for i in range(12):
+                for j in range(12):
+                    Dprev[i, j] = A[i, j]
+                for j in range(npar):
+                    Dprev[i, 12 + j] = GG[i, j]
+        else:
+            _k_mm(A, Ds, Dprev)  # Ds was built from the previous Dprev above
+            for i in range(12):
+                for j in range(npar):
+                    Dprev[i, 12 + j] += GG[i, j]
+        w = wgt[stage]
+        for i in range(12):
+            kprev[i] = fo[i]
+            ksum[i] += w * fo[i]
+            for j in range(n):
+                Dsum[i, j] += w * Dprev[i, j]
+    for i in range(12):
+        xn[i] = s[i] + (h / 6.0) * ksum[i]
+        for j in range(n):
+            Phi[i, j] += (h / 6.0) * Dsum[i, j]
+    for j in range(npar):
+        xn[12 + j] = x[12 + j]
+
+
+@_jit
+def _input_cov_impl(s, u, su, th, mix, gravity, small_angle, dt, Pn, f0, f1, ue):  # pragma: no cover - compiled
+    """Add the command-resolution covariance ``dt^2 sum_i su_i (2 u_i)^2 B_i B_i'`` to ``Pn[:12, :12]``, with
+    ``B_i = f(s, e_i) - f(s, 0)`` the exact effect of ``u_i^2`` (the model is affine in each ``u_i^2``)."""
+    for i in range(4):
+        ue[i] = 0.0
+    _k_deriv(f0, s, ue, th, mix, small_angle, gravity)
+    for r in range(4):
+        v = su[r]
+        if not (v > 0.0):
+            continue
+        ue[r] = 1.0
+        _k_deriv(f1, s, ue, th, mix, small_angle, gravity)
+        ue[r] = 0.0
+        c = v * (2.0 * u[r] * dt) ** 2
+        for i in range(12):
+            f1[i] -= f0[i]
+        for i in range(12):
+            if f1[i] == 0.0:
+                continue
+            ci = c * f1[i]
+            for j in range(12):
+                Pn[i, j] += ci * f1[j]
+
+
+@_jit
+def _filter_impl(Y, U, Su, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small_angle, rk4, store,
+                 X, Pdiag, Nu, NIS, Sd, Xp, Pp, Pf, Phis, Plast):  # pragma: no cover - compiled
     """The whole EKF loop; returns (step where it failed or 0, failure code, log-likelihood)."""
     N = Y.shape[0]
     n = x0.shape[0]
     m = obs.shape[0]
+    npar = n - 12
     x = x0.copy()
     P = P0.copy()
     xn = np.empty(n)
@@ -606,6 +667,15 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
     nu = np.empty(m)
     nu2 = np.empty((m, 1))
     sol = np.empty((m, 1))
+    th = np.empty(5)
+    f0 = np.empty(12)
+    f1 = np.empty(12)
+    ue = np.empty(4)
+    any_su = False
+    for k in range(N):
+        for r in range(4):
+            if Su[k, r] > 0.0:
+                any_su = True
     loglik = 0.0
     c2pi = m * math.log(2.0 * math.pi)
     X[0] = x
@@ -616,11 +686,18 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
         Pp[0] = P
         Pf[0] = P
     for k in range(1, N):
-        _k_transition(x, U[k - 1], Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi)
+        _transition_impl(x, U[k - 1], Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi)
         _k_mm(Phi, P, T1)
         _k_mmt(T1, Phi, Pn)
         for i in range(n):
             Pn[i, i] += Qd[i]
+        if any_su:
+            for i in range(5):
+                acc = cvec[i]
+                for j in range(npar):
+                    acc += Lu[i, j] * x[12 + j]
+                th[i] = math.exp(acc)
+            _input_cov_impl(x, U[k - 1], Su[k - 1], th, mix, gravity, small_angle, dt, Pn, f0, f1, ue)
         if store:
             Phis[k - 1] = Phi
             Xp[k] = xn
@@ -635,6 +712,7 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
             for b in range(m):
                 S[a, b] = Pn[ia, obs[b]]
             S[a, a] += Rd[a]
+            Sd[k, a] = S[a, a]
             for i in range(n):
                 HP[a, i] = Pn[ia, i]
         ok = _k_chol(S, L)
@@ -695,6 +773,69 @@ def _k_filter(Y, U, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small
     return 0, 0, loglik
 
 
+@_jit
+def _rts_impl(Xf, Pf, Xp, Pp, Phis, Xs):  # pragma: no cover - compiled
+    """RTS smoother, states only: ``Xs[k] = Xf[k] + C_k (Xs[k+1] - Xp[k+1])``, ``C_k = Pf_k Phi_k' Pp_{k+1}^-1``
+    (the state recursion needs no smoothed covariance). Returns False if some ``Pp`` is not positive definite."""
+    N, n = Xf.shape
+    L = np.empty((n, n))
+    B = np.empty((n, n))
+    Ct = np.empty((n, n))
+    d = np.empty((n, 1))
+    for i in range(n):
+        Xs[N - 1, i] = Xf[N - 1, i]
+    for k in range(N - 2, -1, -1):
+        if not _k_chol(Pp[k + 1], L):
+            return False
+        _k_mm(Phis[k], Pf[k], B)  # Phi Pf = (Pf Phi')'
+        _k_cho_solve(L, B, Ct)  # Ct = Pp^-1 Phi Pf = C'
+        for i in range(n):
+            d[i, 0] = Xs[k + 1, i] - Xp[k + 1, i]
+        for i in range(n):
+            acc = Xf[k, i]
+            for j in range(n):
+                acc += Ct[j, i] * d[j, 0]
+            Xs[k, i] = acc
+    return True
+
+
+def _entry_points(key: int) -> tuple[Any, Any, Any, Any]:
+    """The compiled entry points called from Python, cached on disk (``cache=True``). Each is a closure over
+    ``key`` (:data:`_MODEL_KEY_INT`, the model-code fingerprint): numba hashes a closure's cell values into the
+    cache index, so a changed model.py misses the cache and recompiles. The functions they call are compiled
+    into them (not cached separately)."""
+
+    def k_filter(Y, U, Su, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small_angle, rk4, store,
+                 X, Pdiag, Nu, NIS, Sd, Xp, Pp, Pf, Phis, Plast):  # pragma: no cover - compiled
+        if key == -1:  # never true: references the key so that it is part of the closure
+            return -1, -1, 0.0
+        return _filter_impl(Y, U, Su, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity, small_angle, rk4,
+                            store, X, Pdiag, Nu, NIS, Sd, Xp, Pp, Pf, Phis, Plast)
+
+    def k_fjac(s, u, th, mix, gravity, small_angle, fo, A, G):  # pragma: no cover - compiled
+        if key == -1:
+            return
+        _fjac_impl(s, u, th, mix, gravity, small_angle, fo, A, G)
+
+    def k_transition(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi):  # pragma: no cover
+        if key == -1:
+            return
+        _transition_impl(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi)
+
+    def k_rts(Xf, Pf, Xp, Pp, Phis, Xs):  # pragma: no cover - compiled
+        if key == -1:
+            return False
+        return _rts_impl(Xf, Pf, Xp, Pp, Phis, Xs)
+
+    if not HAVE_NUMBA:
+        return k_filter, k_fjac, k_transition, k_rts
+    jit = _numba.njit(nogil=True, cache=True)
+    return jit(k_filter), jit(k_fjac), jit(k_transition), jit(k_rts)
+
+
+_k_filter, _k_fjac, _k_transition, _k_rts = _entry_points(_MODEL_KEY_INT)
+
+
 # ====================================================================================================== numpy path
 def transition_numpy(model: QuadModel, x: np.ndarray, u: np.ndarray, spec: AugmentedSpec, dt: float,
                      discretization: str = "rk4") -> tuple[np.ndarray, np.ndarray]:
@@ -741,12 +882,19 @@ def transition_numpy(model: QuadModel, x: np.ndarray, u: np.ndarray, spec: Augme
     return xn, Phi
 
 
-def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarray, obs: np.ndarray,
-               wrap: np.ndarray, Rd: np.ndarray, x0: np.ndarray, P0: np.ndarray, Qd: np.ndarray, dt: float,
-               disc: str, store: bool, X: np.ndarray, Pdiag: np.ndarray, Nu: np.ndarray, NIS: np.ndarray,
-               Xp: np.ndarray, Pp: np.ndarray, Pf: np.ndarray, Phis: np.ndarray,
+def input_matrix(model: QuadModel, s: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``B = df/d(u^2)`` (12, 4) at state ``s`` (12,) and groups ``theta`` (5,): column i is
+    ``f(s, e_i) - f(s, 0)`` (exact: the model is affine in each ``u_i^2``)."""
+    f0 = model.f(0.0, s, np.zeros(4), theta)
+    return np.column_stack([model.f(0.0, s, np.eye(4)[i], theta) - f0 for i in range(4)])
+
+
+def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarray, Su: np.ndarray,
+               obs: np.ndarray, wrap: np.ndarray, Rd: np.ndarray, x0: np.ndarray, P0: np.ndarray, Qd: np.ndarray,
+               dt: float, disc: str, store: bool, X: np.ndarray, Pdiag: np.ndarray, Nu: np.ndarray,
+               NIS: np.ndarray, Sd: np.ndarray, Xp: np.ndarray, Pp: np.ndarray, Pf: np.ndarray, Phis: np.ndarray,
                Plast: np.ndarray) -> tuple[int, int, float]:
-    """Pure-numpy EKF loop, the same algorithm as :func:`_k_filter` (the reference and the fallback)."""
+    """Pure-numpy EKF loop, the same algorithm as :func:`_filter_impl` (the reference and the fallback)."""
     N = Y.shape[0]
     n = x0.shape[0]
     m = obs.shape[0]
@@ -754,6 +902,7 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
     P = P0.copy()
     Rm = np.diag(Rd)
     I = np.eye(n)
+    any_su = bool(np.any(Su > 0))
     loglik = 0.0
     c2pi = m * math.log(2.0 * math.pi)
     X[0] = x
@@ -764,11 +913,15 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
         xn, Phi = transition_numpy(model, x, U[k - 1], spec, dt, disc)
         Pn = Phi @ P @ Phi.T
         Pn[np.diag_indices(n)] += Qd
+        if any_su:
+            B = input_matrix(model, x[:12], spec.theta(x[12:])) * (2.0 * U[k - 1] * dt)
+            Pn[:12, :12] += (B * Su[k - 1]) @ B.T
         if store:
             Phis[k - 1], Xp[k], Pp[k] = Phi, xn, Pn
         nu = Y[k] - xn[obs]
         nu[wrap] = (nu[wrap] + math.pi) % _TWO_PI - math.pi
         S = Pn[np.ix_(obs, obs)] + Rm
+        Sd[k] = np.diag(S)
         PHt = Pn[:, obs]
         try:
             cf = sla.cho_factor(S, lower=True, check_finite=False)
@@ -781,7 +934,7 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
         loglik += -0.5 * (nis + 2.0 * float(np.sum(np.log(np.diag(cf[0])))) + c2pi)
         Nu[k] = nu
         x = xn + K @ nu
-        # Joseph form (see _k_filter): symmetric positive semidefinite for any gain, robust to round-off in K.
+        # Joseph form (see _filter_impl): symmetric positive semidefinite for any gain, robust to round-off in K.
         IKH = I.copy()
         IKH[:, obs] -= K
         P = IKH @ Pn @ IKH.T + (K * Rd) @ K.T
@@ -805,6 +958,7 @@ def rts_smoother(Xf: np.ndarray, Pf: np.ndarray, Xp: np.ndarray, Pp: np.ndarray,
 
     ``Xf, Xp`` (N, n) filtered and predicted states, ``Pf, Pp`` (N, n, n) their covariances, ``Phis`` (N, n, n)
     with ``Phis[k]`` the transition Jacobian from ``t_k`` to ``t_{k+1}``. Returns smoothed ``(Xs, Ps)``.
+    Angle differences are not wrapped: the filter's angles are continuous (only innovations are wrapped).
     """
     N = Xf.shape[0]
     Xs = Xf.copy()
@@ -817,19 +971,29 @@ def rts_smoother(Xf: np.ndarray, Pf: np.ndarray, Xp: np.ndarray, Pp: np.ndarray,
     return Xs, Ps
 
 
+def smooth_states(out: FilterOutput) -> np.ndarray:
+    """RTS-smoothed augmented states (N, n) of a stored filter run (compiled when numba is available; else
+    :func:`rts_smoother`)."""
+    if out.Xp.shape[0] != out.X.shape[0]:
+        raise ConfigError("smooth_states needs a filter run with store=True")
+    if out.backend == "numba" and HAVE_NUMBA:
+        Xs = np.empty_like(out.X)
+        if _k_rts(out.X, out.Pf, out.Xp, out.Pp, out.Phis, Xs):
+            return Xs
+    return rts_smoother(out.X, out.Pf, out.Xp, out.Pp, out.Phis)[0]
+
+
 # ====================================================================================================== helpers
 def _resolve_known(flight: Flight, known: Mapping[str, float] | None) -> tuple[dict[str, float], str]:
-    if known is not None:
-        if not known:
-            return {}, "no anchors (known={} given): the identifiable groups are estimated"
-        return dict(known), "anchors given by the caller"
+    """The anchors: ``known`` only (never the flight's truth or metadata)."""
+    if known:
+        return dict(known), "anchors given by the caller (" + ", ".join(f"{k} = {v:g}" for k, v in known.items()) + ")"
+    note = ("no anchors: the identifiable groups are estimated (pass known={'m': ..., 'd': ...}, on the command "
+            "line --known m=..,d=.., to estimate the physical parameters)")
     if flight.meta.known_params:
-        return dict(flight.meta.known_params), "anchors from flight.meta.known_params"
-    tp = flight.meta.true_params
-    if tp is not None:
-        return ({"m": tp.m, "d": tp.d},
-                "m and d taken as known from the simulation's true parameters, as in the paper")
-    return {}, "no anchors: the identifiable groups are estimated"
+        note += (f"; flight.meta.known_params {dict(flight.meta.known_params)} are not used as anchors (give them "
+                 "as known=)")
+    return {}, note
 
 
 def _is_log(flight: Flight) -> bool:
@@ -849,21 +1013,24 @@ def _channels(flight: Flight, cfg: EKFConfig) -> tuple[str, ...]:
     return OUTPUT_NAMES + tuple(c for c in GYRO_CHANNELS if c in meas)
 
 
-def _floor_of(channel: str, cfg: EKFConfig) -> float:
-    j = STATE_NAMES.index(channel)
-    return (cfg.r_floor_pos, cfg.r_floor_vel, cfg.r_floor_att, cfg.r_floor_rate)[j // 3]
+def _block_value(channel: str, values: tuple[float, float, float, float]) -> float:
+    return values[STATE_NAMES.index(channel) // 3]
 
 
-def _meas_sigma(flight: Flight, channels: tuple[str, ...], cfg: EKFConfig) -> tuple[np.ndarray, list[str]]:
-    """Measurement sigma (m,) per channel and the channels whose log-estimated sigma was raised to its floor."""
-    out, floored = [], []
+def _meas_sigma(flight: Flight, channels: tuple[str, ...], cfg: EKFConfig
+                ) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """Starting measurement sigma (m,) per channel, the channels whose log-estimated sigma was raised to its
+    floor, and which channels covariance matching may adapt (m,) bool (logs, not given in ``meas_noise``)."""
+    out, floored, adapt = [], [], []
     log = _is_log(flight)
+    floors = (cfg.r_floor_pos, cfg.r_floor_vel, cfg.r_floor_att, cfg.r_floor_rate)
     for c in channels:
         if c in cfg.meas_noise:
             out.append(float(cfg.meas_noise[c]))
+            adapt.append(False)
             continue
         v = flight.meta.noise.get(c)
-        fl = _floor_of(c, cfg) if log else 0.0
+        fl = _block_value(c, floors) if log else 0.0
         if (v is None or not (float(v) > 0 and math.isfinite(float(v)))) and not fl > 0:
             raise IdentificationError(
                 f"flight {flight.meta.source_file or flight.meta.mission!r}: no positive measurement noise for "
@@ -874,41 +1041,42 @@ def _meas_sigma(flight: Flight, channels: tuple[str, ...], cfg: EKFConfig) -> tu
             floored.append(c)
             v = fl
         out.append(v)
-    return np.asarray(out), floored
+        adapt.append(log)
+    return np.asarray(out), floored, np.asarray(adapt, dtype=bool)
 
 
-def _data_process_noise(flight: Flight, model: QuadModel, theta: np.ndarray, cfg: EKFConfig
-                        ) -> tuple[np.ndarray | None, dict[str, Any]]:
-    """Per-step process-noise variances (12,) from the one-step equation error of the observed states.
+def command_resolution(U: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """Per-sample variance (N, 4) of the quantisation error of the recorded commands ``U`` (N, 4) [u^2].
 
-    ``r_k = s_{k+1} - F(s_k, u_k, theta)`` over the record (``F`` the filter's own discretisation, angles
-    wrapped); the variance of state ``i`` is ``q_data_scale**2 * mean(r_i**2)`` (bias included: a systematic
-    misfit is model error too). Returns (None, info) when the flight lacks some of the 12 states.
+    A command recorded in whole PWM microseconds takes a discrete set of levels; the local step between
+    neighbouring levels ``q`` (median of the gaps between the sorted distinct values around each value, so that a
+    non-linear PWM-to-command map is followed) gives the rounding variance ``q^2 / 12``. A column with almost as
+    many distinct values as samples is not quantised (variance 0); so are samples at 0 or 1 (a saturated command
+    is exact). Returns the variances and ``{column: median step}``.
     """
-    avail = set(flight.available_states())
-    missing = [c for c in STATE_NAMES if c not in avail]
-    if missing:
-        return None, {"source": "fixed", "reason": f"states {missing} not in the flight"}
-    S = flight.S
-    U = flight.U
-    dt = flight.dt
-    with np.errstate(all="ignore"):
-        if cfg.discretization == "rk4":
-            Sn = model.rk4_step(S[:-1], U[:-1], theta, dt)
-        else:
-            Sn = S[:-1] + dt * model.f(0.0, S[:-1], U[:-1], theta)
-        r = S[1:] - Sn
-    for j in (6, 8):
-        r[:, j] = (r[:, j] + math.pi) % _TWO_PI - math.pi
-    ok = np.all(np.isfinite(r), axis=1)
-    if ok.sum() < 10:
-        return None, {"source": "fixed", "reason": "one-step equation error not finite"}
-    ms = np.mean(r[ok] ** 2, axis=0)
-    qd = np.maximum(cfg.q_data_scale**2 * ms, 1e-16)
-    info = {"source": "data", "one_step_rms": dict(zip(STATE_NAMES, np.sqrt(ms).tolist())),
-            "one_step_mean": dict(zip(STATE_NAMES, np.mean(r[ok], axis=0).tolist())),
-            "density": dict(zip(STATE_NAMES, np.sqrt(qd / dt).tolist()))}
-    return qd, info
+    N = U.shape[0]
+    out = np.zeros_like(U, dtype=float)
+    info: dict[str, Any] = {}
+    for j in range(U.shape[1]):
+        u = U[:, j]
+        lv = np.unique(u)
+        if lv.size < 3 or lv.size > 0.5 * N:
+            info[f"u{j + 1}"] = 0.0
+            continue
+        gaps = np.diff(lv)
+        w = 9
+        pad = np.pad(gaps, (w // 2, w // 2), mode="edge")
+        loc = np.array([np.median(pad[i:i + w]) for i in range(gaps.size)])  # step around each gap
+        lev_step = np.empty(lv.size)
+        lev_step[:-1] = loc
+        lev_step[-1] = loc[-1]
+        idx = np.searchsorted(lv, u)
+        q = lev_step[np.clip(idx, 0, lv.size - 1)]
+        var = q * q / 12.0
+        var[(u <= 1e-9) | (u >= 1.0 - 1e-9)] = 0.0
+        out[:, j] = var
+        info[f"u{j + 1}"] = float(np.median(gaps))
+    return out, info
 
 
 def _initial_state(Y: np.ndarray, channels: tuple[str, ...], sigma: np.ndarray, dt: float, cfg: EKFConfig
@@ -1036,13 +1204,26 @@ def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFCo
     return z, source, warnings, lsq_out
 
 
-def _nis_test(nis: np.ndarray, m: int, alpha: float) -> tuple[float, tuple[float, float], bool]:
-    """Mean NIS and its two-sided chi-square acceptance region: sum(NIS) ~ chi2(m * K) if consistent."""
+def _nis_test(nis: np.ndarray, m: int, alpha: float, tol: float) -> tuple[float, tuple[float, float], bool]:
+    """Mean NIS and its acceptance region: the two-sided chi-square region of ``sum(NIS) ~ chi2(m K)`` (width
+    ~ ``sqrt(2 / (m K))`` relative), widened by ``tol * m`` on both ends (estimated noise levels)."""
     K = nis.shape[0]
     mean = float(np.mean(nis))
-    lo = float(stats.chi2.ppf(alpha / 2, m * K)) / K
-    hi = float(stats.chi2.ppf(1 - alpha / 2, m * K)) / K
+    lo = float(stats.chi2.ppf(alpha / 2, m * K)) / K - tol * m
+    hi = float(stats.chi2.ppf(1 - alpha / 2, m * K)) / K + tol * m
     return mean, (lo, hi), bool(lo <= mean <= hi)
+
+
+def _innovation_stats(Nu: np.ndarray, Sd: np.ndarray, channels: tuple[str, ...]) -> dict[str, Any]:
+    """Per channel: mean of ``nu^2 / S`` and the lag-1 autocorrelation of ``nu / sqrt(S)`` (rows 1.. of the
+    filter output)."""
+    e = Nu[1:] / np.sqrt(np.maximum(Sd[1:], 1e-300))
+    K = e.shape[0]
+    nis_c = np.mean(e * e, axis=0)
+    ec = e - e.mean(axis=0)
+    den = np.sum(ec * ec, axis=0)
+    rho = np.where(den > 0, np.sum(ec[1:] * ec[:-1], axis=0) / np.maximum(den, 1e-300), 0.0)
+    return {"K": K, "nis": dict(zip(channels, nis_c.tolist())), "lag1": dict(zip(channels, rho.tolist()))}
 
 
 # ====================================================================================================== problem
@@ -1057,14 +1238,18 @@ class EKFProblem:
         (N, m) observations of ``channels`` (state units); ``Y[0]`` initialises the state, updates use 1..N-1.
     U
         (N, 4) commands, ``U[k]`` held over ``[t_k, t_{k+1})``.
+    Su
+        (N, 4) variance of each recorded command's error (command resolution) [u^2], already scaled.
     x0, P0
         Initial augmented state (n,) and covariance (n, n), ``n = 12 + p``.
     Qd
-        (n,) diagonal of the per-step process noise.
+        (n,) diagonal of the per-step process noise (the command term ``Su`` comes on top).
     Rd
         (m,) diagonal of the measurement noise (sigma^2).
     obs
         (m,) state index of each channel (``H`` selects them); ``wrap`` (m,) bool: innovation wrapped (yaw).
+    r_adapt
+        (m,) bool: channels whose R covariance matching may change.
     """
 
     flight: Flight
@@ -1090,17 +1275,27 @@ class EKFProblem:
     lsq: tuple[np.ndarray, np.ndarray | None] | None = None
     q_info: Mapping[str, Any] = field(default_factory=dict)
     floored: tuple[str, ...] = ()
+    Su: np.ndarray | None = None
+    r_adapt: np.ndarray | None = None
 
     def transition(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Numpy transition from ``t_k`` (command ``U[k]``): ``(x_next, Phi)``."""
         return transition_numpy(self.model, x, self.U[k], self.spec, self.dt, self.config.discretization)
 
+    def head(self, n: int) -> EKFProblem:
+        """The same problem on the first ``n`` samples."""
+        if n >= self.Y.shape[0]:
+            return self
+        su = None if self.Su is None else self.Su[:n]
+        return replace(self, Y=self.Y[:n], U=self.U[:n], Su=su)
+
 
 @dataclass(frozen=True)
 class FilterOutput:
     """Raw output of one filter run: ``X`` (N, n) filtered states, ``Pdiag`` (N, n) their variances, ``Nu`` (N, m)
-    innovations and ``NIS`` (N,) (row 0 unused), ``Plast`` (n, n) final covariance; ``Xp, Pp, Pf, Phis`` the
-    predicted states, covariances, filtered covariances and transition Jacobians when stored (smoother)."""
+    innovations, ``Sd`` (N, m) their predicted variances and ``NIS`` (N,) (row 0 unused), ``Plast`` (n, n) final
+    covariance; ``Xp, Pp, Pf, Phis`` the predicted states, covariances, filtered covariances and transition
+    Jacobians when stored (smoother)."""
 
     X: np.ndarray
     Pdiag: np.ndarray
@@ -1116,6 +1311,7 @@ class FilterOutput:
     fail_code: int
     filter_s: float
     backend: str
+    Sd: np.ndarray | None = None
 
 
 def build_problem(
@@ -1126,14 +1322,15 @@ def build_problem(
     initial: Mapping[str, float] | None = None,
     config: EKFConfig | None = None,
 ) -> EKFProblem:
-    """Validate the inputs and prepare the filter (arguments as :func:`fit`)."""
+    """Validate the inputs and prepare the filter (arguments as :func:`fit`) with the base noise levels (before
+    :func:`adapt_noise`)."""
     cfg = config if config is not None else EKFConfig()
     if not isinstance(cfg, EKFConfig):
         raise ConfigError(f"config must be an EKFConfig, got {type(cfg).__name__}")
     if not isinstance(flight, Flight):
         raise IdentificationError(f"flight must be a quadflow Flight, got {type(flight).__name__}")
     prior0 = Prior.build(known, bounds, initial)  # validates names and values
-    kn, known_note = _resolve_known(flight, None if known is None else prior0.known)
+    kn, known_note = _resolve_known(flight, prior0.known)
     prior = Prior.build(kn, prior0.bounds, {k: v for k, v in prior0.initial.items() if k not in kn})
     spec = AugmentedSpec.build(prior.known)
     channels = _channels(flight, cfg)
@@ -1143,48 +1340,47 @@ def build_problem(
     warnings = check_flight(flight, channels=channels)
     model = model_for(flight, small_angle=cfg.small_angle)
     Y, _ = flight.observations(channels)
-    sigma, floored = _meas_sigma(flight, channels, cfg)
+    sigma, floored, r_adapt = _meas_sigma(flight, channels, cfg)
+    if cfg.adapt_meas_noise == "off" or (cfg.adapt_meas_noise == "auto" and not _is_log(flight)):
+        r_adapt = np.zeros_like(r_adapt)
+    elif cfg.adapt_meas_noise == "on":
+        r_adapt = np.array([c not in cfg.meas_noise for c in channels], dtype=bool)
     U = np.ascontiguousarray(flight.U)
     dt = flight.dt
-    log = _is_log(flight)
-    kind = "log" if log else "simulation"
+    kind = "log" if _is_log(flight) else "simulation"
     z0, init_source, w_init, lsq_out = _initial_guess(flight, spec, prior, cfg, model)
     warnings += w_init
     s0, sd0 = _initial_state(Y, channels, sigma, dt, cfg)
     x0 = np.concatenate([s0, z0])
     pstd = np.full(spec.n_par, cfg.initial_rel_std)
-    if log and lsq_out is not None and lsq_out[1] is not None and not spec.physical:
+    if kind == "log" and lsq_out is not None and lsq_out[1] is not None and not spec.physical:
         # a log: the least-squares spread can exceed the default prior width; never start narrower than it
         th_l, cov_l = lsq_out
         rel = np.sqrt(np.clip(np.diag(cov_l), 0.0, None)) / th_l
         rel = np.where(np.isfinite(rel), rel, 1.0)
         pstd = np.maximum(pstd, np.minimum(rel, 1.0))
     P0 = np.diag(np.concatenate([sd0, pstd]) ** 2)
-    qs = np.array([cfg.q_pos] * 3 + [cfg.q_vel] * 3 + [cfg.q_att] * 3 + [cfg.q_rate] * 3
-                  + [cfg.q_param] * spec.n_par)
+    qs = np.concatenate([np.repeat(cfg.base_q, 3), np.full(spec.n_par, cfg.q_param)])
     Qd = qs**2 * dt
-    mode = cfg.process_noise if cfg.process_noise != "auto" else ("data" if log else "fixed")
-    q_info: dict[str, Any] = {"source": "fixed", "mode": mode}
-    if mode == "data":
-        qd, info = _data_process_noise(flight, model, spec.theta(z0), cfg)
-        q_info = {**info, "mode": mode}
-        if qd is not None:
-            Qd[:12] = qd
-        else:
-            Qd[:12] *= cfg.q_log_fallback**2
-            q_info["source"] = f"fixed x {cfg.q_log_fallback:g}"
-            warnings.append(f"process noise from the data impossible ({info['reason']}): used the fixed densities "
-                            f"x {cfg.q_log_fallback:g}")
+    if cfg.input_noise == "auto" and flight.meta.input_kind == "normalized":
+        Su, res_info = command_resolution(U)
+    else:
+        Su, res_info = np.zeros_like(U), {}
+    q_info: dict[str, Any] = {"mode": "fixed" if cfg.process_noise == "fixed" else "adaptive",
+                              "command_step": res_info,
+                              "base_density": dict(zip(Q_BLOCKS, cfg.base_q.tolist()))}
     obs = np.array([STATE_NAMES.index(c) for c in channels], dtype=np.int64)
     wrap = np.array([c in _WRAP_CHANNELS for c in channels], dtype=np.bool_)
     return EKFProblem(flight=flight, config=cfg, spec=spec, prior=prior, model=model, channels=channels,
                       sigma=sigma, Y=np.ascontiguousarray(Y), U=U, dt=dt, x0=x0, P0=P0, Qd=np.ascontiguousarray(Qd),
                       Rd=sigma**2, obs=obs, wrap=wrap, initial_source=init_source, known_note=known_note,
-                      warnings=tuple(warnings), kind=kind, lsq=lsq_out, q_info=q_info, floored=tuple(floored))
+                      warnings=tuple(warnings), kind=kind, lsq=lsq_out, q_info=q_info, floored=tuple(floored),
+                      Su=np.ascontiguousarray(Su), r_adapt=r_adapt)
 
 
-def run_filter(pb: EKFProblem, backend: str | None = None) -> FilterOutput:
-    """Run the EKF loop on a prepared problem; ``backend`` None: as ``pb.config.backend`` says."""
+def run_filter(pb: EKFProblem, backend: str | None = None, *, store: bool | None = None) -> FilterOutput:
+    """Run the EKF loop on a prepared problem; ``backend`` None: as ``pb.config.backend`` says; ``store`` (keep
+    what the smoother needs) None: ``pb.config.smoother``."""
     cfg = pb.config
     want = cfg.backend if backend is None else backend
     if want not in ("auto", "numba", "numpy"):
@@ -1197,29 +1393,174 @@ def run_filter(pb: EKFProblem, backend: str | None = None) -> FilterOutput:
     X = np.zeros((N, n))
     Pdiag = np.zeros((N, n))
     Nu = np.zeros((N, m))
+    Sd = np.ones((N, m))
     NIS = np.zeros(N)
-    store = bool(cfg.smoother)
-    shp = (N, n, n) if store else (1, n, n)
-    Xp = np.zeros((N if store else 1, n))
+    st = bool(cfg.smoother) if store is None else bool(store)
+    shp = (N, n, n) if st else (1, n, n)
+    Xp = np.zeros((N if st else 1, n))
     Pp, Pf, Phis = np.zeros(shp), np.zeros(shp), np.zeros(shp)
     Plast = np.zeros((n, n))
+    Su = pb.Su if pb.Su is not None else np.zeros((N, 4))
+    Su = np.ascontiguousarray(Su, dtype=float)
     t0 = time.perf_counter()
     if be == "numba":
-        mix = np.ascontiguousarray(pb.model.layout.mixer_matrix())
-        fk, fc, ll = _k_filter(pb.Y, pb.U, pb.obs, pb.wrap, pb.Rd, pb.x0, pb.P0, pb.Qd, pb.spec.Lu, pb.spec.c, mix,
-                               pb.dt, float(pb.model.gravity), bool(cfg.small_angle), cfg.discretization == "rk4",
-                               store, X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast)
+        mix = np.ascontiguousarray(pb.model.layout.mixer_matrix(), dtype=float)
+        fk, fc, ll = _k_filter(pb.Y, pb.U, Su, pb.obs, pb.wrap, np.ascontiguousarray(pb.Rd, dtype=float), pb.x0,
+                               pb.P0, np.ascontiguousarray(pb.Qd, dtype=float), pb.spec.Lu, pb.spec.c, mix,
+                               float(pb.dt), float(pb.model.gravity), bool(cfg.small_angle),
+                               cfg.discretization == "rk4", st, X, Pdiag, Nu, NIS, Sd, Xp, Pp, Pf, Phis, Plast)
     else:
         with np.errstate(all="ignore"):  # a diverging filter is detected and reported, not warned about
-            fk, fc, ll = _np_filter(pb.model, pb.spec, pb.Y, pb.U, pb.obs, pb.wrap, pb.Rd, pb.x0, pb.P0, pb.Qd,
-                                    pb.dt, cfg.discretization, store, X, Pdiag, Nu, NIS, Xp, Pp, Pf, Phis, Plast)
+            fk, fc, ll = _np_filter(pb.model, pb.spec, pb.Y, pb.U, Su, pb.obs, pb.wrap, pb.Rd, pb.x0, pb.P0, pb.Qd,
+                                    pb.dt, cfg.discretization, st, X, Pdiag, Nu, NIS, Sd, Xp, Pp, Pf, Phis, Plast)
     filter_s = time.perf_counter() - t0
     return FilterOutput(X=X, Pdiag=Pdiag, Nu=Nu, NIS=NIS, loglik=float(ll), Plast=Plast, Xp=Xp, Pp=Pp, Pf=Pf,
-                        Phis=Phis, fail_step=int(fk), fail_code=int(fc), filter_s=filter_s, backend=be)
+                        Phis=Phis, fail_step=int(fk), fail_code=int(fc), filter_s=filter_s, backend=be, Sd=Sd)
+
+
+# ====================================================================================================== noise adaptation
+def _with_noise(pb: EKFProblem, fq: np.ndarray, fu: float, Rd: np.ndarray, Su0: np.ndarray) -> EKFProblem:
+    cfg = pb.config
+    qs = np.concatenate([np.repeat(cfg.base_q * 10.0 ** fq, 3), np.full(pb.spec.n_par, cfg.q_param)])
+    return replace(pb, Qd=np.ascontiguousarray(qs**2 * pb.dt), Rd=np.ascontiguousarray(Rd),
+                   Su=np.ascontiguousarray(Su0 * 10.0 ** (2.0 * fu)))
+
+
+def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
+    """Choose Q (and, for logs, R) from the data: maximum likelihood over decade factors, covariance matching.
+
+    Factors (decades of a standard deviation): one per process-noise block (:data:`Q_BLOCKS`, relative to the
+    base densities, within ``q_bounds``) and one of the command-resolution sigma (within ``input_bounds``; only
+    when the commands are quantised). Each sweep first matches R of the adaptable channels to the innovations
+    (``R_c <- R_c + mean(nu_c^2 - S_cc)``, clipped to ``[r_min^2, (10 sigma_start)^2]``, kept only if the
+    likelihood rises), then runs a one-dimensional search per factor (steps of half a decade, then a quarter,
+    parabolic refinement). Each point is one filter run on the first ``adapt_max_steps`` samples.
+
+    Returns the problem with the chosen noise and ``info`` (factors, densities, R per channel, log-likelihood
+    gain, evaluations, seconds, which factors ended at a bound).
+    """
+    cfg = pb.config
+    t0 = time.perf_counter()
+    sub = pb.head(cfg.adapt_max_steps)
+    Su0 = pb.Su if pb.Su is not None else np.zeros_like(pb.U)
+    have_u = bool(np.any(Su0 > 0))
+    fq = np.zeros(4)
+    lo_q, hi_q = cfg.q_bounds
+    fq = np.clip(fq, lo_q, hi_q)
+    lo_u, hi_u = cfg.input_bounds
+    fu = float(np.clip(0.0, lo_u, hi_u)) if have_u else 0.0
+    Rd = pb.Rd.copy()
+    r_adapt = pb.r_adapt if pb.r_adapt is not None else np.zeros(len(pb.channels), dtype=bool)
+    rmins = np.array([_block_value(c, (cfg.r_min_pos, cfg.r_min_vel, cfg.r_min_att, cfg.r_min_rate)) ** 2
+                      for c in pb.channels])
+    rmaxs = 100.0 * pb.Rd
+    n_eval = 0
+
+    def evaluate(fq_: np.ndarray, fu_: float, Rd_: np.ndarray) -> tuple[float, FilterOutput]:
+        nonlocal n_eval
+        n_eval += 1
+        o = run_filter(_with_noise(sub, fq_, fu_, Rd_, Su0[: sub.Y.shape[0]]), store=False)
+        ll = o.loglik if o.fail_code == 0 and math.isfinite(o.loglik) else -math.inf
+        return ll, o
+
+    best, out = evaluate(fq, fu, Rd)
+    ll_start = best
+    # factor index: 0..3 the Q blocks, 4 the command term; order: rates and velocities carry the information
+    order = [3, 1] + ([4] if have_u else []) + [2, 0]
+
+    def get(i: int) -> float:
+        return fu if i == 4 else float(fq[i])
+
+    def bounds_of(i: int) -> tuple[float, float]:
+        return (lo_u, hi_u) if i == 4 else (lo_q, hi_q)
+
+    def trial(i: int, v: float) -> tuple[float, FilterOutput]:
+        if i == 4:
+            return evaluate(fq, v, Rd)
+        f2 = fq.copy()
+        f2[i] = v
+        return evaluate(f2, fu, Rd)
+
+    def setv(i: int, v: float) -> None:
+        nonlocal fu
+        if i == 4:
+            fu = v
+        else:
+            fq[i] = v
+
+    for sweep in range(cfg.adapt_sweeps):
+        ll_sweep = best
+        if np.any(r_adapt) and out.Sd is not None:
+            for _ in range(2):
+                Sd, Nu = out.Sd[1:], out.Nu[1:]
+                r_new = Rd + np.mean(Nu * Nu - Sd, axis=0)
+                r_new = np.where(r_adapt, np.clip(r_new, rmins, rmaxs), Rd)
+                if np.allclose(r_new, Rd, rtol=0.02, atol=0.0):
+                    break
+                l2, o2 = evaluate(fq, fu, r_new)
+                if l2 > best:
+                    best, out, Rd = l2, o2, r_new
+                else:
+                    break
+        h = 0.5 if sweep == 0 else 0.25
+        for i in order:
+            lo, hi = bounds_of(i)
+            x0 = get(i)
+            pts = {x0: best}
+            outs = {x0: out}
+            for d in (+1.0, -1.0):
+                x = min(max(x0 + d * h, lo), hi)
+                if x in pts:
+                    continue
+                pts[x], outs[x] = trial(i, x)
+                if pts[x] > best:  # walk on in this direction while it improves
+                    while True:
+                        x2 = min(max(x + d * h, lo), hi)
+                        if x2 in pts:
+                            break
+                        pts[x2], outs[x2] = trial(i, x2)
+                        if pts[x2] <= pts[x]:
+                            break
+                        x = x2
+                    break
+            xs = sorted(pts)
+            xb = max(pts, key=lambda v: pts[v])
+            j = xs.index(xb)
+            if 0 < j < len(xs) - 1:  # parabola through the best and its neighbours
+                xa, xc = xs[j - 1], xs[j + 1]
+                la, lb, lc = pts[xa], pts[xb], pts[xc]
+                den = (xb - xa) * (lb - lc) - (xb - xc) * (lb - la)
+                if den != 0 and all(math.isfinite(v) for v in (la, lb, lc)):
+                    xv = xb - 0.5 * ((xb - xa) ** 2 * (lb - lc) - (xb - xc) ** 2 * (lb - la)) / den
+                    xv = min(max(xv, xa), xc)
+                    if abs(xv - xb) > 0.02:
+                        lv, ov = trial(i, xv)
+                        pts[xv], outs[xv] = lv, ov
+                        if lv > pts[xb]:
+                            xb = xv
+            if pts[xb] > best or xb == x0:
+                setv(i, xb)
+                best, out = pts[xb], outs[xb]
+        if best - ll_sweep < cfg.adapt_tol:
+            break
+    at_upper = [Q_BLOCKS[i] for i in range(4) if fq[i] >= hi_q - 1e-9]
+    if have_u and fu >= hi_u - 1e-9:
+        at_upper.append("command")
+    info = {
+        "mode": "adaptive", "factors_decades": {**dict(zip(Q_BLOCKS, fq.tolist())), "command": fu if have_u else None},
+        "density": dict(zip(Q_BLOCKS, (cfg.base_q * 10.0 ** fq).tolist())),
+        "command_sigma_scale": 10.0 ** fu if have_u else 0.0,
+        "meas_sigma_adapted": {c: float(math.sqrt(Rd[a])) for a, c in enumerate(pb.channels) if r_adapt[a]},
+        "loglik_gain": float(best - ll_start) if math.isfinite(best - ll_start) else None,
+        "evaluations": n_eval, "samples": int(sub.Y.shape[0]), "seconds": time.perf_counter() - t0,
+        "at_upper_bound": at_upper,
+    }
+    pb2 = _with_noise(pb, fq, fu, Rd, Su0)
+    return replace(pb2, sigma=np.sqrt(Rd), q_info={**pb.q_info, **info}), info
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the filter kernel on a tiny problem; no-op without numba."""
+    """Compile (or load from the on-disk cache) the filter kernel on a tiny problem; no-op without numba."""
     if not HAVE_NUMBA:
         return
     from ..params import TABLE1 as _T
@@ -1228,10 +1569,14 @@ def warm_up() -> None:
     spec = AugmentedSpec.build({"m": _T.m, "d": _T.d})
     x0 = np.concatenate([np.zeros(12), np.log([_T.Jx, _T.Jy, _T.Jz, _T.b, _T.k])])
     z = np.zeros
-    _k_filter(z((N, m)), np.full((N, 4), 0.7), np.array([0, 1, 2, 6, 7, 8], dtype=np.int64),
-              np.array([False] * 5 + [True]), np.full(m, 1e-4), x0, np.eye(n), np.full(n, 1e-8), spec.Lu, spec.c,
-              np.ascontiguousarray(QuadModel().layout.mixer_matrix()), 0.01, 9.81, False, True, False,
-              z((N, n)), z((N, n)), z((N, m)), z(N), z((1, n)), z((1, n, n)), z((1, n, n)), z((1, n, n)), z((n, n)))
+    for st in (False, True):
+        _k_filter(z((N, m)), np.full((N, 4), 0.7), z((N, 4)), np.array([0, 1, 2, 6, 7, 8], dtype=np.int64),
+                  np.array([False] * 5 + [True]), np.full(m, 1e-4), x0, np.eye(n), np.full(n, 1e-8), spec.Lu,
+                  spec.c, np.ascontiguousarray(QuadModel().layout.mixer_matrix(), dtype=float), 0.01, 9.81, False,
+                  True, st, z((N, n)), z((N, n)), z((N, m)), z(N), np.ones((N, m)), z((1, n)), z((1, n, n)),
+                  z((1, n, n)), z((1, n, n)), z((n, n)))
+    eye = np.broadcast_to(np.eye(n), (N, n, n)).copy()
+    _k_rts(z((N, n)), eye, z((N, n)), eye.copy(), eye.copy(), z((N, n)))
 
 
 # ====================================================================================================== fit
@@ -1239,6 +1584,7 @@ def run_filterpy_reference(pb: EKFProblem) -> tuple[np.ndarray, np.ndarray, floa
     """filterpy's ExtendedKalmanFilter on the same problem (transition, Jacobian, Q, R, x0, P0), for checking and
     timing :func:`run_filter` against an independent filter. Returns ``(X (N, n), P_last, seconds)``.
 
+    The command-resolution term makes Q depend on the step; filterpy's Q is then set before each predict.
     filterpy is optional (a test dependency): without it this raises ConfigError.
     """
     try:
@@ -1248,6 +1594,7 @@ def run_filterpy_reference(pb: EKFProblem) -> tuple[np.ndarray, np.ndarray, floa
 
     N, m = pb.Y.shape
     n = pb.x0.size
+    Su = pb.Su if pb.Su is not None else np.zeros_like(pb.U)
 
     class _EKF(ExtendedKalmanFilter):
         def predict_x(self, u=0):
@@ -1275,6 +1622,12 @@ def run_filterpy_reference(pb: EKFProblem) -> tuple[np.ndarray, np.ndarray, floa
     X[0] = pb.x0
     t0 = time.perf_counter()
     for k in range(1, N):
+        if np.any(Su[k - 1] > 0):
+            Q = np.diag(pb.Qd)
+            x = f.x[:, 0]
+            B = input_matrix(pb.model, x[:12], pb.spec.theta(x[12:])) * (2.0 * pb.U[k - 1] * pb.dt)
+            Q[:12, :12] += (B * Su[k - 1]) @ B.T
+            f.Q = Q
         f.predict(u=k - 1)
         f.update(pb.Y[k][:, None], HJacobian=hj, Hx=hx, residual=resid)
         X[k] = f.x[:, 0]
@@ -1297,8 +1650,8 @@ def fit(
         The mission: commands ``u1..u4`` (normalised, held over each sample), measured channels with their noise
         in ``meta.noise``.
     known
-        Anchors ``{name: value}`` (SI units); None: ``flight.meta.known_params``, else m and d from the truth of a
-        simulation (as in the paper), else none (groups estimated).
+        Anchors ``{name: value}`` (SI units). None or ``{}``: none - the five groups are estimated. Never taken
+        from the flight's truth or metadata.
     bounds
         ``{name: (lo, hi)}`` for estimated quantities: the initial guess is clipped into them and a final
         estimate outside them makes the result ``not_converged``.
@@ -1310,27 +1663,27 @@ def fit(
     Returns
     -------
     IdentificationResult
-        ``states``: filtered (or smoothed) states, DataFrame ``t`` + 12 states. ``diagnostics``: ``param_history``
-        ({name: DataFrame t, value, std} in the quantity's unit), ``innovations`` (DataFrame t + channels),
-        ``nis`` (N-1,), ``nis_mean``, ``nis_bounds``, ``nis_consistent``, ``log_likelihood``, ``steps_per_s``,
-        ``filter_s``, ``backend``, ``estimated``, ``initial_source``, ``initial_values``, ``checks``,
-        ``flight_kind`` ("simulation" or "log"), ``process_noise`` (source and, for "data", the one-step error
-        per state), ``process_noise_std_per_step``, ``meas_sigma``, ``meas_floored``, ``nis_test``; for logs
-        also ``lsq_cross_check`` ({group: ekf, lsq, rel_diff, sigma_units, variance_enlarged}) and
-        ``hover_check`` (hover thrust fraction, std, references, rel_diff, closest, within_tolerance) and
-        ``whiteness`` (lag-1 autocorrelation of the innovations, variance factor per group); on a log the
-        reported covariance, ``param_log_cov`` and the ``param_history`` std include those factors and the
-        cross-check term.
-        A failed (diverged) run says at which step and time, and why.
+        ``states``: RTS-smoothed (or filtered) states, DataFrame ``t`` + 12 states. ``diagnostics``:
+        ``param_history`` ({name: DataFrame t, value, std}), ``innovations`` (DataFrame t + channels), ``nis``
+        (N-1,), ``nis_mean``, ``nis_bounds``, ``nis_consistent``, ``innovation_stats`` (per channel mean
+        normalised square and lag-1 autocorrelation, with their tolerances), ``whiteness_ok``,
+        ``log_likelihood``, ``steps_per_s``, ``filter_s``, ``backend``, ``estimated``, ``initial_source``,
+        ``initial_values``, ``checks``, ``flight_kind``, ``process_noise`` (how Q was chosen: factors,
+        densities, command term), ``process_noise_std_per_step``, ``meas_sigma`` (the R used), ``meas_floored``,
+        ``sigma_inflation`` (the factors applied to the parameter covariance), ``param_log_cov``; for logs also
+        ``lsq_cross_check``, ``hover_check`` and ``whiteness``.
+        A failed (diverged) run says at which step and time, and why, and reports no number.
     """
     t_start = time.perf_counter()
     pb = build_problem(flight, known=known, bounds=bounds, initial=initial, config=config)
-    cfg, spec, prior, channels, sigma = pb.config, pb.spec, pb.prior, pb.channels, pb.sigma
+    cfg = pb.config
+    if cfg.process_noise != "fixed":
+        pb, _ = adapt_noise(pb)
+    spec, prior, channels, sigma = pb.spec, pb.prior, pb.channels, np.sqrt(pb.Rd)
     warnings, init_source, known_note, z0 = list(pb.warnings), pb.initial_source, pb.known_note, pb.x0[12:]
     N, m = pb.Y.shape
     out = run_filter(pb)
     X, Pdiag, Nu, NIS, loglik = out.X, out.Pdiag, out.Nu, out.NIS, out.loglik
-    Xp, Pp, Pf, Phis, Plast = out.Xp, out.Pp, out.Pf, out.Phis, out.Plast
     fail_k, fail_code, filter_s, backend = out.fail_step, out.fail_code, out.filter_s, out.backend
     store = bool(cfg.smoother)
 
@@ -1357,8 +1710,8 @@ def fit(
                 j = int(np.argmax(zn))
                 worst = (f"; the last good step's largest innovation was {channels[j]} at {zn[j]:.3g} "
                          "measurement sigma")
-        hint = ("raise the measurement-noise floors (EKFConfig.r_floor_*) or q_data_scale: on a log the model "
-                "error, not the reader's noise estimate, sets the scale" if pb.kind == "log" else
+        hint = ("raise the measurement-noise floors (EKFConfig.r_floor_*) or the process noise (q_*): on a log the "
+                "model error, not the reader's noise estimate, sets the scale" if pb.kind == "log" else
                 "give a better `initial`, or raise the process noise")
         msg = (f"EKF diverged at step {fail_k} (t={t[fail_k]:.3f} s of {t[-1]:.3f} s): {why}{worst}; initial "
                f"guess from {init_source} (the EKF is sensitive to initial estimates: {hint})")
@@ -1370,21 +1723,34 @@ def fit(
                            message=msg, diagnostics={**base_diag, "failed_step": fail_k, "last_values": last},
                            warnings=warnings, elapsed_s=time.perf_counter() - t_start, config=cfg_dict)
 
-    # ---------------------------------------------------------------- results
+    # ---------------------------------------------------------------- states and parameter covariance
     Xs = X
     if store:
-        Xs, _Ps = rts_smoother(X, Pf, Xp, Pp, Phis)
+        Xs = smooth_states(out)
     zf = X[-1, 12:].copy()
-    Cz = Plast[12:, 12:].copy()
+    Cz = out.Plast[12:, 12:].copy()
     nis = NIS[1:]
-    nis_mean, nis_bounds, nis_ok = _nis_test(nis, m, cfg.nis_alpha)
+    K = nis.shape[0]
+    nis_mean, nis_bounds, nis_ok = _nis_test(nis, m, cfg.nis_alpha, cfg.nis_tol)
+    ist = _innovation_stats(Nu, out.Sd, channels)
+    nis_c_tol = 3.0 * math.sqrt(2.0 / K) + cfg.nis_channel_tol
+    rho_tol = 3.0 / math.sqrt(K) + cfg.white_tol
+    bad_nis_c = {c: v for c, v in ist["nis"].items() if abs(v - 1.0) > nis_c_tol}
+    bad_rho = {c: v for c, v in ist["lag1"].items() if abs(v) > rho_tol}
+    white_ok = not bad_rho
+    ist.update({"nis_tolerance": nis_c_tol, "lag1_tolerance": rho_tol})
     zstd = np.sqrt(np.maximum(Pdiag[:, 12:], 0.0))
+    nis_ratio = max(1.0, nis_mean / m)
+    inflation: dict[str, Any] = {"nis": nis_ratio}
+    Cz = Cz * nis_ratio
+    zstd = zstd * math.sqrt(nis_ratio)
     white: dict[str, Any] = {}
     if pb.kind == "log" and cfg.whiteness_correction:
         white = _whiteness(spec, channels, Nu[1:])
         fac = np.sqrt(np.asarray(white["variance_factor"]))
         Cz = Cz * np.outer(fac, fac)
         zstd = zstd * fac
+        inflation["whiteness"] = list(white["variance_factor"])
     hist = {}
     for i, nme in enumerate(spec.names):
         val = np.exp(X[:, 12 + i])
@@ -1401,33 +1767,37 @@ def fit(
     checks = {}
     for i, nme in enumerate(spec.names):
         c_std = rel_std[i] <= cfg.conv_max_rel_std
-        c_shr = rel_std[i] <= cfg.conv_shrink * cfg.initial_rel_std
+        c_shr = rel_std[i] <= cfg.conv_shrink * math.sqrt(pb.P0[12 + i, 12 + i])
         c_drf = drift[i] <= cfg.conv_drift_sigma
         checks[nme] = {"rel_std": float(rel_std[i]), "drift_sigma": float(drift[i]),
                        "std_ok": bool(c_std), "shrunk": bool(c_shr), "stable": bool(c_drf)}
         if not c_std:
             reasons.append(f"{nme} relative std {rel_std[i]:.1%} > {cfg.conv_max_rel_std:.0%}")
         elif not c_shr:
-            reasons.append(f"{nme} std barely shrank ({rel_std[i]:.1%}, initial {cfg.initial_rel_std:.0%}): the "
-                           "data hardly inform it")
+            reasons.append(f"{nme} std barely shrank ({rel_std[i]:.1%}, prior "
+                           f"{math.sqrt(pb.P0[12 + i, 12 + i]):.0%}): the data hardly inform it")
         if not c_drf:
             reasons.append(f"{nme} still drifting over the last {cfg.conv_tail:.0%} of the record "
                            f"({drift[i]:.1f} sigma > {cfg.conv_drift_sigma:g})")
-    nis_test = "chi-square"
-    if pb.kind == "log":
-        # R and Q are estimated: the exact chi-square region (width ~1 % of m for thousands of steps) would fail
-        # any real log; a gross band around m says whether the filter tracks the data with honest Q and R
-        nis_test = f"band 1/{cfg.nis_band:g}..{cfg.nis_band:g} x channels"
-        nis_bounds = (m / cfg.nis_band, m * cfg.nis_band)
-        nis_ok = bool(nis_bounds[0] <= nis_mean <= nis_bounds[1])
+    notes = []
     if not nis_ok:
-        side = "too large: innovations exceed what P and R predict (model error, bad initial guess or Q too small)" \
-            if nis_mean > nis_bounds[1] else "too small: Q or R larger than the data need"
-        note = f"mean NIS {nis_mean:.3f} outside [{nis_bounds[0]:.3f}, {nis_bounds[1]:.3f}] for {m} channels, {side}"
-        if cfg.require_nis:
-            reasons.append(note)
-        else:
-            warnings.append(note)
+        side = ("too large: innovations exceed what P and R predict (model error, bad initial guess or Q too small)"
+                if nis_mean > nis_bounds[1] else "too small: Q or R larger than the data need")
+        notes.append(f"mean NIS {nis_mean:.3f} outside [{nis_bounds[0]:.3f}, {nis_bounds[1]:.3f}] for {m} channels "
+                     f"and {K} steps, {side}")
+    if bad_nis_c:
+        notes.append("normalised innovation square off 1 by more than "
+                     f"{nis_c_tol:.2f} on " + ", ".join(f"{c} ({v:.2f})" for c, v in bad_nis_c.items()))
+    for nt in notes:
+        (reasons if cfg.require_nis else warnings).append(nt)
+    if bad_rho:
+        wn = ("innovations not white (lag-1 autocorrelation beyond " f"{rho_tol:.2f}: "
+              + ", ".join(f"{c} {v:+.2f}" for c, v in bad_rho.items())
+              + "): the model or the noise levels do not describe the data")
+        (reasons if cfg.require_white else warnings).append(wn)
+    for blk in pb.q_info.get("at_upper_bound", []) or []:
+        reasons.append(f"process noise of the {blk} block at the upper end of its search range: the model does "
+                       "not describe the data")
     for i, nme in enumerate(spec.names):
         if nme in prior.bounds:
             lo, hi = prior.bounds[nme]
@@ -1436,8 +1806,13 @@ def fit(
                 reasons.append(f"{nme}={v:.4g} outside its bounds {prior.bounds[nme]}")
     cross: dict[str, Any] = {}
     if pb.kind == "log" and pb.lsq is not None:
-        cross, extra, Cz = _cross_check_lsq(spec, zf, Cz, pb.lsq, cfg.cross_check_sigma, cfg.cross_check_rel)
+        cross, extra, Cz2 = _cross_check_lsq(spec, zf, Cz, pb.lsq, cfg.cross_check_sigma, cfg.cross_check_rel)
         reasons += extra
+        if not white_ok:  # model error evident: the spread between two methods is part of the uncertainty
+            Cz = Cz2
+        else:
+            for g in cross.values():
+                g["variance_enlarged"] = False
     hover = _hover_check(flight, spec, zf, Cz, pb.model, cfg.hover_tolerance) if pb.kind == "log" else {}
     tail_note = ""
     if hover.get("text"):
@@ -1445,21 +1820,31 @@ def fit(
         if not hover["within_tolerance"] and hover.get("references"):
             warnings.append(f"hover thrust fraction {hover['hover_thrust']:.3f} differs from every autopilot "
                             f"reference by more than {cfg.hover_tolerance:.0%} ({hover['text']})")
-    if pb.kind == "log":
-        tail_note += (f" Log: channels {', '.join(channels)}; R from the reader's noise estimate with floors"
-                      f"{' (raised: ' + ', '.join(pb.floored) + ')' if pb.floored else ''}; process noise "
-                      f"{pb.q_info.get('source', 'fixed')}.")
+    qi = pb.q_info
+    if qi.get("mode") == "adaptive":
+        dens = ", ".join(f"{b} {v:.2g}" for b, v in qi["density"].items())
+        cmd = (f", command resolution x{qi['command_sigma_scale']:.2g}" if qi.get("command_sigma_scale") else "")
+        noise_note = f" Q by maximum likelihood (densities {dens}{cmd})"
+    else:
+        noise_note = " Q fixed"
+    if qi.get("meas_sigma_adapted"):
+        noise_note += "; R from the reader's noise estimate with floors, matched to the innovations"
+    elif pb.kind == "log":
+        noise_note += "; R from the reader's noise estimate with floors"
+    noise_note += "."
     if reasons:
         status = "not_converged"
         message = ("EKF did not converge: " + "; ".join(reasons) + f". Initial guess from {init_source}; "
-                   f"{known_note}." + tail_note)
+                   f"{known_note}." + noise_note + tail_note)
     else:
         status = "converged"
-        message = (f"EKF converged ({N - 1} steps, {cfg.discretization}, mean NIS {nis_mean:.2f} for {m} channels); "
-                   f"initial guess from {init_source}; {known_note}." + tail_note)
+        message = (f"EKF converged ({N - 1} steps, {cfg.discretization}, mean NIS {nis_mean / m:.3f} x {m} channels, "
+                   f"innovations white: max |lag-1| {max(abs(v) for v in ist['lag1'].values()):.2f}); initial guess "
+                   f"from {init_source}; {known_note}." + noise_note + tail_note)
     diag = {**base_diag, "param_history": hist, "innovations": innov, "nis": nis, "nis_mean": nis_mean,
-            "nis_bounds": nis_bounds, "nis_consistent": nis_ok, "nis_test": nis_test,
-            "log_likelihood": float(loglik), "checks": checks, "smoothed": store, "param_log_cov": Cz}
+            "nis_bounds": nis_bounds, "nis_consistent": nis_ok, "innovation_stats": ist, "whiteness_ok": white_ok,
+            "log_likelihood": float(loglik), "checks": checks, "smoothed": store, "param_log_cov": Cz,
+            "sigma_inflation": inflation}
     if white:
         diag["whiteness"] = white
     if cross:
@@ -1487,24 +1872,28 @@ _RHO_MAX = 0.99
 def _whiteness(spec: AugmentedSpec, channels: tuple[str, ...], nu: np.ndarray) -> dict[str, Any]:
     """Lag-1 autocorrelation of the innovations (K, m) per channel and the variance factor per estimated quantity.
 
-    The filter's covariance assumes white innovations; model error on a log makes them strongly correlated, so
-    each step carries less information than the filter counts. The AR(1) effective-sample-size factor
+    The filter's covariance assumes white innovations; model error on a log makes them correlated, so each step
+    carries less information than the filter counts. The AR(1) effective-sample-size factor
     ``(1 + rho) / (1 - rho)`` (``rho`` clipped to [0, 0.99]) of the channels that carry a group's information
     (rates for the torque groups, velocities for b/m; the first observed of them) multiplies that group's variance;
-    physical parameters (anchored case) get the largest factor.
+    physical parameters (anchored case) get the largest factor. A rho within the sampling spread of white noise
+    (``2 / sqrt(K)``) counts as 0.
     """
     nu = nu - np.mean(nu, axis=0)
+    K = max(nu.shape[0], 1)
     rho = {}
     for j, c in enumerate(channels):
         a, b = nu[:-1, j], nu[1:, j]
         den = math.sqrt(float(a @ a) * float(b @ b))
         rho[c] = float(a @ b) / den if den > 0 else 0.0
+    noise_level = 2.0 / math.sqrt(K)
 
     def factor(chs: tuple[str, ...]) -> float:
         r = [rho[c] for c in chs if c in rho]
         if not r:
             r = list(rho.values())
-        rr = min(max(max(r), 0.0), _RHO_MAX)
+        rr = max(r)
+        rr = 0.0 if rr <= noise_level else min(rr, _RHO_MAX)
         return (1.0 + rr) / (1.0 - rr)
 
     if spec.physical:
@@ -1605,5 +1994,6 @@ def _assemble(flight: Flight, spec: AugmentedSpec, z: np.ndarray, Cz: np.ndarray
                        diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg)
 
 
-__all__ = ["AugmentedSpec", "EKFConfig", "EKFProblem", "FilterOutput", "HAVE_NUMBA", "build_problem", "fit",
-           "run_filter", "rts_smoother", "transition_numpy", "warm_up"]
+__all__ = ["AugmentedSpec", "EKFConfig", "EKFProblem", "FilterOutput", "HAVE_NUMBA", "Q_BLOCKS", "adapt_noise",
+           "build_problem", "command_resolution", "fit", "input_matrix", "run_filter", "rts_smoother",
+           "transition_numpy", "user_cache_dir", "warm_up"]

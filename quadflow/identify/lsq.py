@@ -77,6 +77,7 @@ from ..flight import Flight
 from ..model import OUTPUT_NAMES, STATE_NAMES, QuadModel
 from ..params import GROUP_NAMES
 from ..numerics import H_MAX_S, H_MIN_S, SMOOTH_COEF, estimate_noise, smooth_states, smoothing_window
+from ..numerics import autocovariance, bartlett_weights, cross_products, noise_estimates
 from ..numerics import rates_from_euler as _rates_from_euler
 from ..numerics import samples as _samples
 from ..numerics import sg_len as _sg_len
@@ -88,6 +89,16 @@ __all__ = ["LINEAR_NAMES", "LSQConfig", "choose_windows", "estimate_noise", "fit
 LINEAR_NAMES: tuple[str, ...] = ("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz", "c1", "c2", "c3")
 """Order of the linear parameters: the four effectiveness groups and the coupling coefficients
 c1 = (Jy-Jz)/Jx, c2 = (Jz-Jx)/Jy, c3 = (Jx-Jy)/Jz."""
+
+_POS: tuple[str, ...] = ("x", "y", "z")
+_VEL: tuple[str, ...] = ("vx", "vy", "vz")
+_ANG: tuple[str, ...] = ("phi", "theta", "psi")
+COVARIANCE_METHOD = (
+    "per block: exact sandwich for kernel-filtered white measurement noise (overlapping windows), x max(1, "
+    "observed/predicted residual variance), + first-order errors-in-variables term for b_over_m; each variance "
+    "raised to the white-noise variance x R where R, the ratio of the score variance implied by the residuals' own "
+    "autocovariance (Bartlett, bandwidth hac_factor x (kernel + smoothing window)) to that implied by white noise, "
+    "is larger (correlated noise, errors in the smoothed regressors, model error)")
 
 _NO_INFO = 1e8
 """Standard deviation given to a parameter whose regressor is absent (no information): far above any value."""
@@ -132,6 +143,15 @@ class LSQConfig:
     free_run
         Simulate the identified model for ``result.states`` (about 0.2 s for 1500 samples). False: ``states``
         holds the smoothed data instead (fast path for bootstraps and for seeding other identifiers).
+    drag
+        Estimate a linear drag per unit mass ``c/m`` [1/s] in the translational equations as a nuisance parameter
+        (``v' = (b/m) u^2 R e3 - g e3 - (c/m) v``): real vehicles and other simulators have it and, left out, it
+        biases b/m by ~0.3 % per 0.3 1/s; on drag-free data it costs ~5 % of b/m's sigma. Reported in
+        ``diagnostics["drag"]``; a warning when it exceeds ``drag_warn_per_s`` and 3 sigma.
+    hac_factor
+        Bandwidth of the residual-autocovariance check, in units of (kernel length + smoothing window).
+    misfit_warn_ratio
+        Variance ratio (equation errors over what the noise explains) above which a warning is raised.
     """
 
     kernel_halfwidth_trans_s: float | None = None
@@ -151,6 +171,10 @@ class LSQConfig:
     divergence_ang_rad: float = 0.5
     min_rows: int = 50
     free_run: bool = True
+    drag: bool = True
+    drag_warn_per_s: float = 0.02
+    hac_factor: int = 2
+    misfit_warn_ratio: float = 10.0
 
     def __post_init__(self) -> None:
         for nm in ("kernel_halfwidth_trans_s", "kernel_halfwidth_rot_s", "smooth_window_s", "smooth_window_trans_s"):
@@ -172,6 +196,14 @@ class LSQConfig:
             raise ConfigError(f"LSQConfig.free_run must be a bool, got {self.free_run!r}")
         if not isinstance(self.small_angle, bool):
             raise ConfigError(f"LSQConfig.small_angle must be a bool, got {self.small_angle!r}")
+        if not isinstance(self.drag, bool):
+            raise ConfigError(f"LSQConfig.drag must be a bool, got {self.drag!r}")
+        if not (isinstance(self.hac_factor, int) and not isinstance(self.hac_factor, bool) and 1 <= self.hac_factor <= 8):
+            raise ConfigError(f"LSQConfig.hac_factor must be an integer in [1, 8], got {self.hac_factor!r}")
+        for nm in ("drag_warn_per_s", "misfit_warn_ratio"):
+            v = getattr(self, nm)
+            if not (_is_num(v) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"LSQConfig.{nm} must be a finite number > 0, got {v!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -319,6 +351,144 @@ def _adjoint(v: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.convolve(v, c, mode="full")
 
 
+def _residual_meats(Xs: list[np.ndarray], es: list[np.ndarray], sigs: list[float], c2: np.ndarray, bandwidth: int,
+                    taper: str = "bartlett") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Score covariances of one block from its residuals, and what the same estimator gives for white noise.
+
+    Each item ``a`` of the lists is one independent set of equations in time order: regressors ``Xs[a]``
+    (rows, p), residuals ``es[a]`` (rows,), measurement-noise sigma ``sigs[a]`` of the raw channel (already
+    weighted). The residuals are taken as stationary with autocovariance ``gamma(l)`` (unbiased estimate from
+    the residuals, lags up to ``bandwidth``, tapered by Bartlett weights or flat); the score ``X'e`` then has
+    covariance ``M = sum_l w_l gamma(l) S_l`` with ``S_l = sum_k x_k x_{k+l}'`` (both signs of l). Returns
+    ``(A, M_res, M_null)``: ``A = X'X``, ``M_res`` from the residuals and ``M_null`` the same estimator's
+    expectation if the residuals were only the kernel-filtered white noise (``gamma_0(l) = sigma^2 (c2 * c2)(l)``).
+    The ratio of the two tells how much more the errors vary, at the time scales that matter, than the white
+    measurement noise alone explains (errors in the smoothed regressors, correlated noise, model error).
+    """
+    p = Xs[0].shape[1]
+    A = np.zeros((p, p))
+    M_res = np.zeros((p, p))
+    M_null = np.zeros((p, p))
+    w = bartlett_weights(bandwidth) if taper == "bartlett" else np.ones(bandwidth + 1)
+    rho_c = autocovariance(c2, bandwidth) * c2.size  # sum_j c_j c_{j+l}
+    for X, e, sg in zip(Xs, es, sigs):
+        rows = X.shape[0]
+        A += X.T @ X
+        B = min(bandwidth, rows - 1)
+        S = cross_products(X, B)
+        g = autocovariance(e, B) * rows / (rows - np.arange(B + 1))  # unbiased gamma(l)
+        for lag in range(B + 1):
+            Sl = S[lag] if lag == 0 else S[lag] + S[lag].T
+            M_res += w[lag] * g[lag] * Sl
+            M_null += w[lag] * sg * sg * rho_c[lag] * Sl
+    return A, M_res, M_null
+
+
+def _ratio(Ainv: np.ndarray, M_res: np.ndarray, M_null: np.ndarray) -> np.ndarray:
+    """Per-parameter variance ratio ``diag(A^-1 M_res A^-1) / diag(A^-1 M_null A^-1)`` (inf when the null is 0)."""
+    vr = np.diag(Ainv @ M_res @ Ainv)
+    vn = np.diag(Ainv @ M_null @ Ainv)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(vn > 0, vr / vn, np.inf)
+
+
+def _block_cov(Xs: list[np.ndarray], es: list[np.ndarray], sigs: list[float], kern: np.ndarray, bandwidth: int,
+               eiv: np.ndarray | None) -> tuple[np.ndarray, dict[str, Any]]:
+    """Covariance (p, p) of one block's least-squares estimate and how it was obtained.
+
+    ``Xs[a]`` (rows, p), ``es[a]`` (rows,), ``sigs[a]``: the (weighted) regressors, residuals and white-noise sigma
+    of each independent equation set; ``kern`` the kernel that maps the raw channel to the equations' left side.
+
+    1. *Model part*: the exact sandwich for white measurement noise through the kernel, ``A^-1 (sum sigma^2 Z'Z)
+       A^-1`` with ``Z = K'X`` (the overlap of neighbouring windows exactly accounted for), times the lag-0 ratio
+       ``max(1, observed / predicted residual variance)``, plus the errors-in-variables term ``eiv``.
+    2. *Residual part* (correlated errors, errors in the smoothed regressors, model error): the residuals' own
+       autocovariance up to ``bandwidth`` lags (Bartlett taper) gives the score covariance; its ratio ``R_j`` to
+       what the same estimator gives for the white-noise residuals alone is the variance inflation the data
+       show at the time scales the kernel integrates over. Parameter j gets ``max(model_jj, white_jj R_j)``
+       (the correlations of the model part kept).
+
+    With no noise level at all (exact data, sigma 0) the residual-based covariance is used directly.
+    """
+    p = Xs[0].shape[1]
+    A = sum(X.T @ X for X in Xs)
+    Ainv = _inv_scaled(A)
+    meat_w = np.zeros((p, p))
+    pred = 0.0
+    rss = 0.0
+    for X, e, sg in zip(Xs, es, sigs):
+        Z = np.column_stack([_adjoint(X[:, j], kern) for j in range(p)])
+        meat_w += sg * sg * (Z.T @ Z)
+        pred += sg * sg * float(kern @ kern) * len(e)
+        rss += float(e @ e)
+    _, M_res, M_null = _residual_meats(Xs, es, sigs, kern, bandwidth)
+    info: dict[str, Any] = {"bandwidth_samples": int(bandwidth)}
+    if pred > 0:
+        infl0 = max(1.0, rss / pred)
+        C_w = Ainv @ meat_w @ Ainv
+        C_model = C_w * infl0 + (eiv if eiv is not None else 0.0)
+        R = _ratio(Ainv, M_res, M_null)
+        var = np.maximum(np.diag(C_model), np.diag(C_w) * np.where(np.isfinite(R), R, 0.0))
+        d = np.sqrt(np.where(np.diag(C_model) > 0, var / np.diag(C_model), 1.0))
+        C = C_model * np.outer(d, d)
+        info.update({"residual_over_noise_variance": infl0, "hac_ratio": [float(x) for x in R],
+                     "hac_ratio_max": float(np.max(R)) if np.all(np.isfinite(R)) else math.inf,
+                     "sigma_factor_vs_white": [float(x) for x in np.sqrt(var / np.maximum(np.diag(C_w), 1e-300))],
+                     "source": "kernel-filtered white noise, inflated by the residual autocovariance where larger"})
+    else:
+        C = Ainv @ M_res @ Ainv
+        info.update({"residual_over_noise_variance": math.inf, "hac_ratio": None, "hac_ratio_max": None,
+                     "source": "residual autocovariance only (no measurement-noise level: exact data)"})
+    return 0.5 * (C + C.T), info
+
+
+def _status_message(beta: np.ndarray, theta: np.ndarray, theta_cov: np.ndarray | None, conds: dict[str, float],
+                    unexcited: list[str], trans_src: str | None, rz_failed: bool, md_info: dict[str, Any],
+                    inflation: dict[str, Any], n_rows: dict[str, int], cfg: LSQConfig, layout: str
+                    ) -> tuple[str, str]:
+    """Status and a message that says what happened and what to do (``failed`` / ``not_converged`` /
+    ``converged``)."""
+    axes = {"b_over_m": "translational (thrust)", "db_over_Jx": "roll", "db_over_Jy": "pitch", "k_over_Jz": "yaw"}
+    for g, v in zip(("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz"), beta[:4]):
+        if g in unexcited or (g == "b_over_m" and trans_src is None):
+            continue
+        if not (np.isfinite(v) and v > 0):
+            hint = ("check the thrust curve that turned the motor outputs into commands (meta.thrust_curve) and the "
+                    "frames (z up)" if g == "b_over_m" else
+                    f"check that the rotor layout ({layout}) and the motor order match the vehicle: a '+' / 'X' "
+                    "or motor-numbering mismatch flips or mixes the torques (pass layout= to the reader)")
+            return "failed", (f"{g} came out {v:.4g}, not positive: the {axes[g]} equation does not fit the model "
+                              f"F = b u^2 with these commands; {hint}")
+    if theta_cov is None or not np.all(np.isfinite(theta[:4])):
+        return "failed", ("the linear estimates could not be mapped to the five groups (torque groups not positive "
+                          "and finite): the rotational data do not fit the model; check the layout and motor order")
+    problems = []
+    if trans_src is None:
+        problems.append("no positions or velocities: b_over_m not determined (read a log with LOCAL_POSITION_NED / "
+                        "POS / vehicle_local_position)")
+    if unexcited:
+        problems.append(f"no excitation of {', '.join(unexcited)}: those regressors are zero (no torque about that "
+                        "axis, or no rotation about the other two); fly roll, pitch and yaw manoeuvres (steps, "
+                        "doublets or a multisine) to determine the groups that depend on them")
+    worst = max(conds, key=lambda k: conds[k]) if conds else None
+    if worst is not None and conds[worst] > cfg.max_condition and worst not in unexcited:
+        problems.append(f"normal equations of {worst} ill-conditioned (condition {conds[worst]:.3g} > "
+                        f"{cfg.max_condition:g}): its torque and gyroscopic-coupling regressors are nearly collinear; "
+                        "fly faster rotations about the other two axes")
+    if rz_failed:
+        problems.append("the gyroscopic-coupling estimates give no positive Jz_over_Jx (minimum-distance map did not "
+                        "reach a valid value): Jz_over_Jx is withheld, the other groups stand")
+    if problems:
+        return "not_converged", "; ".join(problems)
+    n_eq = sum(n_rows.values())
+    factors = [max(i.get("sigma_factor_vs_white") or [1.0]) for i in inflation.values() if i]
+    fac = max(factors) if factors else 1.0
+    return "converged", (f"converged: {n_eq} equation windows, condition numbers <= "
+                         f"{max(conds.values()):.3g}; sigma from the kernel-filtered measurement noise"
+                         + (f", inflated up to x{fac:.2g} where the equation errors vary more than the noise explains"
+                            if fac > 1.05 else ""))
+
+
 def fit(
     flight: Flight,
     *,
@@ -368,21 +538,58 @@ def fit(
     if not isinstance(flight, Flight):
         raise ConfigError(f"flight must be a quadflow Flight, got {type(flight).__name__}")
     prior = Prior.build(known, bounds, initial)
-    warnings = check_flight(flight, min_duration=1.0, channels=OUTPUT_NAMES)
-    model = model_for(flight, small_angle=cfg.small_angle)
     where = flight.meta.source_file or flight.meta.mission or "<in-memory flight>"
+    have = set(flight.measurements.columns) | set(flight.available_states())
+    if not all(c in have for c in _ANG):
+        missing = [c for c in _ANG if c not in have]
+        raise IdentificationError(
+            f"flight {where!r} has no attitude {missing} (measured: {sorted(flight.measurements.columns)}, states: "
+            f"{list(flight.available_states())}): least squares needs the Euler angles for the thrust direction and "
+            "the rotational equations; read a log that holds ATTITUDE / ATT / vehicle_attitude")
+    if all(c in have for c in _POS):
+        trans_src = "positions"
+    elif all(c in have for c in _VEL):
+        trans_src = "velocities"
+    else:
+        trans_src = None
+    trans_chans = _POS if trans_src == "positions" else (_VEL if trans_src == "velocities" else ())
+    warnings = check_flight(flight, min_duration=1.0, channels=_ANG + trans_chans)
+    model = model_for(flight, small_angle=cfg.small_angle)
 
     t = flight.t
     dt = flight.dt
     n = flight.n
     U = flight.U
-    Y, sig_meta = flight.observations(OUTPUT_NAMES)
-    Y = Y.copy()
-    Y[:, 5] = np.unwrap(Y[:, 5])
-    sig_data = estimate_noise(Y)
-    sig = np.where(sig_meta > 0, sig_meta, sig_data)
-    sig_pos = float(np.max(sig[:3]))
+    A6, sig_meta_a = flight.observations(_ANG)
+    A6 = A6.copy()
+    A6[:, 2] = np.unwrap(A6[:, 2])
+    if trans_src is not None:
+        T3, sig_meta_t = flight.observations(trans_chans)
+    else:
+        T3, sig_meta_t = np.zeros((n, 3)), np.zeros(3)
+    est_t = noise_estimates(T3) if trans_src is not None else [None] * 3
+    est_a = noise_estimates(A6)
+    sig_meta = np.concatenate([sig_meta_t, sig_meta_a])
+    sig_data = np.array([e.sigma if e is not None else 0.0 for e in est_t + est_a])
+    sig = np.where(sig_meta > 0, sig_meta, np.nan_to_num(sig_data))
+    names_used = list(trans_chans) + list(_ANG)
+    noise_how = {}
+    for j, c in enumerate(names_used):
+        if sig_meta[j] > 0:
+            noise_how[c] = ("given in meta.noise" + (f" ({flight.meta.noise_method[c]})"
+                                                     if c in flight.meta.noise_method else ""))
+        else:
+            noise_how[c] = "estimated here: " + (est_t + est_a)[j].method
+    # positions for the smoothed states: measured, or the integral of the velocities (relative to the start)
+    if trans_src == "velocities":
+        P3 = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (T3[1:] + T3[:-1]) * dt, axis=0)])
+    else:
+        P3 = T3
+    Y = np.column_stack([P3, A6])
     sig_ang = float(np.max(sig[3:]))
+    # the rule h = c (sigma^2 dt)^(1/5) is for positions; a velocity channel of sigma_v over ~1 s acts like
+    # positions of sigma_v * 1 s (noise of int g v' ~ sigma_v sqrt(dt) h^-1/2 against h^-3/2 for y'')
+    sig_pos = float(np.max(sig[:3]))
     win = choose_windows(sig_pos, sig_ang, dt, cfg, flight.duration)
     Jt = _samples(win["h_trans"], dt, 4)
     Jr = _samples(win["h_rot"], dt, 4)
@@ -390,8 +597,9 @@ def fit(
     if min(rows_t, rows_r) < cfg.min_rows:
         raise IdentificationError(
             f"flight {where!r}: {n} samples ({flight.duration:.2f} s) give {min(rows_t, rows_r)} equation windows "
-            f"with kernel half-widths {win['h_trans']:.3f}/{win['h_rot']:.3f} s; at least {cfg.min_rows} are needed "
-            "(a longer flight or smaller LSQConfig kernel widths)")
+            f"with kernel half-widths {win['h_trans']:.3f}/{win['h_rot']:.3f} s; at least {cfg.min_rows} are needed: "
+            "use a longer airborne segment or smaller widths (LSQConfig(kernel_halfwidth_trans_s=..., "
+            "kernel_halfwidth_rot_s=...))")
 
     # ---------------------------------------------------------------- smoothed states and regressors
     S_s = smooth_states(t, Y, win["smooth_window"], cfg.smooth_polyorder, model)
@@ -406,61 +614,81 @@ def fit(
     reg_c_ends = _regressors(model, S_s, np.zeros_like(U))["coupling"]
     reg["coupling"] = 0.5 * (reg_c_ends[:-1] + reg_c_ends[1:])
 
-    # ---------------------------------------------------------------- translational block: b/m
-    c2t, _, wt = _kernel(Jt, dt)
-    Lt, Xt, sig_t = [], [], []
-    for a in range(3):
-        L = np.correlate(Y[:, a], c2t, mode="valid")
-        if a == 2:
-            L = L + model.gravity * wt.sum()
-        Lt.append(L)
-        Xt.append(np.correlate(reg["thrust"][:, a], wt, mode="valid"))
-        sig_t.append(sig[a])
-    wts = np.array([1.0 / s if s > 0 else 1.0 for s in sig_t])
-    Lt_all = np.concatenate([wts[a] * Lt[a] for a in range(3)])
-    Xt_all = np.concatenate([wts[a] * Xt[a] for a in range(3)])[:, None]
+    n_rows: dict[str, int] = {}
+    conds: dict[str, float] = {}
+    bound_active: list[str] = []
+    resid_rms: dict[str, float] = {}
+    inflation: dict[str, Any] = {}
+    beta = np.zeros(7)
+    cov = np.zeros((7, 7))
+    dropped = np.zeros(7, dtype=bool)  # linear parameters whose regressor column was dropped (no excitation)
+    unexcited: list[str] = []
     bnd = prior.bounds
-    lo_bm, hi_bm = bnd.get("b_over_m", (-np.inf, np.inf))
-    beta_bm, act_bm = _solve_block(Lt_all, Xt_all, np.array([lo_bm]), np.array([hi_bm]))
-    A_t = Xt_all.T @ Xt_all
-    meat_t = np.zeros((1, 1))
-    pred_var_t = 0.0
-    for a in range(3):
-        z = _adjoint(wts[a] * Xt[a], c2t)
-        meat_t += (wts[a] * sig_t[a]) ** 2 * float(z @ z)
-        pred_var_t += (wts[a] * sig_t[a]) ** 2 * float(c2t @ c2t) * len(Lt[a])
-    res_t = Lt_all - Xt_all @ beta_bm
-    Ainv_t = np.linalg.inv(A_t)
-    infl_t = max(1.0, float(res_t @ res_t) / pred_var_t) if pred_var_t > 0 else float(res_t @ res_t) / len(res_t)
-    if pred_var_t > 0:
-        cov_t = Ainv_t @ meat_t @ Ainv_t * infl_t
-    else:  # noise unknown and zero: residual-based OLS covariance (overlap ignored; only for exact data)
-        cov_t = Ainv_t * float(res_t @ res_t) / max(len(res_t) - 1, 1) * (2 * Jt + 1)
-    # errors in the regressor: angle noise, smoothed, enters the thrust direction R(alpha) e3 (first order)
-    eiv_t = _eiv_thrust(model, S_t_mid, U[:-1], [wts[a] ** 2 * Xt[a] for a in range(3)], wt, float(beta_bm[0]),
-                        sig[3:6], _sg_len(win["smooth_window_trans"], dt, cfg.smooth_polyorder, n),
-                        cfg.smooth_polyorder) / float(A_t[0, 0]) ** 2
-    cov_t = cov_t + eiv_t
-    cond_t = 1.0
+    eiv_t = 0.0
+    drag = None
+    sgt = _sg_len(win["smooth_window_trans"], dt, cfg.smooth_polyorder, n)
+    # ---------------------------------------------------------------- translational block: b/m (+ drag)
+    c2t, c1t, wt = _kernel(Jt, dt)
+    if trans_src is None:
+        beta[0], cov[0, 0], dropped[0] = 1.0, _NO_INFO**2, True
+        warnings.append("the flight has neither positions nor velocities: b_over_m is not determined (the torque "
+                        "groups come from the attitude alone)")
+    else:
+        if trans_src == "positions":
+            kern_t = c2t  # sum c2 y = int g y''
+        else:  # -sum c1 vbar = int g v', vbar the interval means: one kernel on the samples
+            kern_t = -0.5 * (np.concatenate([c1t, [0.0]]) + np.concatenate([[0.0], c1t]))
+        wts = np.array([1.0 / s if s > 0 else 1.0 for s in sig[:3]])
+        vel_mid = 0.5 * (S_s[:-1, 3:6] + S_s[1:, 3:6])
+        Xw, Lw, sw = [], [], []
+        for a in range(3):
+            L = np.correlate(T3[:, a], kern_t, mode="valid")
+            if a == 2:
+                L = L + model.gravity * wt.sum()
+            cols = [np.correlate(reg["thrust"][:, a], wt, mode="valid")]
+            if cfg.drag:
+                cols.append(-np.correlate(vel_mid[:, a], wt, mode="valid"))  # linear drag: v' = ... - c v
+            Xw.append(wts[a] * np.column_stack(cols))
+            Lw.append(wts[a] * L)
+            sw.append(float(wts[a] * sig[a]))
+        p_t = Xw[0].shape[1]
+        lo_bm, hi_bm = bnd.get("b_over_m", (-np.inf, np.inf))
+        lo = np.array([lo_bm] + [-np.inf] * (p_t - 1))
+        hi = np.array([hi_bm] + [np.inf] * (p_t - 1))
+        XA, LA = np.concatenate(Xw), np.concatenate(Lw)
+        beta_t, act_bm = _solve_block(LA, XA, lo, hi)
+        if act_bm:
+            bound_active.append("b_over_m")
+        es = [Lw[a] - Xw[a] @ beta_t for a in range(3)]
+        Ai_t = _inv_scaled(XA.T @ XA)
+        # errors in the thrust regressor: angle noise, smoothed, enters R(alpha) e3 (first order), seen through
+        # the influence of each equation on b/m (row 0 of A^-1 X')
+        infl_rows = [wts[a] * (Xw[a] @ Ai_t[:, 0]) for a in range(3)]
+        eiv_t = _eiv_thrust(model, S_t_mid, U[:-1], infl_rows, wt, float(beta_t[0]), sig[3:6], sgt,
+                            cfg.smooth_polyorder)
+        eiv = np.zeros((p_t, p_t))
+        eiv[0, 0] = eiv_t
+        bw_t = cfg.hac_factor * (2 * Jt + sgt)
+        cov_t, info_t = _block_cov(Xw, es, sw, kern_t, bw_t, eiv)
+        beta[0], cov[0, 0] = beta_t[0], cov_t[0, 0]
+        n_rows["b_over_m"] = int(XA.shape[0])
+        conds["b_over_m"] = _cond_scaled(XA.T @ XA) if p_t > 1 else 1.0
+        resid_rms["trans"] = float(np.sqrt(np.mean(np.concatenate(es) ** 2)))
+        inflation["trans"] = info_t
+        if cfg.drag:
+            drag = {"value": float(beta_t[1]), "std": float(math.sqrt(max(cov_t[1, 1], 0.0))),
+                    "unit": "1/s", "what": "linear drag per unit mass c/m in v' = (b/m) u^2 R e3 - g e3 - (c/m) v "
+                                           "(nuisance: not part of the model; estimated so b/m is not biased by it)"}
 
     # ---------------------------------------------------------------- rotational blocks: (G_i, c_i)
     c2r, c1r, wr = _kernel(Jr, dt)
-    ang = Y[:, 3:6]
+    ang = A6
     # w = alpha' + delta, delta = (M^-1 - I) alpha' from the smoothed series (zero for a small-angle model)
     win_n = _sg_len(win["smooth_window"], dt, cfg.smooth_polyorder, n)
     angd_s = savgol_filter(ang, win_n, cfg.smooth_polyorder, deriv=1, delta=dt, axis=0, mode="interp")
     delta = S_s[:, 9:12] - angd_s if not model.small_angle else np.zeros_like(angd_s)
     delta_mid = 0.5 * (delta[:-1] + delta[1:])
-    n_rows = {"b_over_m": int(Lt_all.shape[0])}
     gnames = ("db_over_Jx", "db_over_Jy", "k_over_Jz")
-    beta = np.zeros(7)
-    cov = np.zeros((7, 7))
-    beta[0] = beta_bm[0]
-    cov[0, 0] = cov_t[0, 0]
-    conds = {"b_over_m": cond_t}
-    bound_active = ["b_over_m"] if act_bm else []
-    resid_rms = {"trans": float(np.sqrt(np.mean(res_t**2)))}
-    inflation = {"trans": infl_t}
     Ls, Xs = [], []
     for i in range(3):
         Ls.append(np.correlate(ang[:, i], c2r, mode="valid") - np.correlate(delta_mid[:, i], c1r, mode="valid"))
@@ -469,8 +697,7 @@ def fit(
     # a regressor column with (numerically) no energy carries no information: it is dropped and its parameter
     # reported with an uninformative variance (make_result then withholds it as "not determined")
     col_scale = np.max([np.linalg.norm(X, axis=0) for X in Xs], axis=0)
-    unexcited: list[str] = []
-    dropped = np.zeros(7, dtype=bool)  # linear parameters whose regressor column was dropped (no excitation)
+    bw_r = cfg.hac_factor * (2 * Jr + win_n)
     for i in range(3):
         L, X = Ls[i], Xs[i]
         keep = np.linalg.norm(X, axis=0) > 1e-8 * np.maximum(col_scale, 1e-300)
@@ -484,25 +711,15 @@ def fit(
         lo, hi = bnd.get(gnames[i], (-np.inf, np.inf))
         b_i = np.array([1.0, 0.0])  # placeholders for dropped columns (uninformative variance below)
         C = np.diag([_NO_INFO**2, _NO_INFO**2])
-        cond, infl, res = math.inf, 1.0, L
+        cond, info, res = math.inf, {}, L
         if keep.any():
             Xk = X[:, keep]
             bk, act = _solve_block(L, Xk, np.array([lo, -np.inf])[keep], np.array([hi, np.inf])[keep])
             if act:
                 bound_active.append(gnames[i])
-            A = Xk.T @ Xk
-            cond = _cond_scaled(A) if keep.all() else 1.0
-            Ainv = _inv_scaled(A)
+            cond = _cond_scaled(Xk.T @ Xk) if keep.all() else 1.0
             res = L - Xk @ bk
-            s_i = float(sig[3 + i])
-            if s_i > 0:
-                Z = np.column_stack([_adjoint(Xk[:, j], c2r) for j in range(Xk.shape[1])])
-                meat = s_i**2 * (Z.T @ Z)
-                pred = s_i**2 * float(c2r @ c2r) * len(L)
-                infl = max(1.0, float(res @ res) / pred)
-                Ck = Ainv @ meat @ Ainv * infl
-            else:
-                Ck = Ainv * float(res @ res) / max(len(res) - 2, 1) * (2 * Jr + 1)
+            Ck, info = _block_cov([Xk], [res], [float(sig[3 + i])], c2r, bw_r, None)
             b_i[keep] = bk
             C[np.ix_(keep, keep)] = Ck
         idx = tuple(idx_all.tolist())
@@ -510,41 +727,51 @@ def fit(
         cov[np.ix_(idx, idx)] = C
         conds[gnames[i]] = cond
         resid_rms[f"rot{i + 1}"] = float(np.sqrt(np.mean(res**2)))
-        inflation[f"rot{i + 1}"] = infl
+        inflation[f"rot{i + 1}"] = info
         n_rows[gnames[i]] = int(len(L))
 
     # ---------------------------------------------------------------- map to the five groups
     rz0 = theta_from_prior(prior, np.array([np.nan] * 5))[4]
     theta, theta_cov, md_info = _to_groups(beta, cov, rz0, bnd.get("Jz_over_Jx"))
+    rz_failed = False
+    if theta_cov is not None and np.all(np.isfinite(theta[:4])) and not (np.isfinite(theta[4]) and theta[4] > 0):
+        rz_failed = True  # the coupling gave no usable Jz/Jx: withheld, the other groups stand
+        theta = theta.copy()
+        theta[4] = 1.0
+        theta_cov = theta_cov.copy()
+        theta_cov[4, :] = 0.0
+        theta_cov[:, 4] = 0.0
+        theta_cov[4, 4] = _NO_INFO**2
 
     # ---------------------------------------------------------------- status and warnings
-    status, message = "converged", "normal equations well conditioned"
-    worst = max(conds, key=lambda k: conds[k])
-    if unexcited:
-        status = "not_converged"
-        message = (f"no excitation of {', '.join(unexcited)}: those regressors are zero (e.g. no torque or no "
-                   "rotation about the other axes); the groups that depend on them are not determined")
-    elif not np.all(np.isfinite(beta)) or conds[worst] > cfg.max_condition:
-        status = "not_converged"
-        message = (f"normal equations ill-conditioned (condition {conds[worst]:.3g} for {worst} > "
-                   f"{cfg.max_condition:g}): the commands do not excite that axis independently of the coupling")
+    status, message = _status_message(beta, theta, theta_cov, conds, unexcited, trans_src, rz_failed, md_info,
+                                      inflation, n_rows, cfg, flight.meta.layout.name)
     for g, c in conds.items():
         if cfg.warn_condition < c <= cfg.max_condition:
             warnings.append(f"weak excitation of {g}: condition number {c:.3g} of its normal equations (torque and "
-                            "gyroscopic-coupling regressors nearly collinear)")
+                            "gyroscopic-coupling regressors nearly collinear): fly faster rotations about the other "
+                            "axes, or expect a large sigma")
     for g in bound_active:
         warnings.append(f"{g} estimate is at its bound")
     if md_info["rz_at_bound"]:
         warnings.append("Jz_over_Jx estimate is at its bound")
-    for g, bm_i in zip(("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz"), beta[:4]):
-        if bm_i <= 0 and g not in unexcited:
-            status, message = "failed", f"{g} estimate {bm_i:.4g} is not positive: the data do not fit the model"
+    if drag is not None and abs(drag["value"]) > 3.0 * drag["std"] and abs(drag["value"]) > cfg.drag_warn_per_s:
+        warnings.append(f"the translational equations show linear drag c/m = {drag['value']:.3g} ± "
+                        f"{drag['std']:.2g} 1/s, which the model lacks: least squares estimated it as a nuisance so "
+                        "that b_over_m is not biased by it; identifiers using the drag-free model (EKF, PINN) may be")
+    for name, info in inflation.items():
+        r = info.get("hac_ratio_max") if info else None
+        if r is not None and math.isfinite(r) and r > cfg.misfit_warn_ratio:
+            what = "translational" if name == "trans" else f"rotational ({gnames[int(name[-1]) - 1]})"
+            warnings.append(f"{what} equation errors vary {r:.3g} x more (in variance, at the kernel's time scales) "
+                            "than the measurement noise explains (correlated noise, model error such as motor lag, "
+                            "or errors in the smoothed regressors): sigma inflated accordingly")
 
     # ---------------------------------------------------------------- free run from the first smoothed state
     s0 = S_s[0].copy()
     if not cfg.free_run:
         Sf = S_s
-    elif np.all(np.isfinite(theta)) and np.all(theta > 0) and not unexcited:
+    elif np.all(np.isfinite(theta)) and np.all(theta > 0) and not unexcited and not dropped[0] and not rz_failed:
         Sf = model.simulate(s0, U[:-1], dt, theta)
     else:
         Sf = np.full((n, 12), np.nan)
@@ -556,20 +783,22 @@ def fit(
     diagnostics: dict[str, Any] = {
         "windows_s": win,
         "kernel_samples": {"trans": 2 * Jt + 1, "rot": 2 * Jr + 1},
-        "noise_meta": dict(zip(OUTPUT_NAMES, sig_meta.tolist())),
-        "noise_estimated": dict(zip(OUTPUT_NAMES, sig_data.tolist())),
-        "noise_used": dict(zip(OUTPUT_NAMES, sig.tolist())),
+        "translational_data": trans_src or "none",
+        "noise_meta": dict(zip(names_used, sig_meta.tolist())),
+        "noise_estimated": dict(zip(names_used, sig_data.tolist())),
+        "noise_used": dict(zip(names_used, sig.tolist())),
+        "noise_method": noise_how,
         "linear_names": list(LINEAR_NAMES),
         "linear_estimate": np.where(dropped, np.nan, beta).tolist(),  # NaN: not determined (dropped column)
         "linear_cov": cov.tolist(),
         "eiv_var_b_over_m": float(eiv_t),
+        "drag": drag,
         "condition": conds,
         "n_equations": n_rows,
         "unexcited": unexcited,
         "residual_rms": resid_rms,
         "covariance_inflation": inflation,
-        "covariance_method": "exact sandwich for kernel-filtered white noise x max(1, residual/predicted variance)"
-                             " + first-order errors-in-variables term for b_over_m",
+        "covariance_method": COVARIANCE_METHOD,
         "min_distance": md_info,
         "smoothed_states": S_s,
         "states_kind": "free_run" if cfg.free_run else "smoothed",

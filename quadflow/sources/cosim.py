@@ -2,9 +2,13 @@
 
 Plant protocol (shared with :class:`quadflow.sources.fmu.FmuPlant`)::
 
-    plant.reset(s0, params, layout) -> None      # s0: 12 floats (model convention), params: QuadParams
+    plant.reset(s0, params, layout) -> None | list[float]   # s0: 12 floats (model convention), params: QuadParams;
+                                                 # may return the state it actually starts in
     plant.step(u, dt) -> list[float]             # hold the 4 commands u over dt [s]; the 12 states after
     plant.close() -> None                        # also usable as a context manager
+
+A plant with a ``true_params`` attribute (:class:`quadflow.sources.fmu.FmuPlant`) knows its own parameters: it
+gets ``params`` / ``layout`` None unless the caller sets them, and tells the truth after ``reset``.
 
 Master loop at the fixed step ``dt`` (default 0.01 s = 100 Hz): at ``t_k = k dt`` read the state ``s_k``, the
 controller computes ``u_k`` (held over ``[t_k, t_k + dt)``, zero-order hold), ``plant.step(u_k, dt)`` returns
@@ -24,13 +28,23 @@ from typing import Any
 
 import numpy as np
 
-from ..control import DEFAULT_EXCITATION_NOTE, Controller, ControllerConfig, Excitation, Mission, get_mission
-from ..errors import ConfigError, QuadflowError
+from ..control import (
+    DEFAULT_EXCITATION_NOTE,
+    Controller,
+    ControllerConfig,
+    Excitation,
+    Mission,
+    Reference,
+    SetpointController,
+    get_mission,
+)
+from ..errors import ConfigError, FMUError, MappingError, QuadflowError
 from ..flight import Flight, FlightMeta
-from ..model import STATE_NAMES, QuadModel
-from ..params import PLUS_PAPER, TABLE1, QuadParams, RotorLayout
+from ..model import GRAVITY, INPUT_NAMES, STATE_NAMES, QuadModel
+from ..params import PARAM_NAMES, PLUS_PAPER, TABLE1, QuadParams, RotorLayout
 
-__all__ = ["DEFAULT_NOISE", "PythonPlant", "fly", "simulate_to_file"]
+__all__ = ["DEFAULT_NOISE", "NO_ROTOR_LAYOUT", "START_TOLERANCE", "PythonPlant", "fly", "fly_fmu", "setpoint_response",
+           "simulate_to_file"]
 
 DEFAULT_NOISE: dict[str, float] = {"x": 0.05, "y": 0.05, "z": 0.05, "phi": 0.01, "theta": 0.01, "psi": 0.01}
 """Measurement noise standard deviations of the identifier scenario: 0.05 m on positions, 0.01 rad on angles."""
@@ -139,12 +153,161 @@ def _rng(seed: int | np.random.Generator) -> np.random.Generator:
     raise ConfigError(f"seed must be a non-negative integer or a numpy.random.Generator, got {seed!r}")
 
 
+START_TOLERANCE: dict[str, float] = {"v": 0.05, "angle": 0.05, "rate": 0.05}
+"""How far the FMU's own start may differ from the mission's start in velocity [m/s], roll/pitch [rad] and body
+rates [rad/s] for :func:`fly` to still fly the mission from there (position and yaw are absorbed by offsetting
+the mission)."""
+
+TRIM_SECONDS = 0.1
+"""Length of the full-thrust trial with which :func:`fly` finds the hover thrust of a set-point FMU."""
+
+NO_ROTOR_LAYOUT = RotorLayout(
+    name="none (set-point inputs)", xy=PLUS_PAPER.xy, yaw_sign=PLUS_PAPER.yaw_sign,
+    description="the FMU takes thrust and attitude set-points and closes its own attitude loop: its rotors are not "
+    "visible to quadflow (placeholder geometry, not used)")
+"""The layout a Flight of a set-point FMU carries (it has no rotor-level commands)."""
+
+_ROTOR_GROUPS_TEXT = "b/m, d*b/Jx, d*b/Jy, k/Jz and Jz/Jx (and so m, d, Jx, Jy, Jz, b, k)"
+
+
+def _plant_name(plant: Any) -> str:
+    p = getattr(plant, "fmu_path", None)
+    return Path(p).name if p else type(plant).__name__
+
+
+def _reconcile_start(plant: Any, want: Sequence[float], got: Sequence[float]) -> dict[str, float]:
+    """The mission offset that makes a plant's own start state the mission's start, or ConfigError with the
+    numbers when the two cannot be reconciled (a different velocity, tilt or rotation)."""
+    d = [g - w for g, w in zip(got, want)]
+    tol = START_TOLERANCE
+    limits = [None, None, None] + [tol["v"]] * 3 + [tol["angle"]] * 2 + [None] + [tol["rate"]] * 3
+    bad = [(STATE_NAMES[i], got[i], want[i]) for i, lim in enumerate(limits)
+           if lim is not None and not abs(d[i]) <= lim]
+    if bad:
+        units = {"vx": "m/s", "vy": "m/s", "vz": "m/s", "phi": "rad", "theta": "rad", "w1": "rad/s", "w2": "rad/s",
+                 "w3": "rad/s"}
+        raise ConfigError(
+            f"{_plant_name(plant)} starts in a state the mission cannot be moved to: "
+            + ", ".join(f"{n} = {g:.6g} {units[n]} (mission start {w:.6g})" for n, g, w in bad)
+            + f"; a different position and yaw are absorbed by offsetting the mission, a velocity, tilt or rotation "
+            f"beyond {tol['v']:g} m/s / {tol['angle']:g} rad / {tol['rate']:g} rad/s is not (map the FMU's initial "
+            "state in the mapping's initial_state, or pass s0= with the FMU's start)")
+    off = {"x": d[0], "y": d[1], "z": d[2], "psi": d[8]}
+    return {k: float(v) for k, v in off.items() if abs(v) > 1e-12}
+
+
+def _trim_hover(plant: Any, s_start: Sequence[float], dt: float, keys: Sequence[str], bounds: Sequence[Any],
+                curve: str) -> tuple[float, str]:
+    """The hover thrust command of a set-point plant from a full-thrust trial of :data:`TRIM_SECONDS` from its
+    start state (attitude held level, no yaw rate): a_z + g = c * command (linear) or c * command^2."""
+    hi = bounds[0][1]
+    full = hi if math.isfinite(hi) else 1.0
+    n = max(1, int(round(TRIM_SECONDS / dt)))
+    yaw = s_start[8] if keys[3] == "psi" else 0.0
+    s = list(s_start)
+    for _ in range(n):
+        s = plant.step((full, 0.0, 0.0, yaw), dt)
+    a = (s[5] - s_start[5]) / (n * dt)
+    lift = a + GRAVITY
+    if not (math.isfinite(lift) and lift > GRAVITY):
+        raise ConfigError(f"{_plant_name(plant)}: a full-thrust trial (command {full:g} for {n * dt:g} s) gave a "
+                          f"vertical acceleration of {a:.4g} m/s^2: the vehicle cannot lift off, so no hover thrust "
+                          "can be trimmed (give \"hover_thrust\" in the mapping's inputs, or check the thrust "
+                          "input's scale)")
+    hover = full * GRAVITY / lift if curve == "linear" else full * math.sqrt(GRAVITY / lift)
+    note = (f"hover thrust command {hover:.4g} found by trimming: a full-thrust trial (command {full:g} for "
+            f"{n * dt:g} s from the start state) accelerated the vehicle upward at {a:.4g} m/s^2, thrust taken "
+            f"{curve} in the command; the z integrator absorbs what the trial misses")
+    return hover, note
+
+
+def _first_order_fit(y: np.ndarray, u: np.ndarray, dt: float, integrate: bool = False) -> tuple[float, float, float]:
+    """Output-error fit of a first-order response ``x' = (K u - x) / tau`` (``y = x``, or ``y = integral of x``
+    when ``integrate``) to measurements ``y``: returns (tau [s], K, RMS residual)."""
+    from scipy.optimize import minimize
+
+    def sim(p: np.ndarray) -> np.ndarray:
+        tau, gain = math.exp(p[0]), p[1]
+        a = math.exp(-dt / tau)
+        from scipy.signal import lfilter
+
+        if integrate:
+            x = lfilter([0.0, 1.0 - a], [1.0, -a], gain * u)
+            return y[0] + np.concatenate([[0.0], np.cumsum(x[:-1]) * dt])
+        x = lfilter([0.0, 1.0 - a], [1.0, -a], gain * u, zi=[a * y[0]])[0]
+        x[0] = y[0]
+        return x
+
+    def cost(p: np.ndarray) -> float:
+        r = y - sim(p)
+        return float(np.dot(r, r))
+
+    best = min((minimize(cost, np.array([math.log(t0), 1.0]), method="Nelder-Mead",
+                         options={"xatol": 1e-6, "fatol": 1e-12, "maxiter": 800}) for t0 in (0.05, 0.3)),
+               key=lambda r: r.fun)
+    return math.exp(best.x[0]), float(best.x[1]), math.sqrt(best.fun / len(y))
+
+
+def setpoint_response(flight_t: np.ndarray, U: np.ndarray, meas: Mapping[str, np.ndarray], keys: Sequence[str],
+                      curve: str, thrust_unit: str) -> dict[str, Any]:
+    """What the measurements of a set-point flight determine, estimated from them alone (never from the truth):
+    first-order time constants (and gains) from each attitude set-point to the measured angle, the yaw response,
+    and the hover thrust command from the measured heave (a regression of the vertical acceleration, smoothed from
+    the measured height, on the thrust command along the measured tilt). Channels that were not measured are
+    left out."""
+    from scipy.signal import savgol_filter
+
+    dt = float(flight_t[1] - flight_t[0])
+    out: dict[str, Any] = {"method": "output-error fits on the measured channels (first-order responses); hover "
+                                     "from the measured heave"}
+    for j, ch in ((1, "phi"), (2, "theta")):
+        if ch in meas:
+            tau, gain, rms = _first_order_fit(np.asarray(meas[ch]), U[:, j], dt)
+            out[ch] = {"tau_s": tau, "gain": gain, "rms_residual_rad": rms}
+    if "psi" in meas:
+        tau, gain, rms = _first_order_fit(np.asarray(meas["psi"]), U[:, 3], dt, integrate=keys[3] == "yaw_rate")
+        out["psi"] = {"tau_s": tau, "gain": gain, "rms_residual_rad": rms,
+                      "input": "yaw-rate set-point" if keys[3] == "yaw_rate" else "yaw set-point"}
+    if "z" in meas and thrust_unit != "N":
+        win = int(round(0.5 / dt)) | 1
+        if len(flight_t) > 3 * win:
+            az = savgol_filter(np.asarray(meas["z"]), win, 3, deriv=2, delta=dt)
+            tilt = np.ones_like(az)
+            if "phi" in meas and "theta" in meas:
+                tilt = np.cos(meas["phi"]) * np.cos(meas["theta"])
+            x = U[:, 0] if curve == "linear" else U[:, 0] ** 2
+            x = x * tilt
+            sl = slice(win, len(az) - win)
+            c = float(np.dot(x[sl], az[sl] + GRAVITY) / np.dot(x[sl], x[sl]))
+            if c > 0:
+                hover = GRAVITY / c if curve == "linear" else math.sqrt(GRAVITY / c)
+                out["hover_thrust"] = {"value": hover, "thrust_curve": curve,
+                                       "note": "flight mean, battery and drag included"}
+    return out
+
+
+def _setpoint_text(resp: Mapping[str, Any], keys: Sequence[str]) -> str:
+    can = []
+    if "hover_thrust" in resp:
+        can.append(f"the hover thrust command ({resp['hover_thrust']['value']:.4g}, {resp['hover_thrust']['note']})")
+    ang = [f"{ch} {resp[ch]['tau_s']:.3g} s (gain {resp[ch]['gain']:.3g})" for ch in ("phi", "theta") if ch in resp]
+    if ang:
+        can.append("first-order attitude responses from the set-points, time constants " + ", ".join(ang))
+    if "psi" in resp:
+        p = resp["psi"]
+        can.append(f"the yaw response to the {p['input']} (time constant {p['tau_s']:.3g} s, gain {p['gain']:.3g})")
+    what = "; ".join(can) if can else "the response of the FMU's own attitude loop to its set-points"
+    return (f"set-point inputs ({', '.join(keys)}) pass through the FMU's own attitude loop, so the rotor-level "
+            f"groups {_ROTOR_GROUPS_TEXT} cannot be determined from them; what these data determine, estimated "
+            f"from the measurements: {what}")
+
+
 def fly(
     mission: str | os.PathLike[str] | Mission = "paper",
     *,
     plant: Any = None,
-    params: QuadParams = TABLE1,
-    layout: RotorLayout = PLUS_PAPER,
+    params: QuadParams | Mapping[str, float] | None = None,
+    layout: RotorLayout | None = None,
     dt: float = 0.01,
     duration: float | None = None,
     noise: Mapping[str, float] | None = None,
@@ -163,10 +326,14 @@ def fly(
         Object following the plant protocol (module docstring); None: a fresh :class:`PythonPlant`, closed at
         the end. A plant passed in is reset here and left open (its owner closes it).
     params
-        True parameters of the flown vehicle (also the controller's nominal guess unless
-        ``controller_params.nominal`` is set). Recorded in ``meta.true_params``.
+        The flown vehicle's parameters. For the Python model: a :class:`QuadParams` (default Table 1) or a
+        mapping of some of them replacing Table 1's. For an FMU plant (:class:`~quadflow.sources.fmu.FmuPlant`)
+        None (default) keeps the FMU's own values; a QuadParams or a mapping sets those (each must be mapped).
+        The truth recorded in ``meta.true_params`` is what the plant then uses (None when the FMU does not expose
+        all of m, d, Jx, Jy, Jz, b, k); it is also the controller's nominal guess unless
+        ``controller_params.nominal`` is set.
     layout
-        Rotor layout the commands u1..u4 refer to.
+        Rotor layout the commands u1..u4 refer to; None: the FMU's own (Python model: the paper's '+').
     dt
         Fixed master step [s] (> 0); the Flight's sample interval.
     duration
@@ -183,6 +350,14 @@ def fly(
     s0
         Initial state (12,); None: at rest on the mission's start point.
 
+    A plant that places itself (an FMU whose mapping has no initial_state, or one that ignores it) starts where it
+    is: the mission is offset by the difference in position and yaw (``meta.extra["mission_offset"]``); a start
+    that differs in velocity, tilt or rotation beyond :data:`START_TOLERANCE` is refused with the numbers. For a
+    set-point FMU (mapping inputs ``thrust_attitude``) only the position and yaw loops run
+    (:class:`~quadflow.control.SetpointController`), the hover thrust comes from the mapping or a trim trial, and
+    the Flight records the set-points with ``meta.input_kind = "setpoint"`` and, in ``meta.extra``, what its
+    measurements can and cannot determine.
+
     Returns
     -------
     Flight
@@ -194,8 +369,11 @@ def fly(
     Raises
     ------
     ConfigError
-        Bad argument (named). QuadflowError when the plant diverges (non-finite state).
+        Bad argument (named), an unknown nominal or layout, an irreconcilable start. QuadflowError when the plant
+        diverges (non-finite state).
     """
+    from .fmu import SETPOINT_INPUT_KINDS
+
     if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating)) or not (math.isfinite(dt) and dt > 0):
         raise ConfigError(f"dt must be a finite number > 0 [s], got {dt!r}")
     dt = float(dt)
@@ -208,10 +386,15 @@ def fly(
     n = int(round(float(duration) / dt))
     if n < 2:
         raise ConfigError(f"duration {duration!r} s with dt {dt!r} s gives {n} sample(s); need at least 2")
-    if not isinstance(params, QuadParams):
-        raise ConfigError(f"params must be a QuadParams, got {type(params).__name__}")
-    if not isinstance(layout, RotorLayout):
-        raise ConfigError(f"layout must be a RotorLayout, got {type(layout).__name__}")
+    if params is not None and not isinstance(params, (QuadParams, Mapping)):
+        raise ConfigError(f"params must be a QuadParams, a mapping of some of them, or None, got "
+                          f"{type(params).__name__}")
+    if isinstance(params, Mapping):
+        bad = [k for k in params if k not in PARAM_NAMES]
+        if bad:
+            raise ConfigError(f"params names unknown parameter(s) {bad}; valid: {list(PARAM_NAMES)}")
+    if layout is not None and not isinstance(layout, RotorLayout):
+        raise ConfigError(f"layout must be a RotorLayout or None, got {type(layout).__name__}")
     sig = _check_noise(noise)
     rng = _rng(seed)
     if controller_params is None:
@@ -233,10 +416,6 @@ def fly(
             raise ConfigError(f"s0 must be 12 finite numbers {list(STATE_NAMES)}, got shape {arr.shape}")
         s_init = arr.tolist()
 
-    ctrl = Controller(params, layout, cfg, dt)
-    ref_rows = m.reference(n, dt).rows()
-    exc_rows = excitation.signal(n, dt).tolist() if excitation is not None else None
-
     own = plant is None
     if own:
         plant = PythonPlant()
@@ -244,26 +423,108 @@ def fly(
         if not callable(getattr(plant, attr, None)):
             raise ConfigError(f"plant {type(plant).__name__} lacks method {attr}(); see the plant protocol in "
                               "quadflow.sources.cosim")
+    # an FMU plant knows its own parameters (true_params after reset); other plants are told them
+    own_values = hasattr(plant, "true_params")
+    input_kind = str(getattr(plant, "input_kind", "rotor_command"))
+    setpoint = input_kind in SETPOINT_INPUT_KINDS
+    if setpoint and excitation is not None:
+        raise ConfigError(f"excitation is added to rotor commands; {_plant_name(plant)} takes set-points "
+                          f"({input_kind}): fly it without excitation")
+    if own_values:
+        reset_args: tuple[Any, Any] = (params, layout)
+    else:
+        reset_args = (TABLE1 if params is None else params if isinstance(params, QuadParams)
+                      else TABLE1.replace(**params), layout if layout is not None else PLUS_PAPER)
+    exc_rows = excitation.signal(n, dt).tolist() if excitation is not None else None
     states: list[Any] = [None] * n
     inputs: list[Any] = [None] * n
     n_sat = 0
+    notes: list[str] = []
+    extra_more: dict[str, Any] = {}
+    if hasattr(plant, "stop_time"):
+        plant.stop_time = n * dt + TRIM_SECONDS + 1.0  # what fmi2SetupExperiment is told
     try:
-        plant.reset(s_init, params, layout)
-        s = list(s_init)
+        got = plant.reset(s_init, *reset_args)
+        s_start = list(s_init) if got is None else [float(v) for v in got]
+        if own_values:
+            truth = plant.true_params
+            flown_layout = layout if layout is not None else plant.layout
+        else:
+            truth, flown_layout = reset_args
+        offset = _reconcile_start(plant, s_init, s_start)
+        if setpoint:
+            mp = plant.mapping
+            curve = str(mp.input_options.get("thrust_curve", "linear"))
+            bounds = plant.input_bounds
+            keys = plant.input_keys
+            hover = mp.input_options.get("hover_thrust")
+            trim_note = ""
+            if hover is None and plant.thrust_unit == "N":
+                if truth is None and "m" not in plant.param_values:
+                    raise ConfigError(f"{_plant_name(plant)}: its thrust input is in newtons, so the controller "
+                                      "needs the mass: map m in the mapping's parameters (or give hover_thrust)")
+                hover = plant.param_values["m"] * GRAVITY
+                trim_note = f"hover thrust m g = {hover:.4g} N from the FMU's mass"
+            elif hover is None:
+                hover, trim_note = _trim_hover(plant, s_start, dt, keys, bounds, curve)
+                got = plant.reset(s_init, *reset_args)
+                s_start = list(s_init) if got is None else [float(v) for v in got]
+            else:
+                trim_note = f"hover thrust command {float(hover):.4g} from the mapping"
+            notes.append(trim_note)
+            ctrl: Any = SetpointController(cfg, dt, hover_thrust=float(hover), thrust_curve=curve,
+                                           yaw_mode="rate" if keys[3] == "yaw_rate" else "angle", bounds=bounds)
+        else:
+            if flown_layout is None:
+                raise ConfigError(f"{_plant_name(plant)}: the rotor layout the commands refer to is unknown: map "
+                                  "xhat1..4, yhat1..4, yaw_sign1..4 or give \"layout\": a preset in the mapping, or "
+                                  "pass layout= (--layout)")
+            nominal = cfg.nominal if cfg.nominal is not None else truth
+            if nominal is None:
+                known = dict(getattr(plant, "param_values", {}))
+                missing = [p for p in PARAM_NAMES if p not in known]
+                raise ConfigError(
+                    f"{_plant_name(plant)}: the controller needs a nominal guess of the vehicle, and {missing} are "
+                    "not known (the mapping names neither an FMU parameter nor a value for them): add them to the "
+                    "mapping's \"parameters\" (an FMU parameter or a number), or pass controller_params="
+                    "{'nominal': QuadParams(...)}")
+            if cfg.nominal is None and own_values:
+                notes.append("controller nominal: the FMU's own parameter values after initialisation")
+            ctrl = Controller(nominal, flown_layout, cfg, dt)
+        ref = m.reference(n, dt)
+        if offset:
+            ref = Reference(t=ref.t, pos=ref.pos + np.array([offset.get("x", 0.0), offset.get("y", 0.0),
+                                                             offset.get("z", 0.0)]),
+                            vel=ref.vel, acc=ref.acc, psi=ref.psi + offset.get("psi", 0.0), dpsi=ref.dpsi,
+                            ddpsi=ref.ddpsi)
+            notes.append(f"{_plant_name(plant)} starts where it places itself; the mission is offset by "
+                         + ", ".join(f"{k} {v:+.6g} {'rad' if k == 'psi' else 'm'}" for k, v in offset.items()))
+        ref_rows = ref.rows()
+        s = s_start
         command = ctrl.command
         step = plant.step
         isfinite = math.isfinite
+        if setpoint:
+            lo_hi = [(lo, hi) for lo, hi in plant.input_bounds]
         for k in range(n):
             states[k] = s
             u = command(s, ref_rows[k])
-            if exc_rows is not None:
+            if exc_rows is not None and not setpoint:
                 e = exc_rows[k]
                 u = tuple(min(1.0, max(0.0, ui + ei)) for ui, ei in zip(u, e))
-            if u[0] <= 0.0 or u[0] >= 1.0 or u[1] <= 0.0 or u[1] >= 1.0 or u[2] <= 0.0 or u[2] >= 1.0 \
+            if setpoint:
+                if any(v <= lo or v >= hi for v, (lo, hi) in zip(u, lo_hi)):
+                    n_sat += 1
+            elif u[0] <= 0.0 or u[0] >= 1.0 or u[1] <= 0.0 or u[1] >= 1.0 or u[2] <= 0.0 or u[2] >= 1.0 \
                     or u[3] <= 0.0 or u[3] >= 1.0:
                 n_sat += 1
             inputs[k] = u
-            s = step(u, dt)
+            try:
+                s = step(u, dt)
+            except QuadflowError as e:
+                cls = type(e) if type(e) in (FMUError, ConfigError, MappingError) else QuadflowError
+                raise cls(f"co-simulation of mission {m.name!r} failed at t={k * dt:.4f} s of "
+                              f"{n * dt:g} s: {e}") from None
             if not isfinite(sum(s)):  # any of the 12 states NaN or infinite
                 raise QuadflowError(f"co-simulation of mission {m.name!r} diverged at t={(k + 1) * dt:.4f} s: "
                                     f"non-finite state {list(s)}")
@@ -284,42 +545,85 @@ def fly(
     if kind not in ("python_model", "fmu"):
         kind = "fmu"
     plant_desc = str(getattr(plant, "description", type(plant).__name__))
-    vehicle = (f"quadrotor m={params.m:g} kg, d={params.d:g} m, layout {layout.name}; plant: {plant_desc}")
-    source_file = str(getattr(plant, "fmu_path", "") or "")
+    name = _plant_name(plant)
+    units: dict[str, str] = {}
+    if truth is not None:
+        vehicle = f"quadrotor m={truth.m:g} kg, d={truth.d:g} m, layout " \
+                  f"{(flown_layout or NO_ROTOR_LAYOUT).name}; plant: {plant_desc}"
+    else:
+        vehicle = f"quadrotor, parameters unknown; plant: {plant_desc}"
+        known = dict(getattr(plant, "param_values", {}))
+        kn = {p: known[p] for p in PARAM_NAMES if p in known}
+        extra_more["truth_note"] = (
+            f"the true parameters of {name} are unknown: it exposes "
+            + (", ".join(f"{p} = {v:g}" for p, v in kn.items()) if kn else "none of m, d, Jx, Jy, Jz, b, k")
+            + " through the mapping, so the report has no truth column")
+        notes.append(extra_more["truth_note"])
+    if setpoint:
+        keys = plant.input_keys
+        units = dict(zip(INPUT_NAMES, plant.input_units))
+        extra_more["inputs"] = {u_: f"{k_} set-point [{un}]" if k_ != "thrust" else
+                                f"thrust command [{un}] ({curve} in thrust)"
+                                for u_, k_, un in zip(INPUT_NAMES, keys, plant.input_units)}
+        resp = setpoint_response(t, U, meas, keys, curve, plant.thrust_unit)
+        extra_more["setpoint_response"] = resp
+        extra_more["identifiability"] = _setpoint_text(resp, keys)
+        notes.append(extra_more["identifiability"])
+    elif own_values and input_kind != "rotor_command":
+        from .fmu import INPUT_ADAPTERS
+
+        extra_more["inputs"] = {"kind": input_kind, "adapter": INPUT_ADAPTERS[input_kind],
+                                **dict(getattr(plant, "adapter_values", {}))}
+        notes.append(f"inputs u1..u4 are quadflow's normalised rotor commands, converted for {name} by the "
+                     f"{input_kind} adapter: {INPUT_ADAPTERS[input_kind]}")
     extra = {
         "controller": cfg.to_dict(),
         "controller_gains": ctrl.gains(),
         "excitation": None if excitation is None else excitation.to_dict(),
-        "s0": list(map(float, s_init)),
+        "s0": list(map(float, s_start)),
         "max_tilt_deg": float(np.max(tilt)),
         "u_min": float(U.min()),
         "u_max": float(U.max()),
         "saturated_samples": int(n_sat),
         "mission_description": m.description,
         "plant": plant_desc,
+        **({"mission_offset": offset} if offset else {}),
+        **extra_more,
     }
     meta = FlightMeta(
-        source_file=source_file,
+        source_file=str(getattr(plant, "fmu_path", "") or ""),
         source_kind=kind,
         vehicle=vehicle,
-        layout=layout,
-        input_kind="normalized",
+        layout=NO_ROTOR_LAYOUT if setpoint else flown_layout,
+        input_kind="setpoint" if setpoint else "normalized",
         sample_rate=1.0 / dt,
+        units=units,
         noise=sig,
         noise_estimated=False,
         known_params={},
-        true_params=params,
+        true_params=truth,
         segment=(0.0, float(t[-1])),
         state_source="truth",
         mission=m.name,
         notes=(f"closed-loop co-simulation at {1.0 / dt:g} Hz, zero-order-hold commands; measurements = truth + "
                "Gaussian noise (meta.noise)",
-               DEFAULT_EXCITATION_NOTE if excitation is None else
+               ("no command excitation (set-point inputs)" if setpoint else DEFAULT_EXCITATION_NOTE)
+               if excitation is None else
                f"command excitation: {excitation.kind}, RMS {excitation.amplitude:g} per rotor, "
-               f"{excitation.f_min:g}-{excitation.f_max:g} Hz, from t = {excitation.t_start:g} s"),
+               f"{excitation.f_min:g}-{excitation.f_max:g} Hz, from t = {excitation.t_start:g} s", *notes),
         extra=extra,
     )
     return Flight(t, U, S, meas if meas else None, meta)
+
+
+def fly_fmu(mission: str | os.PathLike[str] | Mission = "paper", *, fmu: str | os.PathLike[str] | None = None,
+            mapping: Any = None, start_values: Mapping[str, Any] | None = None, **kwargs: Any) -> Flight:
+    """:func:`fly` on an :class:`~quadflow.sources.fmu.FmuPlant` of ``fmu`` (default: quadflow's own, built if
+    needed) through ``mapping`` (a file, an FmuMapping or None for the default), closed at the end."""
+    from .fmu import FmuPlant
+
+    with FmuPlant(fmu, mapping, start_values=start_values) as plant:
+        return fly(mission, plant=plant, **kwargs)
 
 
 def simulate_to_file(path: str | os.PathLike[str], mission: str | os.PathLike[str] | Mission = "paper",

@@ -57,9 +57,14 @@ Airborne segments (:func:`find_segments`)
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Mapping, Sequence
+import mmap
+import os
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -69,7 +74,7 @@ from ..errors import ConfigError, LogReadError
 from ..flight import Flight, FlightMeta
 from ..frames import T_FLIP, euler_ned_to_zup, rotation_zyx, vec_ned_to_zup  # noqa: F401 (re-exported)
 from ..model import STATE_NAMES
-from ..numerics import estimate_noise
+from ..numerics import noise_estimates
 from ..params import RotorLayout
 
 NICE_RATES: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 5.0, 10.0, 20.0, 25.0, 50.0, 100.0, 200.0, 250.0, 400.0,
@@ -110,30 +115,41 @@ class Series:
     """Samples of one signal group on the log's clock.
 
     ``t`` (n,) [s], strictly increasing after :meth:`clean`; ``v`` (n, k); ``names`` the k column names;
-    ``source`` the message/field it came from (for notes and errors).
+    ``source`` the message/field it came from (for notes and errors); ``dropped`` how many samples
+    :meth:`clean` removed because their timestamps were damaged (see :func:`damaged_times`).
     """
 
     t: np.ndarray
     v: np.ndarray
     names: tuple[str, ...]
     source: str
+    dropped: int = 0
 
     @classmethod
     def make(cls, t: Sequence[float] | np.ndarray, v: Sequence[Any] | np.ndarray, names: Sequence[str],
-             source: str) -> Series:
-        """Build and clean: float64, rows with a non-finite time or value dropped, sorted, duplicates removed."""
+             source: str, *, ordered: bool = False) -> Series:
+        """Build and clean: float64, rows with a non-finite time or value dropped, sorted, duplicates removed.
+
+        ``ordered``: the samples are in the order the log recorded them, whose clock never runs backwards: the
+        samples whose timestamps break that order or lie isolated far from the rest are damaged and dropped
+        (:func:`damaged_times`) instead of being sorted into place."""
         tt = np.asarray(t, dtype=np.float64).reshape(-1)
         vv = np.asarray(v, dtype=np.float64)
         if vv.ndim == 1:
             vv = vv.reshape(-1, 1)
         vv = vv.reshape(tt.shape[0], -1) if tt.shape[0] else np.zeros((0, len(names)))
         s = cls(tt, vv, tuple(names), source)
-        s.clean()
+        s.clean(ordered=ordered)
         return s
 
-    def clean(self) -> None:
+    def clean(self, *, ordered: bool = False) -> None:
         ok = np.isfinite(self.t) & np.all(np.isfinite(self.v), axis=1)
         t, v = self.t[ok], self.v[ok]
+        if ordered and t.size > 1:
+            bad = damaged_times(t)
+            if np.any(bad):
+                self.dropped += int(bad.sum())
+                t, v = t[~bad], v[~bad]
         if t.size > 1 and np.any(np.diff(t) <= 0):
             order = np.argsort(t, kind="stable")
             t, v = t[order], v[order]
@@ -152,6 +168,76 @@ class Series:
     def window(self, t0: float, t1: float) -> Series:
         m = (self.t >= t0) & (self.t <= t1)
         return Series(self.t[m], self.v[m], self.names, self.source)
+
+
+ISOLATION_GAP_S = 60.0
+"""A run of samples separated from the rest of its series by more than this [s] (and 1000 median periods) and
+holding under 1 % of the samples is taken to carry damaged timestamps."""
+
+
+def damaged_times(t: np.ndarray) -> np.ndarray:
+    """Mask (n,) of samples whose timestamps are damaged, for ``t`` in recording order.
+
+    A log's clock does not run backwards within one message type, so the samples outside the longest
+    non-decreasing subsequence are damaged (a flipped timestamp byte shows as a spike forwards or backwards);
+    then runs of samples isolated from the bulk by a jump of more than :data:`ISOLATION_GAP_S` and 1000 median
+    periods that hold fewer than 1 % of the samples (at most 50) are damaged too (a spike at either end, or a
+    jump of 2^32 us)."""
+    n = t.shape[0]
+    bad = np.zeros(n, dtype=bool)
+    if n < 2:
+        return bad
+    d = np.diff(t)
+    if np.any(d < 0):
+        keep = _longest_nondecreasing(t)
+        bad = ~keep
+    if n < 20:
+        return bad
+    idx = np.flatnonzero(~bad)
+    tk = t[idx]
+    dk = np.diff(tk)
+    pos = dk[dk > 0]
+    if pos.size == 0:
+        return bad
+    lim = max(ISOLATION_GAP_S, 1000.0 * float(np.median(pos)))
+    cuts = np.flatnonzero(dk > lim)
+    if cuts.size == 0:
+        return bad
+    starts = np.concatenate([[0], cuts + 1])
+    ends = np.concatenate([cuts + 1, [tk.size]])
+    sizes = ends - starts
+    small = sizes < min(50, max(1, int(0.01 * tk.size)) + 1)
+    if np.all(small):
+        return bad
+    for a, b, sm in zip(starts, ends, small):
+        if sm:
+            bad[idx[a:b]] = True
+    return bad
+
+
+def _longest_nondecreasing(t: np.ndarray) -> np.ndarray:
+    """Mask of one longest non-decreasing subsequence of ``t`` (patience sorting, O(n log n))."""
+    import bisect
+
+    n = t.shape[0]
+    tails: list[float] = []
+    tails_i: list[int] = []
+    prev = np.full(n, -1, dtype=np.int64)
+    for i, x in enumerate(t.tolist()):
+        j = bisect.bisect_right(tails, x)
+        if j == len(tails):
+            tails.append(x)
+            tails_i.append(i)
+        else:
+            tails[j] = x
+            tails_i[j] = i
+        prev[i] = tails_i[j - 1] if j > 0 else -1
+    keep = np.zeros(n, dtype=bool)
+    k = tails_i[-1]
+    while k >= 0:
+        keep[k] = True
+        k = int(prev[k])
+    return keep
 
 
 def median_rate(t: np.ndarray) -> float:
@@ -205,6 +291,242 @@ def state_gap_limit(s: Series, gap_factor: float) -> float:
     """Gap threshold [s] of a series: ``gap_factor`` median periods (at least 0.05 s)."""
     r = s.median_rate()
     return max(gap_factor / r, 0.05) if r > 0 else math.inf
+
+
+# ---------------------------------------------------------------------------------------------------- damaged files
+RESYNC_WINDOW = 1 << 20
+"""After damage, the next valid record is searched for in this many bytes [B] before the rest is only sampled."""
+TAIL_PROBES = 16
+"""Evenly spaced samples of the file beyond the resync window checked for valid records (a zero tail stops)."""
+PROBE_BYTES = 64 * 1024
+
+
+@dataclass
+class ByteScan:
+    """Where the valid records of a log file lie (see :func:`scan_records`).
+
+    ``spans`` are the byte ranges ``[a, b)`` of unbroken chains of valid records; ``damaged`` the
+    ``(offset, length)`` of bytes skipped between them (no valid record could start there); ``lead`` the bytes
+    before the first record; ``tail`` ``(offset, length)`` of an end of the file in which no valid record was
+    found within :data:`RESYNC_WINDOW` bytes nor in :data:`TAIL_PROBES` samples of the rest (zero padding, a
+    wiped card): not read; ``partial`` the bytes of a last record that runs past the end of the file.
+    """
+
+    size: int
+    spans: list[tuple[int, int]] = field(default_factory=list)
+    damaged: list[tuple[int, int]] = field(default_factory=list)
+    lead: int = 0
+    tail: tuple[int, int] | None = None
+    tail_zero: bool = False
+    partial: int = 0
+    records: int = 0
+    unit: str = "record"
+
+    @property
+    def clean(self) -> bool:
+        """True when the valid records are the whole file, in one chain (no copy needed)."""
+        return (len(self.spans) == 1 and self.spans[0] == (0, self.size)) or (self.size == 0)
+
+    @property
+    def damaged_bytes(self) -> int:
+        return sum(n for _, n in self.damaged)
+
+    @property
+    def valid_bytes(self) -> int:
+        return sum(b - a for a, b in self.spans)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready facts for ``Flight.meta.extra["damage"]``."""
+        return {"file_bytes": self.size, "valid_bytes": self.valid_bytes, "records": self.records,
+                "damaged_spans": len(self.damaged), "damaged_bytes": self.damaged_bytes,
+                "first_damage_offset": self.damaged[0][0] if self.damaged else None,
+                "leading_bytes_skipped": self.lead, "tail_offset": self.tail[0] if self.tail else None,
+                "tail_bytes_not_read": self.tail[1] if self.tail else 0, "partial_last_record_bytes": self.partial}
+
+    def problems(self) -> list[str]:
+        """What was skipped, in words (for ``raw.problems``: ``info`` prints them, Flight notes carry them)."""
+        out = []
+        if self.lead:
+            out.append(f"{self.lead} byte(s) before the first valid {self.unit} skipped")
+        if self.damaged:
+            off = ", ".join(f"{o:,}" for o, _ in self.damaged[:3]) + (", ..." if len(self.damaged) > 3 else "")
+            mean = self.valid_bytes / max(self.records, 1)
+            out.append(f"damaged data: {self.damaged_bytes:,} byte(s) in {len(self.damaged)} span(s) skipped (at byte "
+                       f"{off}; about {max(1, round(self.damaged_bytes / max(mean, 1.0))):,} {self.unit}(s) lost); "
+                       f"reading resumed at the next valid {self.unit} each time")
+        if self.tail and not self.tail_zero:
+            out.append(f"the last {self.tail[1]:,} byte(s) of the file (from byte {self.tail[0]:,}) hold no valid "
+                       f"{self.unit}: not read")
+        return out
+
+    def notes(self) -> list[str]:
+        out = []
+        if self.tail and self.tail_zero:
+            out.append(f"the file ends with {self.tail[1]:,} byte(s) of zeros (from byte {self.tail[0]:,}; padding "
+                       "or a wiped end): not read")
+        if self.partial:
+            out.append(f"the file ends inside a {self.unit} ({self.partial} byte(s) of an incomplete last "
+                       f"{self.unit}): cut while being written or copied")
+        return out
+
+
+class RecordScanner:
+    """The framing of one log format, for :func:`scan_records` (subclasses: DataFlash, tlog, ULog, text).
+
+    ``run(data, pos)`` walks valid records from ``pos`` (registering formats as it goes) and returns
+    ``(stop, n, why)`` with ``why`` "eof", "partial" (a record runs past the end) or "damage";
+    ``peek(data, pos)`` is the end of the valid record at ``pos`` or None, without side effects;
+    ``find(data, pos, end)`` the first offset in ``[pos, end)`` where a record might start, or -1.
+    """
+
+    chain = 2
+    unit = "record"
+
+    def run(self, data: Any, pos: int) -> tuple[int, int, str]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def peek(self, data: Any, pos: int) -> int | None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def find(self, data: Any, pos: int, end: int) -> int:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def chains(self, data: Any, pos: int) -> bool:
+        """``chain`` valid records in a row start at ``pos`` (or valid records up to the end of the file)."""
+        size = len(data)
+        for _ in range(self.chain):
+            if pos == size:
+                return True
+            end = self.peek(data, pos)
+            if end is None:
+                return False
+            pos = end
+        return True
+
+
+def _next_valid(data: Any, pos: int, sc: RecordScanner) -> int | None:
+    """The first offset >= ``pos`` where a chain of valid records starts: searched in :data:`RESYNC_WINDOW` bytes,
+    then in :data:`TAIL_PROBES` evenly spaced samples of the rest; None when neither finds one."""
+    size = len(data)
+
+    def search(a: int, b: int) -> int | None:
+        while a < b:
+            q = sc.find(data, a, b)
+            if q < 0:
+                return None
+            if sc.chains(data, q):
+                return q
+            a = q + 1
+        return None
+
+    limit = min(size, pos + RESYNC_WINDOW)
+    q = search(pos, limit)
+    if q is not None or limit >= size:
+        return q
+    rest = size - limit
+    for k in range(TAIL_PROBES + 1):
+        a = limit + (rest * k) // (TAIL_PROBES + 1) if k < TAIL_PROBES else max(limit, size - PROBE_BYTES)
+        q = search(a, min(size, a + PROBE_BYTES))
+        if q is not None:
+            return q
+    return None
+
+
+def _looks_zero(data: Any, pos: int) -> bool:
+    """Whether the file from ``pos`` is zeros: its first :data:`RESYNC_WINDOW` bytes and :data:`TAIL_PROBES`
+    samples of 4 kB of the rest."""
+    size = len(data)
+    first = data[pos:min(size, pos + RESYNC_WINDOW)]
+    if first.count(0) != len(first):
+        return False
+    rest0 = pos + len(first)
+    for k in range(TAIL_PROBES + 1):
+        a = rest0 + ((size - rest0) * k) // TAIL_PROBES
+        chunk = data[max(rest0, min(a, size - 4096)):min(size, a + 4096)]
+        if chunk.count(0) != len(chunk):
+            return False
+    return True
+
+
+def scan_records(data: Any, start: int, sc: RecordScanner) -> ByteScan:
+    """Walk the records of ``data`` (bytes or an mmap) from ``start`` and resynchronise after damage.
+
+    Time and memory are bounded by the valid content: damage is skipped by searching for the next offset where
+    ``sc.chain`` valid records follow each other, at most :data:`RESYNC_WINDOW` bytes ahead and then in
+    :data:`TAIL_PROBES` samples of the rest of the file; when neither finds a record the rest is the tail.
+    """
+    size = len(data)
+    scan = ByteScan(size=size, lead=start, unit=sc.unit)
+    pos = span0 = start
+    while pos < size:
+        stop, n, why = sc.run(data, pos)
+        scan.records += n
+        pos = stop
+        if why == "eof" or pos >= size:
+            break
+        if why == "partial":
+            # a last record cut by the end of the file, or damage that looks like one: resynchronise if there
+            # is a valid record further on, else it is the end
+            nxt = _next_valid(data, pos + 1, sc)
+            if nxt is None:
+                scan.partial = size - pos
+                break
+        else:
+            nxt = _next_valid(data, pos + 1, sc)
+        if pos > span0:
+            scan.spans.append((span0, pos))
+        if nxt is None:
+            scan.tail = (pos, size - pos)
+            scan.tail_zero = _looks_zero(data, pos)
+            span0 = pos = size
+            break
+        scan.damaged.append((pos, nxt - pos))
+        pos = span0 = nxt
+    end = min(pos, size) if not scan.partial else size - scan.partial
+    if end > span0:
+        scan.spans.append((span0, end))
+    return scan
+
+
+@contextlib.contextmanager
+def valid_copy(path: str | os.PathLike[str], scan: ByteScan, prefix: bytes = b"") -> Iterator[str]:
+    """The path of a file holding only the valid records of ``path`` (``prefix`` first): ``path`` itself when the
+    scan found nothing to drop, else a temporary copy of the valid spans (removed afterwards)."""
+    if scan.clean and not prefix:
+        yield str(path)
+        return
+    fd, tmp = tempfile.mkstemp(prefix="quadflow-valid-", suffix=Path(path).suffix)
+    try:
+        with os.fdopen(fd, "wb") as out, open(path, "rb") as src:
+            out.write(prefix)
+            for a, b in scan.spans:
+                src.seek(a)
+                left = b - a
+                while left > 0:
+                    chunk = src.read(min(left, 1 << 20))
+                    if not chunk:
+                        break
+                    out.write(chunk)
+                    left -= len(chunk)
+        yield tmp
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def mapped(path: str | os.PathLike[str]) -> Iterator[Any]:
+    """A read-only mmap of ``path`` (b"" for an empty file): the scanners read it without loading the file."""
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size == 0:
+            yield b""
+            return
+        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        try:
+            yield mm
+        finally:
+            mm.close()
 
 
 # ---------------------------------------------------------------------------------------------------- thrust
@@ -307,6 +629,15 @@ def _apply_option(tc: ThrustCurve, option: Any) -> ThrustCurve:
 
 
 # ---------------------------------------------------------------------------------------------------- raw log
+PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "motors": (-1.0, 10000.0), "att": (-7.0, 7.0), "rates": (-50.0, 50.0), "gyro": (-50.0, 50.0),
+    "acc": (-500.0, 500.0), "pos": (-1e6, 1e6), "vel": (-300.0, 300.0), "battery_voltage": (0.0, 200.0),
+    "volt_ratio": (0.0, 5.0), "rotor_speed": (-1e4, 1e4), "armed": (0.0, 1.0), "landed": (0.0, 1.0),
+}
+"""Physically possible range of each RawLog series (autopilot units: rad, rad/s, m/s^2, m, m/s, V, PWM or
+normalised outputs); samples outside are damaged records."""
+
+
 @dataclass
 class RawLog:
     """What a reader extracts, in the autopilot's units and frames (see module docstring).
@@ -339,10 +670,53 @@ class RawLog:
     t_start: float = math.nan
     t_end: float = math.nan
     extra: dict[str, Any] = field(default_factory=dict)
+    dropped_times: dict[str, int] = field(default_factory=dict)
+    dropped_values: dict[str, int] = field(default_factory=dict)
 
     def add(self, key: str, s: Series | None) -> None:
-        if s is not None and s.n > 0:
+        """Keep ``s`` as ``series[key]`` after dropping physically impossible samples (:data:`PLAUSIBLE`, e.g. a
+        flipped byte in a record that still framed correctly); what was dropped goes to ``problems``."""
+        if s is None or s.n == 0:
+            return
+        if key != "rates":  # RATE may still be in centidegrees here (mavlink._rate_units): checked in sanitize()
+            s = self._plausible(key, s)
+        if s.dropped:
+            self.dropped_times[s.source] = self.dropped_times.get(s.source, 0) + s.dropped
+        if s.n > 0:
             self.series[key] = s
+
+    def _plausible(self, key: str, s: Series) -> Series:
+        lim = PLAUSIBLE.get(key)
+        if lim is None:
+            return s
+        ok = np.all((s.v >= lim[0]) & (s.v <= lim[1]), axis=1)
+        if np.all(ok):
+            return s
+        self.dropped_values[s.source] = self.dropped_values.get(s.source, 0) + int((~ok).sum())
+        return Series(s.t[ok], s.v[ok], s.names, s.source, s.dropped)
+
+    def sanitize(self) -> None:
+        """After extraction (units final): drop the physically impossible samples of every series
+        (:data:`PLAUSIBLE`) and put one line per kind of damage in ``problems``."""
+        for key in list(self.series):
+            s = self._plausible(key, self.series[key])
+            if s.n:
+                self.series[key] = s
+            else:
+                del self.series[key]
+        self.problems.extend(self.damage_problems())
+
+    def damage_problems(self) -> list[str]:
+        """One line each for the samples :meth:`add` dropped (damaged timestamps, impossible values)."""
+        out = []
+        for what, d in (("with damaged timestamps (running backwards, or isolated far from the rest)",
+                         self.dropped_times),
+                        ("with physically impossible values (damaged records)", self.dropped_values)):
+            if d:
+                items = sorted(d.items(), key=lambda kv: -kv[1])
+                out.append(f"{sum(d.values())} sample(s) {what} dropped: "
+                           + ", ".join(f"{k} {v}" for k, v in items[:6]) + (", ..." if len(items) > 6 else ""))
+        return out
 
     def require_quad(self) -> None:
         """Raise LogReadError unless the vehicle is (or may be) a quadrotor."""
@@ -372,43 +746,288 @@ def _step_at(s: Series | None, t: np.ndarray, default: bool) -> np.ndarray:
     return resample_hold(s, t)[:, 0] > 0.5
 
 
-def find_segments(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, idle_margin: float = 0.15,
-                  split_gap: float | None = None) -> list[tuple[float, float]]:
-    """Airborne segments ``(t0, t1)`` [s, log clock] (see module docstring).
+LIFT_FRACTION = 0.6
+"""A quadrotor can leave the ground only when its thrust nears its weight: airborne needs the mean thrust fraction
+of motors 1-4 at or above this fraction of the hover thrust (estimated from the same motor run)."""
+LIFT_JOIN_S = 2.0
+"""Dips below lift thrust shorter than this [s] are part of the flight (a brisk descent or manoeuvre)."""
+DEPARTURE_ATT = math.radians(1.0)
+"""Roll or pitch moving this far [rad] from the attitude at rest on the ground means the vehicle has left it."""
+DEPARTURE_CLIMB = 0.5
+"""A climb of this many metres above the altitude at rest means the vehicle has left the ground."""
+REST_WINDOW_S = 1.0
+"""Resting on the ground: roll and pitch within :data:`REST_ATT` for at least this long [s] at low thrust."""
+REST_ATT = math.radians(0.5)
 
-    Active motor samples closer than ``max(merge_gap, 3 motor periods)`` (but not more than ``split_gap``) join
-    one run; runs shorter than ``min_segment`` [s] are dropped.
+
+@dataclass(frozen=True)
+class AirborneSegment:
+    """One airborne segment ``[t0, t1]`` [s, log clock] and how its edges were found (see :func:`detect_airborne`).
+
+    ``hover_thrust`` is the thrust fraction the segment's motor run hovers at (median of the samples at lift);
+    ``ground_before`` / ``ground_after`` the seconds of motor activity (armed, above idle) before the take-off
+    and after the landing that were on the ground; ``starts_at_log_start`` / ``ends_at_log_end``: the log holds
+    no ground phase before / after it (it begins or ends in flight: recording started late, or the file is
+    truncated)."""
+
+    t0: float
+    t1: float
+    hover_thrust: float
+    ground_before: float = 0.0
+    ground_after: float = 0.0
+    starts_at_log_start: bool = False
+    ends_at_log_end: bool = False
+    takeoff_from: str = ""
+    landing_from: str = ""
+
+    @property
+    def span(self) -> tuple[float, float]:
+        return (self.t0, self.t1)
+
+    def notes(self) -> list[str]:
+        out = []
+        if self.starts_at_log_start:
+            out.append("the log begins in flight (motors at lift thrust from its first sample): the segment starts "
+                       "at the first sample")
+        else:
+            g = f"; the {self.ground_before:.1f} s of motor activity before it were on the ground, not flight" \
+                if self.ground_before > 0.05 else ""
+            how = (f"the {self.takeoff_from} left its rest on the ground" if self.takeoff_from in ("attitude", "altitude")
+                   else self.takeoff_from)
+            out.append(f"take-off at {self.t0:.2f} s (log clock): {how}{g}")
+        if self.ends_at_log_end:
+            out.append("the log ends while the vehicle is airborne (motors at lift thrust to the last sample): the "
+                       "file is truncated or the recording stopped in flight; the segment ends at the last sample")
+        else:
+            g = f"; the {self.ground_after:.1f} s of motor activity after it were on the ground" \
+                if self.ground_after > 0.05 else ""
+            how = (f"the {self.landing_from} came to rest on the ground" if self.landing_from in ("attitude", "altitude")
+                   else self.landing_from)
+            out.append(f"landing at {self.t1:.2f} s (log clock): {how}{g}")
+        return out
+
+
+def _angle_dev(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """max over columns of |v - ref| wrapped to [-pi, pi] (n,)."""
+    d = (v - ref + math.pi) % (2.0 * math.pi) - math.pi
+    return np.max(np.abs(d), axis=1) if d.size else np.zeros(0)
+
+
+def _rest_ref(s: Series | None, a: float, b: float, cols: slice) -> np.ndarray | None:
+    """Median of ``s[:, cols]`` over ``[a, b]`` (the nearest sample when none lies inside), None without data."""
+    if s is None or s.n == 0:
+        return None
+    m = (s.t >= a) & (s.t <= b)
+    if not np.any(m):
+        i = int(np.clip(np.searchsorted(s.t, 0.5 * (a + b)), 0, s.n - 1))
+        if abs(s.t[i] - 0.5 * (a + b)) > 2.0 * (b - a) + 1.0:
+            return None
+        return s.v[i, cols]
+    return np.median(s.v[m][:, cols], axis=0)
+
+
+def _departures(raw: RawLog, ref_t: tuple[float, float], t_lo: float, t_hi: float) -> list[tuple[np.ndarray, np.ndarray,
+                                                                                                   float, str]]:
+    """For each rest indicator: (times, deviation, threshold, name) over ``[t_lo, t_hi]`` relative to the rest
+    reference measured over ``ref_t``: roll/pitch [rad] from the attitude, climb [m] from the position."""
+    out = []
+    att = raw.series.get("att")
+    ref = _rest_ref(att, *ref_t, slice(0, 2))
+    if att is not None and ref is not None:
+        m = (att.t >= t_lo) & (att.t <= t_hi)
+        out.append((att.t[m], _angle_dev(att.v[m][:, :2], ref), DEPARTURE_ATT, "attitude"))
+    pos = raw.series.get("pos")
+    zref = _rest_ref(pos, *ref_t, slice(2, 3))
+    if pos is not None and zref is not None:
+        m = (pos.t >= t_lo) & (pos.t <= t_hi)
+        out.append((pos.t[m], zref[0] - pos.v[m][:, 2], DEPARTURE_CLIMB, "altitude"))
+    return out
+
+
+def _rests(raw: RawLog, g0: float, g1: float) -> bool:
+    """Whether the vehicle rests on the ground somewhere in ``[g0, g1]``: roll and pitch within :data:`REST_ATT`
+    for :data:`REST_WINDOW_S` (and the specific force near 1 g there, when an accelerometer is logged). True
+    without an attitude (nothing says the vehicle kept flying)."""
+    att = raw.series.get("att")
+    if att is None or att.n < 3:
+        return True
+    m = (att.t >= g0) & (att.t <= g1)
+    t, v = att.t[m], att.v[m][:, :2]
+    if t.size < 2 or t[-1] - t[0] < REST_WINDOW_S:
+        return t.size < 2
+    acc = raw.series.get("acc")
+    hi = np.searchsorted(t, t + REST_WINDOW_S, side="right")
+    for i in range(t.size):
+        j = hi[i]
+        if j - i < 2 or t[j - 1] - t[i] < 0.9 * REST_WINDOW_S:
+            continue
+        w = v[i:j]
+        if _angle_dev(w, w[0]).max() > REST_ATT:
+            continue
+        if acc is not None and acc.n:
+            am = (acc.t >= t[i]) & (acc.t <= t[j - 1])
+            if np.any(am):
+                f = float(np.linalg.norm(np.mean(acc.v[am], axis=0)))
+                if not (0.85 * 9.80665 <= f <= 1.15 * 9.80665):
+                    continue
+        return True
+    return False
+
+
+def _edge(dep: list[tuple[np.ndarray, np.ndarray, float, str]], forward: bool) -> tuple[float, str] | None:
+    """The first (``forward``) or last departure time among the indicators, refined to the moment the indicator
+    left (entered) its rest band (a quarter of the threshold); None when no indicator departs."""
+    best: tuple[float, str] | None = None
+    for t, d, thr, name in dep:
+        over = np.flatnonzero(d > thr)
+        if over.size == 0:
+            continue
+        if forward:
+            k = int(over[0])
+            quiet = np.flatnonzero(d[:k] <= 0.25 * thr)
+            te = float(t[quiet[-1]]) if quiet.size else float(t[0])
+            if best is None or te < best[0]:
+                best = (te, name)
+        else:
+            k = int(over[-1])
+            quiet = np.flatnonzero(d[k + 1:] <= 0.25 * thr)
+            te = float(t[k + 1 + quiet[0]]) if quiet.size else float(t[-1])
+            if best is None or te > best[0]:
+                best = (te, name)
+    return best
+
+
+def hover_thrust_estimate(thrust: np.ndarray) -> float:
+    """The thrust fraction a motor run hovers at: the median of its samples above half its 90th percentile
+    (idle and spin-up samples excluded)."""
+    if thrust.size == 0:
+        return math.nan
+    q = float(np.percentile(thrust, 90))
+    sel = thrust[thrust >= 0.5 * q]
+    return float(np.median(sel)) if sel.size else q
+
+
+def detect_airborne(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, idle_margin: float = 0.15,
+                    split_gap: float | None = None) -> tuple[list[AirborneSegment], list[str]]:
+    """Airborne segments from the motion and the thrust, and notes on the motor activity that was on the ground.
+
+    1. Motor runs: armed (when the log says), mean throttle of motors 1-4 above ``idle_margin`` of the spin range
+       and not landed (when a land detector is logged); samples closer than ``max(merge_gap, 3 periods)`` (at most
+       ``split_gap``) join one run.
+    2. Lift: in each run the hover thrust ``T_h`` is estimated (:func:`hover_thrust_estimate`); the vehicle can
+       be airborne only while the mean thrust fraction is at least :data:`LIFT_FRACTION` ``T_h``. Lift dips
+       shorter than :data:`LIFT_JOIN_S`, or longer ones during which the vehicle never came to rest
+       (:func:`_rests`), stay in the flight.
+    3. Take-off: when the lift phase follows motor activity below lift (a spin-up, attitude-controller wind-up on
+       the ground), the vehicle rests until its roll or pitch leaves the attitude it had at rest by
+       :data:`DEPARTURE_ATT` or it climbs :data:`DEPARTURE_CLIMB`; the take-off is the moment that indicator left
+       its rest band. No departure at all: a ground run, not airborne. A log that begins at lift thrust begins
+       in flight.
+    4. Landing: the same backwards from the end of the lift phase against the attitude at rest after it; a log
+       that ends at lift thrust ends in flight (truncated, or the recording stopped).
     """
     m = raw.require_motors()
-    a = raw.require_thrust_curve().throttle(m.v).mean(axis=1)
+    tc = raw.require_thrust_curve()
+    a = tc.throttle(m.v).mean(axis=1)
+    thrust = tc.thrust(m.v, _ratio_at(raw, m.t)).mean(axis=1)
     active = (a > idle_margin) & _step_at(raw.series.get("armed"), m.t, True) & \
         ~_step_at(raw.series.get("landed"), m.t, False)
-    join = max(merge_gap, 3.0 / max(m.median_rate(), 1e-9))
-    if split_gap is not None:
-        join = min(join, max(split_gap, merge_gap))
+    period = 1.0 / max(m.median_rate(), 1e-9)
+    join = max(merge_gap, 3.0 * period)
+    # a pause in the samples (a telemetry dropout) is no evidence of landing: active samples with no inactive
+    # sample between them stay in one run up to split_gap (default 10 periods); the gap itself is split off later
+    hold = max(join, split_gap if split_gap is not None else 10.0 * period)
+    notes: list[str] = []
+    out: list[AirborneSegment] = []
     idx = np.flatnonzero(active)
     if idx.size == 0:
-        return []
-    ta = m.t[idx]
-    breaks = np.flatnonzero(np.diff(ta) > join)
-    starts = np.concatenate([[0], breaks + 1])
-    ends = np.concatenate([breaks, [ta.size - 1]])
-    runs = [(ta[s0], ta[e0]) for s0, e0 in zip(starts, ends)]
-    return [(float(a0), float(a1)) for a0, a1 in runs if a1 - a0 >= min_segment]
+        return out, notes
+    dt_active = np.diff(m.t[idx])
+    between = np.diff(idx) > 1
+    breaks = np.flatnonzero((between & (dt_active > join)) | (dt_active > hold))
+    t_first, t_last = float(m.t[0]), float(m.t[-1])
+    for s0, e0 in zip(np.concatenate([[0], breaks + 1]), np.concatenate([breaks, [idx.size - 1]])):
+        run = idx[s0:e0 + 1]
+        c0, c1 = float(m.t[run[0]]), float(m.t[run[-1]])
+        th = thrust[run]
+        t_h = hover_thrust_estimate(th)
+        lift_i = run[th >= LIFT_FRACTION * t_h] if math.isfinite(t_h) and t_h > 0 else run[:0]
+        if lift_i.size == 0:
+            if c1 - c0 >= min_segment:
+                notes.append(f"motors active {c0:.1f}..{c1:.1f} s without lift thrust: on the ground")
+            continue
+        lt = m.t[lift_i]
+        lj = max(LIFT_JOIN_S, 3.0 * period)
+        dips = np.flatnonzero((np.diff(lt) > lj) & (np.diff(lift_i) > 1))
+        cuts = [k for k in dips if _rests(raw, float(lt[k]), float(lt[k + 1]))]
+        starts = [0] + [k + 1 for k in cuts]
+        ends = [k for k in cuts] + [lt.size - 1]
+        for ls, le in zip(starts, ends):
+            l0, l1 = float(lt[ls]), float(lt[le])
+            i0, i1 = int(lift_i[ls]), int(lift_i[le])
+            begins = i0 == 0
+            finishes = i1 == m.n - 1
+            if begins:
+                t0, how0 = l0, "the first sample"
+            else:
+                # on the ground at the last motor sample below lift (t_prev): the attitude and altitude there are
+                # the rest reference; the take-off lies after t_prev, when an indicator leaves its rest band
+                t_prev = float(m.t[i0 - 1])
+                dep = _departures(raw, (t_prev - REST_WINDOW_S, t_prev), t_prev, l1)
+                e = _edge(dep, forward=True) if dep else (l0, "motors reaching lift thrust (no attitude or position logged)")
+                if e is None:
+                    if l1 - l0 >= min_segment:
+                        notes.append(f"motors at lift thrust {l0:.1f}..{l1:.1f} s but the vehicle did not move "
+                                     "(attitude and altitude at rest): a ground run, not airborne")
+                    continue
+                t0, how0 = max(t_prev, e[0]), e[1]
+            if finishes:
+                t1, how1 = l1, "the last sample"
+            else:
+                # at rest again at the first motor sample below lift after the flight (t_next)
+                t_next = float(m.t[i1 + 1])
+                dep = _departures(raw, (t_next, t_next + REST_WINDOW_S), t0, t_next)
+                e = _edge(dep, forward=False) if dep else (l1, "motors leaving lift thrust (no attitude or position logged)")
+                if e is None:
+                    continue
+                t1, how1 = min(t_next, e[0]), e[1]
+            if t1 - t0 < min_segment:
+                continue
+            out.append(AirborneSegment(
+                t0=t0, t1=t1, hover_thrust=t_h, ground_before=max(0.0, t0 - c0) if not begins else 0.0,
+                ground_after=max(0.0, c1 - t1) if not finishes else 0.0, starts_at_log_start=begins,
+                ends_at_log_end=finishes, takeoff_from=how0, landing_from=how1))
+    return out, notes
+
+
+def find_segments(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, idle_margin: float = 0.15,
+                  split_gap: float | None = None) -> list[tuple[float, float]]:
+    """Airborne segments ``(t0, t1)`` [s, log clock] (:func:`detect_airborne`, without the notes)."""
+    segs, _ = detect_airborne(raw, min_segment=min_segment, merge_gap=merge_gap, idle_margin=idle_margin,
+                              split_gap=split_gap)
+    return [sg.span for sg in segs]
 
 
 def airborne_segments(raw: RawLog, *, min_segment: float, idle_margin: float = 0.15,
                       split_gap: float | None = None) -> list[tuple[float, float]]:
     """Airborne segments ``(t0, t1)`` [s, log clock], cut where the motor outputs or the attitude stop for
     more than ``split_gap`` [s] (default: 10 motor-output periods, at least 2 s)."""
+    return [(a, b) for a, b, _ in airborne_pieces(raw, min_segment=min_segment, idle_margin=idle_margin,
+                                                  split_gap=split_gap)[0]]
+
+
+def airborne_pieces(raw: RawLog, *, min_segment: float, idle_margin: float = 0.15, split_gap: float | None = None,
+                    ) -> tuple[list[tuple[float, float, AirborneSegment]], list[str]]:
+    """:func:`airborne_segments` with, for each piece, the :class:`AirborneSegment` it came from, and the notes."""
     motors = raw.require_motors()
     if split_gap is None:
         split_gap = max(2.0, 10.0 / max(motors.median_rate(), 1e-9))
     essential = [motors] + ([raw.series["att"]] if "att" in raw.series else [])
-    pieces: list[tuple[float, float]] = []
-    for seg in find_segments(raw, min_segment=min_segment, idle_margin=idle_margin, split_gap=split_gap):
-        pieces += split_on_gaps(seg, essential, split_gap, min_segment)
-    return pieces
+    pieces: list[tuple[float, float, AirborneSegment]] = []
+    segs, notes = detect_airborne(raw, min_segment=min_segment, idle_margin=idle_margin, split_gap=split_gap)
+    for sg in segs:
+        pieces += [(a, b, sg) for a, b in split_on_gaps(sg.span, essential, split_gap, min_segment)]
+    return pieces, notes
 
 
 def split_on_gaps(seg: tuple[float, float], series: Sequence[Series], split_gap: float,
@@ -433,7 +1052,7 @@ def split_on_gaps(seg: tuple[float, float], series: Sequence[Series], split_gap:
 
 
 # ---------------------------------------------------------------------------------------------------- noise
-# estimate_noise: quadflow.numerics (MAD of third differences, rounding noise for quantised channels)
+# noise_estimates: quadflow.numerics (robust difference scales; floors and labels for smooth, quantised, held channels)
 
 
 # ---------------------------------------------------------------------------------------------------- flights
@@ -527,19 +1146,39 @@ def build_flights(raw: RawLog, *, rate: float | None, min_segment: float, layout
     grid_rate = float(rate) if rate is not None else choose_rate(r_att, r_mot)
     if grid_rate <= 0:
         raise LogReadError(raw.path, "cannot tell a sample rate from the motor outputs (fewer than 2 samples)")
-    pieces = airborne_segments(raw, min_segment=min_segment, idle_margin=idle_margin, split_gap=split_gap)
+    pieces, ground_notes = airborne_pieces(raw, min_segment=min_segment, idle_margin=idle_margin,
+                                           split_gap=split_gap)
     if not pieces:
-        raise LogReadError(raw.path, f"no airborne segment of at least {min_segment} s (armed, motors above idle "
-                                     f"+{idle_margin:.2f} of the spin range, not landed)",
+        why = "; ".join(ground_notes + [n for n in raw.notes if n.startswith("the file ends")]
+                        + [p for p in raw.problems if p.startswith("damaged data")])
+        raise LogReadError(raw.path, f"no airborne segment of at least {min_segment} s (a take-off: motors at lift "
+                                     "thrust and the vehicle leaving its rest)" + (f"; {why}" if why else ""),
                            looked_for=("airborne segment",), found=tuple(raw.messages))
     flights = []
-    for i, seg in enumerate(pieces, start=1):
-        flights.append(_one_flight(raw, seg, i, grid_rate, lay, gap_factor, r_att, r_mot))
+    for i, (a, b, sg) in enumerate(pieces, start=1):
+        flights.append(_one_flight(raw, (a, b), i, grid_rate, lay, gap_factor, r_att, r_mot, sg, ground_notes))
     return flights
 
 
+def truncated(raw: RawLog, sg: AirborneSegment) -> bool:
+    """Whether the file is cut while the vehicle is airborne: the segment runs to the end of the log and the file
+    ends inside a record (damage summary ``partial_last_record_bytes``)."""
+    dmg = raw.extra.get("damage") or {}
+    return bool(sg.ends_at_log_end and dmg.get("partial_last_record_bytes"))
+
+
+def airborne_facts(raw: RawLog, sg: AirborneSegment, piece: tuple[float, float]) -> dict[str, Any]:
+    """JSON-ready facts on how the segment ``piece`` of ``sg`` was found (``meta.extra["airborne"]``)."""
+    return {"takeoff": sg.t0, "landing": sg.t1, "piece": list(piece), "takeoff_from": sg.takeoff_from,
+            "landing_from": sg.landing_from, "run_hover_thrust": sg.hover_thrust,
+            "lift_thrust": LIFT_FRACTION * sg.hover_thrust, "ground_before_s": sg.ground_before,
+            "ground_after_s": sg.ground_after, "starts_in_flight": sg.starts_at_log_start,
+            "ends_in_flight": sg.ends_at_log_end, "truncated": truncated(raw, sg)}
+
+
 def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, lay: RotorLayout,
-                gap_factor: float, r_att: float, r_mot: float) -> Flight:
+                gap_factor: float, r_att: float, r_mot: float, sg: AirborneSegment | None = None,
+                ground_notes: Sequence[str] = ()) -> Flight:
     n = int(math.floor((seg[1] - seg[0]) * rate + 1e-9)) + 1
     if n > MAX_GRID_SAMPLES:
         raise LogReadError(raw.path, f"segment {index} ({seg[1] - seg[0]:.1f} s at {rate} Hz) would need {n} "
@@ -553,6 +1192,11 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
     raw_u = resample_hold(motors, grid)
     u = tc.command(raw_u, _ratio_at(raw, grid))
     notes = list(raw.notes) + [f"problem while reading: {pr}" for pr in raw.problems]
+    if sg is not None:
+        notes += sg.notes() + list(ground_notes)
+        if truncated(raw, sg):
+            notes.append("problem while reading: the file is truncated (it ends inside a record while the vehicle "
+                         "is airborne): the flight's end is missing")
     gaps: list[tuple[float, float]] = []
 
     def note_gaps(s: Series, what: str, hold: bool) -> None:
@@ -565,6 +1209,7 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
     note_gaps(motors, "motor outputs", True)
     states = pd.DataFrame(np.full((n, 12), np.nan), columns=list(STATE_NAMES))
     noise: dict[str, float] = {}
+    noise_method: dict[str, str] = {}
     cols = {"pos": ("x", "y", "z"), "vel": ("vx", "vy", "vz"), "att": ("phi", "theta", "psi"),
             "rates": ("w1", "w2", "w3")}
     for key, names in cols.items():
@@ -579,9 +1224,9 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         states.loc[:, list(names)] = resample_linear(zs, grid)
         note_gaps(s, f"states {'/'.join(names)}", False)
         inside = zs.window(*seg)
-        for nm, sig in zip(names, estimate_noise(inside.v)):
-            if math.isfinite(sig):
-                noise[nm] = float(sig)
+        for nm, est in zip(names, noise_estimates(inside.v)):
+            if math.isfinite(est.sigma):
+                noise[nm], noise_method[nm] = float(est.sigma), est.method
     meas: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
     for key, (names, unit, flip) in _MEAS_SPECS.items():
@@ -596,12 +1241,12 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         vals = resample_linear(zs, grid)
         note_gaps(s, "measurements " + "/".join(names), False)
         inside = zs.window(*seg)
-        sig = estimate_noise(inside.v)
+        ests = noise_estimates(inside.v)
         for j, nm in enumerate(names[: vals.shape[1]]):
             meas[nm] = vals[:, j]
             units[nm] = unit
-            if math.isfinite(sig[j]):
-                noise[nm] = float(sig[j])
+            if math.isfinite(ests[j].sigma):
+                noise[nm], noise_method[nm] = float(ests[j].sigma), ests[j].method
     missing = [k for k in ("att", "rates", "pos", "vel") if k not in raw.series]
     if missing:
         notes.append(f"log lacks {missing}: those states are NaN")
@@ -611,7 +1256,8 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         notes.append(f"motor outputs logged at only {r_mot:.3g} Hz: commands are piecewise constant over "
                      f"{rate / max(r_mot, 1e-9):.1f} grid samples; fast dynamics are not identifiable from them")
     notes.append(tc.describe()["u_definition"] + " (see meta.thrust_curve)")
-    notes.append("noise estimated from third differences of the raw samples (an upper bound at low rates)")
+    notes.append("noise estimated from the raw samples (robust scale of their differences; floors for smooth, "
+                 "quantised and held channels): how, per channel, in meta.noise_method")
     refs = segment_references(raw, seg)
     hover = hover_summary(raw, seg)
     gaps_sorted = tuple(sorted(set(gaps)))
@@ -619,12 +1265,13 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
                                     raw.frame and f"frame {raw.frame}") if x)
     meta = FlightMeta(
         source_file=str(raw.path), source_kind=raw.kind, vehicle=vehicle, layout=lay, input_kind="normalized",
-        sample_rate=float(rate), units=units, noise=noise, noise_estimated=True, segment=(float(grid[0]),
-                                                                                          float(grid[-1])),
+        sample_rate=float(rate), units=units, noise=noise, noise_estimated=True, noise_method=noise_method,
+        segment=(float(grid[0]), float(grid[-1])),
         state_source="autopilot_estimate", thrust_curve=_json(tc.describe()), references=_json(refs),
         gaps=gaps_sorted, mission=f"segment {index}", notes=tuple(notes),
         extra=_json({"hover": hover, "autopilot": raw.autopilot, "segment_index": index,
-                     "motor_output_rate": r_mot, "attitude_rate": r_att, **raw.extra}),
+                     "motor_output_rate": r_mot, "attitude_rate": r_att, **raw.extra,
+                     **({"airborne": airborne_facts(raw, sg, seg)} if sg is not None else {})}),
     )
     inputs = pd.DataFrame(u, columns=["u1", "u2", "u3", "u4"])
     return Flight(tg, inputs, states, pd.DataFrame(meas) if meas else None, meta)

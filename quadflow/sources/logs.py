@@ -17,9 +17,11 @@ Every failure is a :class:`~quadflow.errors.LogReadError` naming the file, what 
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import math
 import os
+import stat
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -30,7 +32,7 @@ from typing import Any
 from ..errors import ConfigError, FlightError, LogReadError
 from ..flight import Flight
 from ..params import RotorLayout, get_layout
-from .logcommon import RawLog, airborne_segments, build_flights, hover_summary, segment_references
+from .logcommon import RawLog, airborne_pieces, build_flights, hover_summary, segment_references, truncated
 
 KINDS = ("tlog", "dataflash_bin", "dataflash_log", "ulog")
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -39,6 +41,64 @@ DEFAULT_MIN_SEGMENT = 5.0
 
 
 # ---------------------------------------------------------------------------------------------------- detection
+def check_regular_file(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a Path if it names an existing regular file (a symbolic link to one is fine); else LogReadError.
+
+    Checked with ``stat`` before anything opens the file: a named pipe (FIFO), a device or a socket could block a
+    reader forever or never end, so they are refused, and so are folders. The message says what the path is: a
+    missing file, a dangling link, a symbolic-link loop, a path through a non-folder, a permission problem.
+    """
+    if not isinstance(path, (str, os.PathLike)):
+        raise ConfigError(f"a log path must be a str or os.PathLike, got {type(path).__name__}")
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise LogReadError(p, "is a symbolic-link loop (too many levels of symbolic links): no file to read") \
+                from None
+        if e.errno == errno.ENOENT:
+            if os.path.islink(p):
+                try:
+                    target = os.readlink(p)
+                except OSError:
+                    target = "?"
+                raise LogReadError(p, f"is a dangling symbolic link (to {target!r}, which does not exist)") from None
+            raise LogReadError(p, "no such file") from None
+        if e.errno == errno.ENOTDIR:
+            raise LogReadError(p, "no such file (a component of the path is a file, not a folder)") from None
+        if e.errno == errno.EACCES:
+            raise LogReadError(p, "permission denied (cannot look at the file)") from None
+        raise LogReadError(p, f"cannot be examined ({e.strerror or e})") from None
+    mode = st.st_mode
+    if stat.S_ISREG(mode):
+        return p
+    what = ("a folder: give one log file" if stat.S_ISDIR(mode) else
+            "a named pipe (FIFO), not a regular file: refused, reading it could wait forever" if stat.S_ISFIFO(mode)
+            else "a character device, not a regular file: refused" if stat.S_ISCHR(mode) else
+            "a block device, not a regular file: refused" if stat.S_ISBLK(mode) else
+            "a socket, not a regular file: refused" if stat.S_ISSOCK(mode) else "not a regular file: refused")
+    raise LogReadError(p, f"is {what}")
+
+
+def read_head(p: Path, n: int) -> bytes:
+    """The first ``n`` bytes of the regular file ``p``, opened without blocking (in case it was replaced by a
+    pipe since :func:`check_regular_file`: then refused too)."""
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as e:
+        raise LogReadError(p, f"cannot be read ({e.strerror or e})") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise LogReadError(p, "is not a regular file (it changed while being opened): refused")
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            return fh.read(n)
+    except OSError as e:
+        raise LogReadError(p, f"cannot be read ({e.strerror or e})") from None
+    finally:
+        os.close(fd)
+
+
 def _tlog_frames_ok(head: bytes) -> int:
     """How many consecutive (timestamp, MAVLink frame) records parse from the start of ``head``."""
     pos, n = 0, 0
@@ -63,14 +123,8 @@ def detect_kind(path: str | os.PathLike[str]) -> str:
     """
     if not isinstance(path, (str, os.PathLike)):
         raise ConfigError(f"a log path must be a str or os.PathLike, got {type(path).__name__}")
-    p = Path(path)
-    if not p.is_file():
-        raise LogReadError(p, "no such file" if not p.exists() else "not a regular file")
-    try:
-        with open(p, "rb") as fh:
-            head = fh.read(4096)
-    except OSError as e:
-        raise LogReadError(p, f"cannot be read ({e.strerror or e})") from None
+    p = check_regular_file(path)
+    head = read_head(p, 4096)
     checked = ("ULog header 'ULog\\x01\\x12\\x35'", "DataFlash binary record 0xA3 0x95",
                "DataFlash text line 'FMT, ...'", "tlog record (8-byte timestamp + MAVLink 0xFE/0xFD frame)")
     if not head:
@@ -154,6 +208,7 @@ def _raw(path: str | os.PathLike[str]) -> RawLog:
         # the parsers print warnings on corrupt records; they become one entry of raw.problems instead
         with _captured_fd2(chatter), contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
             raw = _extract(p, kind)
+        raw.sanitize()
         if chatter.lines:
             raw.problems.append(f"the parser reported {chatter.lines} damaged or unknown record(s), e.g. "
                                 + "; ".join(repr(x) for x in chatter.first))
@@ -268,6 +323,7 @@ def inspect_log(path: str | os.PathLike[str], *, min_segment: float = DEFAULT_MI
     """
     raw = _raw(path)
     problems = list(raw.problems)
+    notes = list(raw.notes)
     segs: list[tuple[float, float, float]] = []
     refs: dict[str, Any] = dict(raw.references)
     mot = raw.series.get("motors")
@@ -278,13 +334,22 @@ def inspect_log(path: str | os.PathLike[str], *, min_segment: float = DEFAULT_MI
         problems.append(f"no motor outputs (looked for {', '.join(raw.motor_looked_for)})")
     else:
         try:
-            pieces = airborne_segments(raw, min_segment=min_segment, idle_margin=idle_margin)
-            for i, (a, b) in enumerate(pieces, start=1):
+            pieces, ground_notes = airborne_pieces(raw, min_segment=min_segment, idle_margin=idle_margin)
+            seen: set[int] = set()
+            for i, (a, b, sg) in enumerate(pieces, start=1):
                 segs.append((a, b, b - a))
                 refs[f"segment{i}"] = {**{k: v for k, v in segment_references(raw, (a, b)).items()
                                           if k not in raw.references}, **hover_summary(raw, (a, b))}
+                if id(sg) not in seen:
+                    seen.add(id(sg))
+                    notes += [f"segment {i}: {n}" for n in sg.notes()]
+                    if truncated(raw, sg):
+                        problems.append(f"the file is truncated: it ends inside a record while the vehicle is "
+                                        f"airborne (segment {i} runs to the last sample; the flight's end is missing)")
+            notes += ground_notes
             if not pieces:
-                problems.append(f"no airborne segment of at least {min_segment} s")
+                problems.append(f"no airborne segment of at least {min_segment} s"
+                                + (f" ({'; '.join(ground_notes)})" if ground_notes else ""))
         except LogReadError as e:
             problems.append(e.problem)
     if raw.layout is None and raw.is_quad:
@@ -299,7 +364,7 @@ def inspect_log(path: str | os.PathLike[str], *, min_segment: float = DEFAULT_MI
         attitude_rate=float(att.median_rate()) if att is not None else 0.0,
         params={k: raw.params[k] for k in PARAMS_OF_INTEREST if k in raw.params},
         references=refs, thrust_curve=raw.thrust_curve.describe() if raw.thrust_curve else {},
-        notes=tuple(raw.notes), problems=tuple(problems))
+        notes=tuple(notes), problems=tuple(problems))
 
 
 def format_info(info: LogInfo) -> str:
@@ -349,14 +414,16 @@ def format_info(info: LogInfo) -> str:
     return "\n".join(lines)
 
 
-def ingest(path: str | os.PathLike[str], out_dir: str | os.PathLike[str], **read_options: Any) -> list[Path]:
+def ingest(path: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, force: bool = False,
+           **read_options: Any) -> list[Path]:
     """Read ``path`` and write each airborne segment as ``<name>_seg<N>.flight.npz`` into ``out_dir``.
 
     ``<name>`` is the file name with its extension, dots and other characters outside ``[A-Za-z0-9_-]`` turned
     into ``_`` (``a.bin`` -> ``a_bin_seg1.flight.npz``, ``a.tlog`` -> ``a_tlog_seg1.flight.npz``), so logs that
     differ only in their extension do not overwrite each other. ``read_options`` go to :func:`read_log`. Files
     are written atomically (Flight.save); a name that this call has already written is refused (ConfigError)
-    rather than overwritten. Returns the paths.
+    rather than overwritten, and so is, before anything is written, an existing file that is not a quadflow
+    Flight file (QuadflowError) unless ``force``. Returns the paths.
     """
     flights = read_log(path, **read_options)
     out = Path(out_dir)
@@ -367,10 +434,14 @@ def ingest(path: str | os.PathLike[str], out_dir: str | os.PathLike[str], **read
         if target in paths:
             raise ConfigError(f"ingest({str(path)!r}): {target} was already written by this call; refusing to "
                               "overwrite it")
-        paths.append(f.save(target))
-    return paths
+        paths.append(target)
+    from .._atomic import check_file_replaceable
+
+    for target in paths:  # all checked before any is written
+        check_file_replaceable(target, force=force)
+    return [f.save(target) for f, target in zip(flights, paths, strict=True)]
 
 
-__all__ = ["DEFAULT_MIN_SEGMENT", "KINDS", "LogInfo", "detect_kind", "format_info", "ingest", "inspect_log",
-           "read_log"]
+__all__ = ["DEFAULT_MIN_SEGMENT", "KINDS", "LogInfo", "check_regular_file", "detect_kind", "format_info", "ingest",
+           "inspect_log", "read_head", "read_log"]
 

@@ -29,6 +29,7 @@ tlog (ArduPilot or PX4)
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import struct
@@ -41,7 +42,7 @@ import numpy as np
 
 from ..errors import LogReadError
 from ..params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, RotorLayout
-from .logcommon import RawLog, Series, ThrustCurve, median_rate
+from .logcommon import ByteScan, RawLog, RecordScanner, Series, ThrustCurve, mapped, median_rate, scan_records, valid_copy
 
 DEG = math.pi / 180.0
 G0 = 9.80665
@@ -239,6 +240,212 @@ def volt_ratio_series(raw: RawLog) -> None:
                          "filtered resting-voltage estimate: approximate)")
 
 
+# ---------------------------------------------------------------------------------------------------- framing
+DF_HEAD = b"\xa3\x95"
+_DF_SIZES = {"b": 1, "B": 1, "h": 2, "H": 2, "i": 4, "I": 4, "f": 4, "d": 8, "n": 4, "N": 16, "Z": 64, "c": 2, "C": 2,
+             "e": 4, "E": 4, "L": 4, "M": 1, "q": 8, "Q": 8, "a": 64}
+
+
+class DataFlashScanner(RecordScanner):
+    """DataFlash binary framing: ``0xA3 0x95 type body``, the length of each type from its FMT record (type 128).
+
+    A FMT record is accepted only when its format string is made of DataFlash format characters whose sizes add
+    up to its declared length; a record is valid when its type has such a format and it fits in the file.
+    """
+
+    unit = "record"
+
+    def __init__(self) -> None:
+        self.lengths = [0] * 256
+        self.lengths[0x80] = 89
+
+    @staticmethod
+    def fmt_length(data: Any, pos: int) -> tuple[int, int] | None:
+        """(type, length) declared by the FMT record at ``pos`` when it is self-consistent, else None."""
+        body = data[pos + 3:pos + 89]
+        if len(body) < 86:
+            return None
+        typ, ln = body[0], body[1]
+        name = body[2:6].rstrip(b"\x00")
+        fmt = body[6:22].rstrip(b"\x00")
+        if not name or not all(48 <= c < 123 for c in name):
+            return None
+        try:
+            size = 3 + sum(_DF_SIZES[chr(c)] for c in fmt)
+        except KeyError:
+            return None
+        if size != ln or (typ == 0x80 and ln != 89):
+            return None
+        return typ, ln
+
+    def run(self, data: Any, pos: int) -> tuple[int, int, str]:
+        size = len(data)
+        lengths = self.lengths
+        n = 0
+        while pos + 3 <= size:
+            if data[pos] != 0xA3 or data[pos + 1] != 0x95:
+                return pos, n, "damage"
+            typ = data[pos + 2]
+            ln = lengths[typ]
+            if ln == 0:
+                return pos, n, "damage"
+            if pos + ln > size:
+                return pos, n, "partial"
+            if typ == 0x80:
+                tl = self.fmt_length(data, pos)
+                if tl is None:
+                    return pos, n, "damage"
+                lengths[tl[0]] = tl[1]
+            pos += ln
+            n += 1
+        return pos, n, "eof" if pos == size else "partial"
+
+    def peek(self, data: Any, pos: int) -> int | None:
+        size = len(data)
+        if pos + 3 > size or data[pos] != 0xA3 or data[pos + 1] != 0x95:
+            return None
+        ln = self.lengths[data[pos + 2]]
+        if ln == 0 or pos + ln > size:
+            return None
+        if data[pos + 2] == 0x80 and self.fmt_length(data, pos) is None:
+            return None
+        return pos + ln
+
+    def find(self, data: Any, pos: int, end: int) -> int:
+        return data.find(DF_HEAD, pos, end)
+
+
+class DataFlashTextScanner(RecordScanner):
+    """DataFlash text (.log) framing: one ``NAME, v1, v2, ...`` line per record, printable ASCII."""
+
+    unit = "line"
+    MAX_LINE = 4096
+
+    @staticmethod
+    def _line_ok(line: bytes) -> bool:
+        s = line.rstrip(b"\r")
+        if not s or b"," not in s[:32]:
+            return False
+        head = s.split(b",", 1)[0].strip()
+        return bool(head) and head.isalnum() and all(32 <= c < 127 or c == 9 for c in s)
+
+    def peek(self, data: Any, pos: int) -> int | None:
+        size = len(data)
+        e = data.find(b"\n", pos, min(size, pos + self.MAX_LINE))
+        if e < 0:
+            if size - pos >= self.MAX_LINE:
+                return None
+            e = size - 1
+        line = data[pos:e + 1].rstrip(b"\n")
+        if not line.strip():
+            return e + 1  # blank lines are harmless
+        return e + 1 if self._line_ok(line) else None
+
+    def run(self, data: Any, pos: int) -> tuple[int, int, str]:
+        size = len(data)
+        n = 0
+        while pos < size:
+            end = self.peek(data, pos)
+            if end is None:
+                return pos, n, "damage"
+            pos = end
+            n += 1
+        return pos, n, "eof"
+
+    def find(self, data: Any, pos: int, end: int) -> int:
+        q = data.find(b"\n", max(pos - 1, 0), end)
+        return q + 1 if q >= 0 and q + 1 < end else -1
+
+
+class TlogScanner(RecordScanner):
+    """tlog framing: an 8-byte big-endian microsecond timestamp, then one MAVLink v1 (0xFE) or v2 (0xFD) frame.
+
+    Only the framing is checked here (lengths, v2 incompatibility flags, timestamps within a day of the last
+    good record on resynchronisation); pymavlink checks each frame's CRC."""
+
+    chain = 3
+    unit = "record"
+    DAY_US = 86_400_000_000
+
+    def __init__(self) -> None:
+        self.last_ts: int | None = None
+        self._pattern: Any = None
+        self._key: bytes | None = None
+
+    @staticmethod
+    def _frame_end(data: Any, pos: int, size: int) -> int | str | None:
+        if pos + 10 > size:
+            return "partial"
+        stx = data[pos + 8]
+        if stx == 0xFE:
+            end = pos + 16 + data[pos + 9]
+        elif stx == 0xFD:
+            if data[pos + 10] & 0xFE:
+                return None
+            end = pos + 20 + data[pos + 9] + (13 if data[pos + 10] & 0x01 else 0)
+        else:
+            return None
+        return end if end <= size else "partial"
+
+    def run(self, data: Any, pos: int) -> tuple[int, int, str]:
+        size = len(data)
+        n = 0
+        last = pos
+        while pos < size:
+            r = self._frame_end(data, pos, size)
+            if r is None:
+                break
+            if r == "partial":
+                self._remember(data, last, n)
+                return pos, n, "partial"
+            last = pos
+            pos = int(r)
+            n += 1
+        self._remember(data, last, n)
+        return pos, n, "eof" if pos >= size else "damage"
+
+    def _remember(self, data: Any, pos: int, n: int) -> None:
+        if n:
+            self.last_ts = int.from_bytes(data[pos:pos + 8], "big")
+
+    def peek(self, data: Any, pos: int) -> int | None:
+        r = self._frame_end(data, pos, len(data))
+        if not isinstance(r, int):
+            return None
+        if self.last_ts is not None and abs(int.from_bytes(data[pos:pos + 8], "big") - self.last_ts) > self.DAY_US:
+            return None
+        return r
+
+    def find(self, data: Any, pos: int, end: int) -> int:
+        key = self.last_ts.to_bytes(8, "big")[:2] if self.last_ts is not None else b""
+        if self._pattern is None or key != self._key:
+            self._key = key
+            self._pattern = re.compile(re.escape(key) + rb".{%d}[\xfe\xfd]" % (8 - len(key)), re.DOTALL)
+        m = self._pattern.search(data, pos, min(end + 8, len(data)))
+        return m.start() if m and m.start() < end else -1
+
+
+def scan_tlog(path: str | Path) -> ByteScan:
+    """Where the valid tlog records of ``path`` are (from the first offset in the first 4 kB where three
+    records follow each other: a tlog cut at an arbitrary byte)."""
+    with mapped(path) as data:
+        sc = TlogScanner()
+        start = 0
+        if not sc.chains(data, 0):
+            start = next((o for o in range(1, min(len(data), 4096)) if data[o + 8:o + 9] in (b"\xfe", b"\xfd")
+                          and sc.chains(data, o)), 0)
+        return scan_records(data, start, sc)
+
+
+def scan_dataflash(path: str | Path, kind: str) -> ByteScan:
+    """Where the valid DataFlash records of ``path`` are (binary: from the first FMT record; text: lines)."""
+    with mapped(path) as data:
+        if kind == "dataflash_bin":
+            start = 0 if data[:2] == DF_HEAD else data.find(DF_HEAD + b"\x80", 0, 4096)
+            return scan_records(data, max(start, 0), DataFlashScanner())
+        return scan_records(data, 0, DataFlashTextScanner())
+
+
 # ---------------------------------------------------------------------------------------------------- DataFlash
 def _open_dataflash(path: Path, kind: str) -> Any:
     from pymavlink import DFReader
@@ -248,14 +455,45 @@ def _open_dataflash(path: Path, kind: str) -> Any:
     return DFReader.DFReader_text(str(path), zero_time_base=False)
 
 
+def note_scan(raw: RawLog, scan: ByteScan) -> None:
+    """Record what the framing scan skipped: problems (info prints them, Flight notes carry them), notes and
+    ``extra["damage"]``."""
+    raw.problems.extend(scan.problems())
+    raw.notes.extend(scan.notes())
+    if not scan.clean:
+        raw.extra["damage"] = scan.summary()
+
+
 def read_dataflash(path: str | Path, kind: str) -> RawLog:
-    """Extract a RawLog from a DataFlash .bin (``kind="dataflash_bin"``) or text .log (``"dataflash_log"``)."""
+    """Extract a RawLog from a DataFlash .bin (``kind="dataflash_bin"``) or text .log (``"dataflash_log"``).
+
+    The file is first walked record by record (:func:`scan_dataflash`): damaged bytes are skipped up to the next
+    valid record, a tail without valid records (zero padding) is not read, and pymavlink parses only the valid
+    records (a temporary copy when something was dropped); what was skipped is in ``raw.problems``."""
     path = Path(path)
+    scan = scan_dataflash(path, kind)
+    if scan.records == 0:
+        raise LogReadError(path, "no valid DataFlash record in the file", looked_for=("FMT record (0xA3 0x95 0x80)",))
+    with valid_copy(path, scan) as src:
+        raw = _read_dataflash(path, Path(src), kind)
+    note_scan(raw, scan)
+    return raw
+
+
+def _read_dataflash(path: Path, src: Path, kind: str) -> RawLog:
     raw = RawLog(path=str(path), kind=kind, autopilot="ArduPilot", motor_looked_for=MOTOR_LOOKED_FOR_DF)
     try:
-        log = _open_dataflash(path, kind)
+        log = _open_dataflash(src, kind)
     except Exception as e:  # pymavlink raises bare Exceptions, struct.error, IndexError... on corrupt files
         raise LogReadError(path, f"pymavlink cannot open it as a DataFlash log ({type(e).__name__}: {e})") from None
+    try:
+        return _read_dataflash_messages(path, log, raw)
+    finally:
+        with contextlib.suppress(Exception):
+            log.close()
+
+
+def _read_dataflash_messages(path: Path, log: Any, raw: RawLog) -> RawLog:
     rows: dict[str, list[tuple[float, dict[str, Any]]]] = defaultdict(list)
     texts: list[str] = []
     last_t = math.nan
@@ -341,7 +579,7 @@ def _mk(rr: list[tuple[float, dict[str, Any]]], fields: list[tuple[str, ...]], n
             return None
         cols.append(np.array([v if isinstance(v, (int, float)) else np.nan for v in vals], dtype=float))
     v = np.column_stack(cols) * np.asarray(scale, dtype=float)
-    return Series.make(t, v, names, source)
+    return Series.make(t, v, names, source, ordered=True)
 
 
 def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]]) -> None:
@@ -480,9 +718,22 @@ def read_tlog(path: str | Path) -> RawLog:
     from pymavlink.dialects.v20 import ardupilotmega as dialect
 
     path = Path(path)
+    # walk the records first: damaged bytes are skipped to the next valid record, a tail without valid records
+    # (zero padding) is not read; pymavlink parses only the valid records
+    scan = scan_tlog(path)
+    if scan.records == 0:
+        raise LogReadError(path, "no valid tlog record in the file",
+                           looked_for=("8-byte timestamp + MAVLink 0xFE/0xFD frame",))
+    with valid_copy(path, scan) as src:
+        raw = _read_tlog(path, src, mavutil, dialect)
+    note_scan(raw, scan)
+    return raw
+
+
+def _read_tlog(path: Path, src: str, mavutil: Any, dialect: Any) -> RawLog:
     raw = RawLog(path=str(path), kind="tlog", motor_looked_for=MOTOR_LOOKED_FOR_TLOG)
     try:
-        log = mavutil.mavlogfile(str(path), robust_parsing=True)
+        log = mavutil.mavlogfile(src, robust_parsing=True)
         # the ardupilotmega dialect given explicitly (no mavutil.set_dialect: that changes pymavlink's global
         # state). Its MAVLink 2 parser reads MAVLink 1 and 2 frames; declaring the connection 2.0 also stops
         # pymavlink's protocol auto-switch, which would call set_dialect and replace this parser.
@@ -493,6 +744,7 @@ def read_tlog(path: str | Path) -> RawLog:
         raise LogReadError(path, f"pymavlink cannot open it as a tlog ({type(e).__name__}: {e})") from None
     msgs: list[tuple[str, int, int, float, float, Any]] = []  # type, sys, comp, tlog time, boot time, msg
     hb: dict[tuple[int, int], int] = defaultdict(int)
+    bad_frames = 0
     try:
         while True:
             m = log.recv_match()
@@ -500,6 +752,7 @@ def read_tlog(path: str | Path) -> RawLog:
                 break
             typ = m.get_type()
             if typ == "BAD_DATA":
+                bad_frames += 1
                 continue
             sysid, comp = m.get_srcSystem(), m.get_srcComponent()
             tb = math.nan
@@ -516,6 +769,11 @@ def read_tlog(path: str | Path) -> RawLog:
         if not msgs:
             raise LogReadError(path, f"pymavlink failed while reading it ({type(e).__name__}: {e})") from None
         raw.problems.append(f"reading stopped early ({type(e).__name__}: {e}); data before it kept")
+    finally:
+        with contextlib.suppress(Exception):
+            log.close()
+    if bad_frames:
+        raw.problems.append(f"{bad_frames} MAVLink frame(s) failed their checksum or were not understood: skipped")
     found = sorted({m[0] for m in msgs})
     if not hb:
         raise LogReadError(path, "no vehicle HEARTBEAT (only GCS or none) in the MAVLink stream",
@@ -574,7 +832,7 @@ def _arr(rr: list[tuple[float, Any]], fn: Any, names: tuple[str, ...], source: s
         v.append(val)
     if not t:
         return None
-    return Series.make(np.array(t), np.array(v, dtype=float).reshape(len(t), -1), names, source)
+    return Series.make(np.array(t), np.array(v, dtype=float).reshape(len(t), -1), names, source, ordered=True)
 
 
 def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]]) -> None:
@@ -623,7 +881,9 @@ def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]]) -> None:
         aq = by["ATTITUDE_QUATERNION"]
         s = _arr(aq, lambda m: (m.q1, m.q2, m.q3, m.q4), ("w", "x", "y", "z"), "ATTITUDE_QUATERNION")
         if s is not None:
-            raw.add("att", Series.make(s.t, quat_to_euler_zyx(s.v), ("roll", "pitch", "yaw"), s.source))
+            e = Series.make(s.t, quat_to_euler_zyx(s.v), ("roll", "pitch", "yaw"), s.source)
+            e.dropped = s.dropped
+            raw.add("att", e)
         raw.add("rates", _arr(aq, lambda m: (m.rollspeed, m.pitchspeed, m.yawspeed), ("p", "q", "r"),
                               "ATTITUDE_QUATERNION.rollspeed.."))
     lp = by.get("LOCAL_POSITION_NED", [])

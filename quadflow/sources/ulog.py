@@ -16,6 +16,8 @@ rollspeed/pitchspeed/yawspeed (PX4 <= 1.9) else ``vehicle_rates``; ``vehicle_loc
 from __future__ import annotations
 
 import math
+import re
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -24,7 +26,8 @@ import numpy as np
 
 from ..errors import LogReadError
 from ..params import PX4_QUAD_X, RotorLayout
-from .logcommon import RawLog, Series, ThrustCurve, median_rate, quat_to_euler_zyx
+from .logcommon import (ByteScan, RawLog, RecordScanner, Series, ThrustCurve, mapped, median_rate, quat_to_euler_zyx,
+                        scan_records, valid_copy)
 
 UAVCAN_MAX = 8191.0
 MOTOR_LOOKED_FOR_ULOG = ("actuator_motors", "actuator_outputs")
@@ -98,6 +101,166 @@ def px4_thrust_curve(params: Mapping[str, float], notes: list[str], *, uavcan: b
                        sources={**src, "out_min": "PWM_MAIN_MIN", "out_max": "PWM_MAIN_MAX"})
 
 
+# ---------------------------------------------------------------------------------------------------- framing
+ULOG_SYNC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
+_ULOG_BASE = {"int8_t": 1, "uint8_t": 1, "int16_t": 2, "uint16_t": 2, "int32_t": 4, "uint32_t": 4, "int64_t": 8,
+              "uint64_t": 8, "float": 4, "double": 8, "bool": 1, "char": 1}
+_ULOG_FIELD = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d{1,5})\])? ([A-Za-z_][A-Za-z0-9_]*)$")
+_ULOG_DEFS = re.compile(rb"(?s)..[FIMPQABLC]")
+
+
+class ULogScanner(RecordScanner):
+    """ULog framing: ``uint16 size, uint8 type, payload``; formats (F) and subscriptions (A) are tracked, so a
+    data message (D) is valid only when its size is that of its subscribed format."""
+
+    unit = "message"
+    TYPES = frozenset(b"BFIMPQARDLCSO")
+
+    def __init__(self) -> None:
+        self.formats: dict[str, list[tuple[str, int, str]]] = {}
+        self.subs: dict[int, int] = {}
+        self._pattern: Any = None
+
+    def _size(self, name: str, depth: int = 0) -> int | None:
+        """Bytes of a logged ``name``; at the top level without trailing ``_padding`` fields (the logger drops
+        them)."""
+        if name in _ULOG_BASE:
+            return _ULOG_BASE[name]
+        fields = self.formats.get(name)
+        if fields is None or depth > 8:
+            return None
+        if depth == 0:
+            while fields and fields[-1][2].startswith("_padding"):
+                fields = fields[:-1]
+        total = 0
+        for typ, count, _ in fields:
+            s = self._size(typ, depth + 1)
+            if s is None:
+                return None
+            total += s * max(count, 1)
+        return total
+
+    def _check(self, data: Any, pos: int, accept: bool) -> int | str | None:
+        size = len(data)
+        if pos + 3 > size:
+            return "partial"
+        ln = data[pos] | (data[pos + 1] << 8)
+        typ = data[pos + 2]
+        if typ not in self.TYPES or ln == 0:
+            return None
+        end = pos + 3 + ln
+        if end > size:
+            return "partial"
+        if typ == 0x44:  # D
+            mid = data[pos + 3] | (data[pos + 4] << 8) if ln >= 2 else -1
+            return end if self.subs.get(mid) == ln else None
+        body = data[pos + 3:end]
+        if typ == 0x41:  # A
+            if ln < 4:
+                return None
+            mid = body[1] | (body[2] << 8)
+            try:
+                name = body[3:].decode("ascii")
+            except UnicodeDecodeError:
+                return None
+            s = self._size(name)
+            if s is None:
+                return None
+            if accept:
+                self.subs[mid] = 2 + s
+                self._pattern = None
+            return end
+        if typ == 0x46:  # F
+            try:
+                text = body.decode("ascii")
+            except UnicodeDecodeError:
+                return None
+            name, sep, rest = text.partition(":")
+            if not sep or not name or not name.replace("_", "a").isalnum():
+                return None
+            fields = []
+            for f in rest.split(";"):
+                if not f:
+                    continue
+                m = _ULOG_FIELD.match(f)
+                if m is None:
+                    return None
+                fields.append((m.group(1), int(m.group(2)) if m.group(2) else 0, m.group(3)))
+            if accept:
+                self.formats[name] = fields
+            return end
+        if typ == 0x52:  # R
+            if ln != 2:
+                return None
+            if accept:
+                self.subs.pop(body[0] | (body[1] << 8), None)
+                self._pattern = None
+            return end
+        if typ == 0x53:  # S
+            return end if body == ULOG_SYNC else None
+        if typ == 0x4F:  # O
+            return end if ln == 2 else None
+        if typ in (0x49, 0x50):  # I, P
+            return end if 1 + body[0] <= ln and body[0] > 0 else None
+        if typ in (0x4D, 0x51):  # M, Q
+            return end if ln >= 2 and 2 + body[1] <= ln and body[1] > 0 else None
+        if typ == 0x4C:  # L
+            return end if ln >= 9 else None
+        if typ == 0x43:  # C
+            return end if ln >= 11 else None
+        if typ == 0x42:  # B
+            return end if ln >= 40 else None
+        return None
+
+    def run(self, data: Any, pos: int) -> tuple[int, int, str]:
+        size = len(data)
+        subs = self.subs
+        n = 0
+        while pos < size:
+            # fast path: a data message of a known subscription
+            if pos + 5 <= size and data[pos + 2] == 0x44:
+                ln = data[pos] | (data[pos + 1] << 8)
+                if subs.get(data[pos + 3] | (data[pos + 4] << 8)) == ln and pos + 3 + ln <= size:
+                    pos += 3 + ln
+                    n += 1
+                    continue
+            r = self._check(data, pos, True)
+            if r is None:
+                return pos, n, "damage"
+            if r == "partial":
+                return pos, n, "partial"
+            pos = int(r)
+            n += 1
+        return pos, n, "eof"
+
+    def peek(self, data: Any, pos: int) -> int | None:
+        r = self._check(data, pos, False)
+        return r if isinstance(r, int) else None
+
+    def find(self, data: Any, pos: int, end: int) -> int:
+        if not self.subs:
+            m = _ULOG_DEFS.search(data, pos, end)
+            return m.start() if m else -1
+        if self._pattern is None:
+            pats = [struct.pack("<HBH", ln, 0x44, mid) for mid, ln in self.subs.items()]
+            pats.append(struct.pack("<HB", 8, 0x53) + ULOG_SYNC)
+            self._pattern = re.compile(b"|".join(re.escape(p) for p in pats))
+        m = self._pattern.search(data, pos, end)
+        return m.start() if m else -1
+
+
+def scan_ulog(path: str | Path) -> ByteScan:
+    """Where the valid ULog messages of ``path`` are (the 16-byte file header is kept in front)."""
+    with mapped(path) as data:
+        scan = scan_records(data, 16, ULogScanner())
+    scan.lead = 0
+    if scan.spans and scan.spans[0][0] == 16:
+        scan.spans[0] = (0, scan.spans[0][1])
+    else:
+        scan.spans.insert(0, (0, min(16, scan.size)))
+    return scan
+
+
 def _topic(ulog: Any, name: str, multi_id: int | None = 0) -> Any:
     cands = [d for d in ulog.data_list if d.name == name]
     if not cands:
@@ -115,7 +278,7 @@ def _series(d: Any, fields: list[str], names: tuple[str, ...], source: str, scal
         return None
     t = d.data["timestamp"].astype(np.float64) * 1e-6
     v = np.column_stack([d.data[f].astype(np.float64) for f in fields]) * scale
-    return Series.make(t, v, names, source)
+    return Series.make(t, v, names, source, ordered=True)
 
 
 def read_ulog(path: str | Path) -> RawLog:
@@ -124,10 +287,18 @@ def read_ulog(path: str | Path) -> RawLog:
 
     path = Path(path)
     raw = RawLog(path=str(path), kind="ulog", autopilot="PX4", motor_looked_for=MOTOR_LOOKED_FOR_ULOG)
+    # walk the messages first: damaged bytes are skipped to the next valid message, a tail without valid
+    # messages (zero padding) is not read; pyulog parses only the valid messages
+    scan = scan_ulog(path)
     try:
-        ulog = ULog(str(path))
+        with valid_copy(path, scan) as src:
+            ulog = ULog(src)
     except Exception as e:  # pyulog raises bare Exception, struct.error, IndexError... on corrupt files
         raise LogReadError(path, f"pyulog cannot parse it ({type(e).__name__}: {e})") from None
+    raw.problems.extend(scan.problems())
+    raw.notes.extend(scan.notes())
+    if not scan.clean:
+        raw.extra["damage"] = scan.summary()
     if getattr(ulog, "file_corruption", False):
         raw.problems.append("pyulog reports file corruption: data up to the damage kept")
     raw.params = {k: float(v) for k, v in ulog.initial_parameters.items()
@@ -163,8 +334,9 @@ def read_ulog(path: str | Path) -> RawLog:
             d = am.data
             t = d["timestamp"].astype(np.float64) * 1e-6
             v = np.column_stack([d[f"control[{i}]"].astype(np.float64) for i in range(4)])
-            raw.series["motors"] = Series.make(t, np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0),
-                                               mot.names, mot.source)
+            del raw.series["motors"]
+            raw.add("motors", Series.make(t, np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0), mot.names,
+                                          mot.source, ordered=True))
     else:
         outs = _topic(ulog, "actuator_outputs", None) or []
         best, score = None, -1.0
@@ -189,7 +361,9 @@ def read_ulog(path: str | Path) -> RawLog:
     va = _topic(ulog, "vehicle_attitude")
     q = _series(va, ["q[0]", "q[1]", "q[2]", "q[3]"], ("w", "x", "y", "z"), "vehicle_attitude.q")
     if q is not None:
-        raw.add("att", Series.make(q.t, quat_to_euler_zyx(q.v), ("roll", "pitch", "yaw"), q.source))
+        e = Series.make(q.t, quat_to_euler_zyx(q.v), ("roll", "pitch", "yaw"), q.source)
+        e.dropped = q.dropped
+        raw.add("att", e)
     rates = _series(_topic(ulog, "vehicle_angular_velocity"), ["xyz[0]", "xyz[1]", "xyz[2]"], ("p", "q", "r"),
                     "vehicle_angular_velocity.xyz")
     if rates is None:
@@ -221,16 +395,24 @@ def read_ulog(path: str | Path) -> RawLog:
     vs = _topic(ulog, "vehicle_status")
     if vs is not None and "arming_state" in vs.data:
         raw.add("armed", Series.make(vs.data["timestamp"] * 1e-6, (vs.data["arming_state"] == 2).astype(float),
-                                     ("armed",), "vehicle_status.arming_state"))
+                                     ("armed",), "vehicle_status.arming_state", ordered=True))
     ld = _topic(ulog, "vehicle_land_detected")
     if ld is not None and "landed" in ld.data:
         raw.add("landed", Series.make(ld.data["timestamp"] * 1e-6, ld.data["landed"].astype(float), ("landed",),
-                                      "vehicle_land_detected.landed"))
+                                      "vehicle_land_detected.landed", ordered=True))
     hte = _topic(ulog, "hover_thrust_estimate")
     if hte is not None and "hover_thrust" in hte.data:
         raw.add("ref:hover_thrust_estimate", _series(hte, ["hover_thrust"], ("h",), "hover_thrust_estimate"))
     if "MPC_THR_HOVER" in raw.params:
         raw.references["MPC_THR_HOVER"] = raw.params["MPC_THR_HOVER"]
-    raw.t_start = ulog.start_timestamp * 1e-6
-    raw.t_end = ulog.last_timestamp * 1e-6
+    # the span of the data read (ulog.last_timestamp is the largest timestamp of any message, damaged or not)
+    t0 = [s.t[0] for s in raw.series.values() if s.n]
+    t1 = [s.t[-1] for s in raw.series.values() if s.n]
+    if t0:
+        raw.t_start, raw.t_end = float(min(t0)), float(max(t1))
+        head = ulog.start_timestamp * 1e-6
+        if 0 <= raw.t_start - head < 3600.0:
+            raw.t_start = head
+    else:
+        raw.t_start = raw.t_end = ulog.start_timestamp * 1e-6
     return raw

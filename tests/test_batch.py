@@ -1,0 +1,365 @@
+"""Batch processing of a folder of logs (quadflow.batch, ``quadflow batch``): discovery, safe output names, one
+bad log never stopping the batch, exit codes, resuming, interrupted batches, the summary, and the HTML pages in a
+real headless browser. Small budgets: least squares only, no figures except where figures are checked."""
+
+from __future__ import annotations
+
+import html.parser
+import json
+import os
+import pickle
+import shutil
+import subprocess
+from pathlib import Path
+from urllib.parse import unquote, urlparse
+
+import pandas as pd
+import pytest
+
+from quadflow.batch import (
+    MARKER_NAME,
+    RECORD_NAME,
+    BatchSettings,
+    find_logs,
+    log_ids,
+    run_batch,
+    safe_component,
+)
+from quadflow.cli import main
+from quadflow.identify.base import RELIABLE_STATUSES
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLES = REPO / "logs"
+SHARED = REPO.parent / "shared" / "logs"
+REAL_LOG = SHARED / "fleet" / "31-3-2015_83.BIN"  # a real ArduCopter flight, two airborne segments
+LSQ = BatchSettings(methods=("lsq",), figures=False)
+
+ODD_NAME = "ünï côde #1 ?.ulg"
+BACKSLASH_NAME = "x\\..\\..\\evil.tlog"
+
+
+def _make_mixed(root: Path) -> Path:
+    """A folder mixing quadflow's sample logs (one under a misleading suffix), a real log, a corrupt and an
+    empty file, a file that is no log, a hidden file, odd names and one name in two sub-folders."""
+    (root / "a").mkdir(parents=True)
+    (root / "b").mkdir()
+    (root / "c").mkdir()
+    (root / "bad").mkdir()
+    shutil.copy(SAMPLES / "sample_ardupilot.bin", root / "a" / "x.bin")
+    shutil.copy(SAMPLES / "sample_ardupilot.tlog", root / "b" / "x.bin")  # a tlog named .bin: told by content
+    shutil.copy(SAMPLES / "sample_px4.ulg", root / "c" / ODD_NAME)
+    shutil.copy(SAMPLES / "sample_ardupilot.tlog", root / "c" / BACKSLASH_NAME)
+    if REAL_LOG.is_file():
+        shutil.copy(REAL_LOG, root / "real.BIN")
+    (root / "bad" / "corrupt.tlog").write_bytes(bytes(range(256)) * 20)
+    (root / "bad" / "empty.ulg").write_bytes(b"")
+    (root / "README.txt").write_text("not a log\n")
+    shutil.copy(SAMPLES / "sample_px4.ulg", root / ".hidden.ulg")
+    return root
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory) -> Path:
+    return _make_mixed(tmp_path_factory.mktemp("mixed") / "logs folder")
+
+
+@pytest.fixture(scope="module")
+def mixed_run(mixed, tmp_path_factory):
+    """The mixed folder through the CLI on a pool of 2 workers: (exit code, output folder, summary)."""
+    out = tmp_path_factory.mktemp("mixed_out") / "out"
+    rc = main(["batch", str(mixed), "-o", str(out), "--methods", "lsq", "--no-figures", "--workers", "2", "-q"])
+    return rc, out, pd.read_csv(out / "summary.csv", keep_default_na=False, na_values=[""])
+
+
+# ---------------------------------------------------------------------------------------------- names, discovery
+@pytest.mark.parametrize("rel", ["../../etc/passwd", "/abs/path/log.bin", "..", "a/../../b.bin", "C:\\x\\y.bin",
+                                 "ünï/côde.bin", "x\n\ty.tlog", "-rf.bin", ".bashrc", "a" * 400 + ".bin", ""])
+def test_log_ids_are_one_plain_name(rel, tmp_path):
+    name = log_ids([rel])[rel]
+    assert name and "/" not in name and "\\" not in name and name not in (".", "..")
+    assert not name.startswith((".", "-")) and len(name.encode()) < 255
+    target = (tmp_path / name).resolve()
+    assert target.parent == tmp_path.resolve()
+
+
+def test_log_ids_unique_for_duplicates_and_collisions():
+    rels = ["a/x.bin", "b/x.bin", "a__x.bin", "A/X.BIN", "c d.bin", "c_d.bin"]
+    ids = log_ids(rels)
+    assert len({v.lower() for v in ids.values()}) == len(rels)
+    assert ids["c_d.bin"] == "c_d.bin"  # readable names stay as they are when nothing collides
+    assert log_ids(["a/x.bin"]) == {"a/x.bin": "a__x.bin"}
+    assert safe_component("ünï côde #1 ?.ulg") == "ünï_côde__1__.ulg"
+
+
+def test_find_logs_by_suffix_and_content(mixed, tmp_path):
+    logs, ignored, n_ignored = find_logs(mixed)
+    rels = sorted(p.relative_to(mixed).as_posix() for p in logs)
+    expect = ["a/x.bin", "b/x.bin", "bad/corrupt.tlog", "bad/empty.ulg", f"c/{BACKSLASH_NAME}", f"c/{ODD_NAME}"]
+    if REAL_LOG.is_file():
+        expect.append("real.BIN")
+    assert rels == sorted(expect)
+    assert ignored == ["README.txt"] and n_ignored == 1  # hidden files are skipped, other files listed
+    # a log without a log suffix is found by its content; a saved Flight too; quadflow's output folders are not
+    shutil.copy(SAMPLES / "sample_px4.ulg", tmp_path / "flight_without_suffix")
+    from quadflow.pipeline import load_source
+
+    load_source(SAMPLES / "sample_ardupilot.tlog")[0].save(tmp_path / "seg.npz")
+    (tmp_path / "report").mkdir()
+    (tmp_path / "report" / MARKER_NAME).write_text("{}")
+    shutil.copy(SAMPLES / "sample_px4.ulg", tmp_path / "report" / "inside.ulg")
+    found = sorted(p.name for p in find_logs(tmp_path)[0])
+    assert found == ["flight_without_suffix", "seg.npz"]
+
+
+# ---------------------------------------------------------------------------------------------- the mixed batch
+def test_mixed_folder_every_mission_reported_bad_files_listed(mixed_run):
+    rc, out, df = mixed_run
+    assert rc == 1  # some failed
+    by = {(r.source, r.segment): r for r in df.itertuples()}
+    for src in ("a/x.bin", "b/x.bin", f"c/{ODD_NAME}", f"c/{BACKSLASH_NAME}"):
+        r = by[(src, 1)]
+        assert r.outcome == "ok", (src, r.reason)
+        assert r.mission == "segment 1" and r.duration_s > 10
+    assert by[("b/x.bin", 1)].source_kind == "tlog"  # told by content, not by its .bin suffix
+    corrupt, empty = by[("bad/corrupt.tlog", 0)], by[("bad/empty.ulg", 0)]
+    assert corrupt.outcome == "error" and "unknown log format" in corrupt.reason
+    assert empty.outcome == "error" and "empty" in empty.reason
+    if REAL_LOG.is_file():
+        real = [r for r in df.itertuples() if r.source == "real.BIN"]
+        assert [r.segment for r in real] == [1, 2]  # split into its airborne missions
+        assert all(r.firmware.startswith("ArduCopter V3.3") and r.ref_name == "THR_MID" for r in real)
+        assert all(r.outcome in ("ok", "failed") and (r.outcome == "ok" or r.reason) for r in real)
+    assert "README.txt" not in set(df.source) and ".hidden.ulg" not in set(df.source)
+
+
+def test_mixed_summary_columns_and_reliable_values_only(mixed_run):
+    rc, out, df = mixed_run
+    ok = df[df.outcome == "ok"]
+    for col in ("source", "vehicle", "firmware", "duration_s", "lsq.b_over_m", "lsq.b_over_m.std",
+                "lsq.b_over_m.status", "lsq.hover_thrust", "ref_name", "ref_value", "lsq.hover_vs_ref_pct",
+                "lsq.freerun_pos_rmse_m", "time_s", "reason", "report", "report_html"):
+        assert col in df.columns, col
+    # the samples were flown with a known vehicle: hover thrust within 1 % of the autopilot's own figure
+    assert (ok["lsq.hover_vs_ref_pct"].abs() < 1.0).all()
+    assert (ok["lsq.freerun_pos_rmse_m"] < 0.05).all() and (ok["time_s"] > 0).all()
+    # a value appears only with a reliable status; everything else has its status and no number
+    for q in ("b_over_m", "db_over_Jx", "hover_thrust", "m", "Jx", "k"):
+        st, v, sd = df[f"lsq.{q}.status"], df[f"lsq.{q}"], df[f"lsq.{q}.std"]
+        has = v.notna()
+        assert st[has].isin([str(s) for s in RELIABLE_STATUSES]).all(), q
+        assert sd[has].notna().all() and sd[~has].isna().all()
+    assert df.loc[df.outcome == "ok", "lsq.m.status"].eq("unidentifiable").all()
+    assert df["lsq.m"].isna().all()
+    failed_fit = df[df["lsq.fit"].isin(["failed", "not_converged"])]
+    assert failed_fit["lsq.b_over_m"].isna().all()
+
+
+def test_outputs_stay_inside_the_output_folder(mixed_run):
+    rc, out, df = mixed_run
+    root = out.resolve()
+    for p in out.rglob("*"):
+        assert root in p.resolve().parents, p
+    reports = df.loc[df.outcome != "error", "report"].tolist()
+    assert len(reports) == len(set(reports))  # a/x.bin and b/x.bin get different folders
+    for rel in reports:
+        folder = (out / rel).resolve()
+        assert root in folder.parents and (folder / "report.json").is_file()
+        assert (folder / "quadflow-manifest.json").is_file()
+        assert json.loads((folder / "report.json").read_text())["parameters"]["lsq"]
+    assert json.loads((out / MARKER_NAME).read_text())["complete"] is True
+
+
+def test_rows_are_small_and_workers_limit_threads(mixed_run):
+    rc, out, df = mixed_run
+    rows = df.to_dict("records")
+    assert len(pickle.dumps(rows)) / len(rows) < 16_000  # what workers return: small rows, no Flights
+    ran = df[df.outcome != "error"]
+    assert ran.worker.nunique() >= 1 and not ran.worker.str.endswith(f":{os.getpid()}").any()
+    threads = max(1, (os.cpu_count() or 1) // 2)
+    assert (df.threads.astype(int) == threads).all()  # OMP/MKL/OpenBLAS/numba threads per worker
+
+
+# ---------------------------------------------------------------------------------------------- exit codes
+def test_exit_codes(tmp_path, capsys):
+    good = tmp_path / "good"
+    good.mkdir()
+    shutil.copy(SAMPLES / "sample_px4.ulg", good / "one.ulg")
+    assert main(["batch", str(good), "-o", str(tmp_path / "o1"), "--methods", "lsq", "--no-figures",
+                 "--workers", "0", "-q"]) == 0
+    assert "1 mission(s) from 1 log(s): 1 ok, 0 not ok" in capsys.readouterr().out
+    empty = tmp_path / "nothing"
+    empty.mkdir()
+    assert main(["batch", str(empty), "-o", str(tmp_path / "o2"), "--methods", "lsq", "-q"]) == 1
+    assert main(["batch", str(tmp_path / "missing"), "-o", str(tmp_path / "o3"), "-q"]) == 2
+    for argv in (["batch", str(good)], ["batch", str(good), "-o", "x", "--workers", "-1"],
+                 ["batch", str(good), "-o", "x", "--methods", "nope"], ["batch", str(good), "-o", "x", "--bogus"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+    # an output folder holding other files is refused (1) unless --force
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("precious")
+    assert main(["batch", str(good), "-o", str(foreign), "--methods", "lsq", "--no-figures", "--workers", "0",
+                 "-q"]) == 1
+    assert "not a quadflow batch output" in capsys.readouterr().err
+    assert main(["batch", str(good), "-o", str(foreign), "--methods", "lsq", "--no-figures", "--workers", "0",
+                 "-q", "--force"]) == 0
+    assert (foreign / "thesis.tex").read_text() == "precious"
+
+
+# ---------------------------------------------------------------------------------------------- resume
+def test_resume_skips_done_work_changed_setting_or_force_redoes(tmp_path):
+    src = tmp_path / "logs"
+    src.mkdir()
+    shutil.copy(SAMPLES / "sample_ardupilot.tlog", src / "t.tlog")
+    out = tmp_path / "out"
+    first = run_batch(src, out, settings=LSQ, workers=0)
+    assert first.ok and first.n_resumed == 0
+    again = run_batch(src, out, settings=LSQ, workers=0)
+    assert again.n_resumed == 1 and again.rows[0]["lsq.b_over_m"] == first.rows[0]["lsq.b_over_m"]
+    assert again.elapsed_s < first.elapsed_s
+    changed = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.3), workers=0)
+    assert changed.n_resumed == 0 and changed.rows[0]["settings"] != first.rows[0]["settings"]
+    assert abs(changed.rows[0]["duration_s"] - first.rows[0]["duration_s"]) < 1e-9
+    forced = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.3), workers=0,
+                       force=True)
+    assert forced.n_resumed == 0
+    # new content under the same name is redone too
+    shutil.copy(SAMPLES / "sample_px4.ulg", src / "t.tlog")
+    swapped = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.3), workers=0)
+    assert swapped.n_resumed == 0 and swapped.rows[0]["source_kind"] == "ulog"
+
+
+def test_interrupted_batch_leaves_nothing_that_looks_complete(tmp_path):
+    src = tmp_path / "logs"
+    src.mkdir()
+    shutil.copy(SAMPLES / "sample_ardupilot.tlog", src / "1.tlog")
+    shutil.copy(SAMPLES / "sample_px4.ulg", src / "2.ulg")
+    out = tmp_path / "out"
+    run_batch(src, out, settings=LSQ, workers=0)
+    assert (out / "index.html").is_file()
+    seen = []
+
+    def stop(task, rows):
+        seen.append(task.rel)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.25), workers=0,
+                  on_log=stop)
+    assert seen == ["1.tlog"]
+    assert not (out / "index.html").exists() and not (out / "summary.csv").exists()
+    assert json.loads((out / MARKER_NAME).read_text())["complete"] is False
+    # the log done before the interrupt has its record; the other one's old record (other settings) is not reused
+    resumed = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.25), workers=0)
+    assert [r["resumed"] for r in resumed.rows] == [True, False]
+    assert json.loads((out / MARKER_NAME).read_text())["complete"] is True
+    # a log's record is written after its reports (an interrupt in between: no record): it is then redone
+    (out / "1.tlog" / RECORD_NAME).unlink()
+    again = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.25), workers=0)
+    assert [r["resumed"] for r in again.rows] == [False, True] and again.ok
+    assert (out / "1.tlog" / RECORD_NAME).is_file()
+
+
+# ---------------------------------------------------------------------------------------------- headless browser
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome", "chrome"):
+        p = shutil.which(name)
+        if p:
+            return p
+    return None
+
+
+def _dom(path: Path) -> str:
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("no chromium binary found (CI installs Debian's chromium: apt-get install -y chromium)")
+    res = subprocess.run([exe, "--headless", "--disable-gpu", "--no-sandbox", "--allow-file-access-from-files",
+                          "--virtual-time-budget=5000", "--dump-dom", path.resolve().as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return res.stdout
+
+
+class _Links(html.parser.HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.hrefs, self.imgs, self.rows, self.body = [], [], [], {}
+        self._cells = None
+        self.tables: list[list[list[str]]] = []
+        self._text = ""
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "a" and "href" in a:
+            self.hrefs.append(a["href"])
+        elif tag == "img":
+            self.imgs.append(a)
+        elif tag == "body":
+            self.body = a
+        elif tag == "table":
+            self.tables.append([])
+        elif tag == "tr":
+            self._cells = []
+        elif tag in ("td", "th"):
+            self._text = ""
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th") and self._cells is not None:
+            self._cells.append(self._text.strip())
+        elif tag == "tr" and self._cells is not None:
+            self.tables[-1].append(self._cells)
+            self._cells = None
+
+    def handle_data(self, data):
+        self._text += data
+
+
+def _check_links(page: Path, parsed: _Links) -> None:
+    for h in parsed.hrefs:
+        u = urlparse(h)
+        assert not u.scheme and not u.netloc, h  # relative links only
+        target = (page.parent / unquote(u.path)).resolve()
+        assert target.exists(), f"broken link {h} in {page}"
+
+
+def test_summary_and_mission_pages_in_a_headless_browser(mixed_run, tmp_path):
+    rc, out, df = mixed_run
+    page = out / "index.html"
+    parsed = _Links()
+    parsed.feed(_dom(page))
+    plots = [i for i in parsed.imgs if i.get("src", "").startswith("fleet/")]
+    assert len(plots) == 7 and all(i.get("data-loaded") == "1" for i in plots)
+    assert parsed.body.get("data-images-broken") == "0" and parsed.body.get("data-images-ok") == "7"
+    missions = parsed.tables[-1]  # the last table: one row per mission
+    assert len(missions) == len(df) + 1
+    sources = [r[1] for r in missions[1:]]
+    assert sources == df.source.tolist()
+    for r, cells in zip(df.itertuples(), missions[1:]):
+        assert cells[3] == r.outcome
+    _check_links(page, parsed)
+    assert sum(1 for h in parsed.hrefs if h.endswith(".html")) == int((df.outcome != "error").sum())
+
+    # a mission page with its figures: renders, every figure loads, its table holds the numbers of report.json
+    src = tmp_path / "one"
+    src.mkdir()
+    shutil.copy(SAMPLES / "sample_px4.ulg", src / "p.ulg")
+    res = run_batch(src, tmp_path / "out", settings=BatchSettings(methods=("lsq",), figures=True), workers=0)
+    row = res.rows[0]
+    mpage = res.out_dir / row["report_html"]
+    m = _Links()
+    m.feed(_dom(mpage))
+    figs = list((res.out_dir / row["report"] / "figures").glob("*.png"))
+    assert len(figs) >= 6 and len(m.imgs) == len(figs)
+    assert m.body.get("data-images-ok") == str(len(figs)) and m.body.get("data-images-broken") == "0"
+    _check_links(mpage, m)
+    doc = json.loads((res.out_dir / row["report"] / "report.json").read_text())
+    params = {r[0]: r for r in m.tables[0][1:]}
+    header = m.tables[0][0]
+    iv, ist = header.index("lsq value"), header.index("lsq status")
+    from quadflow.report import _fmt_num
+
+    for name, e in doc["parameters"]["lsq"].items():
+        assert params[name][ist] == e["status"]
+        assert params[name][iv] == (_fmt_num(e["value"]) if e["value"] is not None else "—"), name
