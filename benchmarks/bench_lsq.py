@@ -5,7 +5,7 @@ seed: quadflow's tlog, a tlog encoded with pymavlink directly, DataFlash .bin, U
 ``quadflow.pipeline.load_source`` exactly as a user's log, and fits ``lsq`` with nothing known (``known=None``; the
 noise comes from the reader's estimate). The truth is used only for scoring (``benchmarks/logpath.py``).
 
-Groups (the brief of issue 7): the Table 1 vehicle on noise seeds 0-9 and random plausible vehicles 0-5 (seed =
+Groups (the brief of issue 7): the Table 1 vehicle on noise seeds 0-9 and random plausible vehicles 0-9 (seed =
 vehicle), each with noisy velocity channels (white noise on every state channel) and with smooth ones (noise-free
 velocities, as an autopilot's estimate). Per group and identifiable group: RMS relative error, RMS z (error / sigma)
 and the coverage of the 95 % interval.
@@ -14,11 +14,12 @@ Stress variants (beyond the brief, to check that sigma stays honest when the mod
 squares assumes), 8 flights each, paper and random vehicles alternating:
 
 - ``drag``: the plant has linear drag 0.3 1/s on the velocities (the model has none);
+- ``qdrag``: quadratic drag 0.1 |v| v [1/m] instead (least squares' nuisance term is linear);
 - ``lag``: the rotors follow their commands with a 30 ms first-order lag (the model has none);
 - ``coloured``: the measurement noise is AR(1) with coefficient 0.8 per sample (same marginal sigma): correlated
   errors, as a filtered estimate has.
 
-Run: ``python benchmarks/bench_lsq.py [--paper 10] [--random 6] [--stress 8] [--out benchmarks/results/lsq.json]``;
+Run: ``python benchmarks/bench_lsq.py [--paper 10] [--random 10] [--stress 8] [--out benchmarks/results/lsq.json]``;
 ``--lsq-file F`` scores another implementation of ``quadflow/identify/lsq.py`` on the same cases (e.g. ``git show
 46912d3:quadflow/identify/lsq.py > /tmp/lsq_old.py`` for the numbers before issue 7).
 """
@@ -53,17 +54,18 @@ Z95 = 1.959963984540054
 
 
 class LagDragPlant(PythonPlant):
-    """The model as a plant plus what it lacks: linear drag ``-cd v`` on the velocities and a first-order rotor lag
-    ``tau`` [s] on the commands (RK4 with the commands held over each step)."""
+    """The model as a plant plus what it lacks: linear drag ``-cd v`` and quadratic drag ``-cq |v| v`` on the
+    velocities, a first-order rotor lag ``tau`` [s] on the commands (RK4 with the commands held over each step)."""
 
-    def __init__(self, cd: float = 0.0, tau: float = 0.0) -> None:
+    def __init__(self, cd: float = 0.0, tau: float = 0.0, cq: float = 0.0) -> None:
         super().__init__()
-        self.cd, self.tau = float(cd), float(tau)
+        self.cd, self.tau, self.cq = float(cd), float(tau), float(cq)
         self._u: np.ndarray | None = None
 
     @property
     def description(self) -> str:
-        return f"quadflow model + linear drag {self.cd} 1/s + rotor lag {self.tau} s (RK4)"
+        return (f"quadflow model + linear drag {self.cd} 1/s + quadratic drag {self.cq} 1/m + rotor lag "
+                f"{self.tau} s (RK4)")
 
     def reset(self, s0: Any, params: Any, layout: Any) -> None:
         super().reset(s0, params, layout)
@@ -74,11 +76,11 @@ class LagDragPlant(PythonPlant):
         if self.tau > 0:
             self._u = u.copy() if self._u is None else self._u + (1.0 - math.exp(-dt / self.tau)) * (u - self._u)
             u = self._u
-        m, th, cd, s = self._model, self._theta, self.cd, self._s
+        m, th, cd, cq, s = self._model, self._theta, self.cd, self.cq, self._s
 
         def f(x: np.ndarray) -> np.ndarray:
             d = np.array(m.f(0.0, x, u, th), dtype=np.float64)
-            d[3:6] -= cd * x[3:6]
+            d[3:6] -= cd * x[3:6] + cq * np.linalg.norm(x[3:6]) * x[3:6]
             return d
 
         k1 = f(s)
@@ -104,7 +106,7 @@ def stress_case(seed: int, fmt: str, folder: Path, variant: str, vehicle: str) -
     params = TABLE1 if vehicle == "paper" else lp.random_vehicle(np.random.default_rng(1000 + seed))
     layout = PX4_QUAD_X if fmt == "ulg" else ARDUPILOT_QUAD_X if fmt == "tlog-pymavlink" else (
         PLUS_PAPER if vehicle == "paper" else ARDUPILOT_QUAD_X)
-    plant = {"drag": LagDragPlant(cd=0.3), "lag": LagDragPlant(tau=0.03)}.get(variant)
+    plant = {"drag": LagDragPlant(cd=0.3), "qdrag": LagDragPlant(cq=0.1), "lag": LagDragPlant(tau=0.03)}.get(variant)
     f = fly("paper", params=params, layout=layout, noise=lp.NOISY, seed=seed, plant=plant)
     if variant == "coloured":
         rng = np.random.default_rng(5000 + seed)
@@ -178,7 +180,7 @@ def _md(doc: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--paper", type=int, default=10, help="paper-vehicle noise seeds 0..N-1")
-    ap.add_argument("--random", type=int, default=6, help="random vehicles 0..N-1")
+    ap.add_argument("--random", type=int, default=10, help="random vehicles 0..N-1")
     ap.add_argument("--stress", type=int, default=8, help="flights per stress variant (0: none)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "lsq.json")
     ap.add_argument("--lsq-file", type=Path, default=None, help="score this lsq.py instead of quadflow's")
@@ -200,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{key:13s} s{seed} {fmt:15s} {row['status']:13s} " + " ".join(
                         f"{100 * d['rel']:+.3f}%/{d['z']:+.1f}" if d["z"] is not None else "--"
                         for d in row["groups"].values()), flush=True)
-        for variant in ("drag", "lag", "coloured") if args.stress else ():
+        for variant in ("drag", "qdrag", "lag", "coloured") if args.stress else ():
             for seed in range(args.stress):
                 fmt = lp.FORMATS[seed % len(lp.FORMATS)]
                 vehicle = "paper" if seed % 2 == 0 else "random"

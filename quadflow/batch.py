@@ -1135,6 +1135,7 @@ def _draw_fleet_plots(missions: Sequence[Mapping[str, Any]], methods: Sequence[s
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.ticklabel_format(axis="y", useOffset=False)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
         else:

@@ -52,7 +52,9 @@ class NoiseEstimate:
     sigma
         The estimate [channel unit]: what :func:`estimate_noise` returns. NaN with fewer than 5 samples.
     kind
-        ``"white"`` (the difference-order ladder levelled off: white noise at ``sigma``), ``"smooth"`` (no
+        ``"white"`` (the difference-order ladder levelled off: white noise at ``sigma``), ``"coloured"`` (levelled
+        off, but the differences are autocorrelated unlike white noise: correlated noise or motion; ``sigma`` is
+        uncertain), ``"smooth"`` (no
         white noise above the motion's own differences: ``sigma`` is the resolution floor, the channel's
         errors, if any, are correlated and not measurable from it alone), ``"quantised"`` (rounding
         dominates: ``sigma = step / sqrt(12)``), ``"held"`` (values repeat: estimated on the updates),
@@ -133,6 +135,19 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}"
 
 
+def _lag1_check(y: np.ndarray, order: int) -> tuple[float, float, float]:
+    """Lag-1 autocorrelation of the ``order``-th differences of ``y`` (clipped at 5 robust sigmas), the value for
+    white noise ``-k / (k + 1)`` and the tolerance ``5 x 0.46 / sqrt(n)`` (0.46 / sqrt(n): its spread for white
+    noise, measured; an AR(1) noise of coefficient 0.9 gives -0.667 instead of -0.75 at k = 3)."""
+    d = np.diff(y, order)
+    sc = _robust_scale(d)
+    if not sc > 0 or d.size < 10:
+        return -1.0, 0.0, math.inf
+    d = np.clip(d - np.median(d), -5 * sc, 5 * sc)
+    r1 = float(np.dot(d[:-1], d[1:]) / np.dot(d, d))
+    return r1, -order / (order + 1.0), 5.0 * 0.46 / math.sqrt(d.size)
+
+
 def _noise_one(y: np.ndarray, *, held_ok: bool = True) -> NoiseEstimate:
     y = np.asarray(y, dtype=np.float64)
     y = y[np.isfinite(y)]
@@ -187,6 +202,12 @@ def _noise_one(y: np.ndarray, *, held_ok: bool = True) -> NoiseEstimate:
             method = (f"{names.get(order, str(order) + 'th')} differences (white; lower orders include motion: "
                       f"third-difference scale {_fmt(s3)})")
         if sig > RESOLUTION_MARGIN * floor:
+            r1, expected, tol = _lag1_check(y, order)
+            if r1 > expected + tol:
+                return NoiseEstimate(sig, "coloured", f"{names.get(order, str(order) + 'th')} differences, not white "
+                                     f"(their lag-1 autocorrelation {r1:+.3f}, white noise gives {expected:+.3f}: "
+                                     "correlated noise or motion in the differences; sigma uncertain)",
+                                     order=order, **common)
             return NoiseEstimate(sig, "white", method, order=order, **common)
         if order == 3:  # white, but at the resolution: rounding of the stored values
             return NoiseEstimate(max(sig, floor), "white", f"floor: {what} ({_fmt(floor)}); third differences "
@@ -215,7 +236,11 @@ def noise_estimates(y: np.ndarray) -> list[NoiseEstimate]:
       scale does not exceed q, rounding dominates and sigma is ``q / sqrt(12)``;
     - **held** channels (most samples repeat the previous value: updated more slowly than logged): estimated on
       the sequence of updates;
-    - **constant** channels: the floor.
+    - **constant** channels: the floor;
+    - a levelled-off ladder whose differences are autocorrelated unlike white noise's (lag-1 ``-k/(k+1)``) is
+      labelled ``coloured`` (correlated noise, e.g. an exponentially filtered estimate, or motion): sigma from the
+      ladder, uncertain. Noise filtered by a first-order low-pass is white at high frequency and only weakly
+      detectable from the channel alone; identifiers must still check their residuals (:func:`whiteness_test`).
 
     The floor is ``ulp / sqrt(12)`` of the channel's largest magnitude (float32 when every value is a float32,
     as in MAVLink, DataFlash and ULog fields) or ``q / sqrt(12)``; no sigma is below it. NaN values are ignored;

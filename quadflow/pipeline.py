@@ -133,7 +133,9 @@ def identify_flight(
     if unknown_cfg:
         raise ConfigError(f"configs for unknown method(s) {unknown_cfg}; choose from {list(METHODS)}")
     t0 = time.perf_counter()
-    notes = []
+    from .sources.logs import reading_notes
+
+    notes = reading_notes(flight)  # damage, truncation, airborne edges, invalid channels of a log's flight
     if holdout > 0:
         t_split = flight.t[0] + (1.0 - holdout) * flight.duration
         train = flight.slice(flight.t[0], t_split)

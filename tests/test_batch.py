@@ -363,3 +363,53 @@ def test_summary_and_mission_pages_in_a_headless_browser(mixed_run, tmp_path):
     for name, e in doc["parameters"]["lsq"].items():
         assert params[name][ist] == e["status"]
         assert params[name][iv] == (_fmt_num(e["value"]) if e["value"] is not None else "—"), name
+
+
+# ---------------------------------------------------------------------------------------------- small pieces
+def test_html_escapes_and_links_stay_relative():
+    from quadflow.html import href, render_html
+    from quadflow.report import Table
+
+    t = Table(title="<b>t</b>", header=("a", "b"), rows=(("<script>x</script>", "1.5"),), notes=("n & m",))
+    out = render_html(t, links={(0, 0): "dir with space/ü#1?.html"})
+    assert "<script>" not in out and "&lt;script&gt;" in out and "&lt;b&gt;" in out and "n &amp; m" in out
+    assert 'href="dir%20with%20space/%C3%BC%231%3F.html"' in out
+    assert href("../index.html") == "../index.html"
+    for bad in ("/etc/passwd", "a/../../b", "a\\b"):
+        with pytest.raises(ValueError):
+            href(bad)
+
+
+def test_progress_bar_only_on_a_terminal_and_thread_env_restored(monkeypatch):
+    import io
+
+    from quadflow.batch import THREAD_ENV_VARS, _Progress, _thread_env
+
+    buf = io.StringIO()
+    bar = _Progress(3, enabled=True, stream=buf)
+    bar.update("a/x.bin", [{"outcome": "ok"}])
+    bar.update("b/y.bin", [{"outcome": "error"}])
+    bar.close()
+    text = buf.getvalue()
+    assert "2/3 logs, 1 not ok" in text and "left" in text and "b/y.bin" in text
+    quiet = io.StringIO()  # not a terminal: silent by default
+    _Progress(3, stream=quiet).update("a", [])
+    assert quiet.getvalue() == ""
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    with _thread_env(1):
+        assert all(os.environ[k] == "1" for k in THREAD_ENV_VARS)
+    assert os.environ["OMP_NUM_THREADS"] == "7" and "MKL_NUM_THREADS" not in os.environ
+
+
+def test_settings_fingerprint_and_validation():
+    a = BatchSettings(methods=("lsq",), figures=False)
+    assert a.fingerprint() == BatchSettings(methods=["lsq"], figures=False).fingerprint()
+    assert a.fingerprint() != BatchSettings(methods=("lsq",), figures=False, known={"m": 1.0}).fingerprint()
+    assert a.fingerprint() != BatchSettings(methods=("lsq",), figures=True).fingerprint()
+    from quadflow.errors import ConfigError
+
+    for bad in ({"methods": ("nope",)}, {"holdout": 0.9}, {"convention": "x"}, {"known": {"mass": 1.0}},
+                {"read_options": {"rat": 50}}):
+        with pytest.raises(ConfigError):
+            BatchSettings(**bad)

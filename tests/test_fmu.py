@@ -488,11 +488,103 @@ def test_unmapped_parameters_and_initial_state(fmu_path: Path, tmp_path: Path) -
     del d["parameters"], d["initial_state"]
     m = FmuMapping.from_dict(d, "bare")
     with FmuPlant(fmu_path, m) as p:
-        with pytest.raises(MappingError, match=r"bare.*no FMU parameter for \['m'"):
+        with pytest.raises(MappingError, match=r"bare.*no FMU parameter for \['m'.*parameters are: .*Jx"):
             p.reset([0.0] * 12, TABLE1, None)
-        p.reset([0.0] * 12)  # the FMU's own parameters and initial state (all 0)
-        with pytest.raises(MappingError, match=r"no initial_state.*z = 0\.0 \(s0 5\.0\)"):
-            p.reset([0, 0, 5.0] + [0.0] * 9)
+        assert p.reset([0.0] * 12) == [0.0] * 12  # the FMU's own parameters and initial state (all 0)
+        assert p.true_params is None and p.layout is None and p.param_values == {}
+        # without initial_state the FMU starts where it is; reset says where (fly() then offsets the mission)
+        assert p.reset([0, 0, 5.0] + [0.0] * 9)[2] == 0.0
+
+
+def test_own_values_kept_unless_asked(fmu_path: Path) -> None:
+    """params None: the FMU's own start values are the truth (read after initialisation); a mapping of some
+    parameters sets only those; a QuadParams sets all seven."""
+    from quadflow.sources.cosim import fly
+
+    with FmuPlant(fmu_path, start_values={"m": 0.8, "tau_motor": 0.0}) as p:
+        assert p.declared_params["m"] == 0.65 and p.declared_params["yaw_sign2"] == -1.0  # model description
+        f = fly("hover_steps", plant=p, duration=1.0)
+        assert f.meta.true_params == TABLE1.replace(m=0.8) and p.get("m") == 0.8 and f.meta.layout == PLUS_PAPER
+        assert any("FMU's own parameter values" in n for n in f.meta.notes)
+        f = fly("hover_steps", plant=p, duration=1.0, params={"b": 4.0})
+        assert f.meta.true_params == TABLE1.replace(m=0.8, b=4.0) and p.get("b") == 4.0
+        f = fly("hover_steps", plant=p, duration=1.0, params=TABLE1, layout=PX4_QUAD_X)
+        assert f.meta.true_params == TABLE1 and f.meta.layout == PX4_QUAD_X and p.get("xhat1") == pytest.approx(
+            2 ** -0.5)
+        with pytest.raises(ConfigError, match="unknown parameter"):
+            p.reset([0.0] * 12, {"mass": 1.0})
+
+
+def test_start_state_offsets_the_mission_or_is_refused(fmu_path: Path) -> None:
+    from quadflow.sources.cosim import fly
+
+    d = FmuMapping.default().to_dict()
+    del d["initial_state"]
+    m = FmuMapping.from_dict(d, "no_init")
+    with FmuPlant(fmu_path, m, start_values={"x_0": 3.0, "z_0": 2.0, "psi_0": 0.5}) as p:
+        f = fly("hover_steps", plant=p, duration=4.0, noise={})
+        assert f.meta.extra["mission_offset"] == pytest.approx({"x": 3.0, "z": 1.0, "psi": 0.5})
+        assert f.S[0, :3] == pytest.approx([3.0, 0.0, 2.0])
+        assert abs(f.S[-1, 0] - 3.5) < 0.05 and abs(f.S[-1, 2] - 2.0) < 0.05  # x step of 0.5 m from the offset start
+    with FmuPlant(fmu_path, m, start_values={"phi_0": 0.3, "vx_0": 1.0}) as p:
+        with pytest.raises(ConfigError, match=r"quadflow_quadrotor\.fmu starts in a state the mission cannot be "
+                                              r"moved to: vx = 1 m/s \(mission start 0\), phi = 0\.3 rad"):
+            fly("hover_steps", plant=p, duration=1.0)
+
+
+def test_adapter_mappings_round_trip_and_are_checked(tmp_path: Path) -> None:
+    d = {"frame": "enu", "euler_order": "XYZ", "layout": "px4_quad_x",
+         "inputs": {"kind": "rotor_speed", "omega_max": {"value": 9000, "unit": "rpm"},
+                    **{f"u{i}": {"name": f"w{i}", "unit": "rpm", "min": 0.0} for i in range(1, 5)}},
+         "states": {**{n: n for n in ("x", "y", "z", "vx", "vy", "vz")}, "phi": "a", "theta": "b", "psi": "c",
+                    "dphi": "da", "dtheta": "db", "dpsi": "dc"},
+         "parameters": {"m": "mass", "b": 6.0, "d": {"value": 210, "unit": "mm"}}}
+    m = FmuMapping.from_dict(d, "x")
+    assert m.input_kind == "rotor_speed" and m.input_options["omega_max"].value == pytest.approx(9000 * math.pi / 30)
+    assert m.parameters["d"].value == pytest.approx(0.21) and m.state_keys[-1] == "dpsi" and m.attitude == "euler"
+    assert FmuMapping.from_dict(m.to_dict(), "y") == m
+    bad = [({"inputs": {"kind": "rotor_speed", **d["inputs"]} | {"omega_max": None}}, "omega_max"),
+           ({"inputs": {k: v for k, v in d["inputs"].items() if k != "omega_max"}}, "need \"omega_max\""),
+           ({"inputs": {"kind": "warp", "u1": "a"}}, "kind 'warp' is not one of"),
+           ({"inputs": {"kind": "thrust_torque", "thrust": "T", "tau_x": "a", "tau_y": "b", "tau_z": "c"}},
+            "need the virtual rotor's \\['k'\\]"),
+           ({"inputs": {"kind": "thrust_attitude", "thrust": "T", "phi": "a", "theta": "b", "psi": "c",
+                        "yaw_rate": "r"}}, "inputs mixes"),
+           ({"states": {**d["states"], "qw": "q"}}, "states mixes"),
+           ({"euler_order": "ZXZ"}, "euler_order 'ZXZ'"),
+           ({"layout": "hexa"}, "layout 'hexa' is not a preset"),
+           ({"parameters": {"d": {"value": 2, "unit": "kg"}}}, "'kg' cannot be converted to 'm'"),
+           ({"initial_state": {n: f"{n}0" for n in STATE_NAMES}}, "initial_state is supported for ZYX")]
+    for change, msg in bad:
+        with pytest.raises(MappingError, match=msg):
+            FmuMapping.from_dict(d | change, "bad")
+
+
+def test_source_fmu_compiled_with_fmpy_build(fmu_path: Path, tmp_path: Path) -> None:
+    """An FMU without a binary for this platform is compiled from its sources/ with fmpy.build.build_platform_binary
+    (quadflow's own FMU, binary removed: same trajectory); without sources it is a clear error."""
+    if shutil.which("cmake") is None:
+        pytest.skip("fmpy.build.build_platform_binary needs CMake")
+
+    def strip(out: Path, keep_sources: bool) -> Path:
+        with zipfile.ZipFile(fmu_path) as zin, zipfile.ZipFile(out, "w") as zout:
+            for item in zin.namelist():
+                if not item.startswith("binaries/") and (keep_sources or not item.startswith("sources/")):
+                    zout.writestr(item, zin.read(item))
+        return out
+
+    rng = np.random.default_rng(5)
+    U = _commands(rng, 30)
+    s0 = [0, 0, 5.0] + [0.0] * 9
+    with FmuPlant(strip(tmp_path / "src.fmu", True), start_values={"step_size": 0.0025}) as p:
+        assert p.compiled_from_sources and "compiled here" in p.description
+        a = _run(p, s0, U)
+    with FmuPlant(fmu_path, start_values={"step_size": 0.0025}) as p:
+        b = _run(p, s0, U)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    with pytest.raises(FMUError, match=r"nobin\.fmu: no binary for this platform.*no C sources.*binaries inside: "
+                                       r"none"):
+        FmuPlant(strip(tmp_path / "nobin.fmu", False))
 
 
 def test_step_and_reset_input_errors(plant: FmuPlant, fmu_path: Path) -> None:

@@ -215,13 +215,14 @@ def test_bad_mappings_name_the_fmus_variables(tmp_path: Path) -> None:
 
     d = json.loads(json.dumps(base))
     d["states"]["x"] = "posx"
-    with pytest.raises(MappingError, match=r"'x' is mapped to 'posx', which UAV\.fmu does not have; its output/local "
-                                           r"variables are: .*posX, posY, posZ"):
+    with pytest.raises(MappingError, match=r"'x' is mapped to 'posx', which UAV\.fmu does not have \(did you mean "
+                                           r"'posX'.*\); its output/local variables are: batteryCharge, "
+                                           r"currentPitch, .*posX, posY, posZ, velX"):
         plant(d)
     d = json.loads(json.dumps(base))
-    d["inputs"]["thrust"] = "mass.C"
-    with pytest.raises(MappingError, match=r"'mass\.C', which has causality 'parameter'.*its input variables are: "
-                                           r"pitch, roll, throttle, yaw"):
+    d["inputs"]["thrust"] = "Quad.motorConstant"
+    with pytest.raises(MappingError, match=r"'Quad\.motorConstant', which has causality 'parameter'.*its input "
+                                           r"variables are: pitch, roll, throttle, yaw"):
         plant(d)
     d = json.loads(json.dumps(base))
     d["states"]["z"] = {"name": "posZ", "unit": "kg"}
@@ -254,3 +255,25 @@ def test_a_flight_that_fails_midway_is_reported_once(tmp_path: Path, monkeypatch
     err = capsys.readouterr().err
     assert rc == 1 and err.count("error:") == 1 and "failed at t=0.5" in err and "boom" in err, err
     assert not (tmp_path / "rep").exists()
+
+
+def test_a_failed_fit_is_reported_once_not_stacked(monkeypatch) -> None:
+    """A method that fails part-way (states for only part of the flight, no estimate) gives its one failure, not a
+    second one from scoring its partial states (issue 14: 'ekf indices: FAILED: states hold 256 rows ...')."""
+    import dataclasses
+
+    import quadflow.pipeline as pipeline
+    from quadflow.identify.base import FitStatus
+
+    real = pipeline.fit_method
+
+    def fails_midway(flight, method, **kw):
+        r = real(flight, "lsq", **kw)
+        return dataclasses.replace(r, status=FitStatus.FAILED, message="diverged at step 256",
+                                   states=r.states.iloc[:256])
+
+    monkeypatch.setattr(pipeline, "fit_method", fails_midway)
+    rep = pipeline.identify_flight(fly("paper", duration=6.0, seed=1), methods=["ekf"])
+    text = pipeline.mission_text(rep)
+    assert list(rep.failures) == [] and rep.indices == {} and "diverged at step 256" in text
+    assert "rows but the flight has" not in text

@@ -327,7 +327,7 @@ def test_leading_garbage_before_dataflash(tmp_path: Path, rng: np.random.Generat
     assert detect_kind(p) == "dataflash_bin"
     fl = read_log(p)
     assert len(fl) == 1 and fl[0].duration == pytest.approx(_read("16.BIN")[1][0].duration, abs=0.05)
-    assert any("damaged or unknown record" in n for n in fl[0].meta.notes)
+    assert any("700 byte(s) before the first valid record skipped" in n for n in fl[0].meta.notes)
 
 
 def test_truncated_log_keeps_what_is_there(tmp_path: Path) -> None:
@@ -364,11 +364,12 @@ def test_real_log_figures(name: str) -> None:
     assert info.vehicle_type == "quadrotor" and info.layout in ("ardupilot_quad_x", "px4_quad_x")
     assert flights and all(isinstance(f, Flight) for f in flights)
     total = sum(s[2] for s in info.segments)
-    # SOURCES.md measures airborne with another threshold (35 % of the PWM range, or the PX4 land detector);
-    # each takeoff/landing edge may move by the ~1 s SOURCES.md states for <= 10 Hz logs, and the two
-    # thresholds differ by up to ~2 % of the time (throttle ramps): tolerance 1 s per edge + 2 %.
-    tol = 2.0 * len(info.segments) + 0.02 * airborne
-    assert abs(total - airborne) <= tol, (total, airborne, tol)
+    # SOURCES.md measures airborne with a motor threshold (mean output above 35 % of the PWM range) or the PX4
+    # land detector; quadflow finds take-off and landing from the motion and the thrust: within 2 s in total.
+    # The exception is explained and measured in test_airborne_vs_sources_threshold: SOURCES.md's 371 s for the
+    # 2018 tlog include a 6 s run above its threshold that is mostly on the ground and is no 5 s flight.
+    expected = airborne - _short_threshold_runs(name) if name.endswith(".tlog") else airborne
+    assert abs(total - expected) <= 2.0, (total, airborne, expected)
     # median rates within 15 % of SOURCES.md (which quotes them to 2 significant figures)
     assert info.motor_output_rate == pytest.approx(r_mot, rel=0.15)
     assert info.attitude_rate == pytest.approx(r_att, rel=0.15)
@@ -386,6 +387,81 @@ def test_real_log_figures(name: str) -> None:
             g = f.measurements[["gyro_x", "gyro_y", "gyro_z"]].to_numpy()
             ratio = float(np.sqrt(np.sum(w * w) / np.sum(g * g)))
             assert 0.5 < ratio < 2.0, (f.meta.mission, ratio)
+
+
+_RAW: dict[str, object] = {}
+
+
+def _raw_log(name: str):  # noqa: ANN202
+    from quadflow.sources.logs import _raw
+
+    if name not in _RAW:
+        _RAW[name] = _raw(_need(name))
+    return _RAW[name]
+
+
+def _threshold_runs(name: str) -> list[tuple[float, float]]:
+    """SOURCES.md's airborne measure on the raw motor outputs: runs where the mean output of motors 1-4 is above
+    35 % of the PWM range (each sample counts until the next one)."""
+    raw = _raw_log(name)
+    m, tc = raw.series["motors"], raw.thrust_curve
+    on = tc.fraction(m.v).mean(axis=1) > 0.35
+    runs, start = [], None
+    for k in range(m.n):
+        if on[k] and start is None:
+            start = m.t[k]
+        if not on[k] and start is not None:
+            runs.append((float(start), float(m.t[k])))
+            start = None
+    if start is not None:
+        runs.append((float(start), float(m.t[-1])))
+    return runs
+
+
+def _short_threshold_runs(name: str) -> float:
+    """Seconds SOURCES.md's measure counts in isolated runs (more than 4 s from any other) shorter than 8 s."""
+    runs = _threshold_runs(name)
+    total = 0.0
+    for i, (a, b) in enumerate(runs):
+        near = [r for j, r in enumerate(runs) if j != i and (abs(r[0] - b) < 4.0 or abs(a - r[1]) < 4.0)]
+        if b - a < 8.0 and not near:
+            total += b - a
+    return total
+
+
+def test_airborne_vs_sources_threshold() -> None:
+    """The 2018 tlog: SOURCES.md's 371 s is its threshold measure (reproduced here within 2 s); every flight edge
+    quadflow finds is within 2 s of a threshold edge, and the only threshold run without a flight is a 6 s run at
+    829.6 s: motors at 0.55 of hover thrust with the attitude frozen (on the ground) for ~3 s, then a hop shorter
+    than the 5 s minimum segment."""
+    name = "2018-09-25 15-36-53.tlog"
+    runs = _threshold_runs(name)
+    assert sum(b - a for a, b in runs) == pytest.approx(REAL[name][1], abs=2.0)
+    info, _ = _read(name)
+    edges = [e for r in runs for e in r]
+    for a, b, _ in info.segments:
+        assert min(abs(a - e) for e in edges) <= 2.0 and min(abs(b - e) for e in edges) <= 2.0, (a, b)
+    lone = [r for r in runs if not any(a <= r[1] and r[0] <= b for a, b, _ in info.segments)]
+    assert [round(a) for a, _ in lone] == [830] and 4.0 < lone[0][1] - lone[0][0] < 8.0, lone
+
+
+@pytest.mark.parametrize("name", ["16.BIN", "log171.bin"])
+def test_takeoff_after_the_motors_spin_up(name: str) -> None:
+    """The take-off is where the vehicle leaves the ground, after the motors have spun up (thrust from idle to
+    half of the flight's mean), not at the first motor activity; within 2 s of SOURCES.md's threshold edge."""
+    info, flights = _read(name)
+    f = flights[0]
+    t0 = f.meta.segment[0]
+    raw = _raw_log(name)
+    m, tc = raw.series["motors"], raw.thrust_curve
+    thrust = tc.thrust(m.v).mean(axis=1)
+    active = np.flatnonzero(tc.throttle(m.v).mean(axis=1) > 0.15)
+    first_active = float(m.t[active[0]])
+    mean = f.meta.extra["hover"]["thrust_fraction_mean"]
+    spun_up = float(m.t[np.flatnonzero((m.t >= first_active) & (thrust >= 0.5 * mean))[0]])
+    assert first_active < spun_up <= t0, (first_active, spun_up, t0)
+    assert t0 == pytest.approx(_threshold_runs(name)[0][0], abs=2.0)
+    assert f.meta.extra["airborne"]["ground_before_s"] > 0.3
 
 
 # hover: mean thrust fraction of motors 1-4 while airborne (what the data imply) vs the autopilot's figures.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import pytest
 from quadflow.errors import ConfigError, IdentificationError
 from quadflow.flight import Flight, FlightMeta
 from quadflow.identify import lsq
-from quadflow.model import OUTPUT_NAMES, QuadModel
+from quadflow.model import OUTPUT_NAMES, STATE_NAMES, QuadModel
 from quadflow.params import GROUP_NAMES, PARAM_NAMES, TABLE1
 from quadflow.sources import cosim
 
@@ -140,7 +141,9 @@ def test_group_bounds_are_enforced(clean_flight):
 def _synthetic(U: np.ndarray, dt: float = 0.01, **meta) -> Flight:
     m = QuadModel()
     S = m.simulate(np.array([0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0]), U[:-1], dt, TRUTH)
-    return Flight(np.arange(len(U)) * dt, U, S, None, FlightMeta(true_params=TABLE1, **meta))
+    # the outputs measured without noise (a simulation's states are its truth, never data for an identifier)
+    meas = {c: S[:, STATE_NAMES.index(c)] for c in OUTPUT_NAMES}
+    return Flight(np.arange(len(U)) * dt, U, S, meas, FlightMeta(true_params=TABLE1, **meta))
 
 
 def test_no_rotational_excitation_is_not_converged():
@@ -193,3 +196,114 @@ def test_short_flight_kernel_shrinks_to_fit():
 def test_noise_estimate_from_data(rng):
     y = np.cumsum(rng.normal(size=(3000, 2)) * 1e-3, axis=0) * 0.01 + rng.normal(size=(3000, 2)) * [0.05, 0.01]
     np.testing.assert_allclose(lsq.estimate_noise(y), [0.05, 0.01], rtol=0.08)
+
+
+# ---------------------------------------------------------------- what the flight has, model error, messages
+
+
+class _DragPlant(cosim.PythonPlant):
+    """The model plus linear drag ``-cd v`` on the velocities (RK4): what other simulators and real vehicles have."""
+
+    def __init__(self, cd: float) -> None:
+        super().__init__()
+        self.cd = cd
+
+    def step(self, u, dt):
+        u = np.asarray(u, dtype=float)
+        m, th, s = self._model, self._theta, self._s
+
+        def f(x):
+            d = np.array(m.f(0.0, x, u, th), dtype=float)
+            d[3:6] -= self.cd * x[3:6]
+            return d
+
+        k1 = f(s)
+        k2 = f(s + 0.5 * dt * k1)
+        k3 = f(s + 0.5 * dt * k2)
+        k4 = f(s + dt * k3)
+        self._s = s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return self._s.tolist()
+
+
+def _with_channels(f: Flight, channels: tuple[str, ...], sigma: dict[str, float], seed: int) -> Flight:
+    """The flight's truth measured on ``channels`` only, with white noise ``sigma``, declared in meta.noise."""
+    rng = np.random.default_rng(seed)
+    S = f.S
+    meas = {c: S[:, STATE_NAMES.index(c)] + sigma[c] * rng.standard_normal(f.n) for c in channels}
+    return Flight(f.t, f.inputs, f.states, meas, f.meta.__class__(**{
+        **{k: getattr(f.meta, k) for k in f.meta.__dataclass_fields__}, "noise": {c: sigma[c] for c in channels}}))
+
+
+SIG = {"x": 0.05, "y": 0.05, "z": 0.05, "vx": 0.05, "vy": 0.05, "vz": 0.05, "phi": 0.01, "theta": 0.01, "psi": 0.01}
+
+
+def test_without_positions_b_over_m_comes_from_the_velocities(clean_flight):
+    """No positions, velocities measured (0.05 m/s): b/m from int g v' = -int g' v, within 4 sigma and 0.1 %."""
+    f = _with_channels(clean_flight, ("vx", "vy", "vz", "phi", "theta", "psi"), SIG, seed=1)
+    r = lsq.fit(f, config=lsq.LSQConfig(free_run=False))
+    assert r.status == "converged", r.message
+    assert r.diagnostics["translational_data"] == "velocities"
+    sd = np.sqrt(np.diag(r.theta_cov))
+    z = (r.theta - TRUTH) / sd
+    assert np.all(np.abs(z) < 4.0), dict(zip(GROUP_NAMES, z))
+    assert abs(r.theta[0] / TRUTH[0] - 1) < 1e-3
+
+
+def test_attitude_only_gives_the_torque_groups_and_says_why_not_b_over_m(clean_flight):
+    f = _with_channels(clean_flight, ("phi", "theta", "psi"), SIG, seed=2)
+    r = lsq.fit(f, config=lsq.LSQConfig(free_run=False))
+    assert r.status == "not_converged" and "no positions or velocities" in r.message
+    assert np.isnan(r.theta[0]) and np.all(np.isfinite(r.theta[1:4]))
+    assert np.all(np.abs(r.theta[1:4] / TRUTH[1:4] - 1) < 0.03)
+    with pytest.raises(IdentificationError, match="no attitude data"):
+        lsq.fit(_with_channels(clean_flight, ("x", "y", "z"), SIG, seed=3))
+
+
+def test_unmodelled_drag_is_estimated_and_does_not_bias_b_over_m():
+    """Linear drag 0.3 1/s in the plant: least squares estimates it as a nuisance (warning) and b/m stays within 3
+    sigma; without the drag column b/m is off by ~0.3 % (many sigma): why the default includes it."""
+    f = cosim.fly("paper", plant=_DragPlant(0.3), seed=1001)
+    r = lsq.fit(f, config=lsq.LSQConfig(free_run=False))
+    d = r.diagnostics["drag"]
+    assert d["value"] == pytest.approx(0.3, abs=4 * d["std"] + 0.01)
+    assert any("linear drag" in w for w in r.warnings)
+    sd0 = math.sqrt(r.theta_cov[0, 0])
+    assert abs(r.theta[0] - TRUTH[0]) < 3 * sd0
+    r0 = lsq.fit(f, config=lsq.LSQConfig(free_run=False, drag=False))
+    assert abs(r0.theta[0] / TRUTH[0] - 1) > 0.002 and r0.diagnostics["drag"] is None
+
+
+def test_messages_say_what_went_wrong_and_what_to_do(clean_flight, noisy_fits):
+    """Converged: what was done. A motor order that flips the roll torque: failed, naming the layout to check."""
+    assert noisy_fits[0].message.startswith("converged: ") and "equation windows" in noisy_fits[0].message
+    U = clean_flight.U[:, [0, 3, 2, 1]]  # motors 2 and 4 swapped: the roll torque changes sign
+    bad = Flight(clean_flight.t, U, clean_flight.states, clean_flight.measurements, clean_flight.meta)
+    r = lsq.fit(bad, config=lsq.LSQConfig(free_run=False))
+    assert r.status == "failed"
+    assert "db_over_Jx came out" in r.message and "not positive" in r.message and "layout" in r.message
+    assert "well conditioned" not in r.message
+
+
+def test_sigma_accounts_for_correlated_errors():
+    """AR(1)-correlated measurement noise (coefficient 0.8 per sample, same marginal sigma as the paper's):
+    the residual check sees the excess (variance ratio > 10, warning) and the groups stay within 3 sigma."""
+    f = cosim.fly("paper", seed=1002, noise=ZERO_NOISE)
+    rng = np.random.default_rng(9)
+    sig = {c: SIG[c] for c in OUTPUT_NAMES}
+    meas = {}
+    for c in OUTPUT_NAMES:
+        e = rng.standard_normal(f.n)
+        x = np.empty(f.n)
+        x[0] = e[0]
+        for i in range(1, f.n):
+            x[i] = 0.8 * x[i - 1] + 0.6 * e[i]
+        meas[c] = f.S[:, STATE_NAMES.index(c)] + sig[c] * x
+    fl = Flight(f.t, f.inputs, f.states, meas, f.meta.__class__(**{
+        **{k: getattr(f.meta, k) for k in f.meta.__dataclass_fields__}, "noise": {}}))  # noise from the data
+    r = lsq.fit(fl, config=lsq.LSQConfig(free_run=False))
+    assert r.status == "converged", r.message
+    infl = r.diagnostics["covariance_inflation"]
+    assert max(infl[b]["hac_ratio_max"] for b in ("trans", "rot1", "rot2", "rot3")) > 10
+    assert any("vary" in w and "than the measurement noise explains" in w for w in r.warnings)
+    z = (r.theta - TRUTH) / np.sqrt(np.diag(r.theta_cov))
+    assert np.all(np.abs(z) < 3.0), dict(zip(GROUP_NAMES, z))

@@ -243,7 +243,9 @@ class EKFConfig:
         estimate of a smooth channel (an autopilot's estimate) can be ~1e-5: used as R from the start it makes
         the filter trust the log to round-off and diverge; matching then finds the level the innovations show.
     r_min_pos, r_min_vel, r_min_att, r_min_rate
-        Logs: lowest sigma covariance matching may reach (float32/centidegree resolution is far below).
+        Logs: lowest sigma covariance matching may reach, and never below half the reader's own estimate (which
+        for a smooth channel is its resolution floor). A noise-free channel (an autopilot's smooth estimate in a
+        simulation) needs R near its resolution, or its innovations come out coloured.
     initial_rel_std
         Relative standard deviation of the initial parameter guess (std of the log-parameter), default 0.3.
     vel_std0, rate_std0
@@ -306,10 +308,10 @@ class EKFConfig:
     r_floor_vel: float = 0.02
     r_floor_att: float = 0.002
     r_floor_rate: float = 0.01
-    r_min_pos: float = 1e-4
-    r_min_vel: float = 1e-4
-    r_min_att: float = 1e-5
-    r_min_rate: float = 1e-4
+    r_min_pos: float = 1e-6
+    r_min_vel: float = 1e-6
+    r_min_att: float = 1e-7
+    r_min_rate: float = 1e-6
     initial_rel_std: float = 0.3
     vel_std0: float = 0.5
     rate_std0: float = 0.5
@@ -477,15 +479,19 @@ def _fjac_impl(s, u, th, mix, gravity, small_angle, fo, A, G):  # pragma: no cov
 
 @_jit
 def _k_mm(A, B, C):  # pragma: no cover - compiled
-    """C = A @ B (plain loops: small matrices, and much faster to compile than numba's BLAS binding)."""
+    """C = A @ B (plain loops: small matrices, and much faster to compile than numba's BLAS binding; the zeros
+    of A are skipped - the model's Jacobian and the transition are sparse)."""
     n, r = A.shape
     c = B.shape[1]
     for i in range(n):
         for j in range(c):
-            acc = 0.0
-            for k in range(r):
-                acc += A[i, k] * B[k, j]
-            C[i, j] = acc
+            C[i, j] = 0.0
+        for k in range(r):
+            a = A[i, k]
+            if a == 0.0:
+                continue
+            for j in range(c):
+                C[i, j] += a * B[k, j]
 
 
 @_jit
@@ -1051,8 +1057,8 @@ def command_resolution(U: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
     A command recorded in whole PWM microseconds takes a discrete set of levels; the local step between
     neighbouring levels ``q`` (median of the gaps between the sorted distinct values around each value, so that a
     non-linear PWM-to-command map is followed) gives the rounding variance ``q^2 / 12``. A column with almost as
-    many distinct values as samples is not quantised (variance 0); so are samples at 0 or 1 (a saturated command
-    is exact). Returns the variances and ``{column: median step}``.
+    many distinct values as samples is not quantised (variance 0); so are samples at 0 or 1 and at a lowest or
+    highest level held on more than 1 % of the samples (a saturated command is exact). Returns the variances and ``{column: median step}``.
     """
     N = U.shape[0]
     out = np.zeros_like(U, dtype=float)
@@ -1074,6 +1080,10 @@ def command_resolution(U: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         q = lev_step[np.clip(idx, 0, lv.size - 1)]
         var = q * q / 12.0
         var[(u <= 1e-9) | (u >= 1.0 - 1e-9)] = 0.0
+        for end in (lv[0], lv[-1]):  # a level held on many samples is a clip (a controller's limit): exact
+            at = u == end
+            if at.sum() > max(5, 0.01 * N):
+                var[at] = 0.0
         out[:, j] = var
         info[f"u{j + 1}"] = float(np.median(gaps))
     return out, info
@@ -1451,8 +1461,9 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
     fu = float(np.clip(0.0, lo_u, hi_u)) if have_u else 0.0
     Rd = pb.Rd.copy()
     r_adapt = pb.r_adapt if pb.r_adapt is not None else np.zeros(len(pb.channels), dtype=bool)
-    rmins = np.array([_block_value(c, (cfg.r_min_pos, cfg.r_min_vel, cfg.r_min_att, cfg.r_min_rate)) ** 2
-                      for c in pb.channels])
+    reader = pb.flight.meta.noise
+    rmins = np.array([max(_block_value(c, (cfg.r_min_pos, cfg.r_min_vel, cfg.r_min_att, cfg.r_min_rate)),
+                          0.5 * float(reader.get(c, 0.0) or 0.0)) ** 2 for c in pb.channels])
     rmaxs = 100.0 * pb.Rd
     n_eval = 0
 

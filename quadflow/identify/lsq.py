@@ -35,23 +35,43 @@ Savitzky-Golay (``scipy.signal.savgol_filter``, cubic) over a window chosen from
 sample rate (:func:`choose_windows`). The kernel half-widths follow the same rule: the filtered noise of a
 second derivative scales as ``sigma sqrt(dt) h^-5/2`` so ``h = c (sigma^2 dt)^(1/5)`` keeps it at a fixed
 fraction of the signal; ``c`` was tuned on the paper mission (:class:`LSQConfig`) and clipped to
-``[h_min, min(h_max, duration/6)]``. Noise sigma: ``meta.noise`` when given, else estimated from the data
-(MAD of third differences, :func:`estimate_noise`). The kernel adds no smoothing bias (the identities are
+``[h_min, min(h_max, duration/6)]``. Noise sigma: ``meta.noise`` when given (a log reader's estimate, with how
+it was obtained in ``meta.noise_method``), else estimated from the data (:func:`quadflow.numerics.noise_estimates`);
+``diagnostics["noise_method"]`` says which, per channel. The kernel adds no smoothing bias (the identities are
 exact); only the smoothed regressors do, and that bias is what limits the windows.
 
 Covariance
 ----------
 Overlapping kernels make neighbouring equations correlated, so the textbook ``s^2 (X'X)^-1`` would be far too
-small. The covariance of each block is the exact sandwich for white measurement noise passed through the
-kernel, ``A^-1 (sum_a sigma_a^2 X_a' K K' X_a) A^-1`` (``K`` the kernel's convolution matrix, so the
-correlation between overlapping windows is accounted for exactly), then inflated by the ratio of the observed
-residual variance to the variance that the noise alone predicts when that ratio exceeds 1 (model error,
-errors in the regressors). For b/m the angle noise that reaches the thrust direction through the smoothing is
-propagated to first order as well (errors in variables, :func:`_eiv_thrust`; without it the b/m sigma is ~30 %
-too small). Checked over 20 noise seeds of the paper scenario: RMS z-score 0.84-1.10 per group
-(``benchmarks/bench_lsq.py``). The linear estimates are mapped to the five groups by a minimum-distance (weighted
-Gauss-Newton) fit of ``(b/m, Gx, Gy, Gz, c1(theta), c2(theta), c3(theta))`` with ``Jz/Jx`` in log space (kept
-positive), whose inverse Fisher matrix is the group covariance (delta method).
+small. Each block's covariance (:func:`_block_cov`) has two parts, and each parameter gets the larger:
+
+- *model part*: the exact sandwich for white measurement noise passed through the kernel,
+  ``A^-1 (sum_a sigma_a^2 X_a' K K' X_a) A^-1`` (``K`` the kernel's convolution matrix, so the correlation between
+  overlapping windows is accounted for exactly), inflated by the ratio of the observed residual variance to the
+  variance the noise alone predicts when that ratio exceeds 1; for b/m the angle noise that reaches the thrust
+  direction through the smoothing is propagated to first order as well (errors in variables, :func:`_eiv_thrust`);
+- *residual part*: the residuals' own autocovariance up to a bandwidth of ``hac_factor`` x (kernel length +
+  smoothing window) gives the score covariance (Newey-West/Bartlett taper); its ratio ``R`` to what the same
+  estimator gives for white noise alone is the excess variance the data show at the time scales the kernel
+  integrates over -- correlated (filtered, interpolated) noise, errors in the smoothed regressors, model error.
+  The white-noise variance times ``R`` is used where it is larger (the ratio, not the raw HAC, because with few
+  independent kernel windows a raw HAC is biased low; the ratio shares that bias with its white-noise reference).
+
+On the log path (``benchmarks/bench_lsq.py``: 10 paper seeds and 10 random vehicles, noisy and smooth velocity
+channels, four log formats) RMS z per group is 0.6-1.5 with 95 % coverage >= 85 %; with unmodelled drag in the
+plant the drag nuisance (below) keeps b/m unbiased. The linear estimates are mapped to the five groups by a
+minimum-distance (weighted Gauss-Newton) fit of ``(b/m, Gx, Gy, Gz, c1(theta), c2(theta), c3(theta))`` with
+``Jz/Jx`` in log space (kept positive), whose inverse Fisher matrix is the group covariance (delta method).
+
+What the flight has; drag
+-------------------------
+Only the angles are required. The translational equations use the positions (``sum c2 x = int g x''``), or, in
+a log without positions, the velocities (``-sum c1 vbar = int g v'``, one integration by parts less); with
+neither, b/m is not determined and the torque groups still are. Body rates are never needed (they come from the
+attitude: ``w = M(alpha)^-1 alpha'``). A linear drag per unit mass ``c/m`` (``v' = ... - (c/m) v``) is estimated
+as a nuisance parameter (``LSQConfig.drag``, default on): left out, 0.3 1/s of drag biases b/m by -0.3 %, ~5
+sigma; on drag-free flights it costs ~10 % of b/m's sigma. It is reported in ``diagnostics["drag"]``, with a
+warning when significant.
 
 States
 ------
@@ -214,7 +234,7 @@ def _is_num(v: Any) -> bool:
 
 
 # ====================================================================== noise and windows
-# estimate_noise (MAD of third differences) and the width rule: quadflow.numerics
+# noise_estimates / estimate_noise (robust difference scales, floors and labels) and the width rule: quadflow.numerics
 
 
 def choose_windows(sigma_pos: float, sigma_ang: float, dt: float, config: LSQConfig | None = None,
@@ -459,7 +479,7 @@ def _status_message(beta: np.ndarray, theta: np.ndarray, theta_cov: np.ndarray |
                     "or motor-numbering mismatch flips or mixes the torques (pass layout= to the reader)")
             return "failed", (f"{g} came out {v:.4g}, not positive: the {axes[g]} equation does not fit the model "
                               f"F = b u^2 with these commands; {hint}")
-    if theta_cov is None or not np.all(np.isfinite(theta[:4])):
+    if theta_cov is None or not np.all(np.isfinite(theta[:4])) or not np.all(theta[:4] > 0):
         return "failed", ("the linear estimates could not be mapped to the five groups (torque groups not positive "
                           "and finite): the rotational data do not fit the model; check the layout and motor order")
     problems = []
@@ -539,13 +559,13 @@ def fit(
         raise ConfigError(f"flight must be a quadflow Flight, got {type(flight).__name__}")
     prior = Prior.build(known, bounds, initial)
     where = flight.meta.source_file or flight.meta.mission or "<in-memory flight>"
-    have = set(flight.measurements.columns) | set(flight.available_states())
+    have = set(_observed(flight))
     if not all(c in have for c in _ANG):
         missing = [c for c in _ANG if c not in have]
         raise IdentificationError(
-            f"flight {where!r} has no attitude {missing} (measured: {sorted(flight.measurements.columns)}, states: "
-            f"{list(flight.available_states())}): least squares needs the Euler angles for the thrust direction and "
-            "the rotational equations; read a log that holds ATTITUDE / ATT / vehicle_attitude")
+            f"flight {where!r} has no attitude data {missing} (observed channels: {sorted(have)}): least squares "
+            "needs the Euler angles for the thrust direction and the rotational equations; read a log that holds "
+            "ATTITUDE / ATT / vehicle_attitude (a simulated Flight: measure phi, theta, psi)")
     if all(c in have for c in _POS):
         trans_src = "positions"
     elif all(c in have for c in _VEL):
@@ -573,8 +593,10 @@ def fit(
     sig_data = np.array([e.sigma if e is not None else 0.0 for e in est_t + est_a])
     sig = np.where(sig_meta > 0, sig_meta, np.nan_to_num(sig_data))
     names_used = list(trans_chans) + list(_ANG)
+    off = 3 - len(trans_chans)  # entries 0..2 of sig belong to the translational channels (zeros when absent)
     noise_how = {}
-    for j, c in enumerate(names_used):
+    for jj, c in enumerate(names_used):
+        j = jj + off
         if sig_meta[j] > 0:
             noise_how[c] = ("given in meta.noise" + (f" ({flight.meta.noise_method[c]})"
                                                      if c in flight.meta.noise_method else ""))
@@ -784,9 +806,9 @@ def fit(
         "windows_s": win,
         "kernel_samples": {"trans": 2 * Jt + 1, "rot": 2 * Jr + 1},
         "translational_data": trans_src or "none",
-        "noise_meta": dict(zip(names_used, sig_meta.tolist())),
-        "noise_estimated": dict(zip(names_used, sig_data.tolist())),
-        "noise_used": dict(zip(names_used, sig.tolist())),
+        "noise_meta": dict(zip(names_used, sig_meta[off:].tolist())),
+        "noise_estimated": dict(zip(names_used, sig_data[off:].tolist())),
+        "noise_used": dict(zip(names_used, sig[off:].tolist())),
         "noise_method": noise_how,
         "linear_names": list(LINEAR_NAMES),
         "linear_estimate": np.where(dropped, np.nan, beta).tolist(),  # NaN: not determined (dropped column)
@@ -826,6 +848,14 @@ def fit(
             cov_out[:, noinfo] = np.nan
             res = replace(res, theta=th_out, theta_cov=cov_out)
     return res
+
+
+def _observed(flight: Flight) -> tuple[str, ...]:
+    """The channels an identifier may fit (never a simulation's true states)."""
+    if hasattr(flight, "observed_channels"):
+        return tuple(flight.observed_channels())
+    states = flight.available_states() if flight.meta.state_source == "autopilot_estimate" else ()
+    return tuple(c for c in STATE_NAMES if c in flight.measurements.columns or c in states)
 
 
 def _c_of(th: np.ndarray) -> np.ndarray:

@@ -39,26 +39,44 @@ budget (psi worse); holding the groups (``refit_theta=False``) gives psi 0.66 mr
 the whole record, six outputs (x y z phi theta psi), second-order residuals (translational and rotational
 accelerations, derivatives by exact forward-mode differentiation of the network) at random collocation points.
 
-Normalisation: the data residual of channel c is divided by its noise sigma (known from the flight metadata or
-estimated from second differences of the data), so ``MSE_data`` is about 1 at noise level. The physics residual
-is expressed as a rate error in network units: ``r_hat = r / (scale_c * dt / h)`` (integrated), ``(ds/dt - f) *
-h / scale_c`` (pointwise) with ``h`` the time scale (half the window), and multiplied by ``physics_weight``
-(the internal normaliser that makes gamma = 1 an effectively hard constraint).
+Data and noise (the user's path, DESIGN.md §8): the data are every state channel the flight observes
+(:meth:`Flight.observed_channels`: a log gives all 12 from the autopilot's estimate; a channel without data is
+missing and reconstructed from the dynamics; a NaN sample is left out of the data term), with the noise sigma of
+``meta.noise`` (estimated from the data where unknown). The truth of a simulation is never read. In the network
+stages each channel's residual is divided by ``max(sigma, sigma_floor * spread)`` (``sigma_floor`` = 1 % of the
+channel's standard deviation over the record): a smooth or filtered channel (an autopilot's velocity estimate,
+whose noise estimate collapses to ~1e-6) would otherwise dominate the loss, leave the physics unenforced and bias
+the groups by 5-60 %. The physics residual is expressed as a rate error in network units: ``r_hat = r / (scale_c
+* dt / h)`` (integrated), ``(ds/dt - f) * h / scale_c`` (pointwise) with ``h`` the time scale (half the window),
+and multiplied by ``physics_weight`` (the internal normaliser that makes gamma = 1 an effectively hard
+constraint).
 
-Uncertainty (``theta_cov``): the Gauss-Newton (Cramer-Rao) covariance of the *output-error* problem that the
-PINN approximates as gamma -> hard: the record is cut into segments of ``cov_segment`` seconds, each segment's
-initial state (12 values, taken from the reconstructed trajectory) is a free nuisance parameter, the measured
-outputs of each segment are propagated with the identified groups (held-command RK4) and their exact
-sensitivities to the groups and the segment's initial state are chained from the analytic one-step Jacobians
-along the reconstructed trajectory; the noise variance of each channel comes from the data residuals of the
-fit, and the initial states are eliminated by the Schur complement. The states are thus allowed to adapt to the
-parameters (unlike a Hessian of the loss with the networks held fixed, which is far too optimistic).
+Output-error refinement (stage "output_error", ``polish_iters`` > 0, default): the PINN's trajectory satisfies
+the dynamics only to its residual, and at gamma = 1 its groups still sit several standard deviations from the
+optimum of the exact-dynamics problem it approximates (on the log path, paper mission, noisy velocities: d*b/Jy
+-1.2 % at 9 sigma; smooth velocities: 3-6 % on every torque group). The last stage therefore solves that problem
+itself, from the PINN's trajectory and groups (:func:`output_error_refine`): the record is cut into segments of
+``cov_segment`` (3 s) seconds, each segment's initial state is free and the segment is simulated with the
+held-command RK4; Levenberg-Marquardt Gauss-Newton on the initial states and the groups, exact sensitivities
+(complex-step derivatives of the RK4 step, :func:`step_jacobians`), initial states eliminated by the Schur
+complement; after every step each channel's noise is re-estimated from its residuals (never below the flight's
+own figure) together with an autocorrelation factor tau (integrated autocorrelation of the residuals), and the
+channel weighted by ``1 / (sigma^2 tau)`` -- so a smooth channel counts exactly as much as the model achieves on
+it. ``diagnostics["theta_pinn"]`` keeps the networks' own estimate; ``polish_iters=0`` reports it instead.
 
-Which segment length is honest was measured, not assumed (benchmarks/results/pinn.md): with the whole record as
-one segment this is the bound of an *exact* output-error fit, and the PINN, whose trajectory satisfies the
-dynamics only to its residual, misses by 1.5-5 times that bound (k/Jz worst). Freeing the state every 3 s (the
-default) discards the information carried across segments and gives standard deviations of the size of the
-errors actually seen; ``diagnostics["theta_std_free_segments"]`` holds the 1 s, 3 s and whole-record values.
+Uncertainty (``theta_cov``): the Gauss-Newton covariance of that problem at the solution with the re-estimated
+per-channel noise and autocorrelation factors; each group's variance is raised to the block-score (sandwich)
+estimate over ``cov_block`` (0.5 s) blocks where that is larger (correlated or misfitting residuals); plus the
+propagated white rounding error of quantised commands (a log stores PWM in whole microseconds: the command moves
+in steps of ~1/800, :func:`input_quantum`; that error biases Jz/Jx by ~0.3 % on the paper mission, which the
+noise-only covariance does not cover). Without refinement the step from the PINN's estimate to the output-error
+optimum is added to the covariance as an error of its own.
+
+Status: "converged" only when the network stages finished (no divergence, no failed L-BFGS run, no time limit),
+the output-error Gauss-Newton step on the groups is below 1 % of their standard deviation, and the state jumps
+between consecutive segments are consistent with their expected size (noise plus rounding-driven drift; RMS <=
+``GAP_TOL``): a flight the model does not explain (unmodelled drag, motor lag, slow or misaligned logs) fails the
+last check. Otherwise "not_converged" with the reasons in ``message``.
 """
 
 from __future__ import annotations
@@ -136,8 +154,15 @@ class PINNConfig:
         ``device``: "auto" (CUDA when present, else CPU), "cpu" or "cuda"; ``dtype``; ``num_threads``: torch
         CPU threads during the fit (default 1: the batched networks are small and intra-op threads only add
         contention; restored afterwards; None leaves torch's setting alone); ``small_angle``: the model's M = I
-        option; ``rk4_substeps`` per sample interval; ``covariance``: compute ``theta_cov``; ``cov_segment``
-        [s] segment length of the covariance computation (None: the whole record, one segment).
+        option; ``rk4_substeps`` per sample interval.
+    Noise, refinement, uncertainty
+        ``sigma_floor``: fraction of each channel's spread below which its stated noise is floored in the
+        network stages (0 disables); ``polish_iters``: Levenberg-Marquardt iterations of the output-error
+        refinement (0: the networks' own estimate is reported, its distance to the output-error optimum added to
+        its covariance); ``cov_segment`` [s]: segment length of the refinement and the covariance (None: the
+        whole record, one segment); ``covariance``: compute ``theta_cov``; ``cov_block`` [s]: block length of
+        the block-score (sandwich) check; ``input_quantum``: the commands' quantisation step (None: detected
+        from the commands; 0: none).
     """
 
     window: float | None = 0.25
@@ -177,6 +202,10 @@ class PINNConfig:
     rk4_substeps: int = 1
     covariance: bool = True
     cov_segment: float | None = 3.0
+    sigma_floor: float = 0.01
+    polish_iters: int = 12
+    cov_block: float = 0.5
+    input_quantum: float | None = None
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> ConfigError:
@@ -210,8 +239,14 @@ class PINNConfig:
             raise bad("ramp_start", "must lie in (0, 1]")
         if not 0.0 <= num("holdout") < 0.5:
             raise bad("holdout", "must lie in [0, 0.5)")
+        if not 0.0 <= num("sigma_floor") < 1.0:
+            raise bad("sigma_floor", "must lie in [0, 1) (a fraction of each channel's spread)")
+        if num("cov_block") <= 0:
+            raise bad("cov_block", "must be > 0 seconds")
+        if self.input_quantum is not None and num("input_quantum") < 0:
+            raise bad("input_quantum", "must be >= 0 or None (detected from the commands)")
         for n, lo in (("hidden", 1), ("layers", 1), ("ramp_levels", 1), ("theta_iters", 0), ("pretrain_iters", 0),
-                      ("ramp_iters", 0), ("adam_iters", 0),
+                      ("ramp_iters", 0), ("adam_iters", 0), ("polish_iters", 0),
                       ("lbfgs_iters", 0), ("refit_iters", 0), ("refit_levels", 1), ("seed", 0), ("rk4_substeps", 1)):
             integer(n, lo)
         if self.n_collocation is not None:
@@ -275,25 +310,74 @@ def _resolve_device(name: str) -> torch.device:
 
 
 def _measured_channels(flight: Flight) -> tuple[str, ...]:
-    """State channels the flight measures; a log without measurements falls back to the autopilot's states."""
-    meas = [c for c in STATE_NAMES if c in flight.measurements.columns]
-    if meas:
-        return tuple(meas)
-    avail = flight.available_states()
-    chans = tuple(c for c in STATE_NAMES if c in avail and flight.meta.state_source != "truth")
+    """The state channels the flight observes (:meth:`Flight.observed_channels`: measured columns named like states,
+    and a log's own state estimate; never a simulation's true states). Channels without any data are missing."""
+    chans = tuple(flight.observed_channels())
     if not chans:
         raise IdentificationError(
-            f"flight {flight.meta.source_file or flight.meta.mission!r}: no measured state channels (measurement "
-            f"columns {list(flight.measurements.columns)}) and no autopilot state estimate to fit")
+            f"flight {flight.meta.source_file or flight.meta.mission!r}: no observed state channels (measurement "
+            f"columns {list(flight.measurements.columns)}, state source {flight.meta.state_source!r})")
     return chans
 
 
+MIN_FINITE_FRACTION = 0.2
+"""A channel with less than this fraction of finite samples is dropped (too little data to fit)."""
+
+
+def _observations(flight: Flight, warnings: list[str]) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """``(channels, Y, sigma_meta)``: the observed channels, their data (N, k) with NaN where a sample is missing,
+    and the flight's noise sigma per channel (0 where unknown)."""
+    chans = _measured_channels(flight)
+    Y, sig = flight.observations(chans)
+    frac = np.mean(np.isfinite(Y), axis=0)
+    keep = frac >= MIN_FINITE_FRACTION
+    if not np.all(keep):
+        dropped = [c for c, k in zip(chans, keep) if not k]
+        warnings.append(f"channels {dropped} hold finite data on < {MIN_FINITE_FRACTION:.0%} of the samples: not fitted")
+    if not np.any(keep):
+        raise IdentificationError(f"flight {flight.meta.source_file or flight.meta.mission!r}: no channel holds "
+                                  "enough finite data to fit")
+    gaps = [c for c, f, k in zip(chans, frac, keep) if k and f < 1.0]
+    if gaps:
+        warnings.append(f"channels {gaps} have missing (NaN) samples: those samples are left out of the data term")
+    chans = tuple(c for c, k in zip(chans, keep) if k)
+    return chans, Y[:, keep], np.asarray(sig, dtype=float)[keep]
+
+
 def _noise_from_data(y: np.ndarray) -> float:
-    """White-noise sigma from second differences (robust: MAD), for channels without known noise."""
-    d2 = np.diff(y, 2)
-    if d2.size < 3:
-        return float(np.std(y)) or 1e-6
-    return max(float(np.median(np.abs(d2 - np.median(d2))) / 0.6745 / math.sqrt(6.0)), 1e-9)
+    """White-noise sigma of one channel from the data (quadflow.numerics.estimate_noise; missing samples skipped)."""
+    y = np.asarray(y, dtype=float)
+    y = y[np.isfinite(y)]
+    if y.size < 8:
+        return float(np.std(y)) if y.size > 1 else 1e-6
+    try:
+        from ..numerics import estimate_noise
+
+        v = float(np.asarray(estimate_noise(y[:, None])).ravel()[0])
+    except Exception:  # the shared estimator must not stop the PINN: MAD of second differences
+        d2 = np.diff(y, 2)
+        v = float(np.median(np.abs(d2 - np.median(d2))) / 0.6745 / math.sqrt(6.0))
+    return v if math.isfinite(v) and v > 0 else 0.0
+
+
+def _spread(y: np.ndarray) -> float:
+    """Robust spread of one channel (standard deviation of its finite samples, at least 1e-12)."""
+    y = np.asarray(y, dtype=float)
+    y = y[np.isfinite(y)]
+    return max(float(np.std(y)) if y.size > 1 else 0.0, 1e-12)
+
+
+def _fill_missing(Y: np.ndarray) -> np.ndarray:
+    """Missing samples (NaN) of each column filled by linear interpolation (for smoothing and scales only)."""
+    Y = np.array(Y, dtype=float, copy=True)
+    x = np.arange(Y.shape[0])
+    for j in range(Y.shape[1]):
+        bad = ~np.isfinite(Y[:, j])
+        if bad.any() and not bad.all():
+            Y[bad, j] = np.interp(x[bad], x[~bad], Y[~bad, j])
+        elif bad.all():
+            Y[:, j] = 0.0
+    return Y
 
 
 def _savgol_derivative(y: np.ndarray, dt: float, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -455,7 +539,8 @@ class _Problem:
     offset: torch.Tensor  # (nw, 1, k) output offset per window (network units -> SI)
     sc: torch.Tensor  # (k,) output scale
     sc12: torch.Tensor  # (12,) state scale
-    Y: torch.Tensor  # (N, nout) observations
+    Y: torch.Tensor  # (N, nout) observations (missing samples 0, see obs)
+    obs: torch.Tensor  # (N, nout) 1.0 where the sample is observed, 0.0 where missing
     sig: torch.Tensor  # (nout,)
     ch: list[int]  # state indices of the observed channels
     data_mask: torch.Tensor  # (nw, L+1) included in the data term
@@ -522,6 +607,8 @@ class _Fitter:
         if not cfg.scale:
             centre = np.zeros(nw)
         ch = [STATE_NAMES.index(c) for c in self.chans]
+        obs = np.isfinite(Y_np)
+        Y_np = _fill_missing(Y_np)
         pseudo = _pseudo_states(fl, self.chans, Y_np, cfg.small_angle)
         # scales of the 12 states: spread of the (pseudo) trajectory, floored by the noise and a small absolute
         if cfg.output_scale == "window" and nw > 1:
@@ -568,7 +655,7 @@ class _Fitter:
         return _Problem(
             nw=nw, L=L, idx=torch.tensor(idx, device=dev), valid=torch.tensor(valid, device=dev),
             tau=T(tau[..., None]), h=h, centre=T(centre), offset=T(off), sc=T(sc), sc12=T(sc12), Y=T(Y_np),
-            sig=T(sig_np), ch=ch, data_mask=torch.tensor(data_mask, device=dev),
+            obs=T(obs.astype(float)), sig=T(sig_np), ch=ch, data_mask=torch.tensor(data_mask, device=dev),
             hold_mask=torch.tensor(hold, device=dev), pseudo=T(pseudo), pseudo_ch=unmeasured, U=T(U),
             phys_mask=torch.tensor(phys_mask, device=dev), tau_col=tau_col, u_col=u_col, col_mask=col_mask)
 
@@ -664,8 +751,8 @@ class _Fitter:
         # data term (eq. 18), sigma-normalised
         Yw = p.Y[p.idx]  # (nw, L+1, nout)
         e = (S[..., p.ch] - Yw) / p.sig
-        m = p.data_mask.to(e.dtype)[..., None]
-        data = (e * e * m).sum() / (m.sum() * e.shape[-1])
+        m = p.data_mask.to(e.dtype)[..., None] * p.obs[p.idx]
+        data = (e * e * m).sum() / m.sum()
         out = {"data": data}
         if pseudo_w > 0 and p.pseudo_ch:
             ep = (S[..., p.pseudo_ch] - p.pseudo[p.idx][..., p.pseudo_ch]) / p.sc12[p.pseudo_ch]
@@ -867,8 +954,8 @@ class _Fitter:
             return None
         S, _ = self.states_on_nograd(p.tau)
         e = (S[..., p.ch] - p.Y[p.idx]) / p.sig
-        m = p.hold_mask.to(e.dtype)[..., None]
-        return float((e * e * m).sum() / (m.sum() * e.shape[-1]))
+        m = p.hold_mask.to(e.dtype)[..., None] * p.obs[p.idx]
+        return float((e * e * m).sum() / m.sum().clamp_min(1.0))
 
 
 class _Diverged(Exception):
@@ -976,7 +1063,407 @@ def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, ch: 
     return np.linalg.inv(F + ridge * np.eye(5))
 
 
+# ---------------------------------------------------------------------------------------------------- output error
+def step_jacobians(model: QuadModel, S: np.ndarray, U: np.ndarray, theta: np.ndarray, dt: float,
+                   substeps: int = 1, *, inputs: bool = False) -> tuple[np.ndarray, ...]:
+    """Exact Jacobians of the held-command RK4 step at every sample, batched: ``(dPhi/ds (N, 12, 12),
+    dPhi/dtheta (N, 12, 5))`` and, with ``inputs=True``, also ``dPhi/du (N, 12, 4)``.
+
+    Complex-step differentiation of :meth:`QuadModel.rk4_step` (the model is analytic: sin, cos, tan, products),
+    exact to rounding and vectorised over samples and directions -- not a finite difference (no truncation
+    error). Equal to :func:`one_step_jacobians` (which chains the analytic Jacobians sample by sample) to 1e-15.
+    """
+    S = np.asarray(S, dtype=float)
+    U = np.asarray(U, dtype=float)
+    n = S.shape[0]
+    h = 1e-30
+    nd = 17 + (4 if inputs else 0)
+    E = np.eye(nd) * (1j * h)
+    s = S[None, :, :] + E[:, None, :12]
+    th = np.asarray(theta, dtype=float)[None, None, :] + E[:, None, 12:17]
+    u = U[None, :, :] + (E[:, None, 17:21] if inputs else 0.0)
+    with np.errstate(all="ignore"):
+        out = model.rk4_step(s, np.broadcast_to(u, (nd, n, 4)), th, dt, substeps)
+    D = np.transpose(np.imag(out) / h, (1, 2, 0))  # (n, 12, nd)
+    if inputs:
+        return D[:, :, :12], D[:, :, 12:17], D[:, :, 17:21]
+    return D[:, :, :12], D[:, :, 12:17]
+
+
+def input_quantum(U: np.ndarray) -> float:
+    """Quantisation step of the commands (0 when they are not on a lattice): logs store PWM in whole
+    microseconds, so the normalised command moves in steps of 1/(PWM range x spin range), e.g. 1/800."""
+    U = np.asarray(U, dtype=float)
+    qs = []
+    for j in range(U.shape[1]):
+        v = U[:, j]
+        v = v[np.isfinite(v)]
+        if v.size < 20:
+            continue
+        d = np.diff(np.unique(np.round(v, 12)))
+        d = d[d > 1e-9]
+        if d.size < 5:
+            continue
+        q = float(np.min(d))
+        r = (v - v.min()) / q
+        if np.mean(np.abs(r - np.round(r)) < 0.02) >= 0.99:
+            qs.append(q)
+        else:
+            return 0.0
+    return float(np.median(qs)) if qs else 0.0
+
+
+def _autocorr_factor(e: np.ndarray, m: np.ndarray, max_lag: int) -> np.ndarray:
+    """Integrated autocorrelation factor ``1 + 2 sum rho_l`` (summed until the first non-positive rho) of each
+    channel of residuals ``e`` (segments, samples, k) with mask ``m``: the variance inflation of a mean of
+    correlated residuals, i.e. N / N_effective."""
+    ns, L, k = e.shape
+    out = np.ones(k)
+    for c in range(k):
+        x = np.where(m[:, :, c], e[:, :, c], 0.0)
+        cnt = m[:, :, c].sum()
+        if cnt < 10:
+            continue
+        v = float(np.sum(x * x) / cnt)
+        if v <= 0:
+            continue
+        acc = 0.0
+        for lag in range(1, min(max_lag, L - 1)):
+            mm = m[:, :-lag, c] & m[:, lag:, c]
+            nm = mm.sum()
+            if nm < 10:
+                break
+            rho = float(np.sum(x[:, :-lag] * x[:, lag:]) / nm / v)
+            if rho <= 0.0:
+                break
+            acc += rho
+        out[c] = 1.0 + 2.0 * acc
+    return out
+
+
+@dataclass
+class OutputErrorFit:
+    """Result of :func:`output_error_refine`.
+
+    ``theta`` (5,) groups; ``cov`` (5, 5) their covariance (``parts``: the standard deviations of its pieces:
+    "gauss_newton" with the residual variance and autocorrelation of each channel, "hac" the block-score
+    (sandwich) check, "input" the command-quantisation term, and the factor applied); ``states`` (N, 12) the
+    segment simulations on the data grid; ``sigma`` (k,) the per-channel noise used (re-estimated from the
+    residuals, never below the flight's own figure), ``tau`` (k,) their autocorrelation factors; ``step`` the
+    last Gauss-Newton step on the groups (5,) and ``step_over_std`` its size in standard deviations;
+    ``gap_rms`` the state jumps between consecutive segments in units of their expected size (None with one
+    segment); ``converged``/``message``; ``history`` rows ``[iteration, cost, lambda, max step/std]``.
+    """
+
+    theta: np.ndarray
+    cov: np.ndarray
+    parts: dict[str, Any]
+    states: np.ndarray
+    sigma: np.ndarray
+    tau: np.ndarray
+    step: np.ndarray
+    step_over_std: float
+    gap_rms: float | None
+    converged: bool
+    message: str
+    iterations: int
+    history: list[list[float]]
+    n_segments: int
+    quantum: float
+
+
+def output_error_refine(model: QuadModel, Y: np.ndarray, ch: Sequence[int], U: np.ndarray, dt: float,
+                        theta0: np.ndarray, S0: np.ndarray, *, segment: float, sigma: np.ndarray,
+                        sigma_min: np.ndarray, free: np.ndarray | None = None,
+                        bounds: tuple[np.ndarray, np.ndarray] | None = None, iters: int = 12,
+                        substeps: int = 1, hold_theta: bool = False, block: float = 0.5,
+                        quantum: float = 0.0, tol: float = 0.01) -> OutputErrorFit:
+    """The output-error (maximum-likelihood, exact-dynamics) problem that the PINN approximates as gamma -> hard,
+    solved by Levenberg-Marquardt Gauss-Newton from the PINN's trajectory and groups.
+
+    The record is cut into segments of about ``segment`` seconds; each segment's initial state (12 values) is free
+    and the segment is simulated with the held-command RK4 of the model; the measured channels ``ch`` of ``Y``
+    (N, k; NaN = missing) are fitted with weights ``1 / (sigma_c^2 tau_c)``. After every accepted step each
+    channel's sigma is re-estimated from the residuals (never below ``sigma_min``) and its autocorrelation factor
+    tau from their autocorrelation, so that a smooth (filtered) channel whose stated noise is tiny cannot dominate
+    beyond what the model actually achieves on it. The sensitivities to the initial states and the groups are
+    chained from exact one-step Jacobians (:func:`step_jacobians`); the initial states are eliminated by the
+    Schur complement. ``free`` (5,) bool: groups estimated (others held, e.g. fixed by anchors); ``bounds``:
+    (lo, hi) of the groups (steps are clipped to them); ``hold_theta``: only the initial states are fitted and the
+    step on the groups is reported but not taken (the PINN's own estimate assessed). ``block`` [s]: block length
+    of the sandwich check; ``quantum``: command quantisation step (its white rounding error, variance q^2/12,
+    propagated to the groups).
+
+    Converged when the Gauss-Newton step on the groups is below ``tol`` standard deviations.
+    """
+    Y = np.asarray(Y, dtype=float)
+    U = np.asarray(U, dtype=float)
+    ch = list(ch)
+    n, k = Y.shape
+    free = np.ones(5, dtype=bool) if free is None else np.asarray(free, dtype=bool)
+    fi = np.flatnonzero(free)
+    nf = fi.size
+    L0 = max(2, int(round(segment / dt)))
+    ns = max(1, int(round((n - 1) / L0)))
+    edges = np.linspace(0, n - 1, ns + 1).round().astype(int)
+    starts = edges[:-1]
+    lens = np.diff(edges) + 1
+    L = int(lens.max())
+    jj = np.arange(L)[None, :]
+    idx = np.minimum(starts[:, None] + jj, n - 1)  # (ns, L)
+    own = jj < lens[:, None]
+    last = np.arange(ns) < ns - 1
+    own[last, lens[last] - 1] = False  # a boundary sample belongs to the later segment
+    fin = np.isfinite(Y)
+    Yz = np.where(fin, Y, 0.0)
+    M = own[:, :, None] & fin[idx]  # (ns, L, k)
+    Useg = U[idx]  # (ns, L, 4)
+    sig = np.maximum(np.asarray(sigma, dtype=float), np.asarray(sigma_min, dtype=float))
+    sig_min = np.asarray(sigma_min, dtype=float)
+    tau = np.ones(k)
+    th = np.asarray(theta0, dtype=float).copy()
+    X0 = np.asarray(S0, dtype=float)[starts].copy()
+    lo, hi = (np.full(5, 0.0), np.full(5, np.inf)) if bounds is None else bounds
+    n_obs = max(int(M.sum()), 1)
+    n_par = 12 * ns + nf
+    dof_fac = n_obs / max(n_obs - n_par, 1)
+
+    def simulate(x0: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        Ss = np.empty((ns, L, 12))
+        Ss[:, 0] = x0
+        st = x0
+        with np.errstate(all="ignore"):
+            for j in range(1, L):
+                st = model.rk4_step(st, Useg[:, j - 1], theta, dt, substeps)
+                Ss[:, j] = st
+        return Ss
+
+    def residual(Ss: np.ndarray) -> np.ndarray:
+        return np.where(M, Yz[idx] - Ss[:, :, ch], 0.0)
+
+    def cost(e: np.ndarray, w: np.ndarray) -> float:
+        c = float(np.sum(w * e * e))
+        return c if math.isfinite(c) else math.inf
+
+    def linearise(Ss: np.ndarray, theta: np.ndarray, w: np.ndarray, e: np.ndarray, want_u: bool = False
+                  ) -> dict[str, Any]:
+        jac = step_jacobians(model, Ss.reshape(-1, 12), Useg.reshape(-1, 4), theta, dt, substeps, inputs=want_u)
+        A = jac[0].reshape(ns, L, 12, 12)
+        G = jac[1].reshape(ns, L, 12, 5)
+        X = np.zeros((ns, 12, 17))
+        X[:, :, :12] = np.eye(12)
+        H = np.zeros((ns, 17, 17))
+        b = np.zeros((ns, 17))
+        XO = np.empty((ns, L, k, 17))
+        for j in range(L):
+            Xo = X[:, ch, :] * M[:, j, :, None]
+            XO[:, j] = Xo
+            H += np.einsum("skp,k,skq->spq", Xo, w, Xo)
+            b += np.einsum("skp,k,sk->sp", Xo, w, e[:, j])
+            if j < L - 1:
+                Xn = np.einsum("sab,sbp->sap", A[:, j], X)
+                Xn[:, :, 12:] += G[:, j]
+                X = Xn
+        out = {"A": A, "H": H, "b": b, "XO": XO}
+        if want_u:
+            out["B"] = jac[2].reshape(ns, L, 12, 4)
+        return out
+
+    def solve(lin: dict[str, Any], lam: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+        H, b = lin["H"], lin["b"]
+        F = np.zeros((nf, nf))
+        g = np.zeros(nf)
+        Ks = []
+        sel = np.concatenate([np.arange(12), 12 + fi])
+        for i in range(ns):
+            Hi = H[i][np.ix_(sel, sel)]
+            Hss = Hi[:12, :12]
+            D = lam * np.diag(np.diag(Hss)) + 1e-12 * np.trace(Hss) * np.eye(12)
+            K = np.linalg.solve(Hss + D, np.column_stack([Hi[:12, 12:], b[i, :12]]))
+            Ks.append(K)
+            if nf:
+                F += Hi[12:, 12:] - Hi[12:, :12] @ K[:, :nf]
+                g += b[i, 12 + fi] - Hi[12:, :12] @ K[:, nf]
+        F = 0.5 * (F + F.T)
+        dth = np.zeros(5)
+        if nf:
+            Fl = F + lam * np.diag(np.diag(F)) + 1e-14 * max(float(np.max(np.abs(np.diag(F)))), 1e-300) * np.eye(nf)
+            dth[fi] = np.linalg.solve(Fl, g)
+        dX = np.stack([Ks[i][:, nf] - Ks[i][:, :nf] @ dth[fi] for i in range(ns)])
+        return dth, dX, F, Ks
+
+    w = 1.0 / (sig**2 * tau)
+    Ss = simulate(X0, th)
+    e = residual(Ss)
+    lam = 1e-3
+    history: list[list[float]] = []
+    converged, msg = False, ""
+    it = 0
+    ratio = math.inf
+    dth = np.zeros(5)
+    for it in range(iters + 1):
+        c0 = cost(e, w)
+        if not math.isfinite(c0):
+            msg = "the segment simulations diverged (non-finite residuals)"
+            break
+        lin = linearise(Ss, th, w, e)
+        dth0, _, F, _ = solve(lin, 0.0)
+        try:
+            std = np.sqrt(np.maximum(np.diag(np.linalg.inv(F)), 1e-300)) if nf else np.ones(0)
+        except np.linalg.LinAlgError:
+            msg = "the output-error information matrix is singular"
+            break
+        ratio = float(np.max(np.abs(dth0[fi]) / std)) if nf else 0.0
+        dth = dth0
+        history.append([it, c0, lam, ratio])
+        if (ratio < tol or hold_theta) and it >= 1:
+            converged = True
+            msg = (f"output-error Gauss-Newton converged in {it} iteration(s) (last step {ratio:.2g} std)"
+                   if not hold_theta else "initial states fitted with the groups held")
+            break
+        if it == iters:
+            msg = (f"output-error Gauss-Newton did not converge in {iters} iterations (last step on the groups "
+                   f"{ratio:.2g} std)")
+            break
+        accepted = False
+        for _ in range(12):
+            dthl, dX, _, _ = solve(lin, lam)
+            if hold_theta:
+                dthl = np.zeros(5)
+                dX = np.stack([np.linalg.solve(lin["H"][i, :12, :12] * (1 + lam) + 1e-12 * np.eye(12),
+                                               lin["b"][i, :12]) for i in range(ns)])
+            th_n = np.clip(th + dthl, lo, hi)
+            th_n = np.where(th_n > 0, th_n, 0.5 * th)
+            Sn = simulate(X0 + dX, th_n)
+            en = residual(Sn)
+            if cost(en, w) <= c0:
+                accepted = True
+                lam = max(lam / 10.0, 1e-9)
+                th, X0, Ss, e = th_n, X0 + dX, Sn, en
+                break
+            lam *= 10.0
+        if not accepted:
+            converged = ratio < 10 * tol
+            msg = ("output-error Gauss-Newton: no further decrease (step " f"{ratio:.2g} std)")
+            break
+        # re-estimate each channel's noise from its residuals (never below sigma_min) and their autocorrelation
+        cnt = np.maximum(M.sum(axis=(0, 1)), 1)
+        rms = np.sqrt(np.sum(e * e, axis=(0, 1)) / cnt * dof_fac)
+        sig = np.maximum(rms, sig_min)
+        tau = _autocorr_factor(e, M, max_lag=min(L - 1, int(round(2.0 / dt))))
+        w = 1.0 / (sig**2 * tau)
+    # covariance at the final linearisation point (weights of that point)
+    w = 1.0 / (sig**2 * tau)
+    lin = linearise(Ss, th, w, e, want_u=quantum > 0)
+    dth_f, _, F, Ks = solve(lin, 0.0)
+    cov = np.zeros((5, 5))
+    parts: dict[str, Any] = {}
+    if nf:
+        Finv = np.linalg.inv(F)
+        # block-score (sandwich) check: scores of the groups with the initial states eliminated, summed over
+        # blocks of `block` seconds inside each segment
+        B = max(1, int(round(block / dt)))
+        XO = lin["XO"]
+        scores = np.zeros((ns, L, nf))
+        Jt_all = np.zeros((ns, L, k, nf))
+        for i in range(ns):
+            Jt = XO[i][:, :, 12 + fi] - XO[i][:, :, :12] @ Ks[i][:, :nf]
+            Jt_all[i] = Jt
+            scores[i] = np.einsum("jkp,k,jk->jp", Jt, w, e[i])
+        nb = int(math.ceil(L / B))
+        pad = nb * B - L
+        sc = np.concatenate([scores, np.zeros((ns, pad, nf))], axis=1).reshape(ns, nb, B, nf).sum(axis=2)
+        sc = sc.reshape(-1, nf)
+        cov_hac = Finv @ (sc.T @ sc) @ Finv
+        gn_var = np.diag(Finv)
+        fac = np.sqrt(np.maximum(1.0, np.diag(cov_hac) / np.maximum(gn_var, 1e-300)))
+        C = Finv * np.outer(fac, fac)
+        cov_u = np.zeros((nf, nf))
+        if quantum > 0:
+            Bu = lin["B"]
+            A = lin["A"]
+            umask = (Useg > 0.0) & (Useg < 1.0)  # a saturated command is exact
+            lamv = np.zeros((ns, 12, nf))
+            Mu = np.zeros((nf, nf))
+            for j in range(L - 1, -1, -1):
+                if j < L - 1:
+                    Gu = np.einsum("sap,sau->spu", lamv, Bu[:, j]) * umask[:, j, None, :]
+                    Mu += np.einsum("spu,squ->pq", Gu, Gu)
+                    lamv = np.einsum("sba,sbp->sap", A[:, j], lamv)
+                lamv[:, ch, :] += w[None, :, None] * Jt_all[:, j]
+            cov_u = Finv @ Mu @ Finv * (quantum**2 / 12.0)
+        cov[np.ix_(fi, fi)] = C + cov_u
+        parts = {"gauss_newton": _embed(np.sqrt(gn_var), fi), "hac": _embed(np.sqrt(np.diag(cov_hac)), fi),
+                 "input": _embed(np.sqrt(np.diag(cov_u)), fi), "hac_factor": _embed(fac, fi, fill=1.0)}
+        std_f = np.sqrt(np.maximum(np.diag(cov)[fi], 1e-300))
+        ratio = float(np.max(np.abs(dth_f[fi]) / std_f))
+    # junction gaps against their expected size: the noise of the channel plus the spread the command rounding
+    # error accumulates over a segment
+    gap_rms = None
+    if ns > 1:
+        P_e = np.zeros((ns, 12, 12))
+        if quantum > 0 and "B" in lin:
+            A, Bu = lin["A"], lin["B"]
+            P = np.zeros((ns, 12, 12))
+            for j in range(L - 1):
+                Bj = Bu[:, j] * ((Useg[:, j] > 0.0) & (Useg[:, j] < 1.0))[:, None, :]
+                P = np.einsum("sab,sbc,sdc->sad", A[:, j], P, A[:, j]) + (quantum**2 / 12.0) * np.einsum(
+                    "sau,sbu->sab", Bj, Bj)
+                done = lens - 1 == j + 1
+                P_e[done] = P[done]
+        gaps = []
+        for i in range(ns - 1):
+            end = Ss[i, lens[i] - 1, ch]
+            nxt = X0[i + 1, ch]
+            var = sig**2 + np.diag(P_e[i])[ch]
+            gaps.append((end - nxt) / np.sqrt(var))
+        gap_rms = float(np.sqrt(np.mean(np.square(gaps))))
+    # states on the grid
+    Sg = np.empty((n, 12))
+    for i in range(ns):
+        sel = own[i].copy()
+        if i == ns - 1:
+            sel[: lens[i]] = True
+        Sg[idx[i][sel]] = Ss[i][sel]
+    return OutputErrorFit(theta=th, cov=cov, parts=parts, states=Sg, sigma=sig, tau=tau, step=dth_f,
+                          step_over_std=ratio, gap_rms=gap_rms, converged=converged, message=msg, iterations=it,
+                          history=history, n_segments=ns, quantum=quantum)
+
+
+def _embed(v: np.ndarray, fi: np.ndarray, fill: float = 0.0) -> list[float]:
+    out = np.full(5, fill)
+    out[fi] = v
+    return out.tolist()
+
+
 # ---------------------------------------------------------------------------------------------------- API
+GAP_TOL = 3.0
+"""Junction gaps between output-error segments (RMS, in units of their expected size) above which the model is
+taken not to explain the data (status not_converged)."""
+
+
+def _free_groups(known: Mapping[str, float]) -> np.ndarray:
+    """Groups the data must estimate: those not fixed by the anchors alone (a group all of whose parameters are
+    known is fixed)."""
+    from .base import LOG_GROUPS
+
+    free = np.ones(5, dtype=bool)
+    for i in range(5):
+        used = [PARAM_NAMES[j] for j in np.flatnonzero(LOG_GROUPS[i])]
+        free[i] = not all(p in known for p in used)
+    return free
+
+
+def _group_bounds(prior: Prior) -> tuple[np.ndarray, np.ndarray] | None:
+    if not any(g in prior.bounds for g in GROUP_NAMES):
+        return None
+    lo, hi = np.zeros(5), np.full(5, np.inf)
+    for i, g in enumerate(GROUP_NAMES):
+        if g in prior.bounds:
+            lo[i], hi[i] = prior.bounds[g]
+    return lo, hi
+
+
 def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         bounds: Mapping[str, tuple[float, float]] | None = None, initial: Mapping[str, float] | None = None,
         config: PINNConfig | Mapping[str, Any] | None = None) -> IdentificationResult:
@@ -985,20 +1472,24 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
     Parameters
     ----------
     flight
-        The mission; its measured state channels (``flight.measurements`` columns named like states, with
-        ``meta.noise``) are the data. A flight without measurements falls back to the autopilot's state estimate.
+        The mission; its observed state channels (:meth:`Flight.observed_channels`: measured channels, or a log's
+        own state estimate; a channel without data is missing, a NaN sample is left out) are the data, with the
+        noise of ``meta.noise`` (estimated from the data where unknown). The truth of a simulation is never read.
     known, bounds, initial
         See :mod:`quadflow.identify.base`. Group bounds are enforced by projection (with
-        ``parameterisation="physical"`` the physical-parameter bounds too).
+        ``parameterisation="physical"`` the physical-parameter bounds too, in the network stages).
     config
-        :class:`PINNConfig` (or a mapping of its fields). Default: the windowed, integrated-residual PINN.
+        :class:`PINNConfig` (or a mapping of its fields). Default: the windowed, integrated-residual PINN followed
+        by the output-error refinement.
 
     Returns
     -------
     IdentificationResult
         ``method="pinn"``; ``states`` the networks' reconstruction on the data grid (t and 12 states);
-        ``diagnostics``: loss history per stage (``[iteration, total, data, physics, continuity, gamma]``
-        rows), final losses, timing per stage [s], device, windows, initial guess, residual checks.
+        ``theta_cov`` the calibrated covariance (module docstring); ``diagnostics``: loss history per stage
+        (``[iteration, total, data, physics, continuity, gamma]`` rows), final losses, timing per stage [s],
+        device, windows, initial guess, the PINN's own estimate (``theta_pinn``), the refinement
+        (``output_error``), per-channel noise (stated, used in training, re-estimated) and residual checks.
     """
     t_all = time.perf_counter()
     if config is None:
@@ -1012,23 +1503,35 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
     if not isinstance(flight, Flight):
         raise ConfigError(f"flight must be a quadflow Flight, got {type(flight).__name__}")
     prior = Prior.build(known, bounds, initial)
-    chans = _measured_channels(flight)
-    warnings = check_flight(flight, min_duration=1.0, channels=chans)
+    warnings = check_flight(flight, min_duration=1.0)
     if flight.n < 20:
         raise IdentificationError(f"flight {flight.meta.mission!r} has {flight.n} samples; the PINN needs >= 20")
+    chans, Y, sig_meta = _observations(flight, warnings)
     if cfg.residual == "second_order" and not all(STATE_NAMES[i] in chans for i in _OUT6):
         raise IdentificationError(
             f"residual='second_order' needs the six outputs {[STATE_NAMES[i] for i in _OUT6]} measured; flight "
             f"measures {list(chans)}")
-    Y, sig = flight.observations(chans)
-    sig = sig.copy()
+    missing = [c for c in STATE_NAMES if c not in chans]
+    if missing:
+        warnings.append(f"channels {missing} are not observed: the PINN reconstructs them from the dynamics")
+    # noise: the flight's figure (estimated from the data where unknown), floored for training at a fraction of
+    # the channel's spread so that a smooth (filtered) channel with a tiny stated sigma cannot dominate the loss
+    sig0 = sig_meta.copy()
     est = []
     for i, c in enumerate(chans):
-        if not sig[i] > 0:
-            sig[i] = _noise_from_data(Y[:, i])
+        if not sig0[i] > 0:
+            sig0[i] = _noise_from_data(Y[:, i])
             est.append(c)
     if est:
-        warnings.append(f"noise of {est} unknown: estimated from second differences of the data")
+        warnings.append(f"noise of {est} unknown: estimated from the data")
+    spread = np.array([_spread(Y[:, i]) for i in range(len(chans))])
+    sig_train = np.maximum(sig0, np.maximum(cfg.sigma_floor * spread, 1e-9))
+    floored = [c for c, a, t in zip(chans, sig0, sig_train) if t > a * (1 + 1e-9)]
+    if floored:
+        warnings.append(f"stated noise of {floored} is below {cfg.sigma_floor:.0%} of the channel's spread (a smooth "
+                        "or filtered channel): floored there in the network stages, re-estimated from the "
+                        "output-error residuals")
+    sig_min = np.maximum(sig0, 1e-7 * spread)
     device = _resolve_device(cfg.device)
     model = model_for(flight, small_angle=cfg.small_angle)
     theta0, init_source = _initial_theta(flight, prior, cfg, model, warnings)
@@ -1037,59 +1540,61 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     try:
-        fitter = _Fitter(flight, prior, cfg, theta0, chans, Y, sig, device)
+        fitter = _Fitter(flight, prior, cfg, theta0, chans, Y, sig_train, device)
         try:
             lb_ok, lb_msg, stage_t = fitter.train()
             diverged = None
         except _Diverged as e:
             lb_ok, lb_msg, stage_t, diverged = False, str(e), {}, str(e)
-        theta = fitter.theta().detach().cpu().numpy().astype(float)
+        theta_pinn = fitter.theta().detach().cpu().numpy().astype(float)
         final = {k: float(v.detach()) for k, v in fitter.losses(cfg.gamma, 0.0).items()}
         S = fitter.grid_states()
-        # post-hoc residual check on the data grid (same for every configuration)
-        St = torch.tensor(S, dtype=torch.float64)
-        Ut = torch.tensor(flight.U, dtype=torch.float64)
-        with torch.no_grad():
-            pred = model.rk4_step(St[:-1], Ut[:-1], torch.tensor(theta, dtype=torch.float64), flight.dt,
-                                  cfg.rk4_substeps).numpy()
-        r = S[1:] - pred  # (N-1, 12) one-step equation error of the reconstruction
-        steps = fitter.prob.L if cfg.window is not None else int(round(1.0 / flight.dt))
-        ch = fitter.prob.ch
-        drift = np.sqrt(np.mean(r[:, ch] ** 2, axis=0)) * math.sqrt(steps)
-        fit_res = S[:, ch] - Y
-        dof = max(flight.n - 1, 1)
-        sig_hat = np.sqrt(np.sum(fit_res**2, axis=0) / dof)
-        data_ratio = sig_hat / sig
         holdout = fitter.holdout_score()
-        cov = None
-        cov_msg = ""
-        std_alt: dict[str, list[float]] = {}
-        if cfg.covariance and np.all(np.isfinite(theta)) and np.all(theta > 0) and np.all(np.isfinite(S)):
-            try:
-                seg = flight.n - 1 if cfg.cov_segment is None else int(round(cfg.cov_segment / flight.dt))
-                jac = one_step_jacobians(model, S, flight.U, theta, flight.dt, cfg.rk4_substeps)
-                sg = np.maximum(sig_hat, 1e-12)
-                cov = output_error_covariance(model, S, flight.U, ch, sg, theta, flight.dt, seg, cfg.rk4_substeps,
-                                              jacobians=jac)
-                for label, ns_ in (("1s", int(round(1.0 / flight.dt))), ("3s", int(round(3.0 / flight.dt))),
-                                   ("record", flight.n - 1)):
-                    if ns_ <= flight.n - 1:
-                        c2 = output_error_covariance(model, S, flight.U, ch, sg, theta, flight.dt, ns_,
-                                                     cfg.rk4_substeps, jacobians=jac)
-                        std_alt[label] = np.sqrt(np.maximum(np.diag(c2), 0.0)).tolist()
-                if not np.all(np.isfinite(cov)):
-                    cov, cov_msg = None, "covariance not finite"
-            except (np.linalg.LinAlgError, IdentificationError) as e:
-                cov, cov_msg = None, f"covariance failed: {e}"
-        if cov_msg:
-            warnings.append(cov_msg)
     finally:
         if cfg.num_threads is not None:
             torch.set_num_threads(old_threads)
+    # post-hoc residual checks of the networks' reconstruction on the data grid
+    with torch.no_grad():
+        pred = model.rk4_step(torch.tensor(S[:-1], dtype=torch.float64), torch.tensor(flight.U[:-1]),
+                              torch.tensor(theta_pinn, dtype=torch.float64), flight.dt, cfg.rk4_substeps).numpy()
+    r = S[1:] - pred  # (N-1, 12) one-step equation error of the reconstruction
+    steps = fitter.prob.L if cfg.window is not None else int(round(1.0 / flight.dt))
+    ch = fitter.prob.ch
+    drift = np.sqrt(np.mean(r[:, ch] ** 2, axis=0)) * math.sqrt(steps)
+    fin = np.isfinite(Y)
+    fit_res = np.where(fin, S[:, ch] - np.where(fin, Y, 0.0), 0.0)
+    sig_hat = np.sqrt(np.sum(fit_res**2, axis=0) / np.maximum(fin.sum(axis=0) - 1, 1))
+    data_ratio = sig_hat / sig_train
+    finite_pinn = bool(np.all(np.isfinite(theta_pinn)) and np.all(theta_pinn > 0) and np.all(np.isfinite(S)))
 
-    physics_ok = bool(np.all(drift <= 0.5 * sig))
-    data_ok = bool(np.all(data_ratio <= 1.5))
-    finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(S)))
+    # output-error refinement (and the covariance)
+    t_oe = time.perf_counter()
+    theta, cov, oe, oe_msg = theta_pinn.copy(), None, None, ""
+    polish = cfg.polish_iters > 0 and cfg.gamma > 0
+    quantum = input_quantum(flight.U) if cfg.input_quantum is None else float(cfg.input_quantum)
+    if finite_pinn and cfg.gamma > 0 and (polish or cfg.covariance):
+        try:
+            oe = output_error_refine(
+                model, Y, ch, flight.U, flight.dt, theta_pinn, S, segment=cfg.cov_segment or flight.duration,
+                sigma=sig_train, sigma_min=sig_min, free=_free_groups(prior.known), bounds=_group_bounds(prior),
+                iters=cfg.polish_iters if polish else 3, substeps=cfg.rk4_substeps, hold_theta=not polish,
+                block=cfg.cov_block, quantum=quantum)
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
+            oe_msg = f"output-error refinement failed ({type(e).__name__}: {e})"
+            warnings.append(oe_msg)
+        if oe is not None:
+            if polish and np.all(np.isfinite(oe.theta)) and np.all(oe.theta > 0):
+                theta = oe.theta.copy()
+            if cfg.covariance and np.all(np.isfinite(oe.cov)):
+                cov = oe.cov.copy()
+                if not polish:
+                    # the PINN's estimate is not the output-error optimum: its distance to it is part of its error
+                    cov = cov + np.outer(oe.step, oe.step)
+            elif cfg.covariance:
+                warnings.append("covariance not finite")
+    stage_t = {**stage_t, "output_error": time.perf_counter() - t_oe}
+
+    finite = bool(np.all(np.isfinite(theta)) and np.all(theta > 0) and np.all(np.isfinite(S)))
     reasons = []
     if diverged:
         reasons.append(diverged)
@@ -1099,21 +1604,58 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         reasons.append(f"time limit {cfg.time_limit_s} s reached before training finished")
     if cfg.gamma == 0:
         reasons.append("gamma = 0: no physics, the groups are the initial guess")
-    if not physics_ok:
-        worst = int(np.argmax(drift / sig))
-        reasons.append(f"physics residual above noise level: implied drift of {chans[worst]} over a window "
-                       f"{drift[worst]:.3g} > 0.5 sigma ({0.5 * sig[worst]:.3g})")
-    if not data_ok:
-        worst = int(np.argmax(data_ratio))
-        reasons.append(f"data residual of {chans[worst]} is {data_ratio[worst]:.2f} x its noise sigma")
+    if oe_msg:
+        reasons.append(oe_msg)
+    if oe is not None:
+        if polish and not oe.converged:
+            reasons.append(oe.message)
+        if oe.gap_rms is not None and oe.gap_rms > GAP_TOL:
+            reasons.append(f"the model does not explain the data: the state jumps between the {oe.n_segments} "
+                           f"output-error segments are {oe.gap_rms:.1f} x their expected size (> {GAP_TOL:g})")
+        if not polish and oe.step_over_std > 1.0:
+            reasons.append(f"the PINN's estimate lies {oe.step_over_std:.1f} std from the output-error optimum "
+                           "(no refinement: polish_iters=0)")
+    if not polish:
+        physics_ok = bool(np.all(drift <= 0.5 * sig_train))
+        if not physics_ok:
+            worst = int(np.argmax(drift / sig_train))
+            reasons.append(f"physics residual above noise level: implied drift of {chans[worst]} over a window "
+                           f"{drift[worst]:.3g} > 0.5 sigma ({0.5 * sig_train[worst]:.3g})")
+        if not bool(np.all(data_ratio <= 1.5)):
+            worst = int(np.argmax(data_ratio))
+            reasons.append(f"data residual of {chans[worst]} is {data_ratio[worst]:.2f} x its noise sigma")
     if not finite:
         reasons.append("non-finite estimate")
     status = "converged" if not reasons else "not_converged"
-    message = (f"converged: {lb_msg}; physics residual at noise level" if status == "converged"
-               else "; ".join(reasons))
+    if status == "converged":
+        message = f"converged: {oe.message if (oe is not None and polish) else lb_msg}"
+        if oe is not None and oe.gap_rms is not None:
+            message += f"; segment junction gaps {oe.gap_rms:.2f} x expected"
+    else:
+        message = "; ".join(reasons)
     if status == "not_converged" and not finite:
         status = "failed"
+    if oe is not None:
+        ratio = oe.sigma / sig0
+        hi = [f"{c} {a:.3g} (stated {b:.3g})" for c, a, b, q in zip(chans, oe.sigma, sig0, ratio) if q > 3.0]
+        if hi:
+            warnings.append("residuals of " + ", ".join(hi) + " exceed the stated noise > 3x (smooth, filtered or "
+                            "mis-stated channels): the residual level is used")
+        corr = [f"{c} ({t:.1f})" for c, t in zip(chans, oe.tau) if t > 3.0]
+        if corr:
+            warnings.append("autocorrelated residuals (variance inflation factor) on " + ", ".join(corr)
+                            + ": their weight and information are reduced accordingly")
     elapsed = time.perf_counter() - t_all
+    oe_diag: dict[str, Any] = {}
+    if oe is not None:
+        oe_diag = {
+            "theta": oe.theta.tolist(), "converged": oe.converged, "message": oe.message,
+            "iterations": oe.iterations, "history": np.asarray(oe.history), "segments": oe.n_segments,
+            "segment_s": cfg.cov_segment or flight.duration, "sigma": oe.sigma.tolist(),
+            "autocorr_factor": oe.tau.tolist(), "last_step": oe.step.tolist(), "step_over_std": oe.step_over_std,
+            "junction_gap_rms": oe.gap_rms, "input_quantum": oe.quantum,
+            "std_parts": oe.parts, "applied": bool(polish),
+        }
     diagnostics = {
         "history": {k: np.asarray(v) for k, v in fitter.history.items()},
         "history_columns": ["iteration", "total", "data", "physics", "continuity", "gamma"],
@@ -1124,18 +1666,25 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         "n_windows": fitter.prob.nw,
         "window_samples": fitter.prob.L,
         "channels": list(chans),
-        "sigma": sig.tolist(),
+        "sigma": sig0.tolist(),
+        "sigma_stated": sig_meta.tolist(),
+        "sigma_train": sig_train.tolist(),
         "residual_sigma": sig_hat.tolist(),
         "data_residual_over_sigma": data_ratio.tolist(),
         "physics_drift_per_window": drift.tolist(),
         "theta_init": theta0.tolist(),
+        "theta_pinn": theta_pinn.tolist(),
         "init_source": init_source,
         "lbfgs": lb_msg,
         "holdout_mse": holdout,
         "trained": fitter.names,
-        "theta_std_free_segments": std_alt,  # the same covariance with 1 s, 3 s and whole-record segments
-        "covariance_method": "output-error Gauss-Newton, free segment initial states (Schur complement), "
-                             f"segments of {cfg.cov_segment or flight.duration} s, noise from the fit residuals",
+        "output_error": oe_diag,
+        "covariance_method": (
+            f"output-error Gauss-Newton at the {'refined' if polish else 'PINN'} estimate: free initial state per "
+            f"{cfg.cov_segment or flight.duration:g} s segment (Schur complement), per-channel noise from the "
+            "residuals with an autocorrelation (effective sample size) factor, inflated where the block-score "
+            f"(sandwich, {cfg.cov_block:g} s blocks) estimate is larger, plus command rounding (quantum "
+            f"{quantum:.3g})" + ("" if polish else "; plus the step to the output-error optimum")),
     }
     return make_result(METHOD, flight, theta, cov, S, known=prior.known, status=status, message=message,
                        diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),

@@ -435,6 +435,7 @@ def fly(
     else:
         reset_args = (TABLE1 if params is None else params if isinstance(params, QuadParams)
                       else TABLE1.replace(**params), layout if layout is not None else PLUS_PAPER)
+    ref = m.reference(n, dt)  # checked (finite) before the plant is touched
     exc_rows = excitation.signal(n, dt).tolist() if excitation is not None else None
     states: list[Any] = [None] * n
     inputs: list[Any] = [None] * n
@@ -491,7 +492,6 @@ def fly(
             if cfg.nominal is None and own_values:
                 notes.append("controller nominal: the FMU's own parameter values after initialisation")
             ctrl = Controller(nominal, flown_layout, cfg, dt)
-        ref = m.reference(n, dt)
         if offset:
             ref = Reference(t=ref.t, pos=ref.pos + np.array([offset.get("x", 0.0), offset.get("y", 0.0),
                                                              offset.get("z", 0.0)]),

@@ -332,7 +332,8 @@ class Const:
                 return cls(float(v))
             factor = _unit_factor(str(unit), model_unit, where, None)
             return cls(float(v) * factor)
-        raise MappingError(f"{where}: expected a number, {{\"value\": v, \"unit\": u}} or an FMU variable, got {spec!r}")
+        raise MappingError(f"{where}: expected a number, {{\"value\": v, \"unit\": u}} or an FMU variable, "
+                           f"got {spec!r}")
 
     def to_json(self) -> Any:
         return self.value
@@ -343,8 +344,9 @@ def _unit_factor(unit: str, model_unit: str, where: str, md: Any) -> float:
     got = _unit_info(unit, md)
     target = _UNITS[model_unit]
     if got is None:
-        raise MappingError(f"{where}: unit {unit!r} is not one quadflow knows ({', '.join(sorted(k for k in _UNITS if k))})"
-                           " and the FMU does not define it")
+        known = ", ".join(sorted(k for k in _UNITS if k))
+        raise MappingError(f"{where}: unit {unit!r} is not one quadflow knows ({known}) and the FMU does not "
+                           "define it")
     if got[0] != target[0]:
         raise MappingError(f"{where}: unit {unit!r} cannot be converted to {model_unit!r} (another dimension)")
     return got[1] / target[1]
@@ -696,11 +698,24 @@ def _declared_unit(var: Any) -> str | None:
 
 
 def _listing(variables: Mapping[str, Any], causalities: Sequence[str]) -> str:
-    """The FMU's variables of these causalities, with their declared units, for error messages."""
-    same = sorted(n for n, v in variables.items() if v.causality in causalities)
+    """The FMU's variables of these causalities (its interface first: inputs, outputs, then parameters and locals),
+    with their declared units, for error messages."""
+    order = {"input": 0, "output": 1, "parameter": 2, "calculatedParameter": 3, "local": 4}
+    same = sorted((n for n, v in variables.items() if v.causality in causalities),
+                  key=lambda n: (order.get(variables[n].causality, 5), n))
     shown = [f"{n} [{_declared_unit(variables[n])}]" if _declared_unit(variables[n]) else n for n in same[:80]]
     more = f" (+{len(same) - 80} more)" if len(same) > 80 else ""
     return ", ".join(shown) + more if shown else "(none)"
+
+
+def _did_you_mean(name: str, variables: Mapping[str, Any], causalities: Sequence[str]) -> str:
+    import difflib
+
+    cands = [n for n, v in variables.items() if v.causality in causalities]
+    close = difflib.get_close_matches(name, cands, n=3, cutoff=0.6)
+    low = [n for n in cands if n.lower() == name.lower()]
+    close = list(dict.fromkeys(low + close))[:3]
+    return f" (did you mean {' or '.join(map(repr, close))}?)" if close else ""
 
 
 def _resolve(vm: VarMap, model_name: str, variables: Mapping[str, Any], causalities: Sequence[str],
@@ -710,7 +725,8 @@ def _resolve(vm: VarMap, model_name: str, variables: Mapping[str, Any], causalit
     kinds = "/".join(causalities)
     if var is None:
         raise MappingError(f"{src}: {what} {model_name!r} is mapped to {vm.name!r}, which {fmu.name} does not "
-                           f"have; its {kinds} variables are: {_listing(variables, causalities)}")
+                           f"have{_did_you_mean(vm.name, variables, causalities)}; its {kinds} variables are: "
+                           f"{_listing(variables, causalities)}")
     if var.causality not in causalities:
         raise MappingError(f"{src}: {what} {model_name!r} is mapped to {vm.name!r}, which has causality "
                            f"{var.causality!r} in {fmu.name}; {what} variables need causality "
@@ -732,8 +748,8 @@ def _resolve(vm: VarMap, model_name: str, variables: Mapping[str, Any], causalit
             if vm.unit is None or vm.scale is None:
                 raise MappingError(f"{src}: {vm.name!r} is in {unit!r}, a unit quadflow cannot convert (not in its "
                                    f"table nor in {fmu.name}'s UnitDefinitions); state \"unit\": {unit!r} and a "
-                                   f"\"scale\" to {model_unit!r} in the mapping for {what} {model_name!r}; {fmu.name}'s "
-                                   f"{kinds} variables are: {_listing(variables, causalities)}")
+                                   f"\"scale\" to {model_unit!r} in the mapping for {what} {model_name!r}; "
+                                   f"{fmu.name}'s {kinds} variables are: {_listing(variables, causalities)}")
         elif known[0] != target[0]:
             if vm.unit is None or vm.scale is None:
                 raise MappingError(f"{src}: unit mismatch for {what} {model_name!r} [{model_unit}]: {vm.name!r} is "

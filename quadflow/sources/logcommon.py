@@ -738,6 +738,89 @@ class RawLog:
         return m
 
 
+# ---------------------------------------------------------------------------------------------------- validity
+VALIDITY_GROUPS: dict[str, tuple[str, tuple[int, ...], tuple[str, ...]]] = {
+    # validity key: (RawLog series, its columns, the Flight states they become)
+    "pos_xy": ("pos", (0, 1), ("x", "y")), "pos_z": ("pos", (2,), ("z",)),
+    "vel_xy": ("vel", (0, 1), ("vx", "vy")), "vel_z": ("vel", (2,), ("vz",)),
+}
+"""The estimator channels that carry validity (``RawLog.series["valid:<key>"]``, a 0/1 step signal whose
+``source`` says why it is 0): PX4 ``vehicle_local_position.xy_valid`` ..., ArduPilot ``EKF_STATUS_REPORT``
+flags, and estimates stuck at exactly zero (:func:`zero_validity`)."""
+ZERO_RUN_S = 0.5
+"""An estimate that is exactly zero in every component for this long [s] (and 3 samples) while the vehicle
+tilts or turns by more than :data:`ZERO_MOTION` is not an estimate."""
+ZERO_MOTION = math.radians(2.0)
+
+
+def zero_validity(s: Series | None, cols: Sequence[int], why: str, att: Series | None = None) -> Series | None:
+    """A validity step series for ``s[:, cols]``: 0 where all the columns are exactly 0.0 for at least
+    :data:`ZERO_RUN_S` and 3 samples in a row while the attitude shows motion (roll or pitch beyond
+    :data:`ZERO_MOTION`, or roll/pitch/yaw changing by more: a tilted or turning vehicle accelerates, so its
+    estimate cannot stay exactly 0; an EKF without a fix, or not running, logs zeros), else 1; None when that
+    never happens. Without an attitude, any such run counts."""
+    if s is None or s.n < 3:
+        return None
+    z = np.all(s.v[:, list(cols)] == 0.0, axis=1)
+    if not np.any(z):
+        return None
+    bad = np.zeros(s.n, dtype=bool)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], z.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a < 3 or s.t[b - 1] - s.t[a] < ZERO_RUN_S:
+            continue
+        if att is not None and att.n:
+            # the motion inside the run (a quarter second in from its ends: the touchdown or take-off instant
+            # of a vehicle whose estimate is legitimately near 0 at rest does not count)
+            m = (att.t >= s.t[a] + 0.25) & (att.t <= s.t[b - 1] - 0.25)
+            w = att.v[m]
+            if w.shape[0] == 0:
+                continue
+            tilt = float(np.median(np.max(np.abs(w[:, :2]), axis=1)))
+            turn = float(np.max(_angle_dev(w, w[0]))) if w.shape[0] > 1 else 0.0
+            if tilt <= ZERO_MOTION and turn <= ZERO_MOTION:
+                continue
+        bad[a:b] = True
+    if not np.any(bad):
+        return None
+    return Series(s.t.copy(), (~bad).astype(float).reshape(-1, 1), ("valid",), why)
+
+
+def combine_validity(raw: RawLog, key: str, v: Series | None) -> None:
+    """AND ``v`` into ``raw.series["valid:" + key]`` (reasons joined)."""
+    if v is None or v.n == 0:
+        return
+    old = raw.series.get("valid:" + key)
+    if old is None:
+        raw.series["valid:" + key] = v
+        return
+    t = np.union1d(old.t, v.t)
+    val = np.minimum(resample_hold(old, t)[:, 0], resample_hold(v, t)[:, 0])
+    raw.series["valid:" + key] = Series(t, val.reshape(-1, 1), ("valid",), f"{old.source}; {v.source}")
+
+
+def invalid_channels(raw: RawLog, seg: tuple[float, float]) -> list[tuple[tuple[str, ...], str, float]]:
+    """The state groups that are invalid somewhere in ``seg``: ``(states, reason, seconds invalid)``.
+
+    A state is a segment-long column (Flight states are all there or all missing), so a group invalid for any
+    part of the segment is missing for all of it; the caller notes the reason."""
+    out = []
+    for key, (series, _cols, states) in VALIDITY_GROUPS.items():
+        v = raw.series.get("valid:" + key)
+        if v is None or series not in raw.series:
+            continue
+        inside = (v.t >= seg[0]) & (v.t <= seg[1])
+        t = np.concatenate([[seg[0]], v.t[inside], [seg[1]]])
+        val = np.concatenate([resample_hold(v, np.array([seg[0]]))[:, 0], v.v[inside, 0],
+                              resample_hold(v, np.array([seg[1]]))[:, 0]])
+        bad = val < 0.5
+        if not np.any(bad):
+            continue
+        secs = float(np.sum(np.diff(t)[bad[:-1]]))
+        out.append((states, v.source, max(secs, 0.0)))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------- segments
 def _step_at(s: Series | None, t: np.ndarray, default: bool) -> np.ndarray:
     """A 0/1 step signal evaluated at times ``t`` (held; before the first sample: the first value)."""
@@ -944,7 +1027,10 @@ def detect_airborne(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, 
         return out, notes
     dt_active = np.diff(m.t[idx])
     between = np.diff(idx) > 1
-    breaks = np.flatnonzero((between & (dt_active > join)) | (dt_active > hold))
+    # a reboot (a new boot of the autopilot's clock) ends the log for the samples before it and starts it anew
+    reboots = np.array(sorted(float(x) for x in raw.extra.get("reboots", ()) if isinstance(x, (int, float))))
+    boot_of = np.searchsorted(reboots, m.t, side="right") if reboots.size else np.zeros(m.n, dtype=np.int64)
+    breaks = np.flatnonzero((between & (dt_active > join)) | (dt_active > hold) | (np.diff(boot_of[idx]) != 0))
     t_first, t_last = float(m.t[0]), float(m.t[-1])
     for s0, e0 in zip(np.concatenate([[0], breaks + 1]), np.concatenate([breaks, [idx.size - 1]])):
         run = idx[s0:e0 + 1]
@@ -965,8 +1051,8 @@ def detect_airborne(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, 
         for ls, le in zip(starts, ends):
             l0, l1 = float(lt[ls]), float(lt[le])
             i0, i1 = int(lift_i[ls]), int(lift_i[le])
-            begins = i0 == 0
-            finishes = i1 == m.n - 1
+            begins = i0 == 0 or boot_of[i0 - 1] != boot_of[i0]
+            finishes = i1 == m.n - 1 or boot_of[i1 + 1] != boot_of[i1]
             if begins:
                 t0, how0 = l0, "the first sample"
             else:
@@ -1192,11 +1278,15 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
     raw_u = resample_hold(motors, grid)
     u = tc.command(raw_u, _ratio_at(raw, grid))
     notes = list(raw.notes) + [f"problem while reading: {pr}" for pr in raw.problems]
+    # what a report on this flight must say (damage, truncation, the airborne edges, invalid channels)
+    findings = [f"problem while reading: {pr}" for pr in raw.problems]
     if sg is not None:
         notes += sg.notes() + list(ground_notes)
+        findings += sg.notes()
         if truncated(raw, sg):
             notes.append("problem while reading: the file is truncated (it ends inside a record while the vehicle "
                          "is airborne): the flight's end is missing")
+            findings.append(notes[-1])
     gaps: list[tuple[float, float]] = []
 
     def note_gaps(s: Series, what: str, hold: bool) -> None:
@@ -1227,6 +1317,17 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         for nm, est in zip(names, noise_estimates(inside.v)):
             if math.isfinite(est.sigma):
                 noise[nm], noise_method[nm] = float(est.sigma), est.method
+    for names_bad, why, secs in invalid_channels(raw, seg):
+        have = [c for c in names_bad if not np.all(np.isnan(states[c].to_numpy()))]
+        if not have:
+            continue
+        states.loc[:, have] = np.nan
+        for c in have:
+            noise.pop(c, None)
+            noise_method.pop(c, None)
+        notes.append(f"states {'/'.join(have)} missing: the estimate is invalid for {secs:.1f} s of this "
+                     f"{seg[1] - seg[0]:.1f} s segment ({why})")
+        findings.append(notes[-1])
     meas: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
     for key, (names, unit, flip) in _MEAS_SPECS.items():
@@ -1271,7 +1372,8 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         gaps=gaps_sorted, mission=f"segment {index}", notes=tuple(notes),
         extra=_json({"hover": hover, "autopilot": raw.autopilot, "segment_index": index,
                      "motor_output_rate": r_mot, "attitude_rate": r_att, **raw.extra,
-                     **({"airborne": airborne_facts(raw, sg, seg)} if sg is not None else {})}),
+                     **({"airborne": airborne_facts(raw, sg, seg)} if sg is not None else {}),
+                     "log_findings": findings}),
     )
     inputs = pd.DataFrame(u, columns=["u1", "u2", "u3", "u4"])
     return Flight(tg, inputs, states, pd.DataFrame(meas) if meas else None, meta)

@@ -32,7 +32,8 @@ from typing import Any
 from ..errors import ConfigError, FlightError, LogReadError
 from ..flight import Flight
 from ..params import RotorLayout, get_layout
-from .logcommon import RawLog, airborne_pieces, build_flights, hover_summary, segment_references, truncated
+from .logcommon import (RawLog, airborne_pieces, build_flights, hover_summary, invalid_channels, segment_references,
+                        truncated)
 
 KINDS = ("tlog", "dataflash_bin", "dataflash_log", "ulog")
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -340,6 +341,9 @@ def inspect_log(path: str | os.PathLike[str], *, min_segment: float = DEFAULT_MI
                 segs.append((a, b, b - a))
                 refs[f"segment{i}"] = {**{k: v for k, v in segment_references(raw, (a, b)).items()
                                           if k not in raw.references}, **hover_summary(raw, (a, b))}
+                for names_bad, why, secs in invalid_channels(raw, (a, b)):
+                    notes.append(f"segment {i}: states {'/'.join(names_bad)} missing (invalid for {secs:.1f} s of "
+                                 f"{b - a:.1f} s: {why})")
                 if id(sg) not in seen:
                     seen.add(id(sg))
                     notes += [f"segment {i}: {n}" for n in sg.notes()]
@@ -414,6 +418,14 @@ def format_info(info: LogInfo) -> str:
     return "\n".join(lines)
 
 
+def reading_notes(flight: Flight) -> list[str]:
+    """What a report on ``flight`` must say about how it was read from its log: damage skipped, truncation, the
+    take-off and landing found, channels missing because the estimator marked them invalid ([] for a flight
+    that does not come from a log)."""
+    found = flight.meta.extra.get("log_findings") if isinstance(flight.meta.extra, dict) else None
+    return [str(x) for x in found] if isinstance(found, list) else []
+
+
 def ingest(path: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, force: bool = False,
            **read_options: Any) -> list[Path]:
     """Read ``path`` and write each airborne segment as ``<name>_seg<N>.flight.npz`` into ``out_dir``.
@@ -443,5 +455,5 @@ def ingest(path: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, for
 
 
 __all__ = ["DEFAULT_MIN_SEGMENT", "KINDS", "LogInfo", "check_regular_file", "detect_kind", "format_info", "ingest",
-           "inspect_log", "read_head", "read_log"]
+           "inspect_log", "read_head", "read_log", "reading_notes"]
 

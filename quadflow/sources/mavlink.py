@@ -42,7 +42,8 @@ import numpy as np
 
 from ..errors import LogReadError
 from ..params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, RotorLayout
-from .logcommon import ByteScan, RawLog, RecordScanner, Series, ThrustCurve, mapped, median_rate, scan_records, valid_copy
+from .logcommon import (VALIDITY_GROUPS, ByteScan, RawLog, RecordScanner, Series, ThrustCurve, combine_validity, mapped,
+                        median_rate, scan_records, valid_copy, zero_validity)
 
 DEG = math.pi / 180.0
 G0 = 9.80665
@@ -65,7 +66,7 @@ DF_FIELDS: dict[str, tuple[str, ...] | None] = {
     "RATE": ("R", "P", "Y"), "IMU": ("I", "Instance", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
     "EKF1": _EKF, "NKF1": _EKF, "XKF1": _EKF, "CTUN": ("ThO", "ThH", "ThrOut"), "CURR": ("Volt",),
     "BAT": ("Inst", "Instance", "Volt"), "BATT": ("Inst", "Instance", "Volt"), "MOTB": ("BatVolt",),
-    "EV": ("Id",), "ARM": ("ArmState",),
+    "EV": ("Id",), "ARM": ("ArmState",), "GPS": ("I", "Instance", "Status"),
 }
 """DataFlash message types read and the fields taken from each (None: all; TimeUS/TimeMS always)."""
 DF_TYPES = list(DF_FIELDS)
@@ -599,6 +600,7 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
         if rr:
             raw.add("pos", _mk(rr, [("PN",), ("PE",), ("PD",)], ("n", "e", "d"), f"{ek}.PN/PE/PD"))
             raw.add("vel", _mk(rr, [("VN",), ("VE",), ("VD",)], ("vn", "ve", "vd"), f"{ek}.VN/VE/VD"))
+            _df_validity(raw, rows, ek)
             break
     imu = _instance0(rows.get("IMU", []), "I", "Instance")
     raw.add("gyro", _mk(imu, [("GyrX",), ("GyrY",), ("GyrZ",)], ("gx", "gy", "gz"), "IMU.Gyr"))
@@ -665,6 +667,24 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
     _time_span(raw)
 
 
+HORIZONTAL_AIDING_DF = ("BCN", "VISP", "VISO", "VISV", "OF", "FLOW", "EXTN")
+"""DataFlash message types whose presence shows a horizontal position or velocity source other than GPS (beacons,
+vision / external navigation, optical flow)."""
+
+
+def _df_validity(raw: RawLog, rows: Mapping[str, list[tuple[float, dict[str, Any]]]], ek: str) -> None:
+    """Validity of the EKF position/velocity: estimates stuck at exactly 0 while the vehicle moves (no fix, or the
+    EKF not running) are invalid; a log whose GPS never gets a 3D fix is noted."""
+    for key, (series, cols, states) in VALIDITY_GROUPS.items():
+        combine_validity(raw, key, zero_validity(raw.series.get(series), cols,
+                                                 f"{ek} {'/'.join(states)} exactly 0: no estimate", raw.series.get("att")))
+    gps = [d.get("Status") for _, d in rows.get("GPS", [])]
+    if gps and not any(isinstance(x, (int, float)) and x >= 3 for x in gps) and \
+            not any(raw.messages.get(k, (0,))[0] for k in HORIZONTAL_AIDING_DF):
+        raw.notes.append(f"GPS never reached a 3D fix and the log shows no beacon, vision or optical flow: the "
+                         f"{ek} horizontal position is dead reckoning (kept where it is not exactly 0)")
+
+
 def _firmware_version(fw: str) -> tuple[int, int] | None:
     m = re.search(r"V(\d+)\.(\d+)", fw)
     return (int(m.group(1)), int(m.group(2))) if m else None
@@ -709,7 +729,8 @@ _TIMED = {"ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT
           "SYSTEM_TIME", "AHRS2", "VFR_HUD", "ESC_TELEMETRY_1_TO_4", "SCALED_PRESSURE"}
 _TLOG_KEEP = {"HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW",
               "ACTUATOR_OUTPUT_STATUS", "HIGHRES_IMU", "SCALED_IMU", "RAW_IMU", "SYS_STATUS", "BATTERY_STATUS",
-              "PARAM_VALUE", "STATUSTEXT", "VFR_HUD", "AUTOPILOT_VERSION", "ESC_TELEMETRY_1_TO_4"}
+              "PARAM_VALUE", "STATUSTEXT", "VFR_HUD", "AUTOPILOT_VERSION", "ESC_TELEMETRY_1_TO_4",
+              "EKF_STATUS_REPORT", "ESTIMATOR_STATUS"}
 
 
 def read_tlog(path: str | Path) -> RawLog:
@@ -783,15 +804,19 @@ def _read_tlog(path: Path, src: str, mavutil: Any, dialect: Any) -> RawLog:
     # boot clock for every message: last known offset between boot and tlog time (first one applied backwards)
     # a vehicle reboot restarts the boot clock: later boots are shifted to continue after the earlier ones
     shift, top, resets = 0.0, -math.inf, 0
+    boots: list[float] = []
     for i, (typ, sy, co, tl, tb, mm) in enumerate(mine):
         if not math.isfinite(tb):
             continue
         if tb + shift < top - 2.0:
             shift = top + 1.0 - tb
             resets += 1
+            boots.append(tb + shift)
         tb += shift
         top = max(top, tb)
         mine[i] = (typ, sy, co, tl, tb, mm)
+    if boots:
+        raw.extra["reboots"] = boots  # continuous-clock times at which a new boot begins: no segment spans one
     if resets:
         raw.notes.append(f"the boot clock restarted {resets} time(s) (vehicle reboot): later boots are placed "
                          "after the earlier ones on one continuous clock")
@@ -833,6 +858,33 @@ def _arr(rr: list[tuple[float, Any]], fn: Any, names: tuple[str, ...], source: s
     if not t:
         return None
     return Series.make(np.array(t), np.array(v, dtype=float).reshape(len(t), -1), names, source, ordered=True)
+
+
+# EKF_STATUS_REPORT / ESTIMATOR_STATUS flags (MAVLink ESTIMATOR_STATUS_FLAGS)
+_EKF_FLAGS = {"vel_xy": (0x02, "velocity_horiz"), "vel_z": (0x04, "velocity_vert"),
+              "pos_xy": (0x08 | 0x10, "pos_horiz_rel/abs"), "pos_z": (0x20 | 0x40, "pos_vert_abs/agl")}
+
+
+def _tlog_validity(raw: RawLog, by: Mapping[str, list[tuple[float, Any]]]) -> None:
+    """Validity of LOCAL_POSITION_NED from the estimator's status flags (ArduPilot EKF_STATUS_REPORT, PX4
+    ESTIMATOR_STATUS: a flag cleared, or constant-position mode for the horizontal position) and exactly-zero
+    estimates."""
+    for typ in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+        rr = [(t, m) for t, m in by.get(typ, []) if m is not None]
+        if not rr:
+            continue
+        for key, (bits, name) in _EKF_FLAGS.items():
+            def ok(m: Any, bits: int = bits, key: str = key) -> float:
+                good = bool(m.flags & bits) and not (key == "pos_xy" and m.flags & 0x80)
+                return 1.0 if good else 0.0
+            v = _arr(rr, ok, ("valid",), f"{typ}.flags {name} not set" + (" or const_pos_mode" if key == "pos_xy"
+                                                                              else ""))
+            if v is not None and np.any(v.v < 0.5):
+                combine_validity(raw, key, v)
+        break
+    for key, (series, cols, states) in VALIDITY_GROUPS.items():
+        combine_validity(raw, key, zero_validity(raw.series.get(series), cols,
+                                                 f"LOCAL_POSITION_NED {'/'.join(states)} exactly 0: no estimate", raw.series.get("att")))
 
 
 def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]]) -> None:
@@ -889,6 +941,7 @@ def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]]) -> None:
     lp = by.get("LOCAL_POSITION_NED", [])
     raw.add("pos", _arr(lp, lambda m: (m.x, m.y, m.z), ("n", "e", "d"), "LOCAL_POSITION_NED.x/y/z"))
     raw.add("vel", _arr(lp, lambda m: (m.vx, m.vy, m.vz), ("vn", "ve", "vd"), "LOCAL_POSITION_NED.vx/vy/vz"))
+    _tlog_validity(raw, by)
     if by.get("HIGHRES_IMU"):
         hi = by["HIGHRES_IMU"]
         raw.add("gyro", _arr(hi, lambda m: (m.xgyro, m.ygyro, m.zgyro), ("gx", "gy", "gz"), "HIGHRES_IMU"))

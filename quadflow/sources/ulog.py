@@ -26,8 +26,8 @@ import numpy as np
 
 from ..errors import LogReadError
 from ..params import PX4_QUAD_X, RotorLayout
-from .logcommon import (ByteScan, RawLog, RecordScanner, Series, ThrustCurve, mapped, median_rate, quat_to_euler_zyx,
-                        scan_records, valid_copy)
+from .logcommon import (VALIDITY_GROUPS, ByteScan, RawLog, RecordScanner, Series, ThrustCurve, mapped, median_rate, quat_to_euler_zyx,
+                        combine_validity, scan_records, valid_copy, zero_validity)
 
 UAVCAN_MAX = 8191.0
 MOTOR_LOOKED_FOR_ULOG = ("actuator_motors", "actuator_outputs")
@@ -65,12 +65,22 @@ def px4_vehicle(raw: RawLog, mav_type: int | None = None) -> None:
         xy_frd = [(p[f"CA_ROTOR{i}_PX"], p[f"CA_ROTOR{i}_PY"]) for i in range(4)]
         d = float(np.mean([math.hypot(x, y) for x, y in xy_frd])) or 1.0
         km = [p.get(f"CA_ROTOR{i}_KM", 0.05) for i in range(4)]
+        # PX4's parameter defaults are +-1 (a normalised square), not metres: only an airframe file that sets
+        # them gives the geometry; the directions (hence the layout) hold either way
+        normalised = all(abs(abs(v) - 1.0) < 1e-6 for xy in xy_frd for v in xy)
         raw.layout = RotorLayout(
             name="px4_ca_rotors", xy=tuple((x / d, -y / d) for x, y in xy_frd),
             yaw_sign=tuple(-1 if k > 0 else 1 for k in km),
-            description=f"from CA_ROTOR0..3_PX/PY/KM (FRD -> FLU, positions / {d:.3f} m; KM > 0 = CCW)")
-        raw.extra["rotor_radius_m"] = d
-        raw.frame += f", CA_ROTOR* geometry (mean radius {d:.3f} m)"
+            description=("from CA_ROTOR0..3_PX/PY/KM (FRD -> FLU; KM > 0 = CCW); positions "
+                         + ("normalised (+-1 defaults, not metres)" if normalised else f"/ {d:.3f} m")))
+        if normalised:
+            raw.extra["rotor_geometry"] = "normalised (CA_ROTOR*_PX/PY = +-1, PX4's defaults): no arm length"
+            raw.frame += ", CA_ROTOR* geometry normalised (PX/PY = +-1, the defaults: directions only, no arm length)"
+            raw.notes.append("CA_ROTOR*_PX/PY hold PX4's normalised defaults (+-1): the rotor directions give the "
+                             "layout, but they are not metres and give no arm length")
+        else:
+            raw.extra["rotor_radius_m"] = d
+            raw.frame += f", CA_ROTOR* geometry (mean radius {d:.3f} m, from the airframe's parameters)"
         return
     raw.layout = PX4_QUAD_X
     if ast is not None and ast != 4001:
@@ -375,6 +385,14 @@ def read_ulog(path: str | Path) -> RawLog:
     lp = _topic(ulog, "vehicle_local_position")
     raw.add("pos", _series(lp, ["x", "y", "z"], ("n", "e", "d"), "vehicle_local_position.x/y/z"))
     raw.add("vel", _series(lp, ["vx", "vy", "vz"], ("vn", "ve", "vd"), "vehicle_local_position.vx/vy/vz"))
+    # the estimator's own validity flags: dead reckoning (xy_valid = 0) is not a position
+    for key, fld in (("pos_xy", "xy_valid"), ("pos_z", "z_valid"), ("vel_xy", "v_xy_valid"), ("vel_z", "v_z_valid")):
+        v = _series(lp, [fld], ("valid",), f"vehicle_local_position.{fld} = 0")
+        if v is not None and np.any(v.v < 0.5):
+            combine_validity(raw, key, v)
+    for key, (series, cols, _states) in VALIDITY_GROUPS.items():
+        combine_validity(raw, key, zero_validity(raw.series.get(series), cols,
+                                                 f"vehicle_local_position {'/'.join(_states)} exactly 0", raw.series.get("att")))
     sc = _topic(ulog, "sensor_combined")
     raw.add("gyro", _series(sc, ["gyro_rad[0]", "gyro_rad[1]", "gyro_rad[2]"], ("gx", "gy", "gz"),
                             "sensor_combined.gyro_rad"))
