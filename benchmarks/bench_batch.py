@@ -128,10 +128,14 @@ def _same(a_csv: str, b_csv: str) -> tuple[bool, str]:
         return False, "different columns or rows"
     num = [c for c in a.columns if pd.api.types.is_numeric_dtype(a[c]) and pd.api.types.is_numeric_dtype(b[c])]
     other = [c for c in a.columns if c not in num]
-    if not a[other].astype(str).equals(b[other].astype(str)):
-        return False, "text columns differ"
-    if not np.allclose(a[num].to_numpy(float), b[num].to_numpy(float), rtol=1e-9, atol=0, equal_nan=True):
-        return False, "numeric columns differ"
+    diff = [c for c in other if not a[c].astype(str).equals(b[c].astype(str))]
+    diff += [c for c in num if not np.allclose(a[c].to_numpy(float), b[c].to_numpy(float), rtol=1e-9, atol=0,
+                                               equal_nan=True)]
+    if diff:
+        c = diff[0]
+        i = int(np.flatnonzero(a[c].astype(str).to_numpy() != b[c].astype(str).to_numpy())[0])
+        return False, (f"columns differ: {diff[:12]}; e.g. {c} of {a.source[i]} #{a.segment[i]}: "
+                       f"{str(a[c][i])[:300]!r} vs {str(b[c][i])[:300]!r}")
     return True, f"{len(num)} numeric and {len(other)} other columns equal over {len(a)} rows"
 
 

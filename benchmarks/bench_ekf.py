@@ -1,25 +1,25 @@
-"""EKF identifier: accuracy over noise seeds and speed against filterpy.
+"""EKF identifier on the user's path: simulated flights written as logs, read back, fitted, scored against the truth.
 
-Scenarios (all closed-loop co-simulation with ``quadflow.sources.cosim.fly``, measured x y z phi theta psi with
-sigma 0.05 m / 0.01 rad, commands known, m and d known as in the paper):
+Every case goes through ``benchmarks/logpath.py``: the paper mission is flown (Table 1 vehicle or a random
+plausible one), written as a log (quadflow's tlog writer, a tlog encoded with pymavlink directly, DataFlash .bin or
+ULog), read back with ``quadflow.pipeline.load_source`` exactly as a user's log, and fitted with m and d given as
+``known`` (the paper's EKF setting; a user knows the mass and the arm). The noise is the reader's estimate; no
+truth reaches the identifier. Velocities ``noisy`` (white noise on every channel: 0.05 m, 0.05 m/s, 0.01 rad,
+0.01 rad/s) or ``smooth`` (written noise-free, as an autopilot's estimate).
 
-- ``paper``: Table 1 truth, the paper-like 15 s mission at 100 Hz, ``--seeds`` noise draws (default 10, seeds
-  0..9). RMS over seeds of the relative error per parameter, the mean normalised error (error/sigma), mean
-  NIS and how often the chi-square test passes, filtered-state MAE per output channel. Targets: Jx, Jy <= 0.5 %,
-  Jz <= 1 %, b <= 0.05 %, k <= 1.5 %; state MAE <= 0.008 m and <= 0.0015 rad.
-- ``euler``: the same flights with the paper's first-order discretisation (default process noise and a small
-  one), to show its bias.
-- ``random``: ``--vehicles`` random plausible quadrotors (mass 0.3-2 kg, arm 0.1-0.3 m, thrust-to-weight 1.8-3,
-  '+' and PX4 'X' layouts alternating), ``--vehicle-seeds`` noise draws each; targets twice the paper's.
-- ``bad_initial``: deliberately bad initial guesses; the verdict must be not_converged or the truth (4 sigma).
-- ``speed``: on one paper flight, our compiled loop (numba), our numpy loop and filterpy's
-  ExtendedKalmanFilter driven with the same transition and Jacobian (``EKFProblem.transition``), interleaved,
-  best of ``--repeat``; steps per second and the max difference of the estimates.
+Per group of cases (vehicle x format x velocities): RMS relative error per parameter and group, RMS of
+error/sigma, coverage of the 95 % interval, converged fraction, smoothed-state MAE against the true states, fit
+time (wall and CPU: the machine is shared). Targets (issue 7): paper vehicle Jx, Jy <= 0.5 %, Jz <= 1 %,
+b <= 0.05 %, k <= 1.5 %, states <= 0.005 m / 0.001 rad; random vehicles 2x; calibration RMS(error/sigma) in
+[0.5, 2] and coverage >= 85 %; with smooth velocities the targets or sigma >= |error| / 3.
 
-The machine is shared (2 cores, several engineers): speeds are best-of-N and the JSON says the machine was
-loaded. Writes ``benchmarks/results/ekf.json`` and ``ekf.md`` (atomic).
+Also: the first fit in a fresh process (numba's on-disk cache: a cold cache compiles, the next process loads), and
+the filter's speed against filterpy's ExtendedKalmanFilter on the same problem.
 
-Usage: ``python benchmarks/bench_ekf.py [--seeds 10] [--vehicles 6] [--vehicle-seeds 10] [--repeat 3]``
+Writes ``benchmarks/results/ekf.json`` and ``ekf.md`` (atomic).
+
+Usage: ``python benchmarks/bench_ekf.py [--seeds 10] [--random 0,1,5,7,8,10] [--formats tlog,bin,tlog-pymavlink]
+[--velocities noisy,smooth] [--repeat 3]``
 """
 
 from __future__ import annotations
@@ -33,8 +33,11 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import platform  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -42,171 +45,144 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import logpath  # noqa: E402
 from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.identify import ekf  # noqa: E402
 from quadflow.identify.ekf import EKFConfig  # noqa: E402
-from quadflow.params import PLUS_PAPER, PX4_QUAD_X, TABLE1, QuadParams  # noqa: E402
-from quadflow.sources.cosim import DEFAULT_NOISE, fly  # noqa: E402
+from quadflow.params import GROUP_NAMES  # noqa: E402
 
 UNKNOWN = ("Jx", "Jy", "Jz", "b", "k")
 TARGET_REL = {"Jx": 0.005, "Jy": 0.005, "Jz": 0.01, "b": 0.0005, "k": 0.015}
-TARGET_MAE = {"pos": 0.008, "ang": 0.0015}
-POS, ANG = ("x", "y", "z"), ("phi", "theta", "psi")
+TARGET_MAE = {"position_m": 0.005, "angle_rad": 0.001}
+CLIP = (0.1, 0.99)  # the cascaded controller's command limits (quadflow.control)
 
 
-def _summary(results: list, flights: list) -> dict:
-    err = np.array([[r.params[p].rel_error if r.params[p].value is not None else np.nan for p in UNKNOWN]
-                    for r in results])
-    zsc = np.array([[(r.params[p].value - r.params[p].truth) / r.params[p].std
-                     if r.params[p].value is not None and r.params[p].std else np.nan for p in UNKNOWN]
-                    for r in results])
-    mae = {c: [] for c in POS + ANG}
-    for r, f in zip(results, flights):
-        for c in POS + ANG:
-            j = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi").index(c)
-            n = len(r.states)
-            mae[c].append(float(np.mean(np.abs(r.states[c].to_numpy() - f.S[:n, j]))))
-    return {
-        "n": len(results),
-        "rms_rel_error": {p: float(np.sqrt(np.nanmean(err[:, i] ** 2))) for i, p in enumerate(UNKNOWN)},
-        "mean_rel_error": {p: float(np.nanmean(err[:, i])) for i, p in enumerate(UNKNOWN)},
-        "rms_error_over_sigma": {p: float(np.sqrt(np.nanmean(zsc[:, i] ** 2))) for i, p in enumerate(UNKNOWN)},
-        "mean_reported_rel_std": {p: float(np.nanmean([r.params[p].std / r.params[p].value for r in results
-                                                       if r.params[p].value])) for p in UNKNOWN},
-        "state_mae": {c: float(np.mean(v)) for c, v in mae.items()},
-        "state_mae_pos_mean": float(np.mean([np.mean(mae[c]) for c in POS])),
-        "state_mae_ang_mean": float(np.mean([np.mean(mae[c]) for c in ANG])),
-        "nis_mean": float(np.mean([r.diagnostics.get("nis_mean", np.nan) for r in results])),
-        "nis_consistent_fraction": float(np.mean([bool(r.diagnostics.get("nis_consistent")) for r in results])),
-        "converged_fraction": float(np.mean([r.status == "converged" for r in results])),
-        "statuses": [r.status for r in results],
-        "fit_s_mean": float(np.mean([r.elapsed_s for r in results])),
-    }
+# ------------------------------------------------------------------------------------------------ one case
+def run_one(vehicle: str, seed: int, fmt: str, velocities: str, folder: Path) -> dict:
+    from quadflow.pipeline import load_source
 
-
-def _check(summary: dict, factor: float) -> dict:
-    ok = {p: summary["rms_rel_error"][p] <= factor * TARGET_REL[p] for p in UNKNOWN}
-    ok["state_mae_pos"] = max(summary["state_mae"][c] for c in POS) <= factor * TARGET_MAE["pos"]
-    ok["state_mae_ang"] = max(summary["state_mae"][c] for c in ANG) <= factor * TARGET_MAE["ang"]
-    return {"factor": factor, "pass": ok, "all_pass": all(ok.values())}
-
-
-def random_vehicle(rng: np.random.Generator) -> QuadParams:
-    """A plausible quadrotor: m 0.3-2 kg, d 0.1-0.3 m, thrust-to-weight 1.8-3, J from m d^2, k from b."""
-    m = rng.uniform(0.3, 2.0)
-    d = rng.uniform(0.1, 0.3)
-    tw = rng.uniform(1.8, 3.0)
-    b = tw * m * 9.81 / 4.0
-    jx = m * d**2 * rng.uniform(1.0, 2.0)
-    jy = jx * rng.uniform(0.8, 1.25)
-    jz = (jx + jy) * rng.uniform(0.65, 0.95)
-    k = b * rng.uniform(0.01, 0.03)
-    return QuadParams(m=m, d=d, Jx=jx, Jy=jy, Jz=jz, b=b, k=k)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--vehicles", type=int, default=6)
-    ap.add_argument("--vehicle-seeds", type=int, default=10)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ekf.json")
-    a = ap.parse_args(argv)
-    t_all = time.perf_counter()
-    ekf.warm_up()
-    out: dict = {
-        "benchmark": "bench_ekf", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
-                    "note": "shared 2-core machine, loaded by other engineers' jobs: speeds are best-of-N"},
-        "numba": ekf.HAVE_NUMBA, "config": EKFConfig().to_dict(), "noise": dict(DEFAULT_NOISE),
-        "targets": {"rel": TARGET_REL, "state_mae": TARGET_MAE},
-    }
+    case = logpath.make_case(seed, fmt, folder, vehicle=vehicle, velocities=velocities)
+    U = case.truth_flight.U
+    clip = float(np.mean(np.any((U <= CLIP[0] + 1e-9) | (U >= CLIP[1] - 1e-9), axis=1)))
+    fl = load_source(case.path)[0]
+    known = {"m": case.truth.m, "d": case.truth.d}
+    w0, c0 = time.perf_counter(), time.process_time()
+    r = ekf.fit(fl, known=known)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    sc = logpath.score(r, case, fl)
+    d = r.diagnostics
+    pn = d.get("process_noise", {})
+    out = {"vehicle": vehicle, "seed": seed, "format": fmt, "velocities": velocities, "status": str(r.status),
+           "message": r.message, "params": sc.params, "groups": sc.groups, "state_mae": sc.state_mae,
+           "fit_wall_s": wall, "fit_cpu_s": cpu, "clip_fraction": clip, "saturation_0_1": case.saturation,
+           "channels": d.get("channels"), "meas_sigma": d.get("meas_sigma"),
+           "adaptation": {k: pn.get(k) for k in ("factors_decades", "density", "command_sigma_scale", "evaluations",
+                                                 "seconds", "at_upper_bound", "loglik_gain")},
+           "nis_mean_per_channel": d.get("nis_mean", float("nan")) / max(len(d.get("channels") or [1]), 1),
+           "max_abs_lag1": max(abs(v) for v in d["innovation_stats"]["lag1"].values())
+           if "innovation_stats" in d else None,
+           "truth": case.truth.as_dict()}
     try:
-        import numba
-        out["numba_version"] = numba.__version__
-    except ImportError:
+        case.path.unlink()
+    except OSError:
         pass
+    return out
 
-    # ------------------------------------------------------------ paper scenario
-    flights = [fly("paper", params=TABLE1, noise=DEFAULT_NOISE, seed=s) for s in range(a.seeds)]
-    res = [ekf.fit(f) for f in flights]
-    paper = _summary(res, flights)
-    paper["check"] = _check(paper, 1.0)
-    paper["per_seed"] = [{"seed": s, "status": r.status,
-                          "rel_error": {p: r.params[p].rel_error for p in UNKNOWN},
-                          "rel_std": {p: r.params[p].std / r.params[p].value for p in UNKNOWN},
-                          "nis_mean": r.diagnostics["nis_mean"], "message": r.message}
-                         for s, r in enumerate(res)]
-    out["paper"] = paper
-    print("paper RMS rel error %:", {p: round(100 * v, 3) for p, v in paper["rms_rel_error"].items()},
-          "MAE", round(paper["state_mae_pos_mean"], 5), round(paper["state_mae_ang_mean"], 5),
-          "NIS", round(paper["nis_mean"], 3), "pass", paper["check"]["all_pass"], flush=True)
 
-    sm = [ekf.fit(f, config=EKFConfig(smoother=True)) for f in flights[: min(3, a.seeds)]]
-    out["paper_smoother"] = {k: v for k, v in _summary(sm, flights[: len(sm)]).items()
-                             if k in ("n", "state_mae", "state_mae_pos_mean", "state_mae_ang_mean", "rms_rel_error")}
+def _rms(v: list) -> float:
+    v = [x for x in v if x is not None and math.isfinite(x)]
+    return float(math.sqrt(np.mean(np.square(v)))) if v else float("nan")
 
-    # ------------------------------------------------------------ euler
-    eu = {}
-    for lab, cfg in (("default_q", EKFConfig(discretization="euler")),
-                     ("small_q", EKFConfig(discretization="euler", q_vel=1e-4, q_rate=1e-4)),
-                     ("rk4_small_q", EKFConfig(q_vel=1e-4, q_rate=1e-4))):
-        r = [ekf.fit(f, config=cfg) for f in flights]
-        s = _summary(r, flights)
-        eu[lab] = {k: s[k] for k in ("rms_rel_error", "mean_rel_error", "rms_error_over_sigma", "nis_mean",
-                                      "converged_fraction")}
-    out["euler"] = eu
-    print("euler mean rel error %:", {k: {p: round(100 * v, 3) for p, v in d["mean_rel_error"].items()}
-                                      for k, d in eu.items()}, flush=True)
 
-    # ------------------------------------------------------------ random vehicles
-    rng = np.random.default_rng(2026)
-    veh = []
-    for i in range(a.vehicles):
-        p = random_vehicle(rng)
-        lay = PLUS_PAPER if i % 2 == 0 else PX4_QUAD_X
-        fl, rr = [], []
-        try:
-            for s in range(a.vehicle_seeds):
-                f = fly("paper", params=p, layout=lay, noise=DEFAULT_NOISE, seed=100 + s)
-                fl.append(f)
-                rr.append(ekf.fit(f))
-        except Exception as e:  # a vehicle the controller cannot fly is recorded, not hidden
-            veh.append({"params": p.as_dict(), "layout": lay.name, "error": f"{type(e).__name__}: {e}"})
-            continue
-        s = _summary(rr, fl)
-        s["check"] = _check(s, 2.0)
-        s = {"params": p.as_dict(), "layout": lay.name, **s}
-        veh.append(s)
-        print(f"vehicle {i} {lay.name} m={p.m:.2f} d={p.d:.3f} T/W={4 * p.b / (p.m * 9.81):.2f}",
-              {q: round(100 * v, 3) for q, v in s["rms_rel_error"].items()}, "pass", s["check"]["all_pass"],
-              flush=True)
-    out["random_vehicles"] = veh
+def summarise(rows: list[dict], factor: float) -> dict:
+    """RMS errors, calibration and targets over ``rows`` (one vehicle kind x format x velocities)."""
+    s: dict = {"n": len(rows), "converged_fraction": float(np.mean([r["status"] == "converged" for r in rows])),
+               "statuses": [r["status"] for r in rows]}
+    for key, names in (("params", UNKNOWN), ("groups", GROUP_NAMES)):
+        block = {}
+        for p in names:
+            rel = [r[key][p]["rel"] for r in rows if p in r[key]]
+            z = [r[key][p]["z"] for r in rows if p in r[key]]
+            rs = [r[key][p]["std"] / abs(r[key][p]["value"]) for r in rows
+                  if p in r[key] and r[key][p]["std"] and r[key][p]["value"]]
+            zz = [x for x in z if x is not None and math.isfinite(x)]
+            block[p] = {"rms_rel_error": _rms(rel), "mean_rel_error": float(np.mean(rel)) if rel else float("nan"),
+                        "rms_z": _rms(z), "coverage95": float(np.mean(np.abs(zz) <= 1.959964)) if zz else float("nan"),
+                        "mean_rel_std": float(np.mean(rs)) if rs else float("nan"),
+                        "sigma_ge_third_error": float(np.mean([abs(x) <= 3.0 for x in zz])) if zz else float("nan")}
+        s[key] = block
+    for k in ("position_m", "angle_rad"):
+        v = [r["state_mae"].get(k) for r in rows if r["state_mae"]]
+        s[f"state_mae_{k}"] = float(np.mean(v)) if v else float("nan")
+        s[f"state_mae_{k}_max"] = float(np.max(v)) if v else float("nan")
+    s["fit_wall_s_mean"] = float(np.mean([r["fit_wall_s"] for r in rows]))
+    s["fit_cpu_s_mean"] = float(np.mean([r["fit_cpu_s"] for r in rows]))
+    s["clip_fraction"] = [round(r["clip_fraction"], 4) for r in rows]
+    ok = {p: s["params"][p]["rms_rel_error"] <= factor * TARGET_REL[p] for p in UNKNOWN}
+    ok["state_mae_position"] = s["state_mae_position_m"] <= factor * TARGET_MAE["position_m"]
+    ok["state_mae_angle"] = s["state_mae_angle_rad"] <= factor * TARGET_MAE["angle_rad"]
+    cal = {p: 0.5 <= s["params"][p]["rms_z"] <= 2.0 and s["params"][p]["coverage95"] >= 0.85 for p in UNKNOWN}
+    third = {p: s["params"][p]["sigma_ge_third_error"] == 1.0 for p in UNKNOWN}
+    s["check"] = {"factor": factor, "targets": ok, "targets_met": all(ok.values()), "calibration": cal,
+                  "calibrated": all(cal.values()), "sigma_ge_third_error_all_cases": all(third.values())}
+    return s
 
-    # ------------------------------------------------------------ bad initial guesses
-    f0 = flights[0]
-    t = TABLE1
-    bad = []
-    for lab, init, cfg in (
-        ("x3 / x0.3 mixed", {"Jx": 3 * t.Jx, "Jy": 0.3 * t.Jy, "Jz": 2 * t.Jz, "b": 1.5 * t.b, "k": 0.4 * t.k},
-         EKFConfig()),
-        ("all x2, over-confident 5 %", {"Jx": 2 * t.Jx, "Jy": 2 * t.Jy, "Jz": 2 * t.Jz, "b": 0.8 * t.b,
-                                        "k": 2 * t.k}, EKFConfig(initial_rel_std=0.05)),
-        ("all x5", {p: 5 * getattr(t, p) for p in UNKNOWN}, EKFConfig()),
-        ("all x0.2", {p: 0.2 * getattr(t, p) for p in UNKNOWN}, EKFConfig()),
-    ):
-        r = ekf.fit(f0, initial=init, config=cfg)
-        within = all(r.params[p].value is not None and r.params[p].std
-                     and abs(r.params[p].value - r.params[p].truth) < 4 * r.params[p].std for p in UNKNOWN)
-        bad.append({"case": lab, "status": r.status, "message": r.message, "within_4_sigma": bool(within),
-                    "ok": bool(r.status != "converged" or within),
-                    "rel_error": {p: r.params[p].rel_error for p in UNKNOWN}})
-        print("bad initial", lab, r.status, "within 4 sigma" if within else "", flush=True)
-    out["bad_initial"] = bad
 
-    # ------------------------------------------------------------ speed vs filterpy
-    pb = ekf.build_problem(f0)
+# ------------------------------------------------------------------------------------------------ first fit
+_FIRST_FIT = r"""
+import time, sys
+t0 = time.perf_counter()
+sys.path.insert(0, {bench!r})
+from quadflow.identify import ekf
+import logpath
+from pathlib import Path
+t1 = time.perf_counter()
+case = logpath.make_case(0, "tlog", Path({folder!r}))
+from quadflow.pipeline import load_source
+fl = load_source(case.path)[0]
+t2 = time.perf_counter()
+r = ekf.fit(fl, known={{"m": 0.65, "d": 0.165}})
+t3 = time.perf_counter()
+r2 = ekf.fit(fl, known={{"m": 0.65, "d": 0.165}})
+t4 = time.perf_counter()
+print("RESULT", t1 - t0, t3 - t2, t4 - t3, r.status)
+"""
+
+
+def first_fit_fresh_process(folder: Path) -> dict:
+    """Time the first fit in fresh processes: with an empty cache folder (compiles and writes the cache), then
+    a second process on that folder (loads it), then one on the default user cache folder."""
+    out: dict = {}
+    code = _FIRST_FIT.format(bench=str(ROOT / "benchmarks"), folder=str(folder))
+    with tempfile.TemporaryDirectory(prefix="quadflow-cache-") as cache:
+        runs = [("cold_cache", {"QUADFLOW_CACHE_DIR": cache}), ("warm_cache", {"QUADFLOW_CACHE_DIR": cache}),
+                ("default_cache", {})]
+        for name, extra in runs:
+            env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "QUADFLOW_CACHE_DIR")}
+            env.update(extra)
+            w0 = time.perf_counter()
+            p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=1800)
+            wall = time.perf_counter() - w0
+            line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT")]
+            if p.returncode != 0 or not line:
+                out[name] = {"error": (p.stderr or p.stdout)[-2000:]}
+                continue
+            _, imp, f1, f2, status = line[0].split()
+            out[name] = {"import_s": float(imp), "first_fit_s": float(f1), "second_fit_s": float(f2),
+                         "process_wall_s": wall, "status": status}
+            print("first fit,", name, out[name], flush=True)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ speed
+def speed_vs_filterpy(folder: Path, repeat: int) -> dict:
+    from quadflow.pipeline import load_source
+
+    case = logpath.make_case(0, "tlog", folder)
+    fl = load_source(case.path)[0]
+    pb, _ = ekf.adapt_noise(ekf.build_problem(fl, known={"m": 0.65, "d": 0.165}))
     speed: dict = {"n_steps": pb.Y.shape[0] - 1, "state_dim": int(pb.x0.size), "channels": len(pb.channels)}
     try:
         import filterpy
@@ -215,36 +191,110 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         have_fp = False
         speed["filterpy"] = "not installed"
-    times = {"numba": [], "numpy": [], "filterpy": []}
-    X_ref = None
+    times: dict = {"numba": [], "numpy": [], "filterpy": []}
     outs = {}
-    for _ in range(a.repeat):
+    X_ref = None
+    for _ in range(repeat):
         if ekf.HAVE_NUMBA:
-            o = ekf.run_filter(pb, "numba")
-            times["numba"].append(o.filter_s)
+            c0 = time.process_time()
+            o = ekf.run_filter(pb, "numba", store=False)
+            times["numba"].append((o.filter_s, time.process_time() - c0))
             outs["numba"] = o
-        o = ekf.run_filter(pb, "numpy")
-        times["numpy"].append(o.filter_s)
+        c0 = time.process_time()
+        o = ekf.run_filter(pb, "numpy", store=False)
+        times["numpy"].append((o.filter_s, time.process_time() - c0))
         outs["numpy"] = o
         if have_fp:
+            c0 = time.process_time()
             X_ref, P_ref, ts = ekf.run_filterpy_reference(pb)
-            times["filterpy"].append(ts)
-    nstep = speed["n_steps"]
+            times["filterpy"].append((ts, time.process_time() - c0))
+    n = speed["n_steps"]
     for k, v in times.items():
         if v:
-            speed[f"{k}_steps_per_s"] = nstep / min(v)
+            speed[f"{k}_steps_per_s"] = n / min(a for a, _ in v)
+            speed[f"{k}_steps_per_cpu_s"] = n / min(b for _, b in v)
     if have_fp:
         for k, o in outs.items():
             speed[f"max_abs_diff_{k}_vs_filterpy"] = {
                 "final_log_params": float(np.max(np.abs(o.X[-1, 12:] - X_ref[-1, 12:]))),
                 "state_trajectory": float(np.max(np.abs(o.X - X_ref))),
-                "final_P_rel": float(np.max(np.abs(o.Plast - P_ref)) / np.max(np.abs(P_ref))),
             }
-            speed[f"speedup_{k}_vs_filterpy"] = speed[f"{k}_steps_per_s"] / speed["filterpy_steps_per_s"]
-    out["speed"] = speed
+            speed[f"speedup_{k}_vs_filterpy"] = speed[f"{k}_steps_per_cpu_s"] / speed["filterpy_steps_per_cpu_s"]
     print("speed", {k: (round(v, 1) if isinstance(v, float) else v) for k, v in speed.items()}, flush=True)
-    out["total_s"] = time.perf_counter() - t_all
+    return speed
 
+
+# ------------------------------------------------------------------------------------------------ main
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=10, help="paper-vehicle noise seeds 0..N-1")
+    ap.add_argument("--random", default="0,1,5,7,8,10", help="random-vehicle seeds (logpath.random_vehicle)")
+    ap.add_argument("--formats", default="tlog,bin,tlog-pymavlink")
+    ap.add_argument("--velocities", default="noisy,smooth")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-first-fit", action="store_true", help="skip the fresh-process timing")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ekf.json")
+    a = ap.parse_args(argv)
+    t_all = time.perf_counter()
+    ekf.warm_up()
+    formats = [f for f in a.formats.split(",") if f]
+    vels = [v for v in a.velocities.split(",") if v]
+    rseeds = [int(s) for s in a.random.split(",") if s]
+    out: dict = {
+        "benchmark": "bench_ekf (log path)",
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+                    "note": "shared 2-core machine, loaded by other engineers' jobs: wall times are inflated; CPU "
+                            "times are the process's own"},
+        "numba": ekf.HAVE_NUMBA, "config": EKFConfig().to_dict(), "noise": dict(logpath.NOISY),
+        "targets": {"rel": TARGET_REL, "state_mae": TARGET_MAE, "random_factor": 2.0,
+                    "calibration": "RMS(error/sigma) in [0.5, 2], 95 % coverage >= 85 %"},
+        "known": "m and d of the flown vehicle (known=)", "seeds": a.seeds, "random_seeds": rseeds,
+    }
+    try:
+        import numba
+        out["numba_version"] = numba.__version__
+    except ImportError:
+        pass
+    rows: list[dict] = []
+    summaries: dict = {}
+    with tempfile.TemporaryDirectory(prefix="bench-ekf-") as tmp:
+        folder = Path(tmp)
+        if not a.no_first_fit:
+            out["first_fit"] = first_fit_fresh_process(folder)
+        for fmt in formats:
+            for vel in vels:
+                for vehicle, seeds, factor in (("paper", list(range(a.seeds)), 1.0), ("random", rseeds, 2.0)):
+                    grp = []
+                    for s in seeds:
+                        try:
+                            row = run_one(vehicle, s, fmt, vel, folder)
+                        except Exception as e:  # a case that cannot be run is recorded, not hidden
+                            row = {"vehicle": vehicle, "seed": s, "format": fmt, "velocities": vel,
+                                   "error": f"{type(e).__name__}: {e}"}
+                            print("ERROR", row, flush=True)
+                            rows.append(row)
+                            continue
+                        rows.append(row)
+                        grp.append(row)
+                        print(f"{fmt:15s} {vel:6s} {vehicle:6s} s{s:<3d} {row['status']:13s} "
+                              + " ".join(f"{p} {100 * row['params'][p]['rel']:+.3f}% z{row['params'][p]['z']:+.2f}"
+                                         for p in UNKNOWN)
+                              + f" mae {row['state_mae'].get('position_m', float('nan')):.4f}"
+                                f"/{row['state_mae'].get('angle_rad', float('nan')):.5f}"
+                              + f" {row['fit_wall_s']:.1f}s", flush=True)
+                    if grp:
+                        key = f"{vehicle}/{fmt}/{vel}"
+                        summaries[key] = summarise(grp, factor)
+                        sm = summaries[key]
+                        print("==", key, {p: (round(100 * sm['params'][p]['rms_rel_error'], 3),
+                                              round(sm['params'][p]['rms_z'], 2), sm['params'][p]['coverage95'])
+                                          for p in UNKNOWN}, "targets", sm["check"]["targets_met"],
+                              "calibrated", sm["check"]["calibrated"], flush=True)
+        out["summaries"] = summaries
+        out["cases"] = rows
+        out["speed"] = speed_vs_filterpy(folder, a.repeat)
+    out["total_s"] = time.perf_counter() - t_all
     atomic_write_text(a.out, json.dumps(out, indent=1, default=float))
     atomic_write_text(a.out.with_suffix(".md"), _markdown(out))
     print(f"wrote {a.out} and {a.out.with_suffix('.md')} in {out['total_s']:.0f} s")
@@ -252,60 +302,54 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _pct(v: float) -> str:
-    return f"{100 * v:.3f} %"
+    return "—" if not math.isfinite(v) else f"{100 * v:.3f} %"
 
 
 def _markdown(o: dict) -> str:
-    p = o["paper"]
-    L = ["# EKF benchmark (benchmarks/bench_ekf.py)", "",
-         f"{o['date']}; {o['machine']['note']}; numba: {o.get('numba_version', 'not installed')}.", "",
-         f"## Paper scenario: Table 1, 15 s mission at 100 Hz, {p['n']} noise seeds, m and d known", "",
-         "| parameter | RMS rel. error | target | mean rel. error | mean reported rel. std | RMS error/sigma |",
-         "|---|---|---|---|---|---|"]
-    for q in UNKNOWN:
-        L.append(f"| {q} | {_pct(p['rms_rel_error'][q])} | {_pct(TARGET_REL[q])} | {_pct(p['mean_rel_error'][q])} | "
-                 f"{_pct(p['mean_reported_rel_std'][q])} | {p['rms_error_over_sigma'][q]:.2f} |")
-    L += ["", "Filtered-state MAE (mean over seeds): " + ", ".join(f"{c} {v:.5f}" for c, v in p["state_mae"].items())
-          + f" (targets {TARGET_MAE['pos']} m, {TARGET_MAE['ang']} rad).",
-          f"Mean NIS {p['nis_mean']:.3f} (6 channels), chi-square test passed in {p['nis_consistent_fraction']:.0%}, "
-          f"converged in {p['converged_fraction']:.0%}. All targets met: {p['check']['all_pass']} "
-          f"({p['check']['pass']}).", ""]
-    if "paper_smoother" in o:
-        s = o["paper_smoother"]
-        L += [f"RTS smoother ({s['n']} seeds): state MAE pos {s['state_mae_pos_mean']:.5f} m, "
-              f"ang {s['state_mae_ang_mean']:.5f} rad.", ""]
-    L += ["## First-order (Euler) discretisation vs RK4 (same flights): mean relative error", "",
-          "| variant | " + " | ".join(UNKNOWN) + " | RMS err/sigma (max) | NIS |",
-          "|---|" + "---|" * (len(UNKNOWN) + 2)]
-    for k, d in o["euler"].items():
-        L.append(f"| {k} | " + " | ".join(_pct(d["mean_rel_error"][q]) for q in UNKNOWN)
-                 + f" | {max(d['rms_error_over_sigma'].values()):.2f} | {d['nis_mean']:.3f} |")
-    L += ["", "## Random plausible quadrotors (targets x2)", "",
-          "| layout | m | d | T/W | " + " | ".join(UNKNOWN) + " | MAE pos | MAE ang | pass |",
-          "|---|---|---|---|" + "---|" * (len(UNKNOWN) + 3)]
-    for v in o["random_vehicles"]:
-        pr = v["params"]
-        tw = 4 * pr["b"] / (pr["m"] * 9.81)
-        if "error" in v:
-            L.append(f"| {v['layout']} | {pr['m']:.2f} | {pr['d']:.3f} | {tw:.2f} | {v['error']} |")
-            continue
-        L.append(f"| {v['layout']} | {pr['m']:.2f} | {pr['d']:.3f} | {tw:.2f} | "
-                 + " | ".join(_pct(v["rms_rel_error"][q]) for q in UNKNOWN)
-                 + f" | {max(v['state_mae'][c] for c in POS):.4f} | {max(v['state_mae'][c] for c in ANG):.5f} | "
-                 f"{v['check']['all_pass']} |")
-    L += ["", "## Bad initial guesses (paper flight, seed 0)", "", "| case | status | within 4 sigma | ok |",
-          "|---|---|---|---|"]
-    for b in o["bad_initial"]:
-        L.append(f"| {b['case']} | {b['status']} | {b['within_4_sigma']} | {b['ok']} |")
+    L = ["# EKF benchmark on the log path (benchmarks/bench_ekf.py)", "",
+         f"{o['date']}; {o['machine']['note']}; numba {o.get('numba_version', 'not installed')}.", "",
+         "Simulated paper missions written as logs, read back with `load_source`, fitted with m and d given "
+         "(`known=`), noise from the reader; scored against the truth. Targets: paper vehicle Jx, Jy <= 0.5 %, "
+         "Jz <= 1 %, b <= 0.05 %, k <= 1.5 %, smoothed states <= 5 mm / 1 mrad (random vehicles 2x); "
+         "calibration RMS(error/sigma) in [0.5, 2] and 95 % coverage >= 85 %.", ""]
+    for key, s in o["summaries"].items():
+        L += [f"## {key} ({s['n']} flights; converged {s['converged_fraction']:.0%}; fit {s['fit_wall_s_mean']:.1f} s "
+              f"wall, {s['fit_cpu_s_mean']:.1f} s CPU)", "",
+              "| quantity | RMS rel. error | target | mean rel. error | mean rel. sigma | RMS error/sigma "
+              "| 95 % coverage |",
+              "|---|---|---|---|---|---|---|"]
+        f = s["check"]["factor"]
+        for p in UNKNOWN:
+            q = s["params"][p]
+            L.append(f"| {p} | {_pct(q['rms_rel_error'])} | {_pct(f * TARGET_REL[p])} | {_pct(q['mean_rel_error'])} | "
+                     f"{_pct(q['mean_rel_std'])} | {q['rms_z']:.2f} | {q['coverage95']:.0%} |")
+        for g in GROUP_NAMES:
+            q = s["groups"][g]
+            L.append(f"| {g} | {_pct(q['rms_rel_error'])} | | {_pct(q['mean_rel_error'])} | {_pct(q['mean_rel_std'])} "
+                     f"| {q['rms_z']:.2f} | {q['coverage95']:.0%} |")
+        L += ["", f"Smoothed-state MAE: {s['state_mae_position_m']:.4f} m (max {s['state_mae_position_m_max']:.4f}), "
+              f"{s['state_mae_angle_rad']:.5f} rad (max {s['state_mae_angle_rad_max']:.5f}). "
+              f"Targets met: {s['check']['targets_met']}; calibrated: {s['check']['calibrated']}; "
+              f"sigma >= |error|/3 in every case: {s['check']['sigma_ge_third_error_all_cases']}. "
+              f"Commands at the controller's clip on {max(s['clip_fraction']):.1%} of samples at most.", ""]
+    ff = o.get("first_fit")
+    if ff:
+        L += ["## First fit in a fresh process (15 s paper tlog, m and d known)", "",
+              "| process | import [s] | first fit [s] | second fit [s] |", "|---|---|---|---|"]
+        for k, v in ff.items():
+            if "error" in v:
+                L.append(f"| {k} | error | | |")
+            else:
+                L.append(f"| {k} | {v['import_s']:.1f} | {v['first_fit_s']:.1f} | {v['second_fit_s']:.1f} |")
+        L.append("")
     s = o["speed"]
-    L += ["", f"## Speed ({s['n_steps']} steps, {s['state_dim']} states, {s['channels']} channels; best of N, "
-          "loaded machine)", ""]
+    L += [f"## Filter speed ({s['n_steps']} steps, {s['state_dim']} states, {s['channels']} channels; best of N, "
+          "CPU time)", ""]
     for k in ("numba", "numpy", "filterpy"):
-        if f"{k}_steps_per_s" in s:
-            L.append(f"- {k}: {s[f'{k}_steps_per_s']:.0f} steps/s"
+        if f"{k}_steps_per_cpu_s" in s:
+            L.append(f"- {k}: {s[f'{k}_steps_per_cpu_s']:.0f} steps per CPU second"
                      + (f" ({s[f'speedup_{k}_vs_filterpy']:.1f}x filterpy; max |diff| final log-params "
-                        f"{s[f'max_abs_diff_{k}_vs_filterpy']['final_log_params']:.1e}, states "
-                        f"{s[f'max_abs_diff_{k}_vs_filterpy']['state_trajectory']:.1e})"
+                        f"{s[f'max_abs_diff_{k}_vs_filterpy']['final_log_params']:.1e})"
                         if f"speedup_{k}_vs_filterpy" in s else ""))
     L.append("")
     return "\n".join(L)

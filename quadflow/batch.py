@@ -45,6 +45,7 @@ labels every estimate "unreliable". Other estimates appear with their status onl
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -301,6 +302,8 @@ class LogTask:
     out_dir: str
     settings: BatchSettings
     force: bool = False
+    threads: int | None = None
+    """Numerical threads to set in the process running the task (None: the pool's initializer did)."""
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
@@ -475,6 +478,8 @@ def process_log(task: LogTask) -> list[dict[str, Any]]:
     and report each airborne mission, and record what was done. Returns one small row dict per mission (a single
     row for a log that could not be read). Never raises for the log's own problems."""
     t0 = time.perf_counter()
+    if task.threads is not None:
+        limit_threads(task.threads, torch_too="pinn" in task.settings.methods)
     logdir = Path(task.out_dir) / task.log_id
     base = _base_row(task)
     try:
@@ -549,8 +554,8 @@ def _thread_env(threads: int) -> Iterator[None]:
 
 def limit_threads(threads: int, *, torch_too: bool = False) -> dict[str, int]:
     """Limit this process's numerical threads: the environment (libraries loaded later), numba and torch (when
-    loaded, or when ``torch_too``). Worker initializer of the pool; run on every Dask worker. Returns what was
-    set."""
+    loaded, or when ``torch_too``). Called by the pool's worker initializer and by each task sent to Dask. Returns
+    what was set."""
     threads = max(1, int(threads))
     for k in THREAD_ENV_VARS:
         os.environ[k] = str(threads)
@@ -583,7 +588,11 @@ def _run_serial(tasks: Iterable[LogTask]) -> Iterator[tuple[LogTask, list[dict[s
 
 
 def _init_worker(threads: int, torch_too: bool) -> None:
-    """Initializer of a pool worker: see :func:`limit_threads`."""
+    """Initializer of a pool worker: thread limits (:func:`limit_threads`); Ctrl-C is left to the parent, which
+    stops the workers itself (no traceback from every worker)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     limit_threads(threads, torch_too=torch_too)
 
 
@@ -661,7 +670,7 @@ def _run_pool(tasks: Sequence[LogTask], workers: int, threads: int, torch_too: b
         yield from run(suspects, 1, 1, alone=True)
 
 
-def _run_dask(tasks: Sequence[LogTask], address: str, torch_too: bool, connect_timeout: float
+def _run_dask(tasks: Sequence[LogTask], address: str, connect_timeout: float
               ) -> Iterator[tuple[LogTask, list[dict[str, Any]]]]:
     """Tasks on an existing Dask distributed cluster, at most 2 per worker thread in flight."""
     try:
@@ -679,14 +688,14 @@ def _run_dask(tasks: Sequence[LogTask], address: str, torch_too: bool, connect_t
         except (TimeoutError, OSError):
             raise QuadflowError(f"the Dask cluster at {address} has no workers (waited {connect_timeout:g} s); "
                                 "start some with `dask worker ADDRESS`") from None
-        client.run(limit_threads, 1, torch_too=torch_too)
         window = 2 * max(1, sum(client.nthreads().values()))
         queue = list(tasks)
         owner: dict[str, LogTask] = {}
 
         def submit_one() -> Any:
             t = queue.pop(0)
-            fut = client.submit(process_log, t, pure=False, key=f"quadflow-batch-{t.log_id}-{os.urandom(4).hex()}")
+            # one numerical thread per task: a Dask worker runs --nthreads tasks at once
+            fut = client.submit(process_log, dataclasses.replace(t, threads=1), pure=False, key=f"quadflow-batch-{t.log_id}-{os.urandom(4).hex()}")
             owner[fut.key] = t
             return fut
 
@@ -937,7 +946,7 @@ def run_batch(
     _clear_summary(out, settings)
     torch_too = "pinn" in settings.methods
     if scheduler:
-        runner = _run_dask(tasks, scheduler, torch_too, connect_timeout)
+        runner = _run_dask(tasks, scheduler, connect_timeout)
     elif workers == 0 or not tasks:
         runner = _run_serial(tasks)
     else:

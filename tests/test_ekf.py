@@ -1,17 +1,26 @@
 """Tests of the EKF identifier (quadflow.identify.ekf).
 
-Flights are made here with QuadModel in closed loop (a PD controller on multisine references, small command
-dither), 6 s at 100 Hz: short enough for the whole file to run in well under 90 s on 2 shared cores, long enough
-to identify all five unknowns with m and d known. Tolerances are stated at each assertion.
+Two kinds of flight:
+
+- in-memory: made here with QuadModel in closed loop (a PD controller on multisine references, small command
+  dither), 6 s at 100 Hz, measured x y z phi theta psi (a development aid: the kernel, the filter's algebra);
+- the user's path: the paper mission flown by ``quadflow.sources.cosim.fly`` (8 s), written as an ArduPilot tlog
+  with ``write_tlog(values="measured")`` and read back with ``quadflow.pipeline.load_source``; the noise is the
+  reader's estimate, the truth stays here for scoring (``result.with_truth``).
+
+Tolerances are stated at each assertion. The file runs in well under a minute on 2 cores once numba's on-disk
+cache holds the kernel (the first run of a fresh installation compiles it).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from quadflow import Flight, FlightMeta, QuadModel, QuadParams
@@ -22,6 +31,8 @@ from quadflow.identify import ekf
 from quadflow.identify.ekf import EKFConfig
 
 UNKNOWN = ("Jx", "Jy", "Jz", "b", "k")
+MD = {"m": TABLE1.m, "d": TABLE1.d}
+OTHER = QuadParams(m=1.7, d=0.31, Jx=0.2, Jy=0.11, Jz=0.09, b=9.0, k=0.3)
 
 
 # ------------------------------------------------------------------------------------------------ test flights
@@ -74,7 +85,53 @@ def flight() -> Flight:
 
 @pytest.fixture(scope="module")
 def result(flight):
-    return ekf.fit(flight)
+    return ekf.fit(flight, known=MD).with_truth(flight.meta.true_params)
+
+
+LOG_NOISE = {"x": 0.05, "y": 0.05, "z": 0.05, "vx": 0.05, "vy": 0.05, "vz": 0.05,
+             "phi": 0.01, "theta": 0.01, "psi": 0.01, "w1": 0.01, "w2": 0.01, "w3": 0.01}
+BOOT_S = 10.0
+
+
+def log_path_case(folder: Path, seed: int, *, velocities: str = "noisy", duration: float = 8.0,
+                  params: QuadParams = TABLE1) -> tuple[Flight, Flight]:
+    """Fly the paper mission, write it as an ArduPilot tlog (measured values; velocities noise-free with
+    ``velocities="smooth"``), read it back as a user would. Returns (simulation, the flight read from the log)."""
+    from quadflow.pipeline import load_source
+    from quadflow.sources.cosim import fly
+    from quadflow.sources.writers import write_tlog
+
+    noise = dict(LOG_NOISE) if velocities == "noisy" else {k: v for k, v in LOG_NOISE.items() if k[0] != "v"}
+    sim = fly("paper", params=params, layout=PLUS_PAPER, noise=noise, seed=seed, duration=duration)
+    path = write_tlog(sim, folder / f"s{seed}-{velocities}.tlog", values="measured", remap_motors=True,
+                      boot_time_s=BOOT_S)
+    read = load_source(path)
+    assert len(read) == 1
+    return sim, read[0]
+
+
+def true_states_at(sim: Flight, read: Flight) -> np.ndarray:
+    """The simulation's true states (N, 12) at the read flight's samples (log time = sim time + boot)."""
+    ts = read.meta.segment[0] + read.t - BOOT_S
+    return np.column_stack([np.interp(ts, sim.t, sim.S[:, j]) for j in range(12)])
+
+
+def state_mae(res, S: np.ndarray) -> tuple[float, float]:
+    st = res.states
+    pos = float(np.mean(np.abs(st[["x", "y", "z"]].to_numpy() - S[:, :3])))
+    ang = float(np.mean(np.abs(np.angle(np.exp(1j * (st[["phi", "theta", "psi"]].to_numpy() - S[:, 6:9]))))))
+    return pos, ang
+
+
+@pytest.fixture(scope="module")
+def log_cases(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ekf_logs")
+    return {seed: log_path_case(folder, seed) for seed in (0, 1)}
+
+
+@pytest.fixture(scope="module")
+def log_results(log_cases):
+    return {seed: ekf.fit(read, known=MD).with_truth(sim.meta.true_params) for seed, (sim, read) in log_cases.items()}
 
 
 # ------------------------------------------------------------------------------------------------ the kernel
@@ -103,7 +160,9 @@ def test_kernel_dynamics_equal_quadmodel(layout, small_angle, rng):
 
 def test_kernel_cache_key_follows_model_code(monkeypatch):
     """numba's on-disk cache of the kernel is keyed on model.py's kernel code too (numba alone keys it on ekf.py):
-    the key is stable, and changes when a kernel function of model.py changes, even by one constant."""
+    the key is stable, changes when a kernel function of model.py changes (even by one constant), and is a cell
+    of every compiled entry point's closure (numba hashes closure cells into its cache index). The cache lives
+    in the user cache folder unless NUMBA_CACHE_DIR was set by the user."""
     from quadflow import model
 
     k0 = ekf._model_code_key()
@@ -119,8 +178,50 @@ def test_kernel_cache_key_follows_model_code(monkeypatch):
     ka = ekf._model_code_key()
     monkeypatch.setattr(model, "KERNEL_HELPERS", (*model.KERNEL_HELPERS[:-1], helper_b))
     assert len({k0, ka, ekf._model_code_key()}) == 3
-    if ekf.HAVE_NUMBA and ekf._ModelKeyedCache is not None:
-        assert isinstance(ekf._k_filter._cache, ekf._ModelKeyedCache)
+    assert ekf._MODEL_KEY_INT == int(k0[:15], 16)
+    for fn in (ekf._k_filter, ekf._k_fjac, ekf._k_transition, ekf._k_rts):
+        py = getattr(fn, "py_func", fn)
+        assert [c.cell_contents for c in py.__closure__] == [ekf._MODEL_KEY_INT]
+    if ekf.HAVE_NUMBA:
+        assert type(ekf._k_filter._cache).__name__ == "FunctionCache"  # cache=True (not numba's NullCache)
+        assert os.environ.get("NUMBA_CACHE_DIR")  # set by quadflow (user cache folder) or by the user
+
+
+def test_warm_up_compiles_or_loads_the_kernel():
+    """warm_up() runs the compiled entry points on a tiny problem (it must not write outside its arrays)."""
+    ekf.warm_up()
+    ekf.warm_up()
+
+
+def test_input_matrix_is_exact(rng):
+    """B = df/d(u^2) from f(s, e_i) - f(s, 0) equals central differences of f in u, divided by 2 u, to 1e-6."""
+    model = QuadModel(layout=PX4_QUAD_X)
+    for s, u, th in _random_points(rng, 5):
+        B = ekf.input_matrix(model, s, th)
+        fd = np.empty((12, 4))
+        for i in range(4):
+            e = np.zeros(4)
+            e[i] = 1e-6
+            fd[:, i] = (model.f(0.0, s, u + e, th) - model.f(0.0, s, u - e, th)) / 2e-6 / (2 * u[i])
+        np.testing.assert_allclose(B, fd, rtol=0, atol=1e-6 * (1 + np.abs(B).max()))
+
+
+def test_command_resolution():
+    """Whole-microsecond PWM through a spin range gives variance step^2/12 (step 1/800 here); float commands and a
+    held clip level give 0."""
+    rng = np.random.default_rng(3)
+    n = 2000
+    u = np.clip(0.6 + 0.2 * np.sin(np.linspace(0, 20, n))[:, None] + 0.02 * rng.standard_normal((n, 4)), 0.1, 0.99)
+    u[:40, 0] = 0.1  # a controller's clip, held
+    pwm = np.rint(1000 + 1000 * (0.15 + 0.8 * u))
+    uq = ((pwm - 1000) / 1000 - 0.15) / 0.8
+    var, info = ekf.command_resolution(uq)
+    step = 1 / 800
+    assert info["u2"] == pytest.approx(step, rel=1e-6)
+    np.testing.assert_allclose(np.median(var[40:], axis=0), step**2 / 12, rtol=1e-6)
+    assert np.all(var[:40, 0] == 0.0)
+    var2, _ = ekf.command_resolution(u + 1e-7 * rng.standard_normal(u.shape))
+    assert np.all(var2 == 0.0)
 
 
 @pytest.mark.parametrize("disc", ["rk4", "euler"])
@@ -166,12 +267,45 @@ def test_group_map_matches_groups_jacobian():
     np.testing.assert_allclose(spec.theta(z)[:, None] * spec.Lu, J, rtol=1e-13, atol=1e-13)
 
 
-# ------------------------------------------------------------------------------------------------ identification
+def _su_problem(flight):
+    """The in-memory flight's problem with a command-resolution term switched on (PWM-like 1/800 steps)."""
+    pb = ekf.build_problem(flight.slice(0.0, 3.0), known=MD)
+    return replace(pb, Su=np.full_like(pb.U, (1 / 800) ** 2 / 12))
+
+
+def test_numpy_equals_numba(flight):
+    """The compiled loop and the pure-numpy fallback give the same filter to 1e-9, command term included; the
+    compiled RTS smoother equals the numpy one."""
+    if not ekf.HAVE_NUMBA:
+        pytest.skip("numba not installed: only the numpy backend exists")
+    pb = _su_problem(flight)
+    a = ekf.run_filter(pb, "numba", store=True)
+    b = ekf.run_filter(pb, "numpy", store=True)
+    np.testing.assert_allclose(a.X, b.X, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.Plast, b.Plast, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(a.NIS, b.NIS, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.Sd, b.Sd, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(ekf.smooth_states(a), ekf.rts_smoother(b.X, b.Pf, b.Xp, b.Pp, b.Phis)[0],
+                               rtol=0, atol=1e-9)
+
+
+def test_numpy_equals_filterpy(flight):
+    """filterpy's ExtendedKalmanFilter on the same transition, Jacobian and (step-dependent) Q: same estimates
+    to 1e-9."""
+    pytest.importorskip("filterpy.kalman")
+    pb = _su_problem(flight)
+    ours = ekf.run_filter(pb, "numpy")
+    X, P, _ = ekf.run_filterpy_reference(pb)
+    np.testing.assert_allclose(ours.X, X, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ours.Plast, P, rtol=1e-8, atol=1e-14)
+
+
+# ------------------------------------------------------------------------------------------------ in-memory flight
 def test_recovers_parameters_within_uncertainty(result):
-    """Simulate-then-identify: converged, each unknown within 4 sigma of the truth and within 3 % (6 s flight)."""
+    """Simulate-then-identify (6 s, 6 channels): converged, each unknown within 4 sigma and 3 % of the truth."""
     assert result.method == "ekf"
     assert result.status == "converged", result.message
-    assert "as in the paper" in result.message  # m, d taken from the truth and said so
+    assert "anchors given by the caller" in result.message
     for p in UNKNOWN:
         e = result.params[p]
         assert e.value is not None and e.std is not None and e.std > 0
@@ -183,14 +317,13 @@ def test_recovers_parameters_within_uncertainty(result):
 
 
 def test_states_and_diagnostics(result, flight):
-    """Filtered states beat the raw measurement noise; diagnostics have the documented shapes."""
+    """Smoothed states well below the raw noise; diagnostics have the documented shapes; Q was adapted."""
     st = result.states
     assert list(st.columns) == ["t", *STATE_NAMES] and len(st) == flight.n
-    S = flight.S
-    mae_pos = np.abs(st[["x", "y", "z"]].to_numpy() - S[:, :3]).mean()
-    mae_ang = np.abs(st[["phi", "theta", "psi"]].to_numpy() - S[:, 6:9]).mean()
-    assert mae_pos < 0.02 and mae_ang < 0.003, (mae_pos, mae_ang)  # noise MAE would be 0.04 m / 0.008 rad
+    mae_pos, mae_ang = state_mae(result, flight.S)
+    assert mae_pos < 0.01 and mae_ang < 0.0015, (mae_pos, mae_ang)  # noise MAE would be 0.04 m / 0.008 rad
     d = result.diagnostics
+    assert d["smoothed"]
     for p in UNKNOWN:
         h = d["param_history"][p]
         assert list(h.columns) == ["t", "value", "std"] and len(h) == flight.n
@@ -200,90 +333,103 @@ def test_states_and_diagnostics(result, flight):
     assert d["nis"].shape == (flight.n - 1,)
     assert d["steps_per_s"] > 0 and math.isfinite(d["log_likelihood"])
     assert d["estimated"] == list(UNKNOWN)
+    pn = d["process_noise"]
+    assert pn["mode"] == "adaptive" and set(pn["density"]) == {"pos", "vel", "att", "rate"}
+    assert pn["command_sigma_scale"] == 0.0  # float commands: no resolution term
+
+
+def test_smoother_beats_filter(flight, result):
+    """RTS smoother (default) closer to the truth than the filtered states; same parameters."""
+    r = ekf.fit(flight, known=MD, config=EKFConfig(smoother=False)).with_truth(flight.meta.true_params)
+    err_f = state_mae(r, flight.S)[0]
+    err_s = state_mae(result, flight.S)[0]
+    assert err_s < 0.8 * err_f, (err_s, err_f)
+    for p in UNKNOWN:
+        assert r.params[p].value == pytest.approx(result.params[p].value, rel=1e-12)
+    assert not r.diagnostics["smoothed"]
 
 
 def test_nis_consistent_when_correctly_specified(result):
-    """Correct model, R and Q: mean NIS within the 99 % chi-square region of 6 channels."""
+    """Correct model and R: mean NIS within its region, every channel's NIS and lag-1 autocorrelation too."""
     d = result.diagnostics
     lo, hi = d["nis_bounds"]
     assert d["nis_consistent"] and lo <= d["nis_mean"] <= hi
     assert 5.6 < d["nis_mean"] < 6.4
+    ist = d["innovation_stats"]
+    assert all(abs(v - 1) < 0.15 for v in ist["nis"].values()), ist["nis"]
+    assert all(abs(v) < ist["lag1_tolerance"] for v in ist["lag1"].values()) and d["whiteness_ok"]
 
 
-def test_nis_flags_wrong_noise(flight):
-    """R too small by 3x in sigma: the NIS test fails and the verdict says so (the check can fail)."""
-    cfg = EKFConfig(meas_noise={"x": 0.05 / 3, "y": 0.05 / 3, "z": 0.05 / 3})
-    r = ekf.fit(flight, config=cfg)
+def test_nis_region_narrows_with_record_length():
+    """The acceptance region is the chi-square region of m K degrees of freedom widened by nis_tol: its width
+    falls as 1/sqrt(K) towards 2 nis_tol m; mean NIS 3.8 for m = 4 passes at K = 1500 (it did not before)."""
+    widths = []
+    for K in (100, 1000, 10000):
+        _, (lo, hi), _ = ekf._nis_test(np.full(K, 4.0), 4, 0.01, 0.1)
+        widths.append(hi - lo)
+    assert widths[0] > widths[1] > widths[2] > 0.8
+    assert (widths[0] - 0.8) / (widths[2] - 0.8) == pytest.approx(10.0, rel=0.05)
+    assert ekf._nis_test(np.full(1500, 3.8), 4, 0.01, 0.1)[2]
+    assert not ekf._nis_test(np.full(1500, 3.8), 4, 0.01, 0.0)[2]
+
+
+def test_wrong_noise_is_flagged(flight):
+    """R too small by 3x in sigma: with a fixed Q the NIS test fails; with the adapted Q (which can absorb it) the
+    position innovations are coloured or their NIS is off - either way not_converged, with the reason."""
+    mn = {"x": 0.05 / 3, "y": 0.05 / 3, "z": 0.05 / 3}
+    r = ekf.fit(flight, known=MD, config=EKFConfig(meas_noise=mn, process_noise="fixed"))
     assert not r.diagnostics["nis_consistent"] and r.diagnostics["nis_mean"] > r.diagnostics["nis_bounds"][1]
     assert r.status == "not_converged" and "NIS" in r.message
-
-
-def test_numpy_equals_numba(flight):
-    """The compiled loop and the pure-numpy fallback give the same filter to 1e-9."""
-    if not ekf.HAVE_NUMBA:
-        pytest.skip("numba not installed: only the numpy backend exists")
-    pb = ekf.build_problem(flight)
-    a = ekf.run_filter(pb, "numba")
-    b = ekf.run_filter(pb, "numpy")
-    np.testing.assert_allclose(a.X, b.X, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(a.Plast, b.Plast, rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(a.NIS, b.NIS, rtol=0, atol=1e-9)
-
-
-def test_numpy_equals_filterpy(flight):
-    """filterpy's ExtendedKalmanFilter on the same transition and Jacobian: same estimates to 1e-9."""
-    pytest.importorskip("filterpy.kalman")
-    pb = ekf.build_problem(flight.slice(0.0, 3.0))
-    ours = ekf.run_filter(pb, "numpy")
-    X, P, _ = ekf.run_filterpy_reference(pb)
-    np.testing.assert_allclose(ours.X, X, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(ours.Plast, P, rtol=1e-8, atol=1e-14)
-
-
-def test_smoother(flight, result):
-    """RTS smoother: smoothed states closer to the truth than filtered ones; parameters the final filtered."""
-    r = ekf.fit(flight, config=EKFConfig(smoother=True))
-    S = flight.S
-    err_f = np.abs(result.states[["x", "y", "z"]].to_numpy() - S[:, :3]).mean()
-    err_s = np.abs(r.states[["x", "y", "z"]].to_numpy() - S[:, :3]).mean()
-    assert err_s < 0.8 * err_f, (err_s, err_f)
-    for p in UNKNOWN:
-        assert r.params[p].value == pytest.approx(result.params[p].value, rel=1e-12)
-    assert r.diagnostics["smoothed"]
+    r2 = ekf.fit(flight, known=MD, config=EKFConfig(meas_noise=mn))
+    assert r2.status == "not_converged", r2.message
+    assert "not white" in r2.message or "NIS" in r2.message or "normalised innovation" in r2.message
 
 
 def test_no_anchors_gives_groups_only(flight):
-    """known={}: the five groups are estimated (within 4 sigma); physical parameters are None.
+    """known None or {}: the five groups are estimated (within 4 sigma); physical parameters are None; the message
+    says how to give anchors.
 
     Jz_over_Jx enters only through the bilinear gyroscopic terms (w_i w_j), where the first-order EKF has a
-    known bias from the rate uncertainty (E[w_i w_j] != w_i w_j): on this aggressive test flight up to ~0.5 %
-    with 0.01 rad angle noise (it vanishes with 0.002 rad), a few reported sigma. The test allows 4 sigma + 0.6 %.
+    known bias from the rate uncertainty (E[w_i w_j] != w_i w_j): on this aggressive flight measured by angles
+    only, up to ~0.5 % (a few reported sigma). The test allows 4 sigma + 0.6 %.
     """
-    r = ekf.fit(flight, known={})
-    assert r.diagnostics["estimated"] == list(GROUP_NAMES)
-    for p in ("m", "d", "Jx", "Jy", "Jz", "b", "k"):
-        assert r.params[p].value is None and r.params[p].status == "unidentifiable"
-    for g in GROUP_NAMES:
-        e = r.groups[g]
-        slack = 0.006 * e.truth if g == "Jz_over_Jx" else 0.0
-        assert e.value is not None and abs(e.value - e.truth) < 4 * e.std + slack, (g, e.value, e.truth, e.std)
-    assert r.status == "converged", r.message
+    for kn in (None, {}):
+        r = ekf.fit(flight, known=kn).with_truth(flight.meta.true_params)
+        assert r.diagnostics["estimated"] == list(GROUP_NAMES)
+        assert "--known m=..,d=.." in r.message
+        for p in ("m", "d", "Jx", "Jy", "Jz", "b", "k"):
+            assert r.params[p].value is None and r.params[p].status == "unidentifiable"
+        for g in GROUP_NAMES:
+            e = r.groups[g]
+            slack = 0.006 * e.truth if g == "Jz_over_Jx" else 0.0
+            assert e.value is not None and abs(e.value - e.truth) < 4 * e.std + slack, (g, e.value, e.truth, e.std)
+        assert r.status == "converged", r.message
+        if kn is None:
+            break
 
 
-def test_known_from_meta_and_extra_anchor(flight):
-    """meta.known_params are used when `known` is None; an extra anchor (Jz) shrinks the estimated set."""
+def test_anchors_only_from_known(flight, result):
+    """meta.known_params and meta.true_params are never anchors: a flight carrying them is fitted like one that
+    does not (groups), and the message says known_params were not used; an extra anchor given as known (Jz)
+    shrinks the estimated set. Scrambled truth: identical estimates, sigma, status and states."""
     f2 = flight.with_meta(known_params={"m": 0.65, "d": 0.165, "Jz": 0.045})
-    r = ekf.fit(f2)
+    r = ekf.fit(f2, config=EKFConfig(process_noise="fixed"))
+    assert r.diagnostics["estimated"] == list(GROUP_NAMES) and "not used as anchors" in r.message
+    r = ekf.fit(flight, known={**MD, "Jz": 0.045}).with_truth(flight.meta.true_params)
     assert r.diagnostics["estimated"] == ["Jx", "Jy", "b", "k"]
-    assert "meta.known_params" in r.message
     for p in ("Jx", "Jy", "b", "k"):
         e = r.params[p]
         assert abs(e.value - e.truth) < 4 * e.std
+    r3 = ekf.fit(flight.with_meta(true_params=OTHER), known=MD)
+    assert r3.status == result.status and r3.message == result.message
+    for p in UNKNOWN:
+        assert (r3.params[p].value, r3.params[p].std) == (result.params[p].value, result.params[p].std)
+    pd.testing.assert_frame_equal(r3.states, result.states)
 
 
 def test_gyro_channels_used_when_measured():
     f = make_flight(seed=2, duration=4.0, gyro_sigma=0.02)
-    r = ekf.fit(f)
+    r = ekf.fit(f, known=MD)
     assert r.diagnostics["channels"][-3:] == ["w1", "w2", "w3"]
     assert r.diagnostics["innovations"].shape[1] == 1 + 9
     assert r.status == "converged", r.message
@@ -294,7 +440,7 @@ def test_yaw_wrap():
     f = make_flight(seed=3, duration=4.0, psi0=math.pi - 0.05, yaw_amp=0.8)
     psi = f.S[:, 8]
     assert psi.max() > math.pi and psi.min() < math.pi  # the truth crosses pi
-    r = ekf.fit(f)
+    r = ekf.fit(f, known=MD)
     nu = r.diagnostics["innovations"]["psi"].to_numpy()
     assert np.abs(nu).max() < 0.1
     assert np.abs(r.states["psi"].to_numpy() - psi).mean() < 0.005
@@ -307,14 +453,14 @@ def test_bad_initial_guess_is_flagged_or_recovered(flight):
     truth = flight.meta.true_params
     cases = [
         ({"Jx": 3 * truth.Jx, "Jy": 0.3 * truth.Jy, "Jz": 2 * truth.Jz, "b": 1.5 * truth.b, "k": 0.4 * truth.k},
-         EKFConfig()),
+         EKFConfig(process_noise="fixed")),
         # far off and over-confident (5 % prior std): the filter cannot move far enough
         ({"Jx": 2 * truth.Jx, "Jy": 2 * truth.Jy, "Jz": 2 * truth.Jz, "b": 0.8 * truth.b, "k": 2 * truth.k},
          EKFConfig(initial_rel_std=0.05)),
     ]
     flagged = 0
     for init, cfg in cases:
-        r = ekf.fit(flight, initial=init, config=cfg)
+        r = ekf.fit(flight, known=MD, initial=init, config=cfg).with_truth(truth)
         assert r.diagnostics["initial_source"] == "initial"
         if r.status == "converged":
             for p in UNKNOWN:
@@ -328,8 +474,8 @@ def test_bad_initial_guess_is_flagged_or_recovered(flight):
 
 def test_divergence_is_failed_without_numbers(flight):
     """Positions only, far-off guess: if the filter diverges the result is 'failed' and reports no estimate."""
-    r = ekf.fit(flight, initial={p: 4 * getattr(TABLE1, p) for p in UNKNOWN},
-                config=EKFConfig(channels=("x", "y", "z")))
+    r = ekf.fit(flight, known=MD, initial={p: 4 * getattr(TABLE1, p) for p in UNKNOWN},
+                config=EKFConfig(channels=("x", "y", "z"), process_noise="fixed"))
     assert r.status != "converged"
     if r.status == "failed":
         assert r.message.startswith("EKF diverged")
@@ -338,16 +484,81 @@ def test_divergence_is_failed_without_numbers(flight):
 
 
 def test_nominal_fallback_without_lsq(flight):
-    r = ekf.fit(flight, config=EKFConfig(use_lsq=False))
+    r = ekf.fit(flight, known=MD, config=EKFConfig(use_lsq=False))
     assert r.diagnostics["initial_source"] == "nominal"
     assert r.status == "converged", r.message
 
 
 def test_bounds(flight):
     """An estimate outside its bounds is not_converged; a bad initial guess is clipped into them."""
-    r = ekf.fit(flight, bounds={"Jx": (0.01, 0.02)})
+    r = ekf.fit(flight, known=MD, bounds={"Jx": (0.01, 0.02)}, config=EKFConfig(process_noise="fixed"))
     assert r.status == "not_converged" and "outside its bounds" in r.message
     assert any("clipped" in w for w in r.warnings)
+
+
+# ------------------------------------------------------------------------------------------------ the user's path
+def test_log_path_accuracy_and_calibration(log_cases, log_results):
+    """tlog written from the simulation, read back, noise from the reader, m and d given: converged; errors within
+    0.6 % (Jx, Jy), 1.5 % (Jz, k), 0.02 % (b) on 8 s flights (the benchmark's 15 s RMS: 0.08-0.26 %, b 0.003 %);
+    |error| / sigma <= 3.5 for every parameter; smoothed states within 5 mm / 1 mrad MAE of the truth."""
+    tol = {"Jx": 0.006, "Jy": 0.006, "Jz": 0.015, "b": 0.0002, "k": 0.015}
+    for seed, r in log_results.items():
+        sim, read = log_cases[seed]
+        assert read.meta.noise_estimated and read.meta.true_params is None
+        assert r.status == "converged", (seed, r.message)
+        assert r.diagnostics["channels"] == list(STATE_NAMES)
+        for p in UNKNOWN:
+            e = r.params[p]
+            assert abs(e.rel_error) < tol[p], (seed, p, e.rel_error)
+            assert abs(e.value - e.truth) / e.std < 3.5, (seed, p, e.rel_error, e.std / e.value)
+        pos, ang = state_mae(r, true_states_at(sim, read))
+        assert pos < 0.005 and ang < 0.001, (seed, pos, ang)
+        pn = r.diagnostics["process_noise"]
+        assert pn["command_sigma_scale"] >= 1.0  # PWM in whole microseconds: the resolution term is on
+        assert pn["command_step"]["u1"] == pytest.approx(1 / 800, rel=0.02)
+
+
+def test_log_path_scrambled_truth_identical(log_cases, log_results):
+    """The same log-read flight with other true parameters attached: identical estimates, sigma and status."""
+    sim, read = log_cases[0]
+    r = ekf.fit(read.with_meta(true_params=OTHER), known=MD)
+    ref = log_results[0]
+    assert r.status == ref.status
+    for p in UNKNOWN:
+        assert (r.params[p].value, r.params[p].std) == (ref.params[p].value, ref.params[p].std)
+
+
+def test_log_without_velocities(log_cases):
+    """The log's velocities removed (a log with attitude, rates and positions only): the filter uses the other
+    channels, initialises the velocities from the positions, and still identifies (errors within 1 % / 2 %)."""
+    sim, read = log_cases[1]
+    states = read.states.copy()
+    states[["vx", "vy", "vz"]] = np.nan
+    meta = replace(read.meta, noise={k: v for k, v in read.meta.noise.items() if k not in ("vx", "vy", "vz")})
+    f = Flight(read.t, read.inputs, states, read.measurements, meta)
+    r = ekf.fit(f, known=MD).with_truth(sim.meta.true_params)
+    assert "vx" not in r.diagnostics["channels"] and len(r.diagnostics["channels"]) == 9
+    assert r.status in ("converged", "not_converged") and r.message
+    tol = {"Jx": 0.01, "Jy": 0.01, "Jz": 0.02, "b": 0.002, "k": 0.02}
+    for p in UNKNOWN:
+        e = r.params[p]
+        assert abs(e.rel_error) < tol[p] and abs(e.value - e.truth) < 4 * e.std, (p, e.rel_error, e.std)
+
+
+def test_log_with_smooth_velocities(tmp_path):
+    """Velocities written noise-free (an autopilot's smooth estimate): the reader's noise estimate for them is a
+    resolution floor; R starts at the floor (2 cm/s) and covariance matching lowers it to what the innovations
+    show; the errors are within the targets or sigma is not smaller than a third of the error."""
+    sim, read = log_path_case(tmp_path, 2, velocities="smooth")
+    r = ekf.fit(read, known=MD).with_truth(sim.meta.true_params)
+    assert r.status in ("converged", "not_converged") and r.message
+    ms = r.diagnostics["meas_sigma"]
+    vch = [c for c in ("vx", "vy", "vz") if c in ms]
+    assert vch and all(ms[c] < 0.002 for c in vch), ms
+    target = {"Jx": 0.005, "Jy": 0.005, "Jz": 0.01, "b": 0.0005, "k": 0.015}
+    for p in UNKNOWN:
+        e = r.params[p]
+        assert abs(e.rel_error) <= target[p] or e.std >= abs(e.value - e.truth) / 3, (p, e.rel_error, e.std)
 
 
 # ------------------------------------------------------------------------------------------------ bad input
@@ -380,11 +591,37 @@ def test_bad_inputs(flight):
         ekf.fit(flight, config={"q_vel": 1.0})  # not an EKFConfig
 
 
-def test_config_is_frozen():
+def test_config_is_frozen_and_validated():
     cfg = EKFConfig()
     with pytest.raises(Exception):
         cfg.q_vel = 1.0  # type: ignore[misc]
     assert replace(cfg, q_vel=0.1).q_vel == 0.1
+    with pytest.raises(ConfigError, match="process_noise"):
+        EKFConfig(process_noise="data")
+    with pytest.raises(ConfigError, match="q_bounds"):
+        EKFConfig(q_bounds=(1.0, -1.0))
+    with pytest.raises(ConfigError, match="adapt_max_steps"):
+        EKFConfig(adapt_max_steps=5)
+    with pytest.raises(ConfigError, match="r_floor_pos"):
+        EKFConfig(r_floor_pos=-0.1)
+    with pytest.raises(ConfigError, match="input_noise"):
+        EKFConfig(input_noise="pwm")
+
+
+def test_defaults_by_flight_kind(flight):
+    """Simulation: 6 channels, R = meta.noise as given (known), not adapted. The same flight declared a log
+    (noise_estimated): every observed state (here the measured ones); R floored, adaptable."""
+    pb = ekf.build_problem(flight, known=MD)
+    assert pb.kind == "simulation" and pb.channels == ("x", "y", "z", "phi", "theta", "psi")
+    np.testing.assert_array_equal(pb.sigma, [0.05] * 3 + [0.01] * 3)
+    assert not np.any(pb.r_adapt)
+    q = np.array([1e-4] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-3] * 3 + [0.0] * 5)
+    np.testing.assert_allclose(pb.Qd, q**2 * flight.dt)
+    lg = flight.with_meta(noise_estimated=True, noise={"x": 1e-4, "y": 1e-4, "z": 1e-4, "phi": 0.01,
+                                                       "theta": 0.01, "psi": 0.01})
+    pl = ekf.build_problem(lg, known={})
+    assert pl.kind == "log" and set(pl.floored) == {"x", "y", "z"} and np.all(pl.r_adapt)
+    assert pl.sigma[0] == EKFConfig().r_floor_pos and pl.sigma[3] == 0.01  # the floor only raises
 
 
 # ------------------------------------------------------------------------------------------------ real logs
@@ -422,10 +659,7 @@ def test_real_log_honest_result(log16, log16_result):
         assert r.message.startswith("EKF did not converge: ") and len(r.message) > 40
     d = r.diagnostics
     assert d["estimated"] == list(GROUP_NAMES) and d["flight_kind"] == "log"
-    assert d["channels"] == list(STATE_NAMES)  # every state the log provides
-    assert d["process_noise"]["source"] == "data"
-    assert all(s >= f for s, f in zip(d["meas_sigma"].values(), (0.01,) * 3 + (0.02,) * 3 + (0.002,) * 3
-                                      + (0.01,) * 3))
+    assert d["process_noise"]["mode"] == "adaptive"
     for g in GROUP_NAMES:
         e = r.groups[g]
         if e.value is None:
@@ -447,7 +681,8 @@ def test_real_log_honest_result(log16, log16_result):
 
 
 def test_real_log_cross_check_enlarges_uncertainty(log16, log16_result):
-    """Where EKF and least squares disagree beyond cross_check_sigma, the reported std covers the difference."""
+    """Where EKF and least squares disagree beyond cross_check_sigma on a log with coloured innovations, the
+    reported std covers the difference."""
     cc = log16_result.diagnostics["lsq_cross_check"]
     assert set(cc) == set(GROUP_NAMES)
     for g, c in cc.items():
@@ -460,30 +695,11 @@ def test_real_log_old_settings_diverge_with_time(log16):
     """The simulation's settings on a log (reader's noise as R, tiny fixed Q, 6 channels) diverge: the result
     is 'failed', says when, and prints no number."""
     cfg = EKFConfig(channels=("x", "y", "z", "phi", "theta", "psi"), process_noise="fixed", r_floor_pos=0.0,
-                    r_floor_vel=0.0, r_floor_att=0.0, r_floor_rate=0.0)
+                    r_floor_vel=0.0, r_floor_att=0.0, r_floor_rate=0.0, input_noise="off")
     r = ekf.fit(log16.slice(0.0, 10.0), known={}, config=cfg)
     assert r.status == "failed"
     assert r.message.startswith("EKF diverged at step") and "t=" in r.message and "r_floor" in r.message
     assert all(e.value is None for e in r.groups.values())
-
-
-def test_defaults_by_flight_kind(flight):
-    """Simulation: 6 channels, fixed Q, meta.noise as R (unchanged). The same flight declared a log
-    (noise_estimated): all available states, data-derived Q, floored R."""
-    pb = ekf.build_problem(flight)
-    cfg = pb.config
-    assert pb.kind == "simulation" and pb.channels == ("x", "y", "z", "phi", "theta", "psi")
-    q = np.array([cfg.q_pos] * 3 + [cfg.q_vel] * 3 + [cfg.q_att] * 3 + [cfg.q_rate] * 3 + [cfg.q_param] * 5)
-    np.testing.assert_array_equal(pb.Qd, q**2 * flight.dt)
-    np.testing.assert_array_equal(pb.sigma, [0.05] * 3 + [0.01] * 3)
-    lg = flight.with_meta(noise_estimated=True, noise={"x": 1e-4, "y": 1e-4, "z": 1e-4, "phi": 0.01,
-                                                       "theta": 0.01, "psi": 0.01})
-    pl = ekf.build_problem(lg, known={})
-    assert pl.kind == "log" and pl.channels == STATE_NAMES
-    assert pl.q_info["source"] == "data" and set(pl.floored) >= {"x", "y", "z", "vx"}
-    assert pl.sigma[0] == cfg.r_floor_pos and pl.sigma[6] == 0.01  # floor only raises
-    # the truth states of a model-exact flight: one-step error ~ RK4 round-off, far below the fixed Q
-    assert np.all(pl.Qd[:12] < q[:12] ** 2 * flight.dt)
 
 
 def test_cross_check_unit():
@@ -500,12 +716,3 @@ def test_cross_check_unit():
     assert Cz2[2, 2] == pytest.approx(Cz[2, 2] + math.log(1.01) ** 2)
     np.testing.assert_array_equal(np.diag(Cz2)[[1, 3, 4]], np.diag(Cz)[[1, 3, 4]])
     assert out["b_over_m"]["rel_diff"] == pytest.approx(0.5)
-
-
-def test_log_config_validation():
-    with pytest.raises(ConfigError, match="process_noise"):
-        EKFConfig(process_noise="lsq")
-    with pytest.raises(ConfigError, match="nis_band"):
-        EKFConfig(nis_band=1.0)
-    with pytest.raises(ConfigError, match="r_floor_pos"):
-        EKFConfig(r_floor_pos=-0.1)

@@ -35,7 +35,8 @@ def _ar1(rng: np.random.Generator, n: int, rho: float) -> np.ndarray:
 def test_white_noise_recovered_within_5_percent():
     """Manoeuvring signals plus white noise: sigma within 5 % (3000 samples: the MAD's spread is ~2 %)."""
     rng = np.random.default_rng(7)
-    motion = np.column_stack([3.0 * np.sin(0.7 * T), 0.4 * np.sin(2.1 * T) + 0.1 * T, np.cumsum(rng.normal(size=T.size)) * 1e-4])
+    walk = np.cumsum(rng.normal(size=T.size)) * 1e-4
+    motion = np.column_stack([3.0 * np.sin(0.7 * T), 0.4 * np.sin(2.1 * T) + 0.1 * T, walk])
     sig = np.array([0.05, 0.01, 0.002])
     y = motion + rng.normal(size=motion.shape) * sig
     est = noise_estimates(y)

@@ -1,15 +1,20 @@
-"""PINN identifier: simulate-then-identify, identifiability rules, gamma, determinism, bad input.
+"""PINN identifier: simulate-then-identify, the log path, identifiability rules, gamma, determinism, bad input.
 
-Budgets are small (3 s flights, twelve 0.25 s windows, a few hundred iterations: a few seconds per fit on 2 loaded
-cores). The flight is the paper mission's 6-9 s segment (co-simulation, Table-1 truth, noise 0.05 m / 0.01 rad):
-the first seconds of that mission hover and do not excite the torque groups.
+Budgets are small (3-3.5 s flights, twelve to fourteen 0.25 s windows, ``PINNConfig.fast()``: a few seconds of CPU
+per fit). The in-process flight is the paper mission's 6-9 s segment (co-simulation, Table-1 truth, x y z phi theta
+psi measured with 0.05 m / 0.01 rad); the log-path flights are the 6-9.5 s segment of the same mission flown on an
+ArduPilot quad X with all 12 states noisy (or the velocities noise-free), written as a tlog by quadflow's writer
+and read back with ``load_source`` exactly as a user's log. The first seconds of the mission hover and do not
+excite the torque groups.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -17,12 +22,14 @@ from quadflow.errors import ConfigError, FlightError, IdentificationError
 from quadflow.flight import Flight
 from quadflow.identify import pinn
 from quadflow.identify.pinn import PINNConfig
-from quadflow.model import QuadModel
-from quadflow.params import GROUP_NAMES, PARAM_NAMES, TABLE1
+from quadflow.model import STATE_NAMES, QuadModel
+from quadflow.params import ARDUPILOT_QUAD_X, GROUP_NAMES, PARAM_NAMES, TABLE1, QuadParams
 
 cosim = pytest.importorskip("quadflow.sources.cosim")
 
 FAST = PINNConfig.fast()
+TINY = FAST.with_(pretrain_iters=40, ramp_levels=1, ramp_iters=20, lbfgs_iters=40, refit_iters=0, covariance=False,
+                  polish_iters=0)  # for tests of plumbing only
 TRUE = TABLE1.groups()
 # Stated tolerances for the short test flight (3 s): relative error of each group. The output-error Cramer-Rao
 # bound of this segment is 0.09 % (b/m), 0.6 %, 0.6 %, 0.3 %, 0.9 % (1 sigma); the small test budget adds
@@ -77,6 +84,11 @@ def test_diagnostics_and_status(result):
     assert {"data", "physics", "continuity", "total"} <= set(d["final_losses"])
     assert result.status in ("converged", "not_converged")
     assert result.message
+    # the output-error refinement ran and converged; the networks' own estimate is kept
+    oe = d["output_error"]
+    assert oe["applied"] and oe["converged"] and oe["step_over_std"] < 0.01
+    np.testing.assert_array_equal(result.theta, oe["theta"])
+    assert len(d["theta_pinn"]) == 5 and "output_error" in d["timing_s"]
 
 
 def test_told_nothing_reports_groups_only(result):
@@ -121,7 +133,8 @@ def test_gamma_zero_leaves_groups_at_initial_guess_and_physics_unenforced(flight
 def test_seeded_determinism(flight, result):
     again = pinn.fit(flight, config=FAST)
     np.testing.assert_array_equal(again.theta, result.theta)
-    other = pinn.fit(flight, config=FAST.with_(seed=7, lbfgs_iters=50, covariance=False))
+    # another network seed gives other networks (the refinement off: it would converge to the same optimum)
+    other = pinn.fit(flight, config=FAST.with_(seed=7, lbfgs_iters=50, covariance=False, polish_iters=0))
     assert not np.array_equal(other.theta, result.theta)
 
 
@@ -150,7 +163,8 @@ def test_pointwise_residual_option_runs(flight):
 
 
 def test_random_search_is_seeded_and_ranks_by_holdout(flight):
-    base = FAST.with_(pretrain_iters=30, ramp_levels=1, ramp_iters=10, lbfgs_iters=20, covariance=False)
+    base = FAST.with_(pretrain_iters=30, ramp_levels=1, ramp_iters=10, lbfgs_iters=20, covariance=False,
+                      polish_iters=0)
     space = {"hidden": [8, 16], "lr": ("log", 1e-3, 1e-2)}
     a = pinn.random_search(flight, 2, space, seed=5, base=base, refit=False)
     b = pinn.random_search(flight, 2, space, seed=5, base=base, refit=False)
@@ -200,12 +214,19 @@ def test_bad_config_values(field, value):
         PINNConfig(**{field: value})
 
 
-def test_nan_observations(flight):
+def test_missing_samples_are_left_out(flight):
+    """A NaN sample is a missing measurement: left out of the data term (formerly an error), with a warning; a
+    channel with almost no data is dropped."""
     meas = flight.measurements
-    meas.loc[10, "phi"] = np.nan
-    bad = Flight(flight.t, flight.inputs, flight.states, meas, flight.meta)
-    with pytest.raises(IdentificationError, match="phi"):
-        pinn.fit(bad, config=FAST)
+    meas.loc[10:40, "phi"] = np.nan
+    meas.loc[:, "psi"] = np.nan
+    meas.loc[5, "psi"] = 0.0
+    gappy = Flight(flight.t, flight.inputs, flight.states, meas, flight.meta)
+    r = pinn.fit(gappy, config=TINY)
+    assert r.diagnostics["channels"] == ["x", "y", "z", "phi", "theta"]
+    assert any("missing" in w and "phi" in w for w in r.warnings)
+    assert any("psi" in w and "not fitted" in w for w in r.warnings)
+    assert np.all(np.isfinite(r.theta))
 
 
 def test_too_short(flight):
@@ -236,8 +257,9 @@ def test_refit_stage_stiffens_physics_and_holds_groups_when_asked(flight, result
     with refit_theta=False it must not move the groups at all (only the networks are trained)."""
     assert "refit" in result.diagnostics["timing_s"]
     assert "L-BFGS (refit)" in result.diagnostics["lbfgs"]
-    base = pinn.fit(flight, config=FAST.with_(refit_iters=0, covariance=False))
-    held = pinn.fit(flight, config=FAST.with_(refit_theta=False, covariance=False))
+    # the networks' stages alone (polish_iters=0): the output-error refinement would move both estimates
+    base = pinn.fit(flight, config=FAST.with_(refit_iters=0, covariance=False, polish_iters=0))
+    held = pinn.fit(flight, config=FAST.with_(refit_theta=False, covariance=False, polish_iters=0))
     assert "refit" not in base.diagnostics["timing_s"]
     np.testing.assert_array_equal(held.theta, base.theta)
     # implied drift over a window of the one-step equation error: the refit (10x, 100x physics) must lower it
@@ -256,3 +278,172 @@ def test_refit_stage_stiffens_physics_and_holds_groups_when_asked(flight, result
 def test_bad_refit_values(field, value):
     with pytest.raises(ConfigError, match=field):
         PINNConfig(**{field: value})
+
+
+# ------------------------------------------------------------------------------------------------ the log path
+NOISY = {"x": 0.05, "y": 0.05, "z": 0.05, "vx": 0.05, "vy": 0.05, "vz": 0.05,
+         "phi": 0.01, "theta": 0.01, "psi": 0.01, "w1": 0.01, "w2": 0.01, "w3": 0.01}
+SMOOTH_VEL = {k: v for k, v in NOISY.items() if k not in ("vx", "vy", "vz")}
+# Stated tolerances on the 3.5 s log flight (relative error per group; its 1-sigma output-error bound with all 12
+# channels is about 0.03 %, 0.25 %, 0.35 %, 0.15 %, 0.6 %) and the bound on |error| / reported sigma.
+LOG_TOL = np.array([0.003, 0.015, 0.02, 0.01, 0.04])
+Z_MAX = 4.0
+
+
+def _log_flight(folder: Path, noise: dict[str, float], name: str) -> Flight:
+    """The 6-9.5 s segment of the paper mission on an ArduPilot quad X, written as a tlog with the measured values
+    (quadflow's writer) and read back as a user's log."""
+    from quadflow.pipeline import load_source
+    from quadflow.sources import writers
+
+    fl = cosim.fly("paper", seed=3, duration=9.5, noise=noise, layout=ARDUPILOT_QUAD_X).slice(6.0, 9.5)
+    path = writers.write_tlog(fl, folder / f"{name}.tlog", values="measured")
+    read = load_source(path, min_segment=2.0)
+    assert len(read) == 1
+    return read[0]
+
+
+@pytest.fixture(scope="module")
+def log_noisy(tmp_path_factory) -> Flight:
+    return _log_flight(tmp_path_factory.mktemp("logs"), NOISY, "noisy")
+
+
+@pytest.fixture(scope="module")
+def log_result(log_noisy):
+    return pinn.fit(log_noisy, config=FAST)
+
+
+def _check_log_fit(r, tol: np.ndarray = LOG_TOL) -> np.ndarray:
+    rel = _rel(r.theta)
+    std = np.sqrt(np.diag(r.theta_cov))
+    z = np.abs(r.theta - TRUE) / std
+    assert np.all(np.abs(rel) < tol), f"errors {rel} tolerances {tol}"
+    assert np.all(z <= Z_MAX), f"|error| / sigma {z}"
+    assert np.all(std / TRUE > 1e-5), std / TRUE
+    return z
+
+
+def test_log_path_all_channels_noise_from_the_data(log_noisy, log_result):
+    """A tlog gives all 12 states (the autopilot's estimate) with noise estimated from the data; the fit uses them
+    all, recovers the groups within the stated tolerances and reports sigma consistent with its errors."""
+    assert log_noisy.meta.state_source == "autopilot_estimate"
+    r = log_result
+    assert r.diagnostics["channels"] == list(STATE_NAMES)
+    sig = np.array(r.diagnostics["sigma"])
+    np.testing.assert_allclose(sig, [NOISY[c] for c in STATE_NAMES], rtol=0.3)
+    _check_log_fit(r)
+    assert r.status == "converged", r.message
+    oe = r.diagnostics["output_error"]
+    assert oe["input_quantum"] == pytest.approx(1 / 800, rel=1e-3)  # PWM in whole microseconds
+
+
+def test_log_with_smooth_velocities_sigma_not_absurd(tmp_path_factory):
+    """Noise-free velocity channels (an autopilot's smooth estimate): their stated noise collapses, yet they do not
+    dominate (floored in training, re-estimated from the residuals) and sigma stays consistent with the error."""
+    fl = _log_flight(tmp_path_factory.mktemp("logs"), SMOOTH_VEL, "smooth")
+    assert max(fl.meta.noise[c] for c in ("vx", "vy", "vz")) < 1e-3
+    r = pinn.fit(fl, config=FAST)
+    _check_log_fit(r)
+    chans = r.diagnostics["channels"]
+    used = np.array(r.diagnostics["output_error"]["sigma"])
+    stated = np.array(r.diagnostics["sigma"])
+    vel = [c for c in ("vx", "vy", "vz") if c in chans]  # the reader may drop a velocity it finds invalid
+    assert vel
+    for c in vel:
+        i = chans.index(c)
+        assert used[i] > 10 * stated[i], (c, used[i], stated[i])
+    assert any("floored" in w for w in r.warnings)
+
+
+def test_log_without_velocities(log_noisy):
+    """A log without velocity channels: they are reconstructed from the dynamics, the groups still recovered."""
+    states = log_noisy.states.copy()
+    states[["vx", "vy", "vz"]] = np.nan
+    nov = Flight(log_noisy.t, log_noisy.inputs, states, log_noisy.measurements, log_noisy.meta)
+    r = pinn.fit(nov, config=FAST)
+    assert r.diagnostics["channels"] == [c for c in STATE_NAMES if c not in ("vx", "vy", "vz")]
+    assert any("not observed" in w for w in r.warnings)
+    _check_log_fit(r)
+
+
+def _scramble(f: Flight, rng: np.random.Generator) -> Flight:
+    states = f.states.copy()
+    states.loc[:, :] = rng.normal(size=states.shape)
+    meta = f.meta.__class__(**{**{k: getattr(f.meta, k) for k in f.meta.__dataclass_fields__},
+                               "true_params": QuadParams(m=1.7, d=0.31, Jx=0.2, Jy=0.11, Jz=0.09, b=9.0, k=0.3)})
+    return Flight(f.t, f.inputs, states, f.measurements, meta)
+
+
+def test_scrambled_truth_gives_identical_estimates(flight, result):
+    """The truth of a simulation (its parameters and its true states) is never read."""
+    r = pinn.fit(_scramble(flight, np.random.default_rng(0)), config=FAST)
+    assert r.status == result.status
+    np.testing.assert_array_equal(r.theta, result.theta)
+    np.testing.assert_array_equal(r.theta_cov, result.theta_cov)
+    assert {k: (e.value, e.std, str(e.status)) for k, e in r.estimates().items()} == \
+        {k: (e.value, e.std, str(e.status)) for k, e in result.estimates().items()}
+    pd.testing.assert_frame_equal(r.states, result.states)
+
+
+def test_step_jacobians_are_exact(flight):
+    model = QuadModel()
+    S, U = flight.S[:4], flight.U[:4]
+    A, G, B = pinn.step_jacobians(model, S, U, TRUE, flight.dt, 2, inputs=True)
+    Phi, Gam = pinn.one_step_jacobians(model, S, U, TRUE, flight.dt, substeps=2)
+    np.testing.assert_allclose(A, Phi, atol=1e-12)
+    np.testing.assert_allclose(G, Gam, atol=1e-12)
+    for k in range(2):
+        Ju = torch.autograd.functional.jacobian(
+            lambda u: model.rk4_step(torch.tensor(S[k]), u, torch.tensor(TRUE), flight.dt, 2), torch.tensor(U[k]))
+        np.testing.assert_allclose(B[k], Ju.numpy(), atol=1e-12)
+
+
+def test_input_quantum_detection():
+    rng = np.random.default_rng(1)
+    U = rng.uniform(0.3, 0.9, size=(600, 4))
+    assert pinn.input_quantum(U) == 0.0
+    assert pinn.input_quantum(np.round(U * 800) / 800) == pytest.approx(1 / 800, rel=1e-6)
+
+
+def _simulate(model: QuadModel, s0: np.ndarray, U: np.ndarray, dt: float, drag: float) -> np.ndarray:
+    """RK4 with held commands of the model plus a linear drag ``-drag * v`` (0: the model itself)."""
+    def f(s, u):
+        d = model.f(0.0, s, u, TRUE)
+        d[3:6] -= drag * s[3:6]
+        return d
+    S = np.empty((U.shape[0], 12))
+    S[0] = s = s0
+    for k in range(U.shape[0] - 1):
+        k1 = f(s, U[k])
+        k2 = f(s + 0.5 * dt * k1, U[k])
+        k3 = f(s + 0.5 * dt * k2, U[k])
+        k4 = f(s + dt * k3, U[k])
+        S[k + 1] = s = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return S
+
+
+def test_output_error_refine_recovers_groups_and_flags_an_unmodelled_force(flight):
+    """The refinement alone: from groups 5 % off it converges to the truth within its sigma on data of the model,
+    and on data with an unmodelled drag force the state jumps between its segments give the mismatch away."""
+    model = QuadModel()
+    rng = np.random.default_rng(2)
+    sig = np.array([NOISY[c] for c in STATE_NAMES])
+    ch = list(range(12))
+    for drag, expect_ok in ((0.0, True), (1.0, False)):
+        S = _simulate(model, flight.S[0], flight.U, flight.dt, drag)
+        Y = S + rng.normal(size=S.shape) * sig
+        oe = pinn.output_error_refine(model, Y, ch, flight.U, flight.dt, TRUE * 1.05, S, segment=1.0, sigma=sig,
+                                      sigma_min=sig)
+        assert oe.n_segments == 3 and oe.converged
+        if expect_ok:
+            z = np.abs(oe.theta - TRUE) / np.sqrt(np.diag(oe.cov))
+            assert np.all(z < Z_MAX), z
+            assert oe.gap_rms < pinn.GAP_TOL, oe.gap_rms
+        else:
+            assert oe.gap_rms > pinn.GAP_TOL, oe.gap_rms
+
+
+def test_not_converged_labels_nothing_identified(flight):
+    r = pinn.fit(flight, config=TINY.with_(gamma=0.0))
+    assert r.status == "not_converged"
+    assert all(str(e.status) != "identified" for e in r.groups.values())

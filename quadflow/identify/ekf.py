@@ -1010,13 +1010,15 @@ def _is_log(flight: Flight) -> bool:
 def _channels(flight: Flight, cfg: EKFConfig) -> tuple[str, ...]:
     if cfg.channels is not None:
         return cfg.channels
-    meas = set(flight.measurements.columns)
+    if hasattr(flight, "observed_channels"):  # what the flight holds as data (never a simulation's truth)
+        observed = set(flight.observed_channels())
+    else:  # pragma: no cover - older Flight
+        observed = set(flight.measurements.columns) | (set(flight.available_states()) if _is_log(flight) else set())
     if _is_log(flight):
-        avail = set(flight.available_states()) | meas
-        chans = tuple(c for c in STATE_NAMES if c in avail)
+        chans = tuple(c for c in STATE_NAMES if c in observed)
         if chans:
             return chans
-    return OUTPUT_NAMES + tuple(c for c in GYRO_CHANNELS if c in meas)
+    return tuple(c for c in OUTPUT_NAMES if c in observed) + tuple(c for c in GYRO_CHANNELS if c in observed)
 
 
 def _block_value(channel: str, values: tuple[float, float, float, float]) -> float:
@@ -1058,7 +1060,8 @@ def command_resolution(U: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
     neighbouring levels ``q`` (median of the gaps between the sorted distinct values around each value, so that a
     non-linear PWM-to-command map is followed) gives the rounding variance ``q^2 / 12``. A column with almost as
     many distinct values as samples is not quantised (variance 0); so are samples at 0 or 1 and at a lowest or
-    highest level held on more than 1 % of the samples (a saturated command is exact). Returns the variances and ``{column: median step}``.
+    highest level held on more than 1 % of the samples (a saturated command is exact). Returns the variances
+    and ``{column: median step}``.
     """
     N = U.shape[0]
     out = np.zeros_like(U, dtype=float)
@@ -1428,7 +1431,7 @@ def run_filter(pb: EKFProblem, backend: str | None = None, *, store: bool | None
                         Phis=Phis, fail_step=int(fk), fail_code=int(fc), filter_s=filter_s, backend=be, Sd=Sd)
 
 
-# ====================================================================================================== noise adaptation
+# ============================================================================================= noise adaptation
 def _with_noise(pb: EKFProblem, fq: np.ndarray, fu: float, Rd: np.ndarray, Su0: np.ndarray) -> EKFProblem:
     cfg = pb.config
     qs = np.concatenate([np.repeat(cfg.base_q * 10.0 ** fq, 3), np.full(pb.spec.n_par, cfg.q_param)])
@@ -1580,12 +1583,12 @@ def warm_up() -> None:
     spec = AugmentedSpec.build({"m": _T.m, "d": _T.d})
     x0 = np.concatenate([np.zeros(12), np.log([_T.Jx, _T.Jy, _T.Jz, _T.b, _T.k])])
     z = np.zeros
-    for st in (False, True):
-        _k_filter(z((N, m)), np.full((N, 4), 0.7), z((N, 4)), np.array([0, 1, 2, 6, 7, 8], dtype=np.int64),
-                  np.array([False] * 5 + [True]), np.full(m, 1e-4), x0, np.eye(n), np.full(n, 1e-8), spec.Lu,
-                  spec.c, np.ascontiguousarray(QuadModel().layout.mixer_matrix(), dtype=float), 0.01, 9.81, False,
-                  True, st, z((N, n)), z((N, n)), z((N, m)), z(N), np.ones((N, m)), z((1, n)), z((1, n, n)),
-                  z((1, n, n)), z((1, n, n)), z((n, n)))
+    # store=False: the arrays of the stored trajectory may then be (1, ...); a run with store=True needs (N, ...)
+    _k_filter(z((N, m)), np.full((N, 4), 0.7), z((N, 4)), np.array([0, 1, 2, 6, 7, 8], dtype=np.int64),
+              np.array([False] * 5 + [True]), np.full(m, 1e-4), x0, np.eye(n), np.full(n, 1e-8), spec.Lu,
+              spec.c, np.ascontiguousarray(QuadModel().layout.mixer_matrix(), dtype=float), 0.01, 9.81, False,
+              True, False, z((N, n)), z((N, n)), z((N, m)), z(N), np.ones((N, m)), z((1, n)), z((1, n, n)),
+              z((1, n, n)), z((1, n, n)), z((n, n)))
     eye = np.broadcast_to(np.eye(n), (N, n, n)).copy()
     _k_rts(z((N, n)), eye, z((N, n)), eye.copy(), eye.copy(), z((N, n)))
 

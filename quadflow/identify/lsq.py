@@ -218,7 +218,8 @@ class LSQConfig:
             raise ConfigError(f"LSQConfig.small_angle must be a bool, got {self.small_angle!r}")
         if not isinstance(self.drag, bool):
             raise ConfigError(f"LSQConfig.drag must be a bool, got {self.drag!r}")
-        if not (isinstance(self.hac_factor, int) and not isinstance(self.hac_factor, bool) and 1 <= self.hac_factor <= 8):
+        hf = self.hac_factor
+        if not (isinstance(hf, int) and not isinstance(hf, bool) and 1 <= hf <= 8):
             raise ConfigError(f"LSQConfig.hac_factor must be an integer in [1, 8], got {self.hac_factor!r}")
         for nm in ("drag_warn_per_s", "misfit_warn_ratio"):
             v = getattr(self, nm)
@@ -319,8 +320,10 @@ def _regressors(model: QuadModel, S: np.ndarray, U: np.ndarray) -> dict[str, np.
 
 def _eiv_thrust(model: QuadModel, S_mid: np.ndarray, U: np.ndarray, Xw: list[np.ndarray], w: np.ndarray,
                 bm: float, sig_ang: np.ndarray, sg_len: int, polyorder: int) -> float:
-    """Variance of the score ``sum_a Xw_a' dX_a * bm`` (``Xw_a = weight_a^2 X_a``) caused by white angle noise
-    ``sig_ang`` (3,) [rad] passed through the Savitzky-Golay smoothing, the midpoint average and the kernel into the thrust regressor.
+    """Variance of ``sum_a Xw_a' dX_a * bm`` caused by white angle noise ``sig_ang`` (3,) [rad] passed through the
+    Savitzky-Golay smoothing, the midpoint average and the kernel into the thrust regressor ``X_a``: with ``Xw_a``
+    the influence of axis a's equations on b/m (``weight_a`` times row 0 of ``A^-1 X'``, weighted rows), this is
+    the errors-in-variables variance of the b/m estimate (for the one-column design ``Xw_a = weight_a^2 X_a / A``).
 
     First-order propagation: ``dX_a = K_w (U d(R e3)_a/d alpha_j . S eps_j)``, so the score is linear in each
     ``eps_j`` with gradient ``S' M' q_j``, ``q_j = sum_a (K_w' Xw_a) * d thrust_a / d alpha_j``. The derivatives
@@ -376,32 +379,54 @@ def _residual_meats(Xs: list[np.ndarray], es: list[np.ndarray], sigs: list[float
     """Score covariances of one block from its residuals, and what the same estimator gives for white noise.
 
     Each item ``a`` of the lists is one independent set of equations in time order: regressors ``Xs[a]``
-    (rows, p), residuals ``es[a]`` (rows,), measurement-noise sigma ``sigs[a]`` of the raw channel (already
-    weighted). The residuals are taken as stationary with autocovariance ``gamma(l)`` (unbiased estimate from
-    the residuals, lags up to ``bandwidth``, tapered by Bartlett weights or flat); the score ``X'e`` then has
-    covariance ``M = sum_l w_l gamma(l) S_l`` with ``S_l = sum_k x_k x_{k+l}'`` (both signs of l). Returns
-    ``(A, M_res, M_null)``: ``A = X'X``, ``M_res`` from the residuals and ``M_null`` the same estimator's
-    expectation if the residuals were only the kernel-filtered white noise (``gamma_0(l) = sigma^2 (c2 * c2)(l)``).
-    The ratio of the two tells how much more the errors vary, at the time scales that matter, than the white
-    measurement noise alone explains (errors in the smoothed regressors, correlated noise, model error).
+    (rows, p), least-squares residuals ``es[a]`` (rows,) of the block's joint fit, measurement-noise sigma
+    ``sigs[a]`` of the raw channel (already weighted); ``c2`` the kernel from the raw channel to the equations.
+    The residuals are taken as stationary with autocovariance ``gamma(l)`` (unbiased estimate from the residuals,
+    lags up to ``bandwidth``, tapered by Bartlett weights or flat); the score ``X'e`` then has covariance
+    ``M = sum_l w_l gamma(l) S_l`` with ``S_l = sum_k x_k x_{k+l}'`` (both signs of l). Returns
+    ``(A, M_res, M_null)``: ``A = X'X``, ``M_res`` from the residuals and ``M_null`` the *expectation of the same
+    estimator* if the errors were only the kernel-filtered white noise, ``E = sigma^2 K K'``, including the
+    projection of the fit, ``E[e_hat e_hat'] = (I - H) E (I - H)``, ``H = X A^-1 X'`` (its lag sums by FFT, no
+    rows x rows matrix). The ratio of the two is how much more the errors vary, at the time scales that matter,
+    than the white measurement noise alone explains (errors in the smoothed regressors, correlated noise, model
+    error); it is ~1 for white noise.
     """
     p = Xs[0].shape[1]
-    A = np.zeros((p, p))
+    A = sum(X.T @ X for X in Xs)
+    Ainv = _inv_scaled(A)
+    Zs = [np.column_stack([_adjoint(X[:, j], c2) for j in range(p)]) for X in Xs]
+    Q = Ainv @ sum(sg * sg * (Z.T @ Z) for Z, sg in zip(Zs, sigs)) @ Ainv  # the white-noise covariance
     M_res = np.zeros((p, p))
     M_null = np.zeros((p, p))
     w = bartlett_weights(bandwidth) if taper == "bartlett" else np.ones(bandwidth + 1)
     rho_c = autocovariance(c2, bandwidth) * c2.size  # sum_j c_j c_{j+l}
-    for X, e, sg in zip(Xs, es, sigs):
+    for X, e, sg, Z in zip(Xs, es, sigs, Zs):
         rows = X.shape[0]
-        A += X.T @ X
         B = min(bandwidth, rows - 1)
+        lags = np.arange(B + 1)
         S = cross_products(X, B)
-        g = autocovariance(e, B) * rows / (rows - np.arange(B + 1))  # unbiased gamma(l)
+        g = autocovariance(e, B) * rows / (rows - lags)  # unbiased gamma(l)
+        # E[sum_k e_k e_{k+l}] under white noise, after the projection: sum over the l-th diagonal of
+        # E - H E - E H + H E H, with E X = sigma^2 K K' X and H E H = X Q X'
+        P = sg * sg * np.column_stack([np.correlate(Z[:, j], c2, mode="valid") for j in range(p)]) @ Ainv
+        D = sg * sg * (rows - lags) * rho_c[: B + 1]
+        for j in range(p):
+            D = D - _xcorr(P[:, j], X[:, j], B) - _xcorr(X[:, j], P[:, j], B)
+        D = D + np.einsum("ij,lij->l", Q, S)
+        g0 = D / (rows - lags)
         for lag in range(B + 1):
             Sl = S[lag] if lag == 0 else S[lag] + S[lag].T
             M_res += w[lag] * g[lag] * Sl
-            M_null += w[lag] * sg * sg * rho_c[lag] * Sl
+            M_null += w[lag] * g0[lag] * Sl
     return A, M_res, M_null
+
+
+def _xcorr(u: np.ndarray, v: np.ndarray, max_lag: int) -> np.ndarray:
+    """``sum_k u_k v_{k+l}`` for l = 0..max_lag (FFT)."""
+    n = u.size
+    nfft = 1 << int(math.ceil(math.log2(max(2 * n, 2))))
+    c = np.fft.irfft(np.conj(np.fft.rfft(u, nfft)) * np.fft.rfft(v, nfft), nfft)[: max_lag + 1]
+    return c
 
 
 def _ratio(Ainv: np.ndarray, M_res: np.ndarray, M_null: np.ndarray) -> np.ndarray:

@@ -23,17 +23,16 @@ Default configuration (:class:`PINNConfig`, what identifies the paper's mission;
   groups alone), then L-BFGS on everything at the final gamma, then a stiffening refit: L-BFGS on everything
   with the physics weight raised 10x and 100x (stage "refit").
 
-Defaults (windows of 0.25 s, 2 x 16 tanh per window, physics_weight 1e4, first-layer weights of scale 2,
-1500 final L-BFGS iterations) were chosen on the paper mission (benchmarks/bench_pinn.py and its ablations):
-windows of 1 s miss d*b/Jy by ~40 %, windows of 0.5 s by 2-16 % (the larger figure with Xavier-scaled first
-layers, whose features are nearly linear in tau); with 0.25 s windows the first-layer scale matters little.
-Without continuity terms the groups miss by up to 33 %, without scaling by ~100 %.
-The refit stage (``refit_iters=300``, ``refit_levels=2``, ``refit_factor=100``, ``refit_theta=True``) was chosen on
-validation seeds 50-54 (never the benchmark's 0-9): at the final gamma alone the reconstruction still follows part
-of the noise (state MAE mean z 3.1 mm, psi 0.99 mrad; worst 4.1 mm, 1.09 mrad: over the targets 4 mm / 1 mrad);
-the refit brings it to 2.3 mm / 0.57 mrad (worst 3.6 mm (y), 0.64 mrad) and k/Jz from 0.22 % to 0.05 % RMS, the
-other groups unchanged within their spread. A factor 10^4 stiffens the problem beyond what L-BFGS resolves in the
-budget (psi worse); holding the groups (``refit_theta=False``) gives psi 0.66 mrad and leaves k/Jz where it was.
+Architecture defaults (windows of 0.25 s, 2 x 16 tanh per window, physics_weight 1e4, first-layer weights of
+scale 2) were chosen on the paper mission (in-process flights, six outputs): windows of 1 s miss d*b/Jy by ~40 %,
+windows of 0.5 s by 2-16 % (the larger figure with Xavier-scaled first layers, whose features are nearly linear in
+tau); with 0.25 s windows the first-layer scale matters little. Without continuity terms the groups miss by up to
+33 %, without scaling by ~100 %. The refit stage (``refit_levels=2``, ``refit_factor=100``, ``refit_theta=True``)
+was chosen on validation seeds 50-54: at the final gamma alone the reconstruction still follows part of the noise
+(state MAE over the targets 4 mm / 1 mrad); the refit brings it to ~2.3 mm / 0.6 mrad. With the output-error
+refinement deciding the groups, the network budgets were cut (``lbfgs_iters`` 1500 -> 500, ``refit_iters`` 300 ->
+150: ~40 s -> ~30 s of CPU on the 15 s log flight): on the log path (seed 0, noisy and smooth velocities) the
+refined groups are unchanged to the digits printed and the reconstruction stays at 2.4-2.9 mm / 0.43-0.48 mrad.
 
 ``PINNConfig.paper()`` is the paper's own configuration, kept as a baseline: one 4 x 80 tanh network of time over
 the whole record, six outputs (x y z phi theta psi), second-order residuals (translational and rotational
@@ -186,8 +185,8 @@ class PINNConfig:
     theta_iters: int = 20
     ramp_start: float = 1.0e-4
     adam_iters: int = 0
-    lbfgs_iters: int = 1500
-    refit_iters: int = 300
+    lbfgs_iters: int = 500
+    refit_iters: int = 150
     refit_levels: int = 2
     refit_factor: float = 100.0
     refit_theta: bool = True
@@ -296,7 +295,7 @@ class PINNConfig:
     @classmethod
     def fast(cls, **changes: Any) -> PINNConfig:
         """Small budgets for tests and quick looks (a few seconds on a 3 s flight)."""
-        base = cls(pretrain_iters=200, ramp_levels=3, ramp_iters=60, lbfgs_iters=500)
+        base = cls(pretrain_iters=150, ramp_levels=2, ramp_iters=40, lbfgs_iters=200, refit_iters=60)
         return base.with_(**changes)
 
 

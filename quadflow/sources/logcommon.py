@@ -49,10 +49,28 @@ Time alignment
     across it are held/interpolated, never silently. A gap in the motor outputs or attitude longer than
     ``split_gap`` seconds splits the segment.
 
-Airborne segments (:func:`find_segments`)
-    armed (when the log says) AND mean throttle fraction ``a`` of motors 1-4 above ``idle_margin`` (default
-    0.15 of the spin range above MOT_SPIN_MIN) AND not landed (where a land detector is logged). Runs of such
-    motor samples closer than ``merge_gap`` seconds are merged; runs shorter than ``min_segment`` are dropped.
+Airborne segments (:func:`detect_airborne`)
+    From the motion and the thrust, not from arming flags or land detectors alone. Motor runs (armed when the
+    log says, mean throttle of motors 1-4 above ``idle_margin`` of the spin range, not landed where a land
+    detector is logged) are only candidates: a quadrotor leaves the ground only when its thrust nears its
+    weight, so the vehicle can be airborne only while the mean thrust fraction is at least
+    :data:`LIFT_FRACTION` of the run's hover thrust; after motor activity below that (spin-up, attitude-
+    controller wind-up on the ground) the take-off is when the roll/pitch leaves the attitude it had at rest or
+    the vehicle climbs (:data:`DEPARTURE_ATT`, :data:`DEPARTURE_CLIMB`), the landing when it comes to rest
+    again; a lift phase without any such motion is a ground run. Runs shorter than ``min_segment`` are dropped.
+
+Damaged input
+    The readers walk each file's framing first (:func:`scan_records` with a :class:`RecordScanner` per format):
+    damaged bytes are skipped up to the next offset where valid records chain, a tail without valid records
+    (zero padding, however long) is not read, and the parsers see only the valid records, so time and memory
+    are bounded by the valid content. Samples whose timestamps run backwards or lie isolated far from the rest
+    (:func:`damaged_times`) and physically impossible values (:data:`PLAUSIBLE`) are dropped; what was dropped
+    is in ``RawLog.problems`` (``quadflow info``, the Flight's notes and its report).
+
+Validity (:data:`VALIDITY_GROUPS`)
+    An estimate the estimator marks invalid (PX4 ``xy_valid`` ... = 0, MAVLink estimator flags) or that is stuck
+    at exactly 0 while the vehicle moves (an EKF without a fix) does not become a state: the channel is missing
+    (all NaN) for the segment, with the reason in the notes.
 """
 
 from __future__ import annotations
@@ -875,8 +893,8 @@ class AirborneSegment:
         else:
             g = f"; the {self.ground_before:.1f} s of motor activity before it were on the ground, not flight" \
                 if self.ground_before > 0.05 else ""
-            how = (f"the {self.takeoff_from} left its rest on the ground" if self.takeoff_from in ("attitude", "altitude")
-                   else self.takeoff_from)
+            how = (f"the {self.takeoff_from} left its rest on the ground"
+                   if self.takeoff_from in ("attitude", "altitude") else self.takeoff_from)
             out.append(f"take-off at {self.t0:.2f} s (log clock): {how}{g}")
         if self.ends_at_log_end:
             out.append("the log ends while the vehicle is airborne (motors at lift thrust to the last sample): the "
@@ -884,8 +902,8 @@ class AirborneSegment:
         else:
             g = f"; the {self.ground_after:.1f} s of motor activity after it were on the ground" \
                 if self.ground_after > 0.05 else ""
-            how = (f"the {self.landing_from} came to rest on the ground" if self.landing_from in ("attitude", "altitude")
-                   else self.landing_from)
+            how = (f"the {self.landing_from} came to rest on the ground"
+                   if self.landing_from in ("attitude", "altitude") else self.landing_from)
             out.append(f"landing at {self.t1:.2f} s (log clock): {how}{g}")
         return out
 
@@ -1060,7 +1078,8 @@ def detect_airborne(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, 
                 # the rest reference; the take-off lies after t_prev, when an indicator leaves its rest band
                 t_prev = float(m.t[i0 - 1])
                 dep = _departures(raw, (t_prev - REST_WINDOW_S, t_prev), t_prev, l1)
-                e = _edge(dep, forward=True) if dep else (l0, "motors reaching lift thrust (no attitude or position logged)")
+                e = _edge(dep, forward=True) if dep else \
+                    (l0, "motors reaching lift thrust (no attitude or position logged)")
                 if e is None:
                     if l1 - l0 >= min_segment:
                         notes.append(f"motors at lift thrust {l0:.1f}..{l1:.1f} s but the vehicle did not move "
@@ -1073,7 +1092,8 @@ def detect_airborne(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, 
                 # at rest again at the first motor sample below lift after the flight (t_next)
                 t_next = float(m.t[i1 + 1])
                 dep = _departures(raw, (t_next, t_next + REST_WINDOW_S), t0, t_next)
-                e = _edge(dep, forward=False) if dep else (l1, "motors leaving lift thrust (no attitude or position logged)")
+                e = _edge(dep, forward=False) if dep else \
+                    (l1, "motors leaving lift thrust (no attitude or position logged)")
                 if e is None:
                     continue
                 t1, how1 = min(t_next, e[0]), e[1]

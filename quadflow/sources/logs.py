@@ -11,7 +11,11 @@
   (conversions: :mod:`quadflow.sources.logcommon`).
 - :func:`format_info` (``quadflow info``) and :func:`ingest` (``quadflow ingest``) for the CLI.
 
-Every failure is a :class:`~quadflow.errors.LogReadError` naming the file, what was looked for and what was found.
+Anything but a regular file (a named pipe, a device, a socket, a folder, a symbolic-link loop) is refused before
+it is opened (:func:`check_regular_file`). Damaged files are read as far as their valid records go (see
+:mod:`quadflow.sources.logcommon`, "Damaged input"): what was skipped is listed by ``info`` and in the Flight's
+notes. Every failure is a :class:`~quadflow.errors.LogReadError` naming the file, what was looked for and what was
+found.
 """
 
 from __future__ import annotations

@@ -520,6 +520,9 @@ def _read_dataflash_messages(path: Path, log: Any, raw: RawLog) -> RawLog:
             d = {c: getattr(msg, c) for c in names}
             tu = d.get("TimeUS")
             tm = d.get("TimeMS")
+            if typ == "GPS":  # its TimeMS is GPS time of week in ArduCopter <= 3.3, not the boot clock
+                rows[typ].append((last_t, d))
+                continue
             if isinstance(tu, (int, float)):
                 last_t = tu * 1e-6
             elif isinstance(tm, (int, float)):
@@ -676,8 +679,8 @@ def _df_validity(raw: RawLog, rows: Mapping[str, list[tuple[float, dict[str, Any
     """Validity of the EKF position/velocity: estimates stuck at exactly 0 while the vehicle moves (no fix, or the
     EKF not running) are invalid; a log whose GPS never gets a 3D fix is noted."""
     for key, (series, cols, states) in VALIDITY_GROUPS.items():
-        combine_validity(raw, key, zero_validity(raw.series.get(series), cols,
-                                                 f"{ek} {'/'.join(states)} exactly 0: no estimate", raw.series.get("att")))
+        why = f"{ek} {'/'.join(states)} exactly 0: no estimate"
+        combine_validity(raw, key, zero_validity(raw.series.get(series), cols, why, raw.series.get("att")))
     gps = [d.get("Status") for _, d in rows.get("GPS", [])]
     if gps and not any(isinstance(x, (int, float)) and x >= 3 for x in gps) and \
             not any(raw.messages.get(k, (0,))[0] for k in HORIZONTAL_AIDING_DF):
@@ -883,8 +886,8 @@ def _tlog_validity(raw: RawLog, by: Mapping[str, list[tuple[float, Any]]]) -> No
                 combine_validity(raw, key, v)
         break
     for key, (series, cols, states) in VALIDITY_GROUPS.items():
-        combine_validity(raw, key, zero_validity(raw.series.get(series), cols,
-                                                 f"LOCAL_POSITION_NED {'/'.join(states)} exactly 0: no estimate", raw.series.get("att")))
+        why = f"LOCAL_POSITION_NED {'/'.join(states)} exactly 0: no estimate"
+        combine_validity(raw, key, zero_validity(raw.series.get(series), cols, why, raw.series.get("att")))
 
 
 def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]]) -> None:

@@ -26,8 +26,8 @@ import numpy as np
 
 from ..errors import LogReadError
 from ..params import PX4_QUAD_X, RotorLayout
-from .logcommon import (VALIDITY_GROUPS, ByteScan, RawLog, RecordScanner, Series, ThrustCurve, mapped, median_rate, quat_to_euler_zyx,
-                        combine_validity, scan_records, valid_copy, zero_validity)
+from .logcommon import (VALIDITY_GROUPS, ByteScan, RawLog, RecordScanner, Series, ThrustCurve, combine_validity, mapped,
+                        median_rate, quat_to_euler_zyx, scan_records, valid_copy, zero_validity)
 
 UAVCAN_MAX = 8191.0
 MOTOR_LOOKED_FOR_ULOG = ("actuator_motors", "actuator_outputs")
@@ -391,8 +391,8 @@ def read_ulog(path: str | Path) -> RawLog:
         if v is not None and np.any(v.v < 0.5):
             combine_validity(raw, key, v)
     for key, (series, cols, _states) in VALIDITY_GROUPS.items():
-        combine_validity(raw, key, zero_validity(raw.series.get(series), cols,
-                                                 f"vehicle_local_position {'/'.join(_states)} exactly 0", raw.series.get("att")))
+        why = f"vehicle_local_position {'/'.join(_states)} exactly 0: no estimate"
+        combine_validity(raw, key, zero_validity(raw.series.get(series), cols, why, raw.series.get("att")))
     sc = _topic(ulog, "sensor_combined")
     raw.add("gyro", _series(sc, ["gyro_rad[0]", "gyro_rad[1]", "gyro_rad[2]"], ("gx", "gy", "gz"),
                             "sensor_combined.gyro_rad"))
