@@ -7,13 +7,15 @@ Modes, each in a fresh child process writing into a fresh output folder (nothing
 - ``dask2``: a local Dask cluster started here (a ``dask scheduler`` and two ``dask worker --nthreads 1``
   processes on loopback), reached through ``--scheduler``.
 
-For each: wall time of ``run_batch`` [s], missions per minute, per-mission time (the rows' ``time_s``: read share
-+ identification + report, mean and median), the peak resident memory of the parent process (the one holding the
-rows) and of the workers. The Dask summary is compared with ``pool2``'s (numeric columns to rtol 1e-9, ignoring
-timings). Writes ``benchmarks/results/batch.json`` and ``batch.md``. The development machine is shared (2 cores,
-several engineers): the load average is recorded, and timings are upper bounds.
+For each: wall time of ``run_batch`` [s] (best of ``--repeat`` interleaved rounds), missions per minute, CPU
+seconds used by the parent and its workers (and cores used = CPU s / wall s), per-mission time (the rows'
+``time_s``: read share + identification + report, mean and median), the peak resident memory of the parent
+process (the one holding the rows) and of the workers. The Dask summary is compared with ``pool2``'s (numeric
+columns to rtol 1e-9, ignoring timings). Writes ``benchmarks/results/batch.json`` and ``batch.md``. The
+development machine is shared (2 cores, several engineers): the load average is recorded, and timings are upper
+bounds.
 
-Usage: ``python benchmarks/bench_batch.py [--modes serial,pool1,pool2,dask2] [--methods lsq,ekf]``
+Usage: ``python benchmarks/bench_batch.py [--modes serial,pool1,pool2,dask2] [--methods lsq,ekf] [--repeat 2]``
 """
 
 from __future__ import annotations
@@ -52,16 +54,26 @@ def _child(mode: str, out: str, methods: str, scheduler: str | None) -> dict:
     t0 = time.perf_counter()
     res = run_batch(FLEET, out, settings=settings, progress=False, **kw)
     wall = time.perf_counter() - t0
-    rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB (Linux)
-    rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    me_ru = resource.getrusage(resource.RUSAGE_SELF)
+    ch_ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    rss_self = me_ru.ru_maxrss / 1024  # KiB -> MiB (Linux)
+    cpu = me_ru.ru_utime + me_ru.ru_stime
     if scheduler:
         from distributed import Client
 
+        def usage() -> tuple[float, float]:
+            import resource as r
+
+            u = r.getrusage(r.RUSAGE_SELF)
+            return u.ru_maxrss / 1024, u.ru_utime + u.ru_stime
+
         with Client(scheduler, set_as_default=False) as c:
-            peaks = c.run(lambda: __import__("resource").getrusage(0).ru_maxrss / 1024)
-        peak_workers = max(peaks.values())
+            got = c.run(usage)
+        peak_workers = max(v[0] for v in got.values())
+        cpu += sum(v[1] for v in got.values())
     else:
-        peak_workers = rss_children
+        peak_workers = ch_ru.ru_maxrss / 1024
+        cpu += ch_ru.ru_utime + ch_ru.ru_stime
     missions = [r for r in res.rows if r.get("segment")]
     per = [r["time_s"] for r in missions if r.get("time_s") is not None]
     del me
@@ -70,6 +82,7 @@ def _child(mode: str, out: str, methods: str, scheduler: str | None) -> dict:
             "per_mission_mean_s": round(statistics.fmean(per), 2) if per else None,
             "per_mission_median_s": round(statistics.median(per), 2) if per else None,
             "parent_peak_rss_MiB": round(rss_self, 1), "worker_peak_rss_MiB": round(peak_workers, 1),
+            "cpu_s": round(cpu, 1), "cores_used": round(cpu / wall, 2),
             "summary_csv": str(res.summary_csv)}
 
 
@@ -143,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--modes", default="serial,pool1,pool2,dask2")
     ap.add_argument("--methods", default="lsq,ekf")
+    ap.add_argument("--repeat", type=int, default=2, help="rounds over the modes, interleaved (best and median "
+                    "reported)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "batch.json")
     ap.add_argument("--child", nargs=4, metavar=("MODE", "OUT", "METHODS", "SCHEDULER"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -159,13 +174,14 @@ def main(argv: list[str] | None = None) -> int:
     results, procs = [], []
     load_before = os.getloadavg()
     try:
-        for mode in args.modes.split(","):
+        for mode in [m for _ in range(max(1, args.repeat)) for m in args.modes.split(",")]:
             sched = "-"
             if mode.startswith("dask"):
                 address, procs = _start_cluster(tmp / "cluster")
                 sched = address
             env = {**os.environ, **THREADS} if mode == "serial" else dict(os.environ)
             t0 = time.perf_counter()
+            shutil.rmtree(tmp / mode, ignore_errors=True)
             cp = subprocess.run([sys.executable, __file__, "--child", mode, str(tmp / mode), args.methods, sched],
                                 capture_output=True, text=True, env=env)
             if procs:
@@ -179,10 +195,15 @@ def main(argv: list[str] | None = None) -> int:
             r["process_wall_s"] = round(time.perf_counter() - t0, 2)  # incl. the child's imports
             results.append(r)
             print(json.dumps(r), flush=True)
-        by = {r["mode"]: r for r in results}
+        last = {r["mode"]: r for r in results}  # the last round: its summary files are still there
+        by = {m: min((r for r in results if r["mode"] == m), key=lambda r: r["wall_s"]) for m in last}
+        for m, b in by.items():
+            walls = [r["wall_s"] for r in results if r["mode"] == m]
+            b["wall_s_all"] = walls
+            b["wall_s_median"] = round(statistics.median(walls), 2)
         comparisons = {}
-        if "pool2" in by and "dask2" in by:
-            ok, why = _same(by["pool2"]["summary_csv"], by["dask2"]["summary_csv"])
+        if "pool2" in last and "dask2" in last:
+            ok, why = _same(last["pool2"]["summary_csv"], last["dask2"]["summary_csv"])
             comparisons["dask2_equals_pool2"] = {"equal": ok, "detail": why}
         if "pool1" in by and "pool2" in by:
             comparisons["speedup_pool2_over_pool1"] = round(by["pool1"]["wall_s"] / by["pool2"]["wall_s"], 2)
@@ -194,24 +215,27 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     for r in results:
         r.pop("summary_csv", None)
+    best = [by[m] for m in by]
     doc = {"benchmark": "quadflow batch on ../shared/logs/fleet (8 real ArduCopter logs)", "methods": args.methods,
            "figures": False, "python": platform.python_version(), "machine": platform.machine(),
            "cpus": os.cpu_count(), "load_average_before": [round(x, 2) for x in load_before],
            "load_average_after": [round(x, 2) for x in os.getloadavg()],
            "note": "shared development machine: timings are upper bounds; each mode in a fresh process and folder",
-           "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "results": results,
+           "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "best": best, "runs": results,
            "comparisons": comparisons}
     atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")
     md = ["# Batch throughput (`bench_batch.py`)", "",
           f"8 real fleet logs, methods {args.methods}, no figures; {os.cpu_count()} CPUs, load average "
           f"{doc['load_average_before'][0]} before / {doc['load_average_after'][0]} after (shared machine: upper "
           "bounds).", "",
-          "| mode | wall s | missions | not ok | missions/min | per mission mean / median s | parent peak RSS MiB | "
-          "worker peak RSS MiB |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for r in results:
+          f"Best of {max(1, args.repeat)} interleaved rounds per mode (all walls in the last column).", "",
+          "| mode | wall s (best) | missions | not ok | missions/min | per mission mean / median s | CPU s | "
+          "cores used | parent peak RSS MiB | worker peak RSS MiB | all walls s |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in best:
         md.append(f"| {r['mode']} | {r['wall_s']} | {r['missions']} | {r['not_ok']} | {r['missions_per_min']} | "
-                  f"{r['per_mission_mean_s']} / {r['per_mission_median_s']} | {r['parent_peak_rss_MiB']} | "
-                  f"{r['worker_peak_rss_MiB']} |")
+                  f"{r['per_mission_mean_s']} / {r['per_mission_median_s']} | {r['cpu_s']} | {r['cores_used']} | "
+                  f"{r['parent_peak_rss_MiB']} | {r['worker_peak_rss_MiB']} | {r['wall_s_all']} |")
     md.append("")
     for k, v in comparisons.items():
         md.append(f"- {k}: {v}")

@@ -79,7 +79,7 @@ def run_one(vehicle: str, seed: int, fmt: str, velocities: str, folder: Path) ->
            "fit_wall_s": wall, "fit_cpu_s": cpu, "clip_fraction": clip, "saturation_0_1": case.saturation,
            "channels": d.get("channels"), "meas_sigma": d.get("meas_sigma"),
            "adaptation": {k: pn.get(k) for k in ("factors_decades", "density", "command_sigma_scale", "evaluations",
-                                                 "seconds", "at_upper_bound", "loglik_gain")},
+                                                 "seconds", "at_upper_bound", "objective_gain")},
            "nis_mean_per_channel": d.get("nis_mean", float("nan")) / max(len(d.get("channels") or [1]), 1),
            "max_abs_lag1": max(abs(v) for v in d["innovation_stats"]["lag1"].values())
            if "innovation_stats" in d else None,

@@ -670,24 +670,35 @@ def _run_pool(tasks: Sequence[LogTask], workers: int, threads: int, torch_too: b
         yield from run(suspects, 1, 1, alone=True)
 
 
-def _run_dask(tasks: Sequence[LogTask], address: str, connect_timeout: float
-              ) -> Iterator[tuple[LogTask, list[dict[str, Any]]]]:
-    """Tasks on an existing Dask distributed cluster, at most 2 per worker thread in flight."""
+def _dask_client(address: str, connect_timeout: float) -> Any:
+    """A ``dask.distributed`` client of the cluster at ``address`` that has at least one worker."""
     try:
-        from distributed import Client, as_completed
+        from distributed import Client
     except ImportError as e:  # pragma: no cover - dask[distributed] is a dependency
         raise ConfigError(f"--scheduler needs dask.distributed ({e}); pip install 'dask[distributed]'") from None
     try:
         client = Client(address, timeout=connect_timeout, set_as_default=False)
-    except (OSError, TimeoutError) as e:
+    except (OSError, TimeoutError, ValueError) as e:
         raise QuadflowError(f"cannot connect to the Dask scheduler at {address} ({type(e).__name__}: {e}); "
                             "start one with `dask scheduler` and workers with `dask worker ADDRESS`") from None
     try:
-        try:
-            client.wait_for_workers(1, timeout=connect_timeout)
-        except (TimeoutError, OSError):
-            raise QuadflowError(f"the Dask cluster at {address} has no workers (waited {connect_timeout:g} s); "
-                                "start some with `dask worker ADDRESS`") from None
+        client.wait_for_workers(1, timeout=connect_timeout)
+    except (TimeoutError, OSError):
+        client.close()
+        raise QuadflowError(f"the Dask cluster at {address} has no workers (waited {connect_timeout:g} s); "
+                            "start some with `dask worker ADDRESS`") from None
+    except BaseException:
+        client.close()
+        raise
+    return client
+
+
+def _run_dask(tasks: Sequence[LogTask], client: Any) -> Iterator[tuple[LogTask, list[dict[str, Any]]]]:
+    """Tasks on a Dask distributed cluster (``client``, closed at the end), at most 2 per worker thread in
+    flight."""
+    from distributed import as_completed
+
+    try:
         window = 2 * max(1, sum(client.nthreads().values()))
         queue = list(tasks)
         owner: dict[str, LogTask] = {}
@@ -695,7 +706,8 @@ def _run_dask(tasks: Sequence[LogTask], address: str, connect_timeout: float
         def submit_one() -> Any:
             t = queue.pop(0)
             # one numerical thread per task: a Dask worker runs --nthreads tasks at once
-            fut = client.submit(process_log, dataclasses.replace(t, threads=1), pure=False, key=f"quadflow-batch-{t.log_id}-{os.urandom(4).hex()}")
+            fut = client.submit(process_log, dataclasses.replace(t, threads=1), pure=False,
+                                key=f"quadflow-batch-{t.log_id}-{os.urandom(4).hex()}")
             owner[fut.key] = t
             return fut
 
@@ -936,7 +948,13 @@ def run_batch(
     if not src.exists():
         raise ConfigError(f"{src}: no such folder")
     t0 = time.perf_counter()
-    out = _prepare_out_dir(out_dir, src, force=force)
+    client = _dask_client(scheduler, connect_timeout) if scheduler else None  # before touching the output
+    try:
+        out = _prepare_out_dir(out_dir, src, force=force)
+    except BaseException:
+        if client is not None:
+            client.close()
+        raise
     logs, ignored, n_ignored = find_logs(src, exclude=[out])
     root = src if src.is_dir() else src.parent
     rels = [p.relative_to(root).as_posix() for p in logs]
@@ -945,13 +963,13 @@ def run_batch(
                      force=force) for p, rel in zip(logs, rels)]
     _clear_summary(out, settings)
     torch_too = "pinn" in settings.methods
-    if scheduler:
-        runner = _run_dask(tasks, scheduler, connect_timeout)
+    if client is not None:
+        runner = _run_dask(tasks, client)
     elif workers == 0 or not tasks:
         runner = _run_serial(tasks)
     else:
         n = min(workers, len(tasks))
-        threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
+        threads = max(1, (os.cpu_count() or 1) // n)
         runner = _run_pool(tasks, n, threads, torch_too)
     rows: list[dict[str, Any]] = []
     bar = _Progress(len(tasks), enabled=progress)
@@ -966,6 +984,8 @@ def run_batch(
         close = getattr(runner, "close", None)
         if close is not None:
             close()
+        if client is not None:
+            client.close()
     rows.sort(key=_sort_key)
     elapsed = time.perf_counter() - t0
     csv_path, html_path = write_summary(rows, out, settings=settings, source=str(src), ignored=ignored,

@@ -349,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("batch", help="every log under a folder: a report per airborne mission and a fleet summary "
                        "(process pool or Dask cluster)")
-    p.add_argument("folder", help="folder searched recursively for logs (.tlog .bin .log .ulg, Flight .npz), or one log")
+    p.add_argument("folder", help="folder searched recursively for logs (.tlog .bin .log .ulg, Flight .npz), "
+                   "or one log")
     p.add_argument("-o", "--output", required=True, help="batch output folder: new, empty or an earlier batch's "
                    "(index.html, summary.csv, one folder per log)")
     p.add_argument("--workers", type=_workers, default=None,

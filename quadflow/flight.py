@@ -11,6 +11,10 @@ A Flight is one mission (an airborne segment) sampled uniformly in time:
   ``battery_voltage``...) carry their unit in ``meta.units``.
 - ``meta`` :class:`FlightMeta`: source, vehicle, rotor layout, input kind, frame, units, rate, noise, known and
   true parameters, segment span, references.
+- ``streams`` (optional) mapping name -> :class:`Stream`: channels kept at their *native* rate with their own
+  timestamps (segment time, model frames: e.g. ``gyro`` FLU rad/s, ``acc`` FLU specific force, ``motors`` the
+  commands u1..u4 at the motor-output sample times), for identifiers that need the fastest signals of a log
+  rather than the uniform grid. Absent for most simulations; saved in the same ``.npz``.
 
 Files: ``Flight.save(path)`` writes one ``.npz`` holding float64 arrays and a JSON metadata string;
 ``Flight.load`` reads it with ``allow_pickle=False``: loading a Flight never executes code. Writes are atomic.
@@ -162,6 +166,48 @@ class FlightMeta:
         return cls(**kw)
 
 
+@dataclass(frozen=True)
+class Stream:
+    """One channel group at its native rate: ``t`` (n,) [s] segment time, strictly increasing; ``v`` (n, k);
+    ``names`` (k,) column names; ``unit`` (one of :data:`KNOWN_UNITS`); ``source`` where it came from."""
+
+    t: np.ndarray
+    v: np.ndarray
+    names: tuple[str, ...]
+    unit: str = "1"
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t, dtype=np.float64).reshape(-1)
+        v = np.asarray(self.v, dtype=np.float64)
+        if v.ndim == 1:
+            v = v.reshape(-1, 1)
+        names = tuple(str(x) for x in self.names)
+        if v.ndim != 2 or v.shape[0] != t.shape[0] or v.shape[1] != len(names):
+            raise FlightError(f"stream {self.source or names}: t {t.shape}, values {v.shape} and names {names} "
+                              "do not agree")
+        if t.size and (not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0)):
+            raise FlightError(f"stream {self.source or names}: time must be finite and strictly increasing")
+        if self.unit not in KNOWN_UNITS:
+            raise FlightError(f"stream {self.source or names}: unknown unit {self.unit!r}")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "v", v)
+        object.__setattr__(self, "names", names)
+
+    @property
+    def n(self) -> int:
+        return int(self.t.shape[0])
+
+    def median_rate(self) -> float:
+        d = np.diff(self.t)
+        return float(1.0 / np.median(d)) if d.size else 0.0
+
+    def window(self, t0: float, t1: float, shift: float = 0.0) -> Stream:
+        """Samples with ``t0 <= t <= t1``, time minus ``shift``."""
+        m = (self.t >= t0 - 1e-12) & (self.t <= t1 + 1e-12)
+        return Stream(self.t[m] - shift, self.v[m], self.names, self.unit, self.source)
+
+
 class Flight:
     """One mission: uniform time base, inputs, states, measurements and metadata (see module docstring).
 
@@ -178,8 +224,17 @@ class Flight:
         meta: FlightMeta | None = None,
         *,
         time_tolerance: float = 1e-6,
+        streams: Mapping[str, Stream] | None = None,
     ) -> None:
         meta = meta if meta is not None else FlightMeta()
+        st: dict[str, Stream] = {}
+        for k, v in (streams or {}).items():
+            if not isinstance(v, Stream):
+                raise FlightError(f"stream {k!r} must be a quadflow.flight.Stream, got {type(v).__name__}")
+            if not str(k) or "/" in str(k):
+                raise FlightError(f"stream name {k!r} must be non-empty and contain no '/'")
+            st[str(k)] = v
+        self._streams = st
         tt = np.asarray(t, dtype=np.float64).reshape(-1)
         n = tt.shape[0]
         self._t = tt
@@ -310,6 +365,11 @@ class Flight:
         return self._meas.copy()
 
     @property
+    def streams(self) -> dict[str, Stream]:
+        """Native-rate channels (name -> :class:`Stream`); empty when the source kept none."""
+        return dict(self._streams)
+
+    @property
     def U(self) -> np.ndarray:
         """Commands (N, 4)."""
         return self._inputs.to_numpy(dtype=np.float64)
@@ -369,12 +429,19 @@ class Flight:
         seg0 = self.meta.segment[0] + start
         seg = (seg0, seg0 + float(self._t[idx[-1]] - start))
         gaps = tuple((a - start, b - start) for a, b in self.meta.gaps if b >= self._t[idx[0]] and a <= self._t[idx[-1]])
+        t_end = float(self._t[idx[-1]])
+        streams = {k: s.window(start, t_end, shift=start) for k, s in self._streams.items()}
         return Flight(self._t[idx] - start, self._inputs.iloc[idx], self._states.iloc[idx], self._meas.iloc[idx],
-                      replace(self.meta, segment=seg, gaps=gaps))
+                      replace(self.meta, segment=seg, gaps=gaps), streams=streams)
 
     def with_meta(self, **changes: Any) -> Flight:
         """A copy with metadata fields changed (validated)."""
-        return Flight(self._t, self._inputs, self._states, self._meas, replace(self.meta, **changes))
+        return Flight(self._t, self._inputs, self._states, self._meas, replace(self.meta, **changes),
+                      streams=self._streams)
+
+    def with_streams(self, streams: Mapping[str, Stream]) -> Flight:
+        """A copy whose native-rate streams are ``streams`` (replacing any it had)."""
+        return Flight(self._t, self._inputs, self._states, self._meas, self.meta, streams=streams)
 
     def to_frame(self) -> pd.DataFrame:
         """One table: t, u1..u4, the 12 states, and measurements prefixed ``meas_``."""
@@ -393,6 +460,9 @@ class Flight:
         path = Path(path)
         header = {"format": "quadflow.flight", "version": FORMAT_VERSION, "meta": self.meta.to_json_dict(),
                   "measurement_columns": list(self._meas.columns)}
+        if self._streams:  # optional: files without streams are exactly those of earlier versions
+            header["streams"] = {k: {"names": list(s.names), "unit": s.unit, "source": s.source}
+                                 for k, s in self._streams.items()}
         arrays = {
             "t": self._t,
             "inputs": self._inputs.to_numpy(dtype=np.float64),
@@ -400,6 +470,9 @@ class Flight:
             "measurements": self._meas.to_numpy(dtype=np.float64).reshape(self.n, len(self._meas.columns)),
             "header": np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8),
         }
+        for i, (k, st) in enumerate(self._streams.items()):
+            arrays[f"stream{i}_t"] = st.t
+            arrays[f"stream{i}_v"] = st.v
         return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
     @classmethod
@@ -416,6 +489,13 @@ class Flight:
                     raise FlightError(f"{path}: not a quadflow Flight file (missing arrays {sorted(need - names)})")
                 header = json.loads(bytes(z["header"]).decode("utf-8"))
                 t, u, s, meas = z["t"], z["inputs"], z["states"], z["measurements"]
+                spec = header.get("streams") if isinstance(header, dict) else None
+                stream_arrays = {}
+                if isinstance(spec, dict):
+                    for i, k in enumerate(spec):
+                        if f"stream{i}_t" not in names or f"stream{i}_v" not in names:
+                            raise FlightError(f"{path}: stream {k!r} is listed but its arrays are missing")
+                        stream_arrays[k] = (z[f"stream{i}_t"], z[f"stream{i}_v"])
         except FlightError:
             raise
         except Exception as e:  # zipfile.BadZipFile, ValueError, OSError, JSON errors
@@ -429,7 +509,9 @@ class Flight:
             meta = FlightMeta.from_json_dict(header["meta"])
             cols = list(header["measurement_columns"])
             measurements = pd.DataFrame(meas, columns=cols) if cols else None
-            return cls(t, u, s, measurements, meta)
+            streams = {k: Stream(tv[0], tv[1], tuple(spec[k]["names"]), spec[k].get("unit", "1"),
+                                 spec[k].get("source", "")) for k, tv in stream_arrays.items()}
+            return cls(t, u, s, measurements, meta, streams=streams)
         except FlightError as e:
             raise FlightError(f"{path}: {e}") from None
         except Exception as e:
@@ -460,4 +542,4 @@ def _frame(data: Any, names: Sequence[str], n: int, what: str, allow_missing: bo
     return out
 
 
-__all__ = ["FRAME_DESCRIPTION", "KNOWN_UNITS", "SOURCE_KINDS", "Flight", "FlightMeta"]
+__all__ = ["FRAME_DESCRIPTION", "KNOWN_UNITS", "SOURCE_KINDS", "Flight", "FlightMeta", "Stream"]

@@ -149,3 +149,4 @@ def test_unreachable_scheduler_is_a_clear_error(folder, tmp_path):
     with pytest.raises(QuadflowError, match="cannot connect to the Dask scheduler"):
         run_batch(folder, tmp_path / "out", settings=LSQ, scheduler=f"tcp://127.0.0.1:{port}", connect_timeout=3)
     assert time.monotonic() - t0 < 60
+    assert not (tmp_path / "out").exists()  # checked before the output folder is touched

@@ -26,7 +26,7 @@ from nbclient.exceptions import CellExecutionError  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 TUTORIALS = REPO / "tutorials"
 SAMPLE_LOGS = REPO / "logs"
-NOTEBOOKS = ("01_fmu_cosimulation", "02_flight_logs", "03_pinn_vs_ekf", "04_identifiability")
+NOTEBOOKS = ("01_fmu_cosimulation", "02_flight_logs", "03_pinn_vs_ekf", "04_identifiability", "05_batch")
 CELL_TIMEOUT_S = 600  # per cell; a whole notebook takes ~0.5-2.5 min on 2 cores
 
 
@@ -52,10 +52,14 @@ def kernel_env(tmp_path_factory: pytest.TempPathFactory) -> Any:
             os.environ[k] = v
 
 
-def execute(name: str, params: dict[str, Any] | None = None) -> tuple[Any, float]:
+def execute(name: str, params: dict[str, Any] | None = None, *, stop_before: str | None = None) -> tuple[Any, float]:
     """Run notebook ``name`` top to bottom with cwd tutorials/; ``params`` are assigned in a cell right after the
-    notebook's parameters cell (as papermill injects them). Returns the executed notebook and its wall time."""
+    notebook's parameters cell (as papermill injects them); ``stop_before``: run only the cells before the first
+    markdown cell that starts with this text. Returns the executed notebook and its wall time."""
     nb = nbformat.read(TUTORIALS / f"{name}.ipynb", as_version=4)
+    if stop_before is not None:
+        end = next(i for i, c in enumerate(nb.cells) if c.cell_type == "markdown" and c.source.startswith(stop_before))
+        nb.cells = nb.cells[:end]
     if params:
         i = next(i for i, c in enumerate(nb.cells) if "parameters" in c.metadata.get("tags", []))
         src = "\n".join(f"{k} = {v!r}" for k, v in params.items())
@@ -85,7 +89,7 @@ def cli_error(argv: list[str]) -> str:
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         rc = main(argv)
-    assert rc == 1, err.getvalue()
+    assert rc in (1, 2), err.getvalue()  # 1: an input failed; `quadflow batch` answers a missing folder with 2
     text = err.getvalue().strip()
     prefix = f"quadflow {argv[0]}: error: "
     assert text.startswith(prefix), text
@@ -162,6 +166,15 @@ def test_03_pinn_vs_ekf_runs(executed: dict[str, tuple[Any, float]]) -> None:
     assert images_in(nb) >= 5
 
 
+def _texts(cells: list[Any]) -> list[str]:
+    """The text a reader sees in each code cell (streams and plain-text results; no images)."""
+    out = []
+    for c in cells:
+        if c.cell_type == "code":
+            out.append("".join(o.get("text", "") + o.get("data", {}).get("text/plain", "") for o in c.outputs))
+    return out
+
+
 def test_04_identifiability_runs_and_is_deterministic(executed: dict[str, tuple[Any, float]]) -> None:
     nb = run_once(executed, "04_identifiability")
     s = summary_of(nb)
@@ -170,13 +183,19 @@ def test_04_identifiability_runs_and_is_deterministic(executed: dict[str, tuple[
     assert s["determined_with_m_d"]
     # no estimator beats the Cramer-Rao bound: least squares' sigma lies above the whole-record bound
     assert all(s["lsq_sigma_pct"][g] > s["crb_whole_record_pct"][g] for g in s["crb_whole_record_pct"]), s
-    # again, reading quadflow's sample instead of the real log (what a clone without ../shared does): the
-    # simulated parts, same seed, must come out the same
-    nb2, _ = execute("04_identifiability", {"REAL_LOG": str(SAMPLE_LOGS / "sample_px4.ulg")})
-    s2 = summary_of(nb2)
-    for key in ("symmetric_vehicles_max_state_difference_below_1e-9", "crb_whole_record_pct", "lsq_sigma_pct"):
-        assert s2[key] == s[key], key
-    assert s2["real_log"] == "sample_px4.ulg"
+    # the same seed gives the same notebook: run its simulated sections again (in a new kernel) and compare
+    # every text output, tables included
+    part, _ = execute("04_identifiability", stop_before="## 5.")
+    again, first = _texts(part.cells), _texts(nb.cells[:len(part.cells)])
+    assert len(again) > 10 and again == first
+
+
+def test_05_batch_runs(executed: dict[str, tuple[Any, float]]) -> None:
+    nb = run_once(executed, "05_batch")
+    s = summary_of(nb)
+    assert s["logs"] >= 3 and s["missions"] >= s["logs"] - s["not_ok"]
+    assert s["resumed_on_second_run"] >= s["missions"]  # nothing redone on the second run
+    assert s["dask_equals_pool"]
 
 
 # ------------------------------------------------------------------------------------------------ bad paths
@@ -185,7 +204,8 @@ def test_04_identifiability_runs_and_is_deterministic(executed: dict[str, tuple[
     ("01_fmu_cosimulation", "FMU_PATH", ["simulate", "--fmu", "{bad}", "-o", "{tmp}/flight.npz"]),
     ("03_pinn_vs_ekf", "FLIGHT", ["identify", "{bad}", "-o", "{tmp}/report"]),
     ("04_identifiability", "REAL_LOG", ["info", "{bad}"]),
-], ids=["02-log", "01-fmu", "03-flight", "04-log"])
+    ("05_batch", "FOLDER", ["batch", "{bad}", "-o", "{tmp}/batch"]),
+], ids=["02-log", "01-fmu", "03-flight", "04-log", "05-folder"])
 def test_a_bad_path_gives_the_cli_error(kernel_env: Any, tmp_path: Path, name: str, param: str,
                                         argv: list[str]) -> None:
     bad = tmp_path / "no_such_file.bin"
@@ -193,5 +213,8 @@ def test_a_bad_path_gives_the_cli_error(kernel_env: Any, tmp_path: Path, name: s
     assert str(bad) in expected
     with pytest.raises(CellExecutionError) as info:
         execute(name, {param: str(bad)})
-    assert info.value.evalue == expected, (info.value.ename, info.value.evalue)
+    # the notebook raises quadflow's own error, with the CLI's text (`quadflow batch` words a missing folder as
+    # "no such folder or file", the library as "no such folder": the same message, the CLI's a little longer)
+    got = info.value.evalue
+    assert got == expected or (name == "05_batch" and expected.startswith(got + " ")), (info.value.ename, got)
     assert info.value.ename in ("LogReadError", "FMUError", "ConfigError")

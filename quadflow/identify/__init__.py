@@ -14,7 +14,7 @@ from ..errors import ConfigError
 from ..flight import Flight
 from .base import Estimate, IdentificationResult, Prior, determined
 
-METHODS: tuple[str, ...] = ("lsq", "ekf", "pinn")
+METHODS: tuple[str, ...] = ("lsq", "ekf", "pinn", "rotation")
 
 
 def fit(

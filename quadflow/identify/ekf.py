@@ -40,10 +40,10 @@ in-memory simulation. Yaw and roll innovations are wrapped to [-pi, pi).
   affine in ``u_i^2``), ``sigma_u`` the local step of the recorded levels over ``sqrt(12)``. Its correlation
   across states (one rotor's error moves thrust and three torques) matters for calibrated sigma on Jz and k.
   (2) Diagonal densities per block (positions, velocities, angles, rates) for everything else the model misses.
-  Both are chosen by *maximum likelihood*: a few cyclic one-dimensional searches over the decade factors of the
-  four densities and of ``sigma_u`` (within ``q_bounds`` / ``input_bounds``), each point one filter run on the
-  first ``adapt_max_steps`` samples. The base densities ``q_*`` are the smallest that keep the linearised filter
-  consistent on model-exact simulations; factors below 1 are allowed down to ``10**q_bounds[0]``.
+  Both are chosen by *penalised maximum likelihood*: a few cyclic one-dimensional searches over the decade
+  factors of the four densities and of ``sigma_u`` (within ``q_bounds`` / ``input_bounds``), starting from the
+  least noise and charging ``adapt_penalty`` nats per decade above it, each point one filter run on the first
+  ``adapt_max_steps`` samples (:func:`adapt_noise`).
   A fixed Q (the base densities, ``process_noise="fixed"``) is still available.
 
 Parameters carry no random walk by default (``q_param = 0``): the final covariance of ``z`` is the filter's
@@ -238,6 +238,9 @@ class EKFConfig:
     adapt_sweeps, adapt_tol
         At most this many cyclic sweeps over the factors; stop when a sweep gains less than ``adapt_tol``
         in log-likelihood.
+    adapt_penalty
+        Nats of log-likelihood a factor must gain per decade above its lower bound (the search starts there):
+        2 is about the 95 % likelihood-ratio threshold for one more parameter per decade.
     r_floor_pos, r_floor_vel, r_floor_att, r_floor_rate
         Logs: floors of the reader's noise estimate [m, m/s, rad, rad/s] before covariance matching. A reader's
         estimate of a smooth channel (an autopilot's estimate) can be ~1e-5: used as R from the start it makes
@@ -304,6 +307,7 @@ class EKFConfig:
     adapt_max_steps: int = 1000
     adapt_sweeps: int = 2
     adapt_tol: float = 1.0
+    adapt_penalty: float = 2.0
     r_floor_pos: float = 0.01
     r_floor_vel: float = 0.02
     r_floor_att: float = 0.002
@@ -368,8 +372,8 @@ class EKFConfig:
             if len(b) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in b) or b[0] > b[1]:
                 raise ConfigError(f"EKFConfig.{name} must be (lo, hi) decades with lo <= hi, got {b!r}")
             object.__setattr__(self, name, (float(b[0]), float(b[1])))
-        for name in ("q_pos", "q_vel", "q_att", "q_rate", "q_param", "adapt_tol", "nis_tol", "nis_channel_tol",
-                     "white_tol"):
+        for name in ("q_pos", "q_vel", "q_att", "q_rate", "q_param", "adapt_tol", "adapt_penalty", "nis_tol",
+                     "nis_channel_tol", "white_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"EKFConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -1444,7 +1448,11 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
 
     Factors (decades of a standard deviation): one per process-noise block (:data:`Q_BLOCKS`, relative to the
     base densities, within ``q_bounds``) and one of the command-resolution sigma (within ``input_bounds``; only
-    when the commands are quantised). Each sweep first matches R of the adaptable channels to the innovations
+    when the commands are quantised). They start at their lower bounds and the objective is the log-likelihood
+    less ``adapt_penalty`` nats per decade above them: the likelihood is often flat in a density the data cannot
+    see (velocity process noise under 5 cm/s velocity noise: 2 nats over 1.5 decades) while the parameters' sigma
+    is not (b's grows 3x), so a density rises only when the data ask for it. Each sweep first matches R of the
+    adaptable channels to the innovations
     (``R_c <- R_c + mean(nu_c^2 - S_cc)``, clipped to ``[r_min^2, (10 sigma_start)^2]``, kept only if the
     likelihood rises), then runs a one-dimensional search per factor (steps of half a decade, then a quarter,
     parabolic refinement). Each point is one filter run on the first ``adapt_max_steps`` samples.
@@ -1457,11 +1465,10 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
     sub = pb.head(cfg.adapt_max_steps)
     Su0 = pb.Su if pb.Su is not None else np.zeros_like(pb.U)
     have_u = bool(np.any(Su0 > 0))
-    fq = np.zeros(4)
     lo_q, hi_q = cfg.q_bounds
-    fq = np.clip(fq, lo_q, hi_q)
     lo_u, hi_u = cfg.input_bounds
-    fu = float(np.clip(0.0, lo_u, hi_u)) if have_u else 0.0
+    fq = np.full(4, lo_q)  # start at the least process noise; the data must ask for more
+    fu = lo_u if have_u else 0.0
     Rd = pb.Rd.copy()
     r_adapt = pb.r_adapt if pb.r_adapt is not None else np.zeros(len(pb.channels), dtype=bool)
     reader = pb.flight.meta.noise
@@ -1471,11 +1478,13 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
     n_eval = 0
 
     def evaluate(fq_: np.ndarray, fu_: float, Rd_: np.ndarray) -> tuple[float, FilterOutput]:
+        """Penalised log-likelihood: ``ll - adapt_penalty * (decades above the lower bounds)``."""
         nonlocal n_eval
         n_eval += 1
         o = run_filter(_with_noise(sub, fq_, fu_, Rd_, Su0[: sub.Y.shape[0]]), store=False)
         ll = o.loglik if o.fail_code == 0 and math.isfinite(o.loglik) else -math.inf
-        return ll, o
+        up = float(np.sum(fq_ - lo_q)) + ((fu_ - lo_u) if have_u else 0.0)
+        return ll - cfg.adapt_penalty * up, o
 
     best, out = evaluate(fq, fu, Rd)
     ll_start = best
@@ -1565,7 +1574,7 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
         "density": dict(zip(Q_BLOCKS, (cfg.base_q * 10.0 ** fq).tolist())),
         "command_sigma_scale": 10.0 ** fu if have_u else 0.0,
         "meas_sigma_adapted": {c: float(math.sqrt(Rd[a])) for a, c in enumerate(pb.channels) if r_adapt[a]},
-        "loglik_gain": float(best - ll_start) if math.isfinite(best - ll_start) else None,
+        "objective_gain": float(best - ll_start) if math.isfinite(best - ll_start) else None,
         "evaluations": n_eval, "samples": int(sub.Y.shape[0]), "seconds": time.perf_counter() - t0,
         "at_upper_bound": at_upper,
     }

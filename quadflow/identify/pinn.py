@@ -294,8 +294,9 @@ class PINNConfig:
 
     @classmethod
     def fast(cls, **changes: Any) -> PINNConfig:
-        """Small budgets for tests and quick looks (a few seconds on a 3 s flight)."""
-        base = cls(pretrain_iters=150, ramp_levels=2, ramp_iters=40, lbfgs_iters=200, refit_iters=60)
+        """Small budgets for tests and quick looks (a few seconds on a 3 s flight; the output-error refinement
+        then decides the groups, the reconstruction is rougher than the default's)."""
+        base = cls(pretrain_iters=100, ramp_levels=2, ramp_iters=30, lbfgs_iters=150, refit_iters=60)
         return base.with_(**changes)
 
 
@@ -1140,6 +1141,10 @@ def _autocorr_factor(e: np.ndarray, m: np.ndarray, max_lag: int) -> np.ndarray:
     return out
 
 
+REWEIGHT_ITERS = 3
+"""Accepted output-error steps after which the per-channel noise and autocorrelation factors are re-estimated."""
+
+
 @dataclass
 class OutputErrorFit:
     """Result of :func:`output_error_refine`.
@@ -1151,7 +1156,7 @@ class OutputErrorFit:
     residuals, never below the flight's own figure), ``tau`` (k,) their autocorrelation factors; ``step`` the
     last Gauss-Newton step on the groups (5,) and ``step_over_std`` its size in standard deviations;
     ``gap_rms`` the state jumps between consecutive segments in units of their expected size (None with one
-    segment); ``converged``/``message``; ``history`` rows ``[iteration, cost, lambda, max step/std]``.
+    segment); ``residual_rms`` (k,) the RMS residual of each channel at the solution; ``converged``/``message``; ``history`` rows ``[iteration, cost, lambda, max step/std]``.
     """
 
     theta: np.ndarray
@@ -1163,6 +1168,7 @@ class OutputErrorFit:
     step: np.ndarray
     step_over_std: float
     gap_rms: float | None
+    residual_rms: np.ndarray
     converged: bool
     message: str
     iterations: int
@@ -1345,12 +1351,14 @@ def output_error_refine(model: QuadModel, Y: np.ndarray, ch: Sequence[int], U: n
             converged = ratio < 10 * tol
             msg = ("output-error Gauss-Newton: no further decrease (step " f"{ratio:.2g} std)")
             break
-        # re-estimate each channel's noise from its residuals (never below sigma_min) and their autocorrelation
-        cnt = np.maximum(M.sum(axis=(0, 1)), 1)
-        rms = np.sqrt(np.sum(e * e, axis=(0, 1)) / cnt * dof_fac)
-        sig = np.maximum(rms, sig_min)
-        tau = _autocorr_factor(e, M, max_lag=min(L - 1, int(round(2.0 / dt))))
-        w = 1.0 / (sig**2 * tau)
+        # re-estimate each channel's noise from its residuals (never below sigma_min) and their autocorrelation;
+        # the weights are then frozen (after REWEIGHT_ITERS steps) so that the last iterations converge
+        if it < REWEIGHT_ITERS:
+            cnt = np.maximum(M.sum(axis=(0, 1)), 1)
+            rms = np.sqrt(np.sum(e * e, axis=(0, 1)) / cnt * dof_fac)
+            sig = np.maximum(rms, sig_min)
+            tau = _autocorr_factor(e, M, max_lag=min(L - 1, int(round(2.0 / dt))))
+            w = 1.0 / (sig**2 * tau)
     # covariance at the final linearisation point (weights of that point)
     w = 1.0 / (sig**2 * tau)
     lin = linearise(Ss, th, w, e, want_u=quantum > 0)
@@ -1424,8 +1432,10 @@ def output_error_refine(model: QuadModel, Y: np.ndarray, ch: Sequence[int], U: n
         if i == ns - 1:
             sel[: lens[i]] = True
         Sg[idx[i][sel]] = Ss[i][sel]
+    cnt = np.maximum(M.sum(axis=(0, 1)), 1)
+    rms_final = np.sqrt(np.sum(e * e, axis=(0, 1)) / cnt * dof_fac)
     return OutputErrorFit(theta=th, cov=cov, parts=parts, states=Sg, sigma=sig, tau=tau, step=dth_f,
-                          step_over_std=ratio, gap_rms=gap_rms, converged=converged, message=msg, iterations=it,
+                          step_over_std=ratio, gap_rms=gap_rms, residual_rms=rms_final, converged=converged, message=msg, iterations=it,
                           history=history, n_segments=ns, quantum=quantum)
 
 
@@ -1436,6 +1446,9 @@ def _embed(v: np.ndarray, fi: np.ndarray, fill: float = 0.0) -> list[float]:
 
 
 # ---------------------------------------------------------------------------------------------------- API
+MISFIT_TOL = 1.5
+"""RMS output-error residual of a channel over its stated noise above which the model is taken not to fit that
+channel (status not_converged; channels whose stated noise was floored -- smooth ones -- are not judged)."""
 GAP_TOL = 3.0
 """Junction gaps between output-error segments (RMS, in units of their expected size) above which the model is
 taken not to explain the data (status not_converged)."""
@@ -1611,6 +1624,12 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
         if oe.gap_rms is not None and oe.gap_rms > GAP_TOL:
             reasons.append(f"the model does not explain the data: the state jumps between the {oe.n_segments} "
                            f"output-error segments are {oe.gap_rms:.1f} x their expected size (> {GAP_TOL:g})")
+        judged = sig_train <= sig0 * (1 + 1e-9)  # channels whose stated noise is a usable white-noise level
+        mis = oe.residual_rms / sig0
+        bad = [f"{c} {q:.2f}x" for c, q, j in zip(chans, mis, judged) if j and q > MISFIT_TOL]
+        if bad:
+            reasons.append("the model does not fit the data: output-error residuals above the stated noise on "
+                           + ", ".join(bad) + f" (> {MISFIT_TOL:g}x)")
         if not polish and oe.step_over_std > 1.0:
             reasons.append(f"the PINN's estimate lies {oe.step_over_std:.1f} std from the output-error optimum "
                            "(no refinement: polish_iters=0)")
@@ -1653,6 +1672,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None,
             "segment_s": cfg.cov_segment or flight.duration, "sigma": oe.sigma.tolist(),
             "autocorr_factor": oe.tau.tolist(), "last_step": oe.step.tolist(), "step_over_std": oe.step_over_std,
             "junction_gap_rms": oe.gap_rms, "input_quantum": oe.quantum,
+            "residual_over_stated_sigma": (oe.residual_rms / sig0).tolist(),
             "std_parts": oe.parts, "applied": bool(polish),
         }
     diagnostics = {

@@ -64,6 +64,13 @@ class PythonPlant:
         ``FmuPlant()`` to rounding; ``PythonPlant()`` reproduces ``FmuPlant(start_values={"step_size": dt})``).
     small_angle
         Passed to :class:`~quadflow.model.QuadModel` (default False: full Euler-rate matrix).
+    motor_lag
+        Optional first-order motor time constant [s] (default 0: none): the rotors' thrust fractions ``u_i^2``
+        follow the commanded ones through ``tau T' = T_cmd - T`` (exact per substep for the held command), i.e. the
+        model's ``u`` becomes ``sqrt(T)``. For identifiers that model the lag (issue 10); the Flight still
+        records the *commanded* u.
+    delay_steps
+        Optional transport delay of the commands, in master steps (default 0).
 
     The default, one RK4 step per 0.01 s master step, has a local error ~1e-9 on this vehicle; it is the
     fastest (one dynamics evaluation costs ~20 us in numpy).
@@ -71,7 +78,16 @@ class PythonPlant:
 
     source_kind = "python_model"
 
-    def __init__(self, substeps: int = 1, max_step: float | None = None, small_angle: bool = False) -> None:
+    def __init__(self, substeps: int = 1, max_step: float | None = None, small_angle: bool = False,
+                 motor_lag: float = 0.0, delay_steps: int = 0) -> None:
+        if not (isinstance(motor_lag, (int, float)) and math.isfinite(motor_lag) and motor_lag >= 0):
+            raise ConfigError(f"PythonPlant motor_lag must be a finite number >= 0 [s], got {motor_lag!r}")
+        if not (isinstance(delay_steps, (int, np.integer)) and delay_steps >= 0):
+            raise ConfigError(f"PythonPlant delay_steps must be an integer >= 0, got {delay_steps!r}")
+        self.motor_lag = float(motor_lag)
+        self.delay_steps = int(delay_steps)
+        self._queue: list[np.ndarray] = []
+        self._T: np.ndarray | None = None
         if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
             raise ConfigError(f"PythonPlant substeps must be an integer >= 1, got {substeps!r}")
         if max_step is not None and not (isinstance(max_step, (int, float)) and math.isfinite(max_step)
@@ -87,7 +103,9 @@ class PythonPlant:
     @property
     def description(self) -> str:
         steps = f"{self.substeps} substep(s)" if self.max_step is None else f"substeps <= {self.max_step:g} s"
-        return f"quadflow Python model (RK4, {steps}, small_angle={self.small_angle})"
+        extra = (f", motor lag {self.motor_lag:g} s, delay {self.delay_steps} step(s)"
+                 if self.motor_lag or self.delay_steps else "")
+        return f"quadflow Python model (RK4, {steps}, small_angle={self.small_angle}{extra})"
 
     def reset(self, s0: Sequence[float], params: QuadParams, layout: RotorLayout) -> None:
         """Set the initial state ``s0`` (12,), the parameters and the layout."""
@@ -101,6 +119,8 @@ class PythonPlant:
         self._model = QuadModel(layout=layout, small_angle=self.small_angle)
         self._theta = params.groups()
         self._s = s.copy()
+        self._queue = []
+        self._T = None
 
     def step(self, u: Sequence[float], dt: float) -> list[float]:
         """Hold commands ``u`` (4,) over ``dt`` [s]; return the 12 states after."""
@@ -110,7 +130,23 @@ class PythonPlant:
         if self.max_step is not None:
             # same rule as the FMU's doStep (1e-12 relative slack against rounding of dt / max_step)
             n = max(1, math.ceil(dt / self.max_step * (1.0 - 1e-12)))
-        self._s = self._model.rk4_step(self._s, np.asarray(u, dtype=np.float64), self._theta, dt, n)
+        uu = np.asarray(u, dtype=np.float64)
+        if not (self.motor_lag or self.delay_steps):
+            self._s = self._model.rk4_step(self._s, uu, self._theta, dt, n)
+            return self._s.tolist()
+        self._queue.append(uu.copy())
+        cmd = self._queue[0]  # the command of delay_steps steps ago (the first one until the queue fills)
+        if len(self._queue) > self.delay_steps:
+            self._queue.pop(0)
+        tc = np.clip(cmd, 0.0, None) ** 2
+        if self._T is None:
+            self._T = tc.copy()
+        h = dt / n
+        a = math.exp(-h / self.motor_lag) if self.motor_lag > 0 else 0.0
+        for _ in range(n):  # thrust fraction at the substep's midpoint, held over the substep
+            t_mid = tc + (self._T - tc) * math.sqrt(a)
+            self._s = self._model.rk4_step(self._s, np.sqrt(np.clip(t_mid, 0.0, None)), self._theta, h, 1)
+            self._T = tc + (self._T - tc) * a
         return self._s.tolist()
 
     def close(self) -> None:

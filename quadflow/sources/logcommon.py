@@ -1171,6 +1171,49 @@ _MEAS_SPECS: dict[str, tuple[tuple[str, ...], str, bool]] = {
 }
 
 
+_STREAM_SPECS: dict[str, tuple[str, str, str]] = {
+    # RawLog series key: (Flight stream name, unit, frame conversion: "flip" FRD->FLU, "rpy" mixer roll/pitch/yaw
+    # inputs FRD->FLU (columns 0..2 as (r, -p, -y), further columns unchanged), "" none)
+    "gyro": ("gyro", "rad/s", "flip"),
+    "acc": ("acc", "m/s^2", "flip"),
+    "rates": ("rates", "rad/s", "flip"),
+    "battery_voltage": ("battery_voltage", "V", ""),
+    "rotor_speed": ("rotor_speed", "rad/s", ""),
+    "mixer": ("mixer", "1", "rpy"),
+    "torque_sp": ("torque_sp", "1", "rpy"),
+    "thrust_sp": ("thrust_sp", "1", ""),
+}
+"""Which RawLog series a Flight keeps at its native rate in ``Flight.streams`` (plus ``motors``: the commands
+u1..u4 at the motor-output sample times, through the same thrust curve as the grid's inputs)."""
+
+
+def segment_streams(raw: RawLog, seg: tuple[float, float]) -> dict[str, Any]:
+    """The native-rate streams of one segment (model frames, time from ``seg[0]``): see :data:`_STREAM_SPECS`."""
+    from ..flight import Stream
+
+    out: dict[str, Any] = {}
+    m = raw.series.get("motors")
+    if m is not None and raw.thrust_curve is not None:
+        w = m.window(*seg)
+        if w.n >= 2:
+            u = raw.thrust_curve.command(w.v, _ratio_at(raw, w.t))
+            out["motors"] = Stream(w.t - seg[0], u, ("u1", "u2", "u3", "u4"), "1", w.source)
+    for key, (name, unit, conv) in _STREAM_SPECS.items():
+        s = raw.series.get(key)
+        if s is None:
+            continue
+        w = s.window(*seg)
+        if w.n < 2:
+            continue
+        v = np.array(w.v, dtype=np.float64)
+        if conv == "flip":
+            v = vec_ned_to_zup(v)
+        elif conv == "rpy" and v.shape[1] >= 3:
+            v[:, 1:3] = -v[:, 1:3]
+        out[name] = Stream(w.t - seg[0], v, w.names, unit, w.source)
+    return out
+
+
 def _to_zup(key: str, v: np.ndarray) -> np.ndarray:
     if key == "att":
         e = euler_ned_to_zup(v)
@@ -1396,4 +1439,5 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
                      "log_findings": findings}),
     )
     inputs = pd.DataFrame(u, columns=["u1", "u2", "u3", "u4"])
-    return Flight(tg, inputs, states, pd.DataFrame(meas) if meas else None, meta)
+    return Flight(tg, inputs, states, pd.DataFrame(meas) if meas else None, meta,
+                  streams=segment_streams(raw, (float(grid[0]), float(grid[-1]))))

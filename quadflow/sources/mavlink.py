@@ -63,7 +63,7 @@ MAV_TYPES = {0: "generic", 1: "fixed_wing", 2: "quadrotor", 3: "coaxial", 4: "he
 _EKF = ("C", "Core", "PN", "PE", "PD", "VN", "VE", "VD")
 DF_FIELDS: dict[str, tuple[str, ...] | None] = {
     "PARM": ("Name", "Value"), "MSG": ("Message",), "RCOU": None, "ATT": ("Roll", "Pitch", "Yaw"),
-    "RATE": ("R", "P", "Y"), "IMU": ("I", "Instance", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
+    "RATE": ("R", "P", "Y", "ROut", "POut", "YOut"), "IMU": ("I", "Instance", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
     "EKF1": _EKF, "NKF1": _EKF, "XKF1": _EKF, "CTUN": ("ThO", "ThH", "ThrOut"), "CURR": ("Volt",),
     "BAT": ("Inst", "Instance", "Volt"), "BATT": ("Inst", "Instance", "Volt"), "MOTB": ("BatVolt",),
     "EV": ("Id",), "ARM": ("ArmState",), "GPS": ("I", "Instance", "Status"),
@@ -598,6 +598,9 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
     raw.add("att", _mk(rows.get("ATT", []), [("Roll",), ("Pitch",), ("Yaw",)], ("roll", "pitch", "yaw"), "ATT",
                        DEG))
     raw.add("rates", _mk(rows.get("RATE", []), [("R",), ("P",), ("Y",)], ("p", "q", "r"), "RATE.R/P/Y", DEG))
+    # the mixer's roll/pitch/yaw inputs at the attitude-loop rate (FRD sense; kept native in Flight.streams)
+    raw.add("mixer", _mk(rows.get("RATE", []), [("ROut",), ("POut",), ("YOut",)], ("roll", "pitch", "yaw"),
+                         "RATE.ROut/POut/YOut"))
     for ek in ("XKF1", "NKF1", "EKF1"):
         rr = _instance0(rows.get(ek, []), "C", "Core")
         if rr:
@@ -633,6 +636,7 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
     if ct:
         if "ThO" in ct[0][1]:
             raw.add("ref:CTUN.ThO", _mk(ct, [("ThO",)], ("ThO",), "CTUN.ThO"))
+            raw.add("thrust_sp", _mk(ct, [("ThO",)], ("ThO",), "CTUN.ThO"))
         if "ThH" in ct[0][1]:
             raw.add("ref:CTUN.ThH", _mk(ct, [("ThH",)], ("ThH",), "CTUN.ThH"))
         if "ThrOut" in ct[0][1]:

@@ -393,6 +393,19 @@ def read_ulog(path: str | Path) -> RawLog:
     for key, (series, cols, _states) in VALIDITY_GROUPS.items():
         why = f"vehicle_local_position {'/'.join(_states)} exactly 0: no estimate"
         combine_validity(raw, key, zero_validity(raw.series.get(series), cols, why, raw.series.get("att")))
+    # torque / thrust set-points at the rate controller's log rate (FRD; kept native in Flight.streams)
+    ts = _series(_topic(ulog, "vehicle_torque_setpoint"), ["xyz[0]", "xyz[1]", "xyz[2]"], ("roll", "pitch", "yaw"),
+                 "vehicle_torque_setpoint.xyz")
+    th = _series(_topic(ulog, "vehicle_thrust_setpoint"), ["xyz[2]"], ("thrust",), "-vehicle_thrust_setpoint.xyz[2]")
+    if ts is None:  # PX4 <= 1.13: actuator_controls_0 control[0..2] roll/pitch/yaw, control[3] thrust
+        ac = _topic(ulog, "actuator_controls_0")
+        ts = _series(ac, ["control[0]", "control[1]", "control[2]"], ("roll", "pitch", "yaw"),
+                     "actuator_controls_0.control[0..2]")
+        th = _series(ac, ["control[3]"], ("thrust",), "actuator_controls_0.control[3]")
+    elif th is not None:
+        th = Series(th.t, -th.v, th.names, th.source)
+    raw.add("torque_sp", ts)
+    raw.add("thrust_sp", th)
     sc = _topic(ulog, "sensor_combined")
     raw.add("gyro", _series(sc, ["gyro_rad[0]", "gyro_rad[1]", "gyro_rad[2]"], ("gx", "gy", "gz"),
                             "sensor_combined.gyro_rad"))

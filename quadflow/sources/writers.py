@@ -592,6 +592,7 @@ def write_dataflash(
     values: str = "states",
     boot_time_s: float = DEFAULT_BOOT_TIME_S,
     origin: tuple[float, float, float] = (52.0, 5.0, 10.0),
+    message_rates: Mapping[str, float] | None = None,
 ) -> Path:
     """Write ``flight`` as an ArduPilot DataFlash binary log (``.bin``, ArduCopter 3.6 message definitions).
 
@@ -606,7 +607,9 @@ def write_dataflash(
     quadflow has no value for (desired attitudes and rates, controller outputs) are 0.
 
     Parameters are those of :func:`write_tlog` with ``autopilot="ardupilot"``; ``origin`` is
-    (latitude [deg], longitude [deg], altitude AMSL [m]) of the NED origin. Returns the path.
+    (latitude [deg], longitude [deg], altitude AMSL [m]) of the NED origin. ``message_rates`` (optional) logs
+    the named messages (ATT, RATE, XKF1, POS, RCOU, IMU, CTUN) at a lower rate [Hz] than the Flight's, as real
+    logs do (e.g. ``{"RCOU": 50, "ATT": 50}``): every ``round(rate_flight / rate)``-th sample. Returns the path.
 
     Raises
     ------
@@ -656,6 +659,16 @@ def write_dataflash(
     status = set(tr.status_idx.tolist())
     imu_hz = int(round(min(flight.meta.sample_rate, 65535.0)))
 
+    fs = float(flight.meta.sample_rate)
+    every = {}
+    for name, hz in (message_rates or {}).items():
+        if name not in _DF_MESSAGES or not (isinstance(hz, (int, float)) and math.isfinite(hz) and hz > 0):
+            raise ConfigError(f"{what}: message_rates needs known message names and rates > 0 Hz, got {name}={hz!r}")
+        every[name] = max(1, int(round(fs / float(hz))))
+
+    def due(name: str, k: int) -> bool:
+        return k % every.get(name, 1) == 0
+
     t0 = int(tr.t_us[0])
     emit("MSG", t0, tr.note[:64].encode("ascii", "replace"))
     emit("MSG", t0, f"Frame: {frame.text}".encode("ascii"))
@@ -668,18 +681,25 @@ def write_dataflash(
         tu = int(tr.t_us[k])
         if k in status:
             emit("BAT", tu, float(tr.voltage[k]), float(tr.voltage[k]), 0.0, 0.0, 0.0, 2500, 0.0)
-        emit("ATT", tu, 0, int(roll_c[k]), 0, int(pitch_c[k]), 0, int(yaw_c[k]), 0, 0)
-        emit("RATE", tu, 0.0, float(rates_d[k, 0]), 0.0, 0.0, float(rates_d[k, 1]), 0.0, 0.0, float(rates_d[k, 2]),
-             0.0, 0.0, float(acc_up[k]), 0.0)
-        emit("XKF1", tu, int(roll_c[k]), int(pitch_c[k]), int(yaw_c[k]),
-             float(tr.vel[k, 0]), float(tr.vel[k, 1]), float(tr.vel[k, 2]), 0.0,
-             float(tr.pos[k, 0]), float(tr.pos[k, 1]), float(tr.pos[k, 2]), 0, 0, 0, 0)
-        emit("POS", tu, int(lat_i[k]), int(lon_i[k]), float(alt0 + up[k]), float(up[k]), float(up[k]))
-        emit("RCOU", tu, *[int(v) for v in pwm[k]], *([0] * 10))
-        emit("IMU", tu, *[float(v) for v in tr.rates[k]], *[float(v) for v in tr.acc[k]], 0, 0, 25.0, 1, 1,
-             imu_hz, imu_hz)
-        emit("CTUN", tu, float(tr.thrust[k]), 0.0, float(tr.thrust[k]), float(tr.hover_thrust), float(up[k]),
-             float(up[k]), int(round(up[k] * 100.0)), 0.0, 0, 0.0, 0, int(crt[k]))
+        if due("ATT", k):
+            emit("ATT", tu, 0, int(roll_c[k]), 0, int(pitch_c[k]), 0, int(yaw_c[k]), 0, 0)
+        if due("RATE", k):
+            emit("RATE", tu, 0.0, float(rates_d[k, 0]), 0.0, 0.0, float(rates_d[k, 1]), 0.0, 0.0, float(rates_d[k, 2]),
+                 0.0, 0.0, float(acc_up[k]), 0.0)
+        if due("XKF1", k):
+            emit("XKF1", tu, int(roll_c[k]), int(pitch_c[k]), int(yaw_c[k]),
+                 float(tr.vel[k, 0]), float(tr.vel[k, 1]), float(tr.vel[k, 2]), 0.0,
+                 float(tr.pos[k, 0]), float(tr.pos[k, 1]), float(tr.pos[k, 2]), 0, 0, 0, 0)
+        if due("POS", k):
+            emit("POS", tu, int(lat_i[k]), int(lon_i[k]), float(alt0 + up[k]), float(up[k]), float(up[k]))
+        if due("RCOU", k):
+            emit("RCOU", tu, *[int(v) for v in pwm[k]], *([0] * 10))
+        if due("IMU", k):
+            emit("IMU", tu, *[float(v) for v in tr.rates[k]], *[float(v) for v in tr.acc[k]], 0, 0, 25.0, 1, 1,
+                 imu_hz, imu_hz)
+        if due("CTUN", k):
+            emit("CTUN", tu, float(tr.thrust[k]), 0.0, float(tr.thrust[k]), float(tr.hover_thrust), float(up[k]),
+                 float(up[k]), int(round(up[k] * 100.0)), 0.0, 0, 0.0, 0, int(crt[k]))
     return atomic_write_bytes(p, bytes(out))
 
 

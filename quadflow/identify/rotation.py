@@ -1,0 +1,383 @@
+"""Rotational dynamics from the fastest signals: equation error on the body angular acceleration (issue 10).
+
+Numerical core only (no I/O, no plotting). Works on a :class:`~quadflow.flight.Flight`'s native-rate
+``streams`` (``gyro`` FLU [rad/s], ``acc`` FLU specific force [m/s^2], ``motors`` commands u1..u4 at the motor
+sample times; a log reader keeps them, :mod:`quadflow.sources.logcommon`) and falls back to the uniform grid
+(``w1..w3`` observations, ``u1..u4``) when a stream is missing.
+
+Model (per axis, body FLU, gyroscopic coupling and aerodynamic damping neglected)::
+
+    T_i      = u_i^2 delayed by ``delay`` and through a first-order motor lag ``tau``:  tau T_eff' = T(t - delay) - T_eff
+    r        = A @ T_eff          (A = layout.mixer_matrix(): [sum T, roll, pitch, yaw] lever sums)
+    w1'      = (d b / Jx) r_roll  + c1
+    w2'      = (d b / Jy) r_pitch + c2
+    w3'      = (k / Jz)   r_yaw   + c3
+    acc_z    = (b / m)    r_sum                       (specific force along body z, drag neglected)
+
+Estimation. The gyro is resampled (linearly) to a uniform grid at its own median rate; gyro and regressors go
+through the *same* zero-phase band-pass (Butterworth, order 2, ``f_low``..``f_high``) before the gyro is
+differentiated (central differences), so the filter cancels from the equation while offsets (the trim torques
+c), drift and noise above the band are removed. ``f_high`` is chosen from the data: the highest frequency below
+0.4 x the slower of the gyro and command rates up to which the magnitude-squared coherence between the roll and
+pitch regressors and the angular accelerations stays at least :attr:`RotationConfig.coherence_min` (the report
+says which band). Lag and delay: grid search (as Eschmann et al. 2024) minimising the roll+pitch(+yaw) residual,
+each axis normalised by its own variance. Least squares per axis on the first ``1 - holdout`` of the flight; the
+standard deviation is the Newey-West (HAC, Bartlett kernel) sandwich, with the kernel length from the residual
+autocorrelation (filtered residuals are strongly correlated: an OLS sigma would be several times too small).
+
+Validation. On the held-out last ``holdout`` of the flight the body rates are predicted over each horizon
+(default 0.1 s and 0.3 s) from every start sample, initialised with the measured (raw, unfiltered) gyro at the
+start and integrating the model on the recorded commands; the null model holds the rate. The ratio
+RMS(null error) / RMS(model error) per axis is reported; a torque group counts as identified only when its
+axis ratio at the shortest horizon is at least :attr:`RotationConfig.min_prediction_gain` (else it is
+labelled unreliable, with the numbers).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy import signal
+
+from ..errors import ConfigError
+from ..flight import Flight
+from ..model import GRAVITY, STATE_NAMES
+from .base import EstimateStatus, FitStatus, IdentificationResult, make_result
+
+AXES = ("roll", "pitch", "yaw")
+AXIS_GROUP = {"roll": "db_over_Jx", "pitch": "db_over_Jy", "yaw": "k_over_Jz"}
+
+
+@dataclass(frozen=True)
+class RotationConfig:
+    """Settings of the rotational equation-error estimator (defaults suit 10-400 Hz logs)."""
+
+    lags: tuple[float, ...] = tuple(round(0.005 * i, 3) for i in range(0, 25))
+    """First-order motor time constants searched [s] (0: no lag)."""
+    delays: tuple[float, ...] = tuple(round(0.005 * i, 3) for i in range(0, 21))
+    """Input delays searched [s]."""
+    f_low: float = 0.3
+    """Low edge of the band [Hz] (removes trim torques, drift, gyro bias)."""
+    f_high: float | None = None
+    """High edge [Hz]; None: chosen from the data (coherence, module docstring)."""
+    f_high_cap: float = 20.0
+    coherence_min: float = 0.5
+    holdout: float = 0.25
+    horizons: tuple[float, ...] = (0.1, 0.3)
+    min_prediction_gain: float = 1.25
+    """Axis prediction ratio (null RMS / model RMS) at the shortest horizon needed to call its group identified."""
+    edge_s: float = 1.0
+    """Samples this close to either end are left out of the fit (filter transients) [s]."""
+    use_yaw_in_search: bool = True
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.holdout < 0.9):
+            raise ConfigError(f"RotationConfig.holdout must be in (0, 0.9), got {self.holdout!r}")
+        if not self.lags or not self.delays or min(self.lags) < 0 or min(self.delays) < 0:
+            raise ConfigError("RotationConfig.lags and delays must be non-empty and >= 0")
+        if not (self.f_low > 0):
+            raise ConfigError(f"RotationConfig.f_low must be > 0 Hz, got {self.f_low!r}")
+
+
+# ------------------------------------------------------------------------------------------------ signals
+@dataclass
+class _Signals:
+    t: np.ndarray          # uniform grid [s]
+    fs: float
+    gyro: np.ndarray       # (n, 3) FLU rad/s on the grid
+    gyro_source: str
+    acc_z: np.ndarray | None
+    tu: np.ndarray         # command sample times
+    T: np.ndarray          # (m, 4) thrust fractions u^2 at tu
+    cmd_source: str
+    cmd_rate: float
+
+
+def _signals(flight: Flight) -> _Signals:
+    st = flight.streams
+    if "gyro" in st and st["gyro"].n > 50:
+        g = st["gyro"]
+        tg, vg, gsrc = g.t, g.v[:, :3], f"stream gyro ({g.source}, {g.median_rate():.3g} Hz)"
+    elif "rates" in st and st["rates"].n > 50:
+        g = st["rates"]
+        tg, vg, gsrc = g.t, g.v[:, :3], f"stream rates ({g.source}, {g.median_rate():.3g} Hz)"
+    else:
+        y, _ = flight.observations(("w1", "w2", "w3"))
+        tg, vg, gsrc = flight.t, y, f"grid w1..w3 ({flight.meta.sample_rate:.3g} Hz)"
+    fs = float(1.0 / np.median(np.diff(tg)))
+    n = int(math.floor((tg[-1] - tg[0]) * fs)) + 1
+    t = tg[0] + np.arange(n) / fs
+    gyro = np.column_stack([np.interp(t, tg, vg[:, j]) for j in range(3)])
+    acc_z = None
+    if "acc" in st and st["acc"].n > 50:
+        a = st["acc"]
+        acc_z = np.interp(t, a.t, a.v[:, 2])
+    elif "acc_z" in flight.measurements.columns:
+        acc_z = np.interp(t, flight.t, flight.measurements["acc_z"].to_numpy())
+    if "motors" in st and st["motors"].n > 10:
+        m = st["motors"]
+        tu, U, csrc = m.t, m.v[:, :4], f"stream motors ({m.source}, {m.median_rate():.3g} Hz)"
+    else:
+        tu, U, csrc = flight.t, flight.U, f"grid u1..u4 ({flight.meta.sample_rate:.3g} Hz)"
+    cmd_rate = float(1.0 / np.median(np.diff(tu)))
+    return _Signals(t, fs, gyro, gsrc, acc_z, tu, np.clip(U, 0.0, None) ** 2, csrc, cmd_rate)
+
+
+def _hold(tu: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Zero-order hold of samples (tu, v) at times t (before the first sample: the first value)."""
+    i = np.searchsorted(tu, t, side="right") - 1
+    return v[np.clip(i, 0, len(tu) - 1)]
+
+
+def _interp(tu: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.interp(t, tu, v[:, j]) for j in range(v.shape[1])])
+
+
+def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
+    """Thrust fractions (n, 4) on the grid, delayed and through the first-order lag.
+
+    The logged motor outputs are samples of a signal the autopilot updates faster than it logs it: they are
+    interpolated linearly between samples (a held sample would lag by half a log period); the fit passes the
+    gyro through the same sample-and-interpolate operator (:func:`_fit_gyro`), so the interpolation's low-pass
+    cancels from the equation."""
+    Td = _interp(sg.tu, sg.T, sg.t - delay)
+    if lag <= 0:
+        return Td
+    a = math.exp(-1.0 / (sg.fs * lag))
+    zi = (a * Td[0])[None, :]
+    out, _ = signal.lfilter([1.0 - a], [1.0, -a], Td, axis=0, zi=zi)
+    return out
+
+
+def _fit_gyro(sg: _Signals) -> np.ndarray:
+    """The gyro as the fit sees it: sampled at the command times and interpolated back when the commands are
+    logged slower than the gyro (the same operator the commands went through)."""
+    if sg.cmd_rate >= 0.75 * sg.fs:
+        return sg.gyro
+    inside = (sg.tu >= sg.t[0]) & (sg.tu <= sg.t[-1])
+    return _interp(sg.tu[inside], _interp(sg.t, sg.gyro, sg.tu[inside]), sg.t)
+
+
+def _bandpass(fs: float, lo: float, hi: float) -> np.ndarray:
+    return signal.butter(2, [lo, hi], btype="bandpass", fs=fs, output="sos")
+
+
+def _deriv(x: np.ndarray, fs: float) -> np.ndarray:
+    return np.gradient(x, 1.0 / fs, axis=0)
+
+
+def _choose_band(sg: _Signals, R: np.ndarray, cfg: RotationConfig) -> tuple[float, float, dict[str, Any]]:
+    cap = min(cfg.f_high_cap, 0.4 * sg.fs, 0.4 * sg.cmd_rate)
+    lo = cfg.f_low
+    if cfg.f_high is not None:
+        return lo, min(float(cfg.f_high), 0.45 * sg.fs), {"rule": "given"}
+    wdot = _deriv(_fit_gyro(sg), sg.fs)
+    nper = int(min(len(sg.t) // 4, max(64, 4 * sg.fs)))
+    cohs = []
+    for j, col in ((0, 1), (1, 2)):
+        f, c = signal.coherence(R[:, col], wdot[:, j], fs=sg.fs, nperseg=nper)
+        cohs.append(c)
+    c = np.minimum(*cohs)
+    ok = (f >= max(lo, 0.5)) & (f <= cap)
+    hi = cap
+    above = f[ok][c[ok] >= cfg.coherence_min]
+    info = {"rule": f"coherence >= {cfg.coherence_min} (roll and pitch), capped at {cap:.3g} Hz",
+            "cap_hz": cap}
+    if above.size:
+        # highest frequency up to which the coherence stays above the threshold (first drop after 1 Hz)
+        fo, co = f[ok], c[ok]
+        drop = np.flatnonzero((co < cfg.coherence_min) & (fo > 1.0))
+        hi = float(fo[drop[0]]) if drop.size else cap
+        hi = max(hi, min(2.0, cap))
+    else:
+        info["rule"] += "; coherence never reached the threshold: cap used"
+        hi = cap
+    info["coherence_median_in_band"] = float(np.median(c[(f >= lo) & (f <= hi)])) if np.any((f >= lo) & (f <= hi)) \
+        else math.nan
+    return lo, float(hi), info
+
+
+def _hac_var(x: np.ndarray, e: np.ndarray, max_lag: int) -> tuple[float, int]:
+    """Newey-West variance of the one-regressor LSQ slope; kernel length from the autocorrelation of x e."""
+    g = x * e
+    g = g - g.mean()
+    n = len(g)
+    var0 = float(g @ g)
+    if var0 <= 0:
+        return 0.0, 0
+    L = 1
+    lim = min(max_lag, n // 5)
+    for lag in range(1, lim):
+        r = float(g[lag:] @ g[:-lag]) / var0
+        if abs(r) < 0.05:
+            L = lag
+            break
+    else:
+        L = lim
+    L = min(max(2 * L, 1), lim)
+    s = var0
+    for lag in range(1, L + 1):
+        s += 2.0 * (1.0 - lag / (L + 1.0)) * float(g[lag:] @ g[:-lag])
+    sxx = float(x @ x)
+    return max(s, 0.0) / sxx ** 2, L
+
+
+# ------------------------------------------------------------------------------------------------ the fit
+def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, Any]:
+    """The numerical core: groups, lag, delay, band, sigmas and the prediction check as a plain dict."""
+    cfg = config or RotationConfig()
+    sg = _signals(flight)
+    n = len(sg.t)
+    A = flight.meta.layout.mixer_matrix()
+    n_train = int(round(n * (1.0 - cfg.holdout)))
+    edge = int(round(cfg.edge_s * sg.fs))
+    if n_train - 2 * edge < 10 * sg.fs or n - n_train < 2 * sg.fs:
+        raise ValueError(f"flight too short for the rotation estimator ({n / sg.fs:.1f} s at {sg.fs:.3g} Hz)")
+    tr = slice(edge, n_train - edge)
+    R0 = _effective(sg, 0.0, 0.0) @ A.T
+    lo, hi, band_info = _choose_band(sg, R0, cfg)
+    sos = _bandpass(sg.fs, lo, hi)
+    wdot_bp = _deriv(signal.sosfiltfilt(sos, _fit_gyro(sg), axis=0), sg.fs)
+    ydat = wdot_bp[tr]
+    yvar = ydat.var(axis=0)
+    axes_search = (0, 1, 2) if cfg.use_yaw_in_search else (0, 1)
+    grid = np.full((len(cfg.lags), len(cfg.delays)), np.inf)
+    for i, lag in enumerate(cfg.lags):
+        for j, dl in enumerate(cfg.delays):
+            Rb = signal.sosfiltfilt(sos, _effective(sg, lag, dl) @ A.T, axis=0)[tr]
+            cost = 0.0
+            for ax in axes_search:
+                x, y = Rb[:, ax + 1], ydat[:, ax]
+                th = float(x @ y) / float(x @ x)
+                cost += float(np.mean((y - th * x) ** 2)) / yvar[ax]
+            grid[i, j] = cost
+    i0, j0 = np.unravel_index(int(np.argmin(grid)), grid.shape)
+    lag, delay = float(cfg.lags[i0]), float(cfg.delays[j0])
+    cmin = float(grid[i0, j0])
+    near = grid <= cmin * 1.01
+    lag_range = (float(np.array(cfg.lags)[near.any(axis=1)].min()), float(np.array(cfg.lags)[near.any(axis=1)].max()))
+    delay_range = (float(np.array(cfg.delays)[near.any(axis=0)].min()),
+                   float(np.array(cfg.delays)[near.any(axis=0)].max()))
+    Teff = _effective(sg, lag, delay)
+    R = Teff @ A.T
+    Rb = signal.sosfiltfilt(sos, R, axis=0)[tr]
+    max_lag = int(5 * sg.fs)
+    axes: dict[str, dict[str, Any]] = {}
+    for ax, name in enumerate(AXES):
+        x, y = Rb[:, ax + 1], ydat[:, ax]
+        sxx = float(x @ x)
+        th = float(x @ y) / sxx if sxx > 0 else math.nan
+        e = y - th * x
+        var, L = _hac_var(x, e, max_lag)
+        ols_sd = math.sqrt(float(e @ e) / max(len(e) - 1, 1) / sxx) if sxx > 0 else math.nan
+        r2 = 1.0 - float(e @ e) / float(y @ y) if float(y @ y) > 0 else math.nan
+        axes[name] = {"value": th, "std": math.sqrt(var), "ols_std": ols_sd, "hac_lags": L, "r2_in_band": r2,
+                      "excitation_rms": float(np.sqrt(np.mean(x ** 2)))}
+    # trim torques (offsets) from the training part, unfiltered: mean of w' - theta r (gyro derivative, low-passed)
+    sos_lp = signal.butter(2, hi, btype="lowpass", fs=sg.fs, output="sos")
+    wdot_lp = _deriv(signal.sosfiltfilt(sos_lp, _fit_gyro(sg), axis=0), sg.fs)
+    bias = np.array([float(np.mean(wdot_lp[tr, ax] - axes[nm]["value"] * R[tr, ax + 1]))
+                     for ax, nm in enumerate(AXES)])
+    # hover thrust: acc_z = (b/m) sum(T) on the training part, low-passed (keeps DC)
+    bm: dict[str, Any] | None = None
+    if sg.acc_z is not None:
+        az = signal.sosfiltfilt(sos_lp, sg.acc_z)[tr]
+        s = signal.sosfiltfilt(sos_lp, R[:, 0])[tr]
+        th = float(s @ az) / float(s @ s)
+        var, L = _hac_var(s, az - th * s, max_lag)
+        bm = {"value": th, "std": math.sqrt(var), "hac_lags": L,
+              "hover_thrust_fraction": float(GRAVITY / th / 4.0) if th > 0 else math.nan}
+    pred = _predict(sg, R, axes, bias, n_train, cfg)
+    return {"axes": axes, "b_over_m": bm, "lag_s": lag, "delay_s": delay, "lag_range_s": lag_range,
+            "delay_range_s": delay_range, "band_hz": [lo, hi], "band_rule": band_info, "grid_rate_hz": sg.fs,
+            "command_rate_hz": sg.cmd_rate, "gyro_source": sg.gyro_source, "command_source": sg.cmd_source,
+            "trim_torque": bias.tolist(), "prediction": pred, "train_s": float((n_train - 2 * edge) / sg.fs),
+            "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin}
+
+
+def _predict(sg: _Signals, R: np.ndarray, axes: Mapping[str, Mapping[str, Any]], bias: np.ndarray, n_train: int,
+             cfg: RotationConfig) -> dict[str, Any]:
+    """Rate prediction on the hold-out: model (integrated from the measured rate) vs the rate held."""
+    th = np.array([axes[nm]["value"] for nm in AXES])
+    wdot = R[:, 1:4] * th + bias
+    F = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (wdot[1:] + wdot[:-1]) / sg.fs, axis=0)])
+    out: dict[str, Any] = {"target": "raw gyro (unfiltered) at the end of each horizon; start: raw gyro"}
+    for H in cfg.horizons:
+        h = max(1, int(round(H * sg.fs)))
+        k = np.arange(n_train, len(sg.t) - h)
+        if k.size < 10:
+            continue
+        w0, w1 = sg.gyro[k], sg.gyro[k + h]
+        e_null = w1 - w0
+        e_mod = w1 - (w0 + F[k + h] - F[k])
+        rn = np.sqrt(np.mean(e_null ** 2, axis=0))
+        rm = np.sqrt(np.mean(e_mod ** 2, axis=0))
+        rp_n = math.sqrt(float(np.mean(e_null[:, :2] ** 2)))
+        rp_m = math.sqrt(float(np.mean(e_mod[:, :2] ** 2)))
+        out[f"{H:g}s"] = {"horizon_s": h / sg.fs, "rms_null": rn.tolist(), "rms_model": rm.tolist(),
+                          "ratio": (rn / np.maximum(rm, 1e-300)).tolist(),
+                          "ratio_roll_pitch": rp_n / max(rp_m, 1e-300), "starts": int(k.size)}
+    return out
+
+
+def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any = None, initial: Any = None,
+        config: RotationConfig | Mapping[str, Any] | None = None) -> IdentificationResult:
+    """Identify b/m, d b/Jx, d b/Jy, k/Jz (plus motor lag and delay) from ``flight`` (module docstring)."""
+    t0 = time.perf_counter()
+    if isinstance(config, Mapping):
+        config = RotationConfig(**config)
+    cfg = config or RotationConfig()
+    known = dict(known or {})
+    warnings: list[str] = []
+    states = pd.DataFrame(np.full((flight.n, 12), np.nan), columns=list(STATE_NAMES))
+    states.insert(0, "t", flight.t)
+    try:
+        res = estimate(flight, cfg)
+    except (ValueError, np.linalg.LinAlgError) as e:
+        return make_result("rotation", flight, np.full(5, np.nan), None, states, known=known, status="failed",
+                           message=str(e), elapsed_s=time.perf_counter() - t0, config=asdict(cfg))
+    ax = res["axes"]
+    bm = res["b_over_m"]
+    theta = np.array([bm["value"] if bm else 1.0, ax["roll"]["value"], ax["pitch"]["value"], ax["yaw"]["value"], 1.0])
+    sd = np.array([bm["std"] if bm else 1e6, ax["roll"]["std"], ax["pitch"]["std"], ax["yaw"]["std"], 1e6])
+    cov = np.diag(sd ** 2)
+    ok = bool(np.all(np.isfinite(theta)) and np.all(theta[1:4] > 0))
+    status = FitStatus.CONVERGED if ok else FitStatus.NOT_CONVERGED
+    msg = (f"equation error in {res['band_hz'][0]:.2g}-{res['band_hz'][1]:.3g} Hz at {res['grid_rate_hz']:.3g} Hz; "
+           f"lag {res['lag_s'] * 1e3:.0f} ms, delay {res['delay_s'] * 1e3:.0f} ms")
+    if not ok:
+        msg += "; a torque gain came out non-positive or non-finite (wrong layout, or no excitation)"
+        theta = np.where(np.isfinite(theta) & (theta > 0), theta, 1.0)
+    if res["command_rate_hz"] < 20:
+        warnings.append(f"commands logged at only {res['command_rate_hz']:.3g} Hz: the band is capped at "
+                        f"{res['band_hz'][1]:.3g} Hz and lag/delay below ~{1e3 / res['command_rate_hz']:.0f} ms are "
+                        "not resolved")
+    diag = {**res, "config": asdict(cfg)}
+    r = make_result("rotation", flight, theta, cov, states, known=known, status=status, message=msg,
+                    diagnostics=diag, warnings=warnings, elapsed_s=time.perf_counter() - t0, config=asdict(cfg))
+    r = r.relabel("Jz_over_Jx", EstimateStatus.UNDETERMINED, "not estimated by the rotation method")
+    if bm is None:
+        r = r.relabel("b_over_m", EstimateStatus.UNDETERMINED, "no accelerometer: b/m not estimated")
+    # the prediction gate: a torque group is identified only when it improves the short-horizon rate prediction
+    pred = res["prediction"]
+    hkey = next((k for k in pred if k.endswith("s") and isinstance(pred[k], dict)), None)
+    for i, name in enumerate(AXES):
+        g = AXIS_GROUP[name]
+        if hkey is None:
+            r = r.relabel(g, EstimateStatus.UNRELIABLE, "no hold-out prediction possible")
+            continue
+        ratio = pred[hkey]["ratio"][i]
+        if ratio < cfg.min_prediction_gain:
+            r = r.relabel(g, EstimateStatus.UNRELIABLE,
+                          f"does not improve the {hkey} rate prediction enough (null/model RMS {ratio:.2f} < "
+                          f"{cfg.min_prediction_gain})")
+    return r
+
+
+__all__ = ["RotationConfig", "estimate", "fit"]

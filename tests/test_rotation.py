@@ -1,0 +1,80 @@
+"""Rotational identification from native-rate log streams (issue 10): simulated log, real log, streams I/O."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from quadflow.control import Excitation
+from quadflow.flight import Flight, Stream
+from quadflow.identify import fit
+from quadflow.identify.base import EstimateStatus, FitStatus
+from quadflow.params import ARDUPILOT_QUAD_X
+from quadflow.sources.cosim import PythonPlant, fly
+from quadflow.sources.logs import read_log
+from quadflow.sources.writers import write_dataflash
+
+LOGS = Path(__file__).resolve().parents[2] / "shared" / "logs"
+LAG, DELAY_STEPS, DT = 0.03, 4, 0.005
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory):
+    fl = fly("paper", plant=PythonPlant(motor_lag=LAG, delay_steps=DELAY_STEPS), layout=ARDUPILOT_QUAD_X, dt=DT,
+             duration=40.0, excitation=Excitation(amplitude=0.02, f_min=0.3, f_max=8.0, t_start=1.0, seed=1))
+    p = tmp_path_factory.mktemp("rot") / "sim.bin"
+    # realistic rates: IMU 200 Hz, motors / attitude 50 Hz, position and CTUN 10 Hz
+    write_dataflash(fl, p, message_rates={"RCOU": 50, "ATT": 50, "RATE": 50, "XKF1": 10, "POS": 10, "CTUN": 10})
+    return fl.meta.true_params.groups(), read_log(p, min_segment=5)[0]
+
+
+def test_streams_native_rate_and_roundtrip(sim_log, tmp_path):
+    _, f = sim_log
+    st = f.streams
+    assert round(st["gyro"].median_rate()) == 200 and round(st["motors"].median_rate()) == 50
+    assert f.meta.sample_rate == 50
+    g = Flight.load(f.save(tmp_path / "f.npz"))
+    assert set(g.streams) == set(st)
+    for k in st:
+        np.testing.assert_array_equal(g.streams[k].t, st[k].t)
+        np.testing.assert_array_equal(g.streams[k].v, st[k].v)
+        assert g.streams[k].names == st[k].names and g.streams[k].unit == st[k].unit
+    s = f.slice(5.0, 10.0)
+    assert s.streams["gyro"].t[0] >= -1e-9 and s.streams["gyro"].t[-1] <= 5.0 + 1e-9
+    with pytest.raises(Exception):
+        Stream(np.array([0.0, 0.0]), np.zeros((2, 1)), ("a",))
+
+
+def test_simulated_log_recovery(sim_log):
+    truth, f = sim_log
+    r = fit(f, "rotation")
+    assert r.status == FitStatus.CONVERGED
+    d = r.diagnostics
+    for i, g, tol in ((0, "b_over_m", 0.02), (1, "db_over_Jx", 0.05), (2, "db_over_Jy", 0.05),
+                      (3, "k_over_Jz", 0.10)):
+        e = r.groups[g]
+        assert e.status == EstimateStatus.IDENTIFIED, (g, e)
+        assert abs(e.value / truth[i] - 1) < tol, (g, e.value, truth[i])
+    assert abs(d["lag_s"] / LAG - 1) <= 0.2
+    eff_delay = DELAY_STEPS * DT + DT / 2  # the plant holds each command over its step
+    assert abs(d["delay_s"] / eff_delay - 1) <= 0.2
+    assert d["prediction"]["0.1s"]["ratio_roll_pitch"] > 10
+
+
+@pytest.mark.skipif(not (LOGS / "log171.bin").is_file(), reason="shared logs not present")
+def test_log171_prediction_gate_is_honest():
+    f = read_log(LOGS / "log171.bin")[0]
+    r = fit(f, "rotation")
+    d = r.diagnostics
+    assert d["grid_rate_hz"] == pytest.approx(50, rel=0.05)
+    p = d["prediction"]["0.1s"]
+    assert p["starts"] > 1000
+    for i, g in enumerate(("db_over_Jx", "db_over_Jy", "k_over_Jz")):
+        e = r.groups[g]
+        if p["ratio"][i] < r.config["min_prediction_gain"]:
+            assert e.status == EstimateStatus.UNRELIABLE and "prediction" in e.note, (g, e)
+        else:
+            assert e.status in (EstimateStatus.IDENTIFIED, EstimateStatus.WEAK), (g, e)
+    assert d["b_over_m"]["std"] > 0 and np.isfinite(d["b_over_m"]["value"])
