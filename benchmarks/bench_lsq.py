@@ -22,7 +22,8 @@ squares assumes), 8 flights each, paper and random vehicles alternating:
 
 Run: ``python benchmarks/bench_lsq.py [--paper 10] [--random 10] [--stress 8] [--out benchmarks/results/lsq.json]``;
 ``--lsq-file F`` scores another implementation of ``quadflow/identify/lsq.py`` on the same cases (e.g. ``git show
-46912d3:quadflow/identify/lsq.py > /tmp/lsq_old.py`` for the numbers before issue 7).
+46912d3:quadflow/identify/lsq.py > /tmp/lsq_old.py`` for the numbers before issue 7); ``--before R.json`` adds a
+before/after table to the .md (``--report-only`` rewrites the .md from the JSON without running).
 """
 
 from __future__ import annotations
@@ -159,7 +160,24 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _md(doc: dict[str, Any]) -> str:
+def _compare_md(doc: dict[str, Any], before: dict[str, Any]) -> list[str]:
+    """Before/after rows (RMS z, coverage, RMS error) per group: all the brief's flights and each stress set."""
+    lines = ["", f"## Before and after on the same cases (before: {before['implementation']})", "",
+             "| set | group | RMS z before -> after | 95 % coverage before -> after | RMS error % before -> after |",
+             "|---|---|---|---|---|"]
+    sets = [("all (brief)", "summary")] + [(k, "summary_stress") for k in doc["summary_stress"]]
+    for name, part in sets:
+        a, b = doc[part].get(name), before.get(part, {}).get(name)
+        if a is None or b is None:
+            continue
+        for g in GROUP_NAMES:
+            lines.append(f"| {name} | {g} | {b[g]['rms_z']:.2f} -> {a[g]['rms_z']:.2f} | "
+                         f"{100 * b[g]['coverage_95']:.0f} -> {100 * a[g]['coverage_95']:.0f} % | "
+                         f"{b[g]['rms_rel_error_pct']:.3f} -> {a[g]['rms_rel_error_pct']:.3f} |")
+    return lines
+
+
+def _md(doc: dict[str, Any], before: dict[str, Any] | None = None) -> str:
     lines = [f"# Least squares on the log path ({doc['implementation']})", "",
              doc["scenario"], "", "Targets (issue 7, item 3): RMS z per group in [0.5, 2] and 95 % coverage >= 85 %.",
              "", "| set | n | group | RMS error % | mean sigma % | RMS z | max abs z | 95 % coverage |",
@@ -177,6 +195,8 @@ def _md(doc: dict[str, Any]) -> str:
               "miss is 90 %, two 80 %: at 95 % true coverage two or more misses happen in 9 % of sets).", "",
               f"Fit time (median over cases, log already read): {doc['time_per_fit_s']['median']:.2f} s "
               f"(max {doc['time_per_fit_s']['max']:.2f} s) on {doc['machine']['cpu_count']} shared cores.", ""]
+    if before is not None:
+        lines += _compare_md(doc, before)
     return "\n".join(lines) + "\n"
 
 
@@ -189,7 +209,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stress", type=int, default=8, help="flights per stress variant (0: none)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "lsq.json")
     ap.add_argument("--lsq-file", type=Path, default=None, help="score this lsq.py instead of quadflow's")
+    ap.add_argument("--before", type=Path, default=None,
+                    help="results JSON of an earlier run (e.g. with --lsq-file): a before/after table in the .md")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the .md from --out's JSON, run nothing")
     args = ap.parse_args(argv)
+    before = json.loads(args.before.read_text()) if args.before else None
+    if args.report_only:
+        doc = json.loads(args.out.read_text())
+        atomic_write_text(args.out.with_suffix(".md"), _md(doc, before))
+        return 0
     lsq = _load_lsq(args.lsq_file)
     load0 = os.getloadavg()
     rows: dict[str, list[dict[str, Any]]] = {}
@@ -245,8 +273,8 @@ def main(argv: list[str] | None = None) -> int:
         "cases": rows, "stress_cases": stress,
     }
     atomic_write_text(args.out, json.dumps(doc, indent=2, default=float))
-    atomic_write_text(args.out.with_suffix(".md"), _md(doc))
-    print(_md(doc))
+    atomic_write_text(args.out.with_suffix(".md"), _md(doc, before))
+    print(_md(doc, before))
     return 0
 
 

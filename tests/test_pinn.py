@@ -168,7 +168,7 @@ def test_pointwise_residual_option_runs(flight):
 
 def test_random_search_is_seeded_and_ranks_by_holdout(flight):
     base = FAST.with_(pretrain_iters=30, ramp_levels=1, ramp_iters=10, lbfgs_iters=20, covariance=False,
-                      polish_iters=0)
+                      polish_iters=0, init="nominal")
     space = {"hidden": [8, 16], "lr": ("log", 1e-3, 1e-2)}
     a = pinn.random_search(flight, 2, space, seed=5, base=base, refit=False)
     b = pinn.random_search(flight, 2, space, seed=5, base=base, refit=False)

@@ -55,10 +55,11 @@ def kernel_env(tmp_path_factory: pytest.TempPathFactory) -> Any:
 def execute(name: str, params: dict[str, Any] | None = None, *, stop_before: str | None = None) -> tuple[Any, float]:
     """Run notebook ``name`` top to bottom with cwd tutorials/; ``params`` are assigned in a cell right after the
     notebook's parameters cell (as papermill injects them); ``stop_before``: run only the cells before the first
-    markdown cell that starts with this text. Returns the executed notebook and its wall time."""
+    markdown cell with a line that starts with this text. Returns the executed notebook and its wall time."""
     nb = nbformat.read(TUTORIALS / f"{name}.ipynb", as_version=4)
     if stop_before is not None:
-        end = next(i for i, c in enumerate(nb.cells) if c.cell_type == "markdown" and c.source.startswith(stop_before))
+        end = next(i for i, c in enumerate(nb.cells) if c.cell_type == "markdown"
+                   and any(line.startswith(stop_before) for line in c.source.splitlines()))
         nb.cells = nb.cells[:end]
     if params:
         i = next(i for i, c in enumerate(nb.cells) if "parameters" in c.metadata.get("tags", []))
@@ -187,7 +188,7 @@ def test_04_identifiability_runs_and_is_deterministic(executed: dict[str, tuple[
     # every text output, tables included
     part, _ = execute("04_identifiability", stop_before="## 5.")
     again, first = _texts(part.cells), _texts(nb.cells[:len(part.cells)])
-    assert len(again) > 10 and again == first
+    assert len(again) >= 8 and again == first
 
 
 def test_05_batch_runs(executed: dict[str, tuple[Any, float]]) -> None:

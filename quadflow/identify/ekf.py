@@ -300,12 +300,12 @@ class EKFConfig:
     q_rate: float = 1e-3
     q_param: float = 0.0
     process_noise: str = "auto"
-    q_bounds: tuple[float, float] = (-1.0, 3.0)
+    q_bounds: tuple[float, float] = (-2.0, 3.0)
     input_noise: str = "auto"
     input_bounds: tuple[float, float] = (0.0, 2.0)
     adapt_meas_noise: str = "auto"
     adapt_max_steps: int = 1000
-    adapt_sweeps: int = 2
+    adapt_sweeps: int = 3
     adapt_tol: float = 1.0
     adapt_penalty: float = 2.0
     r_floor_pos: float = 0.01
@@ -1454,8 +1454,8 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
     is not (b's grows 3x), so a density rises only when the data ask for it. Each sweep first matches R of the
     adaptable channels to the innovations
     (``R_c <- R_c + mean(nu_c^2 - S_cc)``, clipped to ``[r_min^2, (10 sigma_start)^2]``, kept only if the
-    likelihood rises), then runs a one-dimensional search per factor (steps of half a decade, then a quarter,
-    parabolic refinement). Each point is one filter run on the first ``adapt_max_steps`` samples.
+    likelihood rises), then runs a one-dimensional search per factor (steps of a decade, then a half, then a
+    quarter; parabolic refinement). Each point is one filter run on the first ``adapt_max_steps`` samples.
 
     Returns the problem with the chosen noise and ``info`` (factors, densities, R per channel, log-likelihood
     gain, evaluations, seconds, which factors ended at a bound).
@@ -1525,7 +1525,7 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
                     best, out, Rd = l2, o2, r_new
                 else:
                     break
-        h = 0.5 if sweep == 0 else 0.25
+        h = (1.0, 0.5, 0.25)[min(sweep, 2)]
         for i in order:
             lo, hi = bounds_of(i)
             x0 = get(i)

@@ -58,8 +58,9 @@ small. Each block's covariance (:func:`_block_cov`) has two parts, and each para
   independent kernel windows a raw HAC is biased low; the ratio shares that bias with its white-noise reference).
 
 On the log path (``benchmarks/bench_lsq.py``: 10 paper seeds and 10 random vehicles, noisy and smooth velocity
-channels, four log formats) RMS z per group is 0.6-1.5 with 95 % coverage >= 85 %; with unmodelled drag in the
-plant the drag nuisance (below) keeps b/m unbiased. The linear estimates are mapped to the five groups by a
+channels, four log formats, 40 flights) RMS z per group is 0.81-1.00 with 95 % coverage 95-100 % (0.64-1.22 and
+>= 90 % in each set of 10); with unmodelled drag in the plant the drag nuisance (below) keeps b/m unbiased. Not
+covered: a 30 ms rotor lag biases b/m by ~0.05 % (~5 sigma) without a trace in the residuals. The linear estimates are mapped to the five groups by a
 minimum-distance (weighted Gauss-Newton) fit of ``(b/m, Gx, Gy, Gz, c1(theta), c2(theta), c3(theta))`` with
 ``Jz/Jx`` in log space (kept positive), whose inverse Fisher matrix is the group covariance (delta method).
 
@@ -166,7 +167,7 @@ class LSQConfig:
     drag
         Estimate a linear drag per unit mass ``c/m`` [1/s] in the translational equations as a nuisance parameter
         (``v' = (b/m) u^2 R e3 - g e3 - (c/m) v``): real vehicles and other simulators have it and, left out, it
-        biases b/m by ~0.3 % per 0.3 1/s; on drag-free data it costs ~5 % of b/m's sigma. Reported in
+        biases b/m by ~0.3 % per 0.3 1/s; on drag-free data it costs ~10 % of b/m's sigma. Reported in
         ``diagnostics["drag"]``; a warning when it exceeds ``drag_warn_per_s`` and 3 sigma.
     hac_factor
         Bandwidth of the residual-autocovariance check, in units of (kernel length + smoothing window).

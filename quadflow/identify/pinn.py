@@ -296,7 +296,7 @@ class PINNConfig:
     def fast(cls, **changes: Any) -> PINNConfig:
         """Small budgets for tests and quick looks (a few seconds on a 3 s flight; the output-error refinement
         then decides the groups, the reconstruction is rougher than the default's)."""
-        base = cls(pretrain_iters=100, ramp_levels=2, ramp_iters=30, lbfgs_iters=150, refit_iters=60)
+        base = cls(pretrain_iters=100, ramp_levels=2, ramp_iters=30, lbfgs_iters=200, refit_iters=60)
         return base.with_(**changes)
 
 
@@ -1023,7 +1023,9 @@ def output_error_covariance(model: QuadModel, S: np.ndarray, U: np.ndarray, ch: 
                             sigma: np.ndarray, theta: np.ndarray, dt: float, segment: int,
                             substeps: int = 1,
                             jacobians: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """Gauss-Newton covariance (5, 5) of the groups for the output-error problem (see the module docstring).
+    """Gauss-Newton covariance (5, 5) of the groups for the output-error problem linearised along a given
+    trajectory, noise white and known (the former ``theta_cov``; kept for comparison -- :func:`fit` now uses
+    :func:`output_error_refine`, which also accounts for the residuals' level, autocorrelation and command rounding).
 
     ``S`` (N, 12) reconstructed states, ``U`` (N, 4) commands, ``ch`` the state indices of the measured channels,
     ``sigma`` (k,) their noise standard deviation, ``theta`` (5,) the groups, ``segment`` samples per segment.
@@ -1788,6 +1790,7 @@ def random_search(flight: Flight, n_trials: int, space: Mapping[str, Any] | None
 
 
 __all__ = [
-    "DEFAULT_SPACE", "PINNConfig", "RandomSearchResult", "fit", "one_step_jacobians", "output_error_covariance",
-    "random_search",
+    "DEFAULT_SPACE", "GAP_TOL", "MISFIT_TOL", "OutputErrorFit", "PINNConfig", "RandomSearchResult", "fit",
+    "input_quantum", "one_step_jacobians", "output_error_covariance", "output_error_refine", "random_search",
+    "step_jacobians",
 ]
