@@ -152,6 +152,34 @@ def _same(a_csv: str, b_csv: str) -> tuple[bool, str]:
     return True, f"{len(num)} numeric and {len(other)} other columns equal over {len(a)} rows"
 
 
+def _markdown(doc: dict) -> str:
+    best = doc["best"]
+    md = ["# Batch throughput (`bench_batch.py`)", "",
+          f"8 real fleet logs, methods {doc['methods']}, no figures; {doc['cpus']} CPUs, load average "
+          f"{doc['load_average_before'][0]} before / {doc['load_average_after'][0]} after (shared machine: upper "
+          f"bounds); {doc['date_utc']}.", "",
+          f"Best of {doc.get('repeat', 1)} interleaved rounds per mode (all walls in the last column).", "",
+          "| mode | wall s (best) | missions | not ok | missions/min | per mission mean / median s | CPU s | "
+          "cores used | parent peak RSS MiB | worker peak RSS MiB | all walls s |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in best:
+        md.append(f"| {r['mode']} | {r['wall_s']} | {r['missions']} | {r['not_ok']} | {r['missions_per_min']} | "
+                  f"{r['per_mission_mean_s']} / {r['per_mission_median_s']} | {r['cpu_s']} | {r['cores_used']} | "
+                  f"{r['parent_peak_rss_MiB']} | {r['worker_peak_rss_MiB']} | {r['wall_s_all']} |")
+    md.append("")
+    for k, v in doc["comparisons"].items():
+        md.append(f"- {k}: {v}")
+    by = {r["mode"]: r for r in best}
+    if "pool2" in by and by["pool2"]["cores_used"] < 1.6:
+        cpu = [r["cpu_s"] for r in best]
+        md += ["", f"Note: the two worker processes got {by['pool2']['cores_used']} cores between them (other "
+               "jobs held the machine), so the wall times compare the machine's load more than the modes, and the "
+               "issue's target (2 workers >= 1.7x one worker) cannot be checked here. The CPU seconds per batch "
+               f"({min(cpu)}-{max(cpu)} s in every mode) show the same work in each: on two free cores the pool "
+               "would finish in about half its CPU seconds plus the workers' start-up."]
+    return "\n".join(md) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--modes", default="serial,pool1,pool2,dask2")
@@ -159,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=2, help="rounds over the modes, interleaved (best and median "
                     "reported)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "batch.json")
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the existing .json")
     ap.add_argument("--child", nargs=4, metavar=("MODE", "OUT", "METHODS", "SCHEDULER"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -167,6 +196,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from quadflow._atomic import atomic_write_text
 
+    if args.markdown_only:
+        doc = json.loads(args.out.read_text())
+        atomic_write_text(args.out.with_suffix(".md"), _markdown(doc))
+        print(_markdown(doc))
+        return 0
     if not FLEET.is_dir():
         print(f"no fleet logs at {FLEET}", file=sys.stderr)
         return 1
@@ -217,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         r.pop("summary_csv", None)
     best = [by[m] for m in by]
     doc = {"benchmark": "quadflow batch on ../shared/logs/fleet (8 real ArduCopter logs)", "methods": args.methods,
+           "repeat": max(1, args.repeat),
            "figures": False, "python": platform.python_version(), "machine": platform.machine(),
            "cpus": os.cpu_count(), "load_average_before": [round(x, 2) for x in load_before],
            "load_average_after": [round(x, 2) for x in os.getloadavg()],
@@ -224,23 +259,9 @@ def main(argv: list[str] | None = None) -> int:
            "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "best": best, "runs": results,
            "comparisons": comparisons}
     atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")
-    md = ["# Batch throughput (`bench_batch.py`)", "",
-          f"8 real fleet logs, methods {args.methods}, no figures; {os.cpu_count()} CPUs, load average "
-          f"{doc['load_average_before'][0]} before / {doc['load_average_after'][0]} after (shared machine: upper "
-          "bounds).", "",
-          f"Best of {max(1, args.repeat)} interleaved rounds per mode (all walls in the last column).", "",
-          "| mode | wall s (best) | missions | not ok | missions/min | per mission mean / median s | CPU s | "
-          "cores used | parent peak RSS MiB | worker peak RSS MiB | all walls s |",
-          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
-    for r in best:
-        md.append(f"| {r['mode']} | {r['wall_s']} | {r['missions']} | {r['not_ok']} | {r['missions_per_min']} | "
-                  f"{r['per_mission_mean_s']} / {r['per_mission_median_s']} | {r['cpu_s']} | {r['cores_used']} | "
-                  f"{r['parent_peak_rss_MiB']} | {r['worker_peak_rss_MiB']} | {r['wall_s_all']} |")
-    md.append("")
-    for k, v in comparisons.items():
-        md.append(f"- {k}: {v}")
-    atomic_write_text(args.out.with_suffix(".md"), "\n".join(md) + "\n")
-    print("\n".join(md))
+    md = _markdown(doc)
+    atomic_write_text(args.out.with_suffix(".md"), md)
+    print(md)
     return 0
 
 

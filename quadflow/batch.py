@@ -422,8 +422,15 @@ def _mission_row(task: LogTask, index: int, flight: Any, read_s: float, sha: str
             row[f"{m}.freerun_pos_rmse_m"] = _fnum(math.sqrt(sum(pos) / len(pos))) if pos else None
             row[f"{m}.freerun_att_rmse_rad"] = _fnum(math.sqrt(sum(att) / len(att))) if att else None
             row[f"{m}.freerun_diverged"] = f"{fr.diverged_windows}/{len(fr.windows)}"
+    warnings = []
     try:
-        where = write_mission(rep, logdir / seg, figures=s.figures, force=task.force)
+        try:
+            where = write_mission(rep, logdir / seg, figures=s.figures, force=task.force)
+        except Exception as e:  # noqa: BLE001 - e.g. a figure that cannot be drawn for this flight
+            if not s.figures:
+                raise
+            where = write_mission(rep, logdir / seg, figures=False, force=task.force)
+            warnings.append(f"the report has no figures: drawing them failed ({type(e).__name__}: {e})")
         page = mission_html(rep, figures_dir=where / "figures",
                             links=[("summary", "../" + SUMMARY_HTML), ("report folder", f"{seg}/"),
                                    ("report.txt", f"{seg}/report.txt"), ("report.json", f"{seg}/report.json")])
@@ -432,7 +439,8 @@ def _mission_row(task: LogTask, index: int, flight: Any, read_s: float, sha: str
         row.update(outcome="error", reason=f"the report could not be written: {e}",
                    time_s=read_s + time.perf_counter() - t0)
         return row
-    row.update(outcome="failed" if reasons else "ok", reason="; ".join(reasons), report=f"{task.log_id}/{seg}",
+    row.update(outcome="failed" if reasons else "ok", reason="; ".join(reasons), warnings="; ".join(warnings),
+               report=f"{task.log_id}/{seg}",
                report_html=f"{task.log_id}/{seg}.html", time_s=read_s + time.perf_counter() - t0)
     return row
 
@@ -859,7 +867,7 @@ class BatchResult:
         return bool(self.rows) and not self.failed
 
 
-_CORE_COLUMNS = ("source", "mission", "segment", "outcome", "reason", "source_kind", "autopilot", "firmware",
+_CORE_COLUMNS = ("source", "mission", "segment", "outcome", "reason", "warnings", "source_kind", "autopilot", "firmware",
                  "vehicle", "duration_s", "t_start_s", "t_end_s", "sample_rate_hz", "motor_rate_hz", "ref_name",
                  "ref_value", "ref_note")
 _TAIL_COLUMNS = ("time_s", "read_s", "report", "report_html", "resumed", "log_id", "sha256", "settings",

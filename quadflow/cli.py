@@ -257,6 +257,9 @@ def cmd_batch(args: argparse.Namespace) -> int:
         print(f"  {what}: {r.get('outcome')}: {reason[:300]}{'...' if len(reason) > 300 else ''}")
     if len(bad) > 50:
         print(f"  ... and {len(bad) - 50} more: see {res.summary_csv}")
+    warned = sum(1 for r in res.rows if r.get("warnings"))
+    if warned:
+        print(f"  {warned} mission(s) with warnings (e.g. a report without figures): see the summary")
     print(f"summary: {res.summary_html} and {res.summary_csv}")
     if args.json:
         print(json.dumps({"summary_html": str(res.summary_html), "summary_csv": str(res.summary_csv),

@@ -18,6 +18,7 @@ Every piece of text is escaped (:func:`html.escape`); link targets are relative 
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html as _html
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path, PurePosixPath
@@ -166,7 +167,7 @@ def _index_table(t: Any) -> Table:
 
 def _figure_tags(folder: Path) -> list[str]:
     tags = []
-    for png in sorted(folder.glob("*.png")):
+    for png in sorted(folder.glob("*.png"), key=lambda p: (not p.name.startswith("fig"), p.name)):
         data = base64.b64encode(png.read_bytes()).decode("ascii")
         tags.append(f'<figure><img alt="{esc(png.stem)}" src="data:image/png;base64,{data}">'
                     f"<figcaption>{esc(png.name)}</figcaption></figure>")
@@ -203,6 +204,8 @@ def mission_html(report: MissionReport, *, figures_dir: str | Path | None = None
         ("time taken", f"{report.elapsed_s:.2f} s")]))
     if report.results:
         view = parameter_table_view(list(report.results.values()), labels=list(report.results))
+        # the statuses and warnings are listed below, once, with their colours
+        view = dataclasses.replace(view, notes=tuple(n for n in view.notes if n.startswith(DASH)))
         status_cols = [j for j, h in enumerate(view.header) if h.endswith(" status")]
         body.append(render_html(view, status_columns=status_cols))
         items = []
@@ -341,7 +344,9 @@ def summary_page(rows: Sequence[Mapping[str, Any]], *, settings: Any, plots: Seq
             cells += [_pm(r.get(f"{m}.{g}"), r.get(f"{m}.{g}.std"), r.get(f"{m}.{g}.status")) for g in groups]
             fr = r.get(f"{m}.freerun_pos_rmse_m")
             cells.append(_fmt_num(fr, 3) if fr is not None else DASH)
-        cells += [_fmt_num(r.get("time_s"), 3) if r.get("time_s") is not None else DASH, str(r.get("reason") or "")]
+        reason = "; ".join(x for x in (str(r.get("reason") or ""),
+                                       f"warning: {r['warnings']}" if r.get("warnings") else "") if x)
+        cells += [_fmt_num(r.get("time_s"), 3) if r.get("time_s") is not None else DASH, reason]
         trs.append(tuple(cells))
         if r.get("report_html"):
             links[(i, 1)] = str(r["report_html"])

@@ -222,6 +222,14 @@ def test_command_resolution():
     assert np.all(var[:40, 0] == 0.0)
     var2, _ = ekf.command_resolution(u + 1e-7 * rng.standard_normal(u.shape))
     assert np.all(var2 == 0.0)
+    # commands at the same recorded level share their error: covariance = variance, others 0
+    uq[:, 1] = np.where(np.arange(n) % 2 == 0, uq[:, 0], uq[:, 1])
+    C = ekf.command_covariance(uq, var)
+    same = (uq[:, 0] == uq[:, 1]) & (var[:, 0] > 0)
+    np.testing.assert_allclose(C[same, 0, 1], np.sqrt(var[same, 0] * var[same, 1]))
+    assert np.all(C[~same & (uq[:, 0] != uq[:, 1]), 0, 1] == 0.0)
+    np.testing.assert_array_equal(C[:, 2, 2], var[:, 2])
+    assert np.all(np.linalg.eigvalsh(C[100]) >= -1e-18)
 
 
 @pytest.mark.parametrize("disc", ["rk4", "euler"])
@@ -270,7 +278,8 @@ def test_group_map_matches_groups_jacobian():
 def _su_problem(flight):
     """The in-memory flight's problem with a command-resolution term switched on (PWM-like 1/800 steps)."""
     pb = ekf.build_problem(flight.slice(0.0, 3.0), known=MD)
-    return replace(pb, Su=np.full_like(pb.U, (1 / 800) ** 2 / 12))
+    U = np.round(pb.U * 50) / 50  # coarse levels, so that some commands share one (correlated errors)
+    return replace(pb, Su=ekf.command_covariance(U, np.full_like(U, (1 / 800) ** 2 / 12)))
 
 
 def test_numpy_equals_numba(flight):

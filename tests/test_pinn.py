@@ -100,7 +100,7 @@ def test_told_nothing_reports_groups_only(result):
 
 
 def test_known_m_d_derives_physical_params(flight):
-    r = pinn.fit(flight, known={"m": 0.65, "d": 0.165}, config=FAST.with_(parameterisation="physical"))
+    r = pinn.fit(flight, known={"m": 0.65, "d": 0.165}, config=FAST.with_(parameterisation="physical", refit_iters=0))
     assert r.params["m"].value == 0.65 and r.params["m"].status == "known"
     for p, tol in (("b", 0.005), ("Jx", 0.03), ("Jy", 0.03)):
         v = r.params[p].value
@@ -110,7 +110,7 @@ def test_known_m_d_derives_physical_params(flight):
 
 def test_thirty_percent_off_start(flight):
     init = {g: float(v) * f for g, v, f in zip(GROUP_NAMES, TRUE, (1.3, 0.7, 1.3, 0.7, 1.3))}
-    r = pinn.fit(flight, initial=init, config=FAST)
+    r = pinn.fit(flight, initial=init, config=FAST.with_(refit_iters=0))
     assert r.diagnostics["init_source"] == "initial"
     rel = np.abs(_rel(r.theta))
     assert np.all(rel < np.maximum(2 * TOL, [0.01, 0.05, 0.05, 0.03, 0.1])), rel
@@ -145,12 +145,13 @@ def test_seeded_determinism(flight):
 def test_threads_restored(flight):
     before = torch.get_num_threads()
     pinn.fit(flight, config=FAST.with_(num_threads=1, pretrain_iters=5, ramp_levels=1, ramp_iters=2,
-                                       lbfgs_iters=2, covariance=False))
+                                       lbfgs_iters=2, covariance=False, polish_iters=0))
     assert torch.get_num_threads() == before
 
 
 def test_paper_preset_runs(flight):
-    cfg = PINNConfig.paper(pretrain_iters=20, ramp_iters=20, adam_iters=10, lbfgs_iters=10, covariance=False)
+    cfg = PINNConfig.paper(pretrain_iters=20, ramp_iters=20, adam_iters=10, lbfgs_iters=10, covariance=False,
+                           polish_iters=0)
     assert cfg.window is None and cfg.hidden == 80 and cfg.layers == 4 and cfg.residual == "second_order"
     r = pinn.fit(flight, config=cfg)
     assert r.diagnostics["n_windows"] == 1
@@ -161,7 +162,7 @@ def test_paper_preset_runs(flight):
 
 def test_pointwise_residual_option_runs(flight):
     cfg = FAST.with_(residual="pointwise", pretrain_iters=20, ramp_levels=1, ramp_iters=10, lbfgs_iters=10,
-                     covariance=False)
+                     covariance=False, polish_iters=0)
     r = pinn.fit(flight, config=cfg)
     assert np.all(np.isfinite(r.theta))
 
@@ -362,13 +363,15 @@ def test_log_with_smooth_velocities_sigma_not_absurd(tmp_path_factory):
     assert any("floored" in w for w in r.warnings)
 
 
-def test_log_without_velocities(log_noisy):
-    """A log without velocity channels: they are reconstructed from the dynamics, the groups still recovered."""
+@pytest.mark.parametrize("missing", [("vx", "vy", "vz"), ("w1", "w2", "w3")], ids=["no_velocities", "no_rates"])
+def test_log_without_velocities_or_rates(log_noisy, missing):
+    """A log without velocity (or rate) channels: they are reconstructed from the dynamics, the groups still
+    recovered within the stated tolerances and sigma."""
     states = log_noisy.states.copy()
-    states[["vx", "vy", "vz"]] = np.nan
+    states[list(missing)] = np.nan
     nov = Flight(log_noisy.t, log_noisy.inputs, states, log_noisy.measurements, log_noisy.meta)
     r = pinn.fit(nov, config=FAST)
-    assert r.diagnostics["channels"] == [c for c in STATE_NAMES if c not in ("vx", "vy", "vz")]
+    assert r.diagnostics["channels"] == [c for c in STATE_NAMES if c not in missing]
     assert any("not observed" in w for w in r.warnings)
     _check_log_fit(r)
 

@@ -36,9 +36,11 @@ in-memory simulation. Yaw and roll innovations are wrapped to [-pi, pi).
   reader saw as noisier or smoother than it is (an autopilot's smooth velocity) is weighted as it behaves.
 - ``Q`` (per step) has two parts. (1) The *command resolution*: a logged command is quantised (PWM in whole
   microseconds: 1/800 of the range with ArduPilot's defaults), and the quantisation error acts through the
-  model's input Jacobian: ``Q_u = dt^2 B diag(4 u_i^2 sigma_u,i^2) B'``, ``B = df/d(u^2)`` (exact: the model is
-  affine in ``u_i^2``), ``sigma_u`` the local step of the recorded levels over ``sqrt(12)``. Its correlation
-  across states (one rotor's error moves thrust and three torques) matters for calibrated sigma on Jz and k.
+  model's input Jacobian: ``Q_u = dt^2 B D C_u D B'``, ``B = df/d(u^2)`` (exact: the model is affine in
+  ``u_i^2``), ``D = diag(2 u)``, ``C_u`` the errors' covariance: variance the local step of the recorded levels
+  squared over 12, and correlation 1 between commands recorded at the same level (rotors commanded alike round
+  alike; :func:`command_covariance`). Its correlation across states (one rotor's error moves thrust and three
+  torques) matters for calibrated sigma on b, Jz and k.
   (2) Diagonal densities per block (positions, velocities, angles, rates) for everything else the model misses.
   Both are chosen by *penalised maximum likelihood*: a few cyclic one-dimensional searches over the decade
   factors of the four densities and of ``sigma_u`` (within ``q_bounds`` / ``input_bounds``), starting from the
@@ -631,28 +633,32 @@ def _transition_impl(x, u, Lu, cvec, mix, dt, gravity, small_angle, rk4, xn, Phi
 
 
 @_jit
-def _input_cov_impl(s, u, su, th, mix, gravity, small_angle, dt, Pn, f0, f1, ue):  # pragma: no cover - compiled
-    """Add the command-resolution covariance ``dt^2 sum_i su_i (2 u_i)^2 B_i B_i'`` to ``Pn[:12, :12]``, with
-    ``B_i = f(s, e_i) - f(s, 0)`` the exact effect of ``u_i^2`` (the model is affine in each ``u_i^2``)."""
+def _input_cov_impl(s, u, su, th, mix, gravity, small_angle, dt, Pn, f0, f1, ue, Gu, W):  # pragma: no cover
+    """Add the command-resolution covariance ``Gu' su Gu`` to ``Pn[:12, :12]``: ``su`` (4, 4) the covariance of
+    the commands' errors, row r of ``Gu`` (4, 12) ``dt 2 u_r B_r`` with ``B_r = f(s, e_r) - f(s, 0)`` the exact
+    effect of ``u_r^2`` (the model is affine in each ``u_r^2``)."""
     for i in range(4):
         ue[i] = 0.0
     _k_deriv(f0, s, ue, th, mix, small_angle, gravity)
     for r in range(4):
-        v = su[r]
-        if not (v > 0.0):
+        if not (su[r, r] > 0.0):
+            for i in range(12):
+                Gu[r, i] = 0.0
             continue
         ue[r] = 1.0
         _k_deriv(f1, s, ue, th, mix, small_angle, gravity)
         ue[r] = 0.0
-        c = v * (2.0 * u[r] * dt) ** 2
+        c = 2.0 * u[r] * dt
         for i in range(12):
-            f1[i] -= f0[i]
-        for i in range(12):
-            if f1[i] == 0.0:
+            Gu[r, i] = c * (f1[i] - f0[i])
+    _k_mm(su, Gu, W)  # W = su Gu (4, 12)
+    for i in range(12):
+        for r in range(4):
+            g = Gu[r, i]
+            if g == 0.0:
                 continue
-            ci = c * f1[i]
             for j in range(12):
-                Pn[i, j] += ci * f1[j]
+                Pn[i, j] += g * W[r, j]
 
 
 @_jit
@@ -681,10 +687,12 @@ def _filter_impl(Y, U, Su, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity
     f0 = np.empty(12)
     f1 = np.empty(12)
     ue = np.empty(4)
+    Gu = np.empty((4, 12))
+    W = np.empty((4, 12))
     any_su = False
     for k in range(N):
         for r in range(4):
-            if Su[k, r] > 0.0:
+            if Su[k, r, r] > 0.0:
                 any_su = True
     loglik = 0.0
     c2pi = m * math.log(2.0 * math.pi)
@@ -707,7 +715,7 @@ def _filter_impl(Y, U, Su, obs, wrap, Rd, x0, P0, Qd, Lu, cvec, mix, dt, gravity
                 for j in range(npar):
                     acc += Lu[i, j] * x[12 + j]
                 th[i] = math.exp(acc)
-            _input_cov_impl(x, U[k - 1], Su[k - 1], th, mix, gravity, small_angle, dt, Pn, f0, f1, ue)
+            _input_cov_impl(x, U[k - 1], Su[k - 1], th, mix, gravity, small_angle, dt, Pn, f0, f1, ue, Gu, W)
         if store:
             Phis[k - 1] = Phi
             Xp[k] = xn
@@ -912,7 +920,7 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
     P = P0.copy()
     Rm = np.diag(Rd)
     I = np.eye(n)
-    any_su = bool(np.any(Su > 0))
+    any_su = bool(np.any(np.diagonal(Su, axis1=1, axis2=2) > 0))
     loglik = 0.0
     c2pi = m * math.log(2.0 * math.pi)
     X[0] = x
@@ -925,7 +933,7 @@ def _np_filter(model: QuadModel, spec: AugmentedSpec, Y: np.ndarray, U: np.ndarr
         Pn[np.diag_indices(n)] += Qd
         if any_su:
             B = input_matrix(model, x[:12], spec.theta(x[12:])) * (2.0 * U[k - 1] * dt)
-            Pn[:12, :12] += (B * Su[k - 1]) @ B.T
+            Pn[:12, :12] += B @ Su[k - 1] @ B.T
         if store:
             Phis[k - 1], Xp[k], Pp[k] = Phi, xn, Pn
         nu = Y[k] - xn[obs]
@@ -1096,6 +1104,27 @@ def command_resolution(U: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
     return out, info
 
 
+def command_covariance(U: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """Per-sample covariance (N, 4, 4) of the commands' quantisation errors from their variances ``var`` (N, 4):
+    commands recorded at the *same* level are taken to share their error (correlation 1), others independent.
+
+    Rotors commanded alike (hover, no attitude demand: a quarter of the paper mission) round alike: on the paper
+    mission the errors of two commands at the same recorded level correlate at 0.8-0.9, at different levels at
+    ~0. Ignoring it understates the thrust's error (vertical velocity: by a factor 1.5 in variance) and
+    overstates the torques'.
+    """
+    N = U.shape[0]
+    sd = np.sqrt(np.maximum(var, 0.0))
+    C = np.zeros((N, 4, 4))
+    for i in range(4):
+        C[:, i, i] = var[:, i]
+        for j in range(i + 1, 4):
+            same = (U[:, i] == U[:, j]) & (sd[:, i] > 0) & (sd[:, j] > 0)
+            c = np.where(same, sd[:, i] * sd[:, j], 0.0)
+            C[:, i, j] = C[:, j, i] = c
+    return C
+
+
 def _initial_state(Y: np.ndarray, channels: tuple[str, ...], sigma: np.ndarray, dt: float, cfg: EKFConfig
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Initial state (12,) and its std (12,) from the first measurements: observed channels from the first
@@ -1256,7 +1285,7 @@ class EKFProblem:
     U
         (N, 4) commands, ``U[k]`` held over ``[t_k, t_{k+1})``.
     Su
-        (N, 4) variance of each recorded command's error (command resolution) [u^2], already scaled.
+        (N, 4, 4) covariance of the recorded commands' errors (command resolution) [u^2], already scaled.
     x0, P0
         Initial augmented state (n,) and covariance (n, n), ``n = 12 + p``.
     Qd
@@ -1380,9 +1409,10 @@ def build_problem(
     qs = np.concatenate([np.repeat(cfg.base_q, 3), np.full(spec.n_par, cfg.q_param)])
     Qd = qs**2 * dt
     if cfg.input_noise == "auto" and flight.meta.input_kind == "normalized":
-        Su, res_info = command_resolution(U)
+        var, res_info = command_resolution(U)
+        Su = command_covariance(U, var)
     else:
-        Su, res_info = np.zeros_like(U), {}
+        Su, res_info = np.zeros((U.shape[0], 4, 4)), {}
     q_info: dict[str, Any] = {"mode": "fixed" if cfg.process_noise == "fixed" else "adaptive",
                               "command_step": res_info,
                               "base_density": dict(zip(Q_BLOCKS, cfg.base_q.tolist()))}
@@ -1417,7 +1447,7 @@ def run_filter(pb: EKFProblem, backend: str | None = None, *, store: bool | None
     Xp = np.zeros((N if st else 1, n))
     Pp, Pf, Phis = np.zeros(shp), np.zeros(shp), np.zeros(shp)
     Plast = np.zeros((n, n))
-    Su = pb.Su if pb.Su is not None else np.zeros((N, 4))
+    Su = pb.Su if pb.Su is not None else np.zeros((N, 4, 4))
     Su = np.ascontiguousarray(Su, dtype=float)
     t0 = time.perf_counter()
     if be == "numba":
@@ -1463,8 +1493,8 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
     cfg = pb.config
     t0 = time.perf_counter()
     sub = pb.head(cfg.adapt_max_steps)
-    Su0 = pb.Su if pb.Su is not None else np.zeros_like(pb.U)
-    have_u = bool(np.any(Su0 > 0))
+    Su0 = pb.Su if pb.Su is not None else np.zeros((pb.U.shape[0], 4, 4))
+    have_u = bool(np.any(np.diagonal(Su0, axis1=1, axis2=2) > 0))
     lo_q, hi_q = cfg.q_bounds
     lo_u, hi_u = cfg.input_bounds
     fq = np.full(4, lo_q)  # start at the least process noise; the data must ask for more
@@ -1593,7 +1623,7 @@ def warm_up() -> None:
     x0 = np.concatenate([np.zeros(12), np.log([_T.Jx, _T.Jy, _T.Jz, _T.b, _T.k])])
     z = np.zeros
     # store=False: the arrays of the stored trajectory may then be (1, ...); a run with store=True needs (N, ...)
-    _k_filter(z((N, m)), np.full((N, 4), 0.7), z((N, 4)), np.array([0, 1, 2, 6, 7, 8], dtype=np.int64),
+    _k_filter(z((N, m)), np.full((N, 4), 0.7), z((N, 4, 4)), np.array([0, 1, 2, 6, 7, 8], dtype=np.int64),
               np.array([False] * 5 + [True]), np.full(m, 1e-4), x0, np.eye(n), np.full(n, 1e-8), spec.Lu,
               spec.c, np.ascontiguousarray(QuadModel().layout.mixer_matrix(), dtype=float), 0.01, 9.81, False,
               True, False, z((N, n)), z((N, n)), z((N, m)), z(N), np.ones((N, m)), z((1, n)), z((1, n, n)),
@@ -1617,7 +1647,7 @@ def run_filterpy_reference(pb: EKFProblem) -> tuple[np.ndarray, np.ndarray, floa
 
     N, m = pb.Y.shape
     n = pb.x0.size
-    Su = pb.Su if pb.Su is not None else np.zeros_like(pb.U)
+    Su = pb.Su if pb.Su is not None else np.zeros((N, 4, 4))
 
     class _EKF(ExtendedKalmanFilter):
         def predict_x(self, u=0):
@@ -1645,11 +1675,11 @@ def run_filterpy_reference(pb: EKFProblem) -> tuple[np.ndarray, np.ndarray, floa
     X[0] = pb.x0
     t0 = time.perf_counter()
     for k in range(1, N):
-        if np.any(Su[k - 1] > 0):
+        if np.any(Su[k - 1] != 0):
             Q = np.diag(pb.Qd)
             x = f.x[:, 0]
             B = input_matrix(pb.model, x[:12], pb.spec.theta(x[12:])) * (2.0 * pb.U[k - 1] * pb.dt)
-            Q[:12, :12] += (B * Su[k - 1]) @ B.T
+            Q[:12, :12] += B @ Su[k - 1] @ B.T
             f.Q = Q
         f.predict(u=k - 1)
         f.update(pb.Y[k][:, None], HJacobian=hj, Hx=hx, residual=resid)
@@ -2018,5 +2048,5 @@ def _assemble(flight: Flight, spec: AugmentedSpec, z: np.ndarray, Cz: np.ndarray
 
 
 __all__ = ["AugmentedSpec", "EKFConfig", "EKFProblem", "FilterOutput", "HAVE_NUMBA", "Q_BLOCKS", "adapt_noise",
-           "build_problem", "command_resolution", "fit", "input_matrix", "run_filter", "rts_smoother",
+           "build_problem", "command_covariance", "command_resolution", "fit", "input_matrix", "run_filter", "rts_smoother",
            "transition_numpy", "user_cache_dir", "warm_up"]

@@ -333,7 +333,8 @@ def _observations(flight: Flight, warnings: list[str]) -> tuple[tuple[str, ...],
     keep = frac >= MIN_FINITE_FRACTION
     if not np.all(keep):
         dropped = [c for c, k in zip(chans, keep) if not k]
-        warnings.append(f"channels {dropped} hold finite data on < {MIN_FINITE_FRACTION:.0%} of the samples: not fitted")
+        warnings.append(f"channels {dropped} hold finite data on < {MIN_FINITE_FRACTION:.0%} of the samples: "
+                        "not fitted")
     if not np.any(keep):
         raise IdentificationError(f"flight {flight.meta.source_file or flight.meta.mission!r}: no channel holds "
                                   "enough finite data to fit")
@@ -1158,7 +1159,8 @@ class OutputErrorFit:
     residuals, never below the flight's own figure), ``tau`` (k,) their autocorrelation factors; ``step`` the
     last Gauss-Newton step on the groups (5,) and ``step_over_std`` its size in standard deviations;
     ``gap_rms`` the state jumps between consecutive segments in units of their expected size (None with one
-    segment); ``residual_rms`` (k,) the RMS residual of each channel at the solution; ``converged``/``message``; ``history`` rows ``[iteration, cost, lambda, max step/std]``.
+    segment); ``residual_rms`` (k,) the RMS residual of each channel at the solution; ``converged``/``message``;
+    ``history`` rows ``[iteration, cost, lambda, max step/std]``.
     """
 
     theta: np.ndarray
@@ -1437,7 +1439,8 @@ def output_error_refine(model: QuadModel, Y: np.ndarray, ch: Sequence[int], U: n
     cnt = np.maximum(M.sum(axis=(0, 1)), 1)
     rms_final = np.sqrt(np.sum(e * e, axis=(0, 1)) / cnt * dof_fac)
     return OutputErrorFit(theta=th, cov=cov, parts=parts, states=Sg, sigma=sig, tau=tau, step=dth_f,
-                          step_over_std=ratio, gap_rms=gap_rms, residual_rms=rms_final, converged=converged, message=msg, iterations=it,
+                          step_over_std=ratio, gap_rms=gap_rms, residual_rms=rms_final, converged=converged,
+                          message=msg, iterations=it,
                           history=history, n_segments=ns, quantum=quantum)
 
 
