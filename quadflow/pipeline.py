@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from ._atomic import ReportFolder, check_report_folder
@@ -174,7 +175,11 @@ def identify_flight(
                 indices[method] = indices_from_result_states(train, r.states, convention=convention, label=method)
             except QuadflowError as e:
                 failures[f"{method} indices"] = str(e)
-        if r.theta is not None and r.status != FitStatus.FAILED:
+        finite = r.theta is not None and bool(np.all(np.isfinite(r.theta)) and np.all(np.asarray(r.theta) > 0))
+        if not finite:
+            notes.append(f"{method}: no free-run prediction: the fit gave no complete set of positive groups "
+                         f"({r.message})")
+        elif r.status != FitStatus.FAILED:
             model = model_for(flight, small_angle=bool(r.config.get("small_angle", False)))
             try:
                 free[method] = free_run_prediction(model, flight, r.theta, t_split=t_split, horizon_s=horizon_s,

@@ -107,9 +107,21 @@ def plot_param_history(result: IdentificationResult, ax: Any = None) -> Any:
     return ax
 
 
+LOSS_HISTORY_KEYS = ("loss_history", "history")
+"""Diagnostics keys that hold a training-loss history (the PINN's: ``history``, one array per loss term)."""
+
+
+def _loss_history(result: IdentificationResult) -> Any:
+    for key in LOSS_HISTORY_KEYS:
+        h = result.diagnostics.get(key)
+        if h is not None and (isinstance(h, Mapping) or np.ndim(h) == 1):
+            return h
+    return None
+
+
 def plot_loss_history(result: IdentificationResult, ax: Any = None) -> Any:
     """PINN (or any method with ``diagnostics['loss_history']``) loss curves on a log scale."""
-    hist = result.diagnostics.get("loss_history")
+    hist = _loss_history(result)
     if ax is None:
         _, ax = _figure((7, 4))
     if hist is None:
@@ -117,6 +129,8 @@ def plot_loss_history(result: IdentificationResult, ax: Any = None) -> Any:
         return ax
     items = hist.items() if isinstance(hist, Mapping) else [("loss", hist)]
     for key, vals in items:
+        if key in ("iteration", "step"):
+            continue
         v = np.asarray(vals, dtype=float)
         if v.ndim == 1 and v.size:
             ax.semilogy(np.arange(v.size), np.abs(v) + 1e-30, lw=1.0, label=str(key))
@@ -142,7 +156,8 @@ def mission_figures(flight: Flight, results: Mapping[str, IdentificationResult],
         for key, draw, title, suffix in (("param_history", plot_param_history, "parameter estimates ±1σ",
                                           "param_history"),
                                          ("loss_history", plot_loss_history, "training loss", "loss")):
-            if key in r.diagnostics:
+            present = _loss_history(r) is not None if key == "loss_history" else key in r.diagnostics
+            if present:
                 fig, ax = _figure((7, 4))
                 draw(r, ax)
                 ax.set_title(f"{method.upper()} {title}")
