@@ -146,7 +146,10 @@ def mission_figures(flight: Flight, results: Mapping[str, IdentificationResult],
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
+    have = set(flight.available_states()) | set(flight.observed_channels())
     for i, name in enumerate(outputs):
+        if name not in have:
+            continue  # the flight holds no data for this output (e.g. a log without positions): no figure
         fig, axes = _figure((7, 5), 2, sharex=True)
         plot_output(flight, results, name, axes)
         fig.suptitle(f"Figure {3 + i}: {_LABELS.get(name, name)} and its error")

@@ -78,7 +78,8 @@ def check_regular_file(path: str | os.PathLike[str]) -> Path:
     mode = st.st_mode
     if stat.S_ISREG(mode):
         return p
-    what = ("a folder: give one log file" if stat.S_ISDIR(mode) else
+    what = ("a folder: give one log file (for every log in a folder: quadflow batch FOLDER -o DIR)"
+            if stat.S_ISDIR(mode) else
             "a named pipe (FIFO), not a regular file: refused, reading it could wait forever" if stat.S_ISFIFO(mode)
             else "a character device, not a regular file: refused" if stat.S_ISCHR(mode) else
             "a block device, not a regular file: refused" if stat.S_ISBLK(mode) else
