@@ -13,6 +13,13 @@ time (wall and CPU: the machine is shared). Targets (issue 7): paper vehicle Jx,
 b <= 0.05 %, k <= 1.5 %, states <= 0.005 m / 0.001 rad; random vehicles 2x; calibration RMS(error/sigma) in
 [0.5, 2] and coverage >= 85 %; with smooth velocities the targets or sigma >= |error| / 3.
 
+Independence: the paper-vehicle "seeds" differ only in their measurement noise - the flight, hence the commands
+and their PWM rounding, is the same for all ten (per layout), so the rounding's share of the error (on Jz and k
+about as large as the measurement noise's) is one draw common to all of them and their coverage is not that of
+independent flights. Each random vehicle flies its own flight. DataFlash carries the same flight and command levels
+as the tlog (identical results); the pymavlink tlog and the ULog fly quad-X layouts (other flights), the ULog's
+commands are float32 (no rounding). ``pooled`` summaries join the formats whose data differ.
+
 Also: the first fit in a fresh process (numba's on-disk cache: a cold cache compiles, the next process loads), and
 the filter's speed against filterpy's ExtendedKalmanFilter on the same problem.
 
@@ -228,8 +235,8 @@ def speed_vs_filterpy(folder: Path, repeat: int) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=10, help="paper-vehicle noise seeds 0..N-1")
-    ap.add_argument("--random", default="0,1,5,7,8,10", help="random-vehicle seeds (logpath.random_vehicle)")
-    ap.add_argument("--formats", default="tlog,bin,tlog-pymavlink")
+    ap.add_argument("--random", default="0,1,5,7,8,10,12,17", help="random-vehicle seeds (logpath.random_vehicle)")
+    ap.add_argument("--formats", default="tlog,bin,tlog-pymavlink,ulg")
     ap.add_argument("--velocities", default="noisy,smooth")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-first-fit", action="store_true", help="skip the fresh-process timing")
@@ -292,6 +299,15 @@ def main(argv: list[str] | None = None) -> int:
                                           for p in UNKNOWN}, "targets", sm["check"]["targets_met"],
                               "calibrated", sm["check"]["calibrated"], flush=True)
         out["summaries"] = summaries
+        # pooled over formats whose data differ (bin carries the same flight and command levels as tlog)
+        pooled = {}
+        for vel in vels:
+            for vehicle, factor in (("paper", 1.0), ("random", 2.0)):
+                grp = [r for r in rows if "error" not in r and r["vehicle"] == vehicle and r["velocities"] == vel
+                       and r["format"] != "bin"]
+                if grp:
+                    pooled[f"{vehicle}/pooled/{vel}"] = summarise(grp, factor)
+        out["pooled"] = pooled
         out["cases"] = rows
         out["speed"] = speed_vs_filterpy(folder, a.repeat)
     out["total_s"] = time.perf_counter() - t_all
@@ -332,6 +348,15 @@ def _markdown(o: dict) -> str:
               f"Targets met: {s['check']['targets_met']}; calibrated: {s['check']['calibrated']}; "
               f"sigma >= |error|/3 in every case: {s['check']['sigma_ge_third_error_all_cases']}. "
               f"Commands at the controller's clip on {max(s['clip_fraction']):.1%} of samples at most.", ""]
+    if o.get("pooled"):
+        L += ["## Pooled over formats with different data (tlog, tlog-pymavlink, ulg)", "",
+              "| group | n | " + " | ".join(f"{p}: RMS err / RMS z / cover" for p in UNKNOWN) + " |",
+              "|---|---|" + "---|" * len(UNKNOWN)]
+        for key, s in o["pooled"].items():
+            L.append(f"| {key} | {s['n']} | " + " | ".join(
+                f"{_pct(s['params'][p]['rms_rel_error'])} / {s['params'][p]['rms_z']:.2f} / "
+                f"{s['params'][p]['coverage95']:.0%}" for p in UNKNOWN) + " |")
+        L.append("")
     ff = o.get("first_fit")
     if ff:
         L += ["## First fit in a fresh process (15 s paper tlog, m and d known)", "",

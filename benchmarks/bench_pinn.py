@@ -166,6 +166,15 @@ def _verdict(agg: dict[str, Any], factor: float, with_params: bool) -> dict[str,
         z, c = agg["rms_z_groups"][g], agg["coverage95_groups"][g]
         v[f"calibration {g}"] = {"rms_z": z, "coverage95": c,
                                  "met": z is not None and TARGET_Z[0] <= z <= TARGET_Z[1] and c >= TARGET_COVERAGE}
+    if with_params:
+        for p in TARGET_PARAMS:
+            z, c = agg.get("rms_z_params", {}).get(p), agg.get("coverage95_params", {}).get(p)
+            if z is not None:
+                v[f"calibration {p}"] = {"rms_z": z, "coverage95": c,
+                                         "met": TARGET_Z[0] <= z <= TARGET_Z[1] and c >= TARGET_COVERAGE}
+    # with noise-free velocity channels the issue asks for the targets or sigma >= |error| / 3
+    v["sigma >= |error|/3 on every flight"] = {"min_std_over_abs_error": min(agg["min_std_over_abs_error"].values()),
+                                               "met": min(agg["min_std_over_abs_error"].values()) >= 1 / 3}
     if "max_mae_position_m" in agg:
         v["state MAE position"] = {"mean": agg["mean_mae_position_m"], "max": agg["max_mae_position_m"],
                                    "target": factor * TARGET_MAE["position_m"],
@@ -191,7 +200,7 @@ def markdown(rep: dict[str, Any]) -> str:
          "with `PINNConfig()` (networks + output-error refinement), scored against the harness's truth. "
          "Calibration: RMS of error/sigma per group (target 0.5-2) and 95 % coverage (target >= 85 %). "
          "Time: CPU seconds of the fit (one torch thread; on this shared machine the wall time is inflated by "
-         "the other jobs, both are recorded).", ""]
+         "the other jobs, both are recorded; the first fit of a process also pays ~10 s of one-time imports).", ""]
     titles = {"paper_blind": "Paper vehicle, told nothing",
               "paper_known_m_d": "Paper vehicle, m and d given",
               "random_vehicles": "Random vehicles (quad X, incl. saturating), told nothing; targets x2",
@@ -245,6 +254,8 @@ def markdown(rep: dict[str, Any]) -> str:
 
 
 def _miss(v: dict[str, Any]) -> str:
+    if "min_std_over_abs_error" in v:
+        return f"worst sigma/|error| {v['min_std_over_abs_error']:.2f}"
     if "rms_z" in v:
         return f"RMS z {v['rms_z']:.2f}, coverage {100 * v['coverage95']:.0f} %"
     if "rms" in v:
@@ -264,6 +275,17 @@ def _write_atomic(path: Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def finish(runs: dict[str, list[dict[str, Any]]], meta: dict[str, Any], out: Path) -> dict[str, Any]:
+    """Aggregate ``runs``, judge them against the targets, write ``out`` (JSON) and its Markdown twin."""
+    agg = {k: _aggregate(v, with_params=(k == "paper_known_m_d")) for k, v in runs.items()}
+    verdict = {k: _verdict(agg[k], 2.0 if k == "random_vehicles" else 1.0, k == "paper_known_m_d")
+               for k in agg if agg[k]}
+    rep = {**meta, "aggregate": agg, "verdict": verdict, "runs": runs}
+    _write_atomic(out, json.dumps(rep, indent=1, default=float) + "\n")
+    _write_atomic(out.with_suffix(".md"), markdown(rep))
+    return rep
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -311,13 +333,10 @@ def main(argv: list[str] | None = None) -> int:
         case = lp.make_case(s, "tlog-pymavlink", folder, vehicle="paper", velocities="noisy")
         one("pymavlink", case, None)
     load1 = os.getloadavg()
-    agg = {k: _aggregate(v, with_params=(k == "paper_known_m_d")) for k, v in runs.items()}
-    verdict = {k: _verdict(agg[k], 2.0 if k == "random_vehicles" else 1.0, k == "paper_known_m_d")
-               for k in agg if agg[k]}
     note = (f"load average {load0[0]:.1f} at start, {load1[0]:.1f} at end on {os.cpu_count()} CPUs"
             + (" (machine shared with other developers: wall times are inflated)" if max(load0[0], load1[0]) > 1.5
                else "") + (f"; {a.load_note}" if a.load_note else ""))
-    rep = {
+    meta = {
         "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
         "machine": f"{platform.machine()} {os.cpu_count()} CPUs, Python {platform.python_version()}",
         "torch": torch.__version__, "torch_threads": cfg.num_threads, "load_note": note,
@@ -327,10 +346,8 @@ def main(argv: list[str] | None = None) -> int:
         "targets": {"groups": TARGET_GROUPS, "params_with_m_d": TARGET_PARAMS, "mae": TARGET_MAE,
                     "time_s": TARGET_TIME_S, "rms_z": TARGET_Z, "coverage95": TARGET_COVERAGE,
                     "random_vehicles": "twice the tolerance"},
-        "aggregate": agg, "verdict": verdict, "runs": runs,
     }
-    _write_atomic(a.out, json.dumps(rep, indent=1, default=float) + "\n")
-    _write_atomic(a.out.with_suffix(".md"), markdown(rep))
+    rep = finish(runs, meta, a.out)
     print(markdown(rep))
     return 0
 
