@@ -18,7 +18,7 @@ and their PWM rounding, is the same for all ten (per layout), so the rounding's 
 about as large as the measurement noise's) is one draw common to all of them and their coverage is not that of
 independent flights. Each random vehicle flies its own flight. DataFlash carries the same flight and command levels
 as the tlog (identical results); the pymavlink tlog and the ULog fly quad-X layouts (other flights), the ULog's
-commands are float32 (no rounding). ``pooled`` summaries join the formats whose data differ.
+commands are float32 (no rounding). ``pooled`` summaries join all formats, each distinct flight once.
 
 Also: the first fit in a fresh process (numba's on-disk cache: a cold cache compiles, the next process loads), and
 the filter's speed against filterpy's ExtendedKalmanFilter on the same problem.
@@ -137,6 +137,39 @@ def summarise(rows: list[dict], factor: float) -> dict:
     return s
 
 
+def _flight_layout(vehicle: str, fmt: str) -> str:
+    """The layout logpath.make_case flies for this vehicle and format (the flight's identity with the seed)."""
+    if fmt == "ulg":
+        return "px4_quad_x"
+    if fmt == "tlog-pymavlink" or vehicle == "random":
+        return "ardupilot_quad_x"
+    return "plus"
+
+
+def pooled_summaries(rows: list[dict], vels: list[str]) -> dict:
+    """Summaries over all formats, each distinct flight once (a flight is the vehicle, the seed and the layout
+    flown: DataFlash carries the paper flight of quadflow's tlog, and a random vehicle's tlog, pymavlink tlog and
+    DataFlash share one flight and its command levels); the first format in the order tlog, pymavlink tlog,
+    ULog, DataFlash is kept."""
+    pooled = {}
+    for vel in vels:
+        for vehicle, factor in (("paper", 1.0), ("random", 2.0)):
+            seen, grp = set(), []
+            order = {"tlog": 0, "tlog-pymavlink": 1, "ulg": 2, "bin": 3}
+            for r in sorted(rows, key=lambda r: order.get(r.get("format"), 9)):
+                if "error" in r or r["vehicle"] != vehicle or r["velocities"] != vel:
+                    continue
+                key = (r["seed"], _flight_layout(r["vehicle"], r["format"]))
+                if key not in seen:
+                    seen.add(key)
+                    grp.append(r)
+            if grp:
+                s = summarise(grp, factor)
+                s["formats"] = sorted({r["format"] for r in grp})
+                pooled[f"{vehicle}/pooled/{vel}"] = s
+    return pooled
+
+
 # ------------------------------------------------------------------------------------------------ first fit
 _FIRST_FIT = r"""
 import time, sys
@@ -241,7 +274,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-first-fit", action="store_true", help="skip the fresh-process timing")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ekf.json")
+    ap.add_argument("--resummarise", action="store_true",
+                    help="recompute the summaries and the Markdown from the cases in --out (no fitting)")
     a = ap.parse_args(argv)
+    if a.resummarise:
+        o = json.loads(a.out.read_text())
+        rows = o["cases"]
+        for key in list(o["summaries"]):
+            vehicle, fmt, vel = key.split("/")
+            grp = [r for r in rows if "error" not in r and (r["vehicle"], r["format"], r["velocities"]) ==
+                   (vehicle, fmt, vel)]
+            o["summaries"][key] = summarise(grp, 1.0 if vehicle == "paper" else 2.0)
+        o["pooled"] = pooled_summaries(rows, sorted({r["velocities"] for r in rows}))
+        atomic_write_text(a.out, json.dumps(o, indent=1, default=float))
+        atomic_write_text(a.out.with_suffix(".md"), _markdown(o))
+        print(f"rewrote {a.out} and {a.out.with_suffix('.md')} from its {len(rows)} cases")
+        return 0
     t_all = time.perf_counter()
     ekf.warm_up()
     formats = [f for f in a.formats.split(",") if f]
@@ -299,15 +347,7 @@ def main(argv: list[str] | None = None) -> int:
                                           for p in UNKNOWN}, "targets", sm["check"]["targets_met"],
                               "calibrated", sm["check"]["calibrated"], flush=True)
         out["summaries"] = summaries
-        # pooled over formats whose data differ (bin carries the same flight and command levels as tlog)
-        pooled = {}
-        for vel in vels:
-            for vehicle, factor in (("paper", 1.0), ("random", 2.0)):
-                grp = [r for r in rows if "error" not in r and r["vehicle"] == vehicle and r["velocities"] == vel
-                       and r["format"] != "bin"]
-                if grp:
-                    pooled[f"{vehicle}/pooled/{vel}"] = summarise(grp, factor)
-        out["pooled"] = pooled
+        out["pooled"] = pooled_summaries(rows, vels)
         out["cases"] = rows
         out["speed"] = speed_vs_filterpy(folder, a.repeat)
     out["total_s"] = time.perf_counter() - t_all
@@ -349,7 +389,7 @@ def _markdown(o: dict) -> str:
               f"sigma >= |error|/3 in every case: {s['check']['sigma_ge_third_error_all_cases']}. "
               f"Commands at the controller's clip on {max(s['clip_fraction']):.1%} of samples at most.", ""]
     if o.get("pooled"):
-        L += ["## Pooled over formats with different data (tlog, tlog-pymavlink, ulg)", "",
+        L += ["## Pooled over formats, each distinct flight once", "",
               "| group | n | " + " | ".join(f"{p}: RMS err / RMS z / cover" for p in UNKNOWN) + " |",
               "|---|---|" + "---|" * len(UNKNOWN)]
         for key, s in o["pooled"].items():

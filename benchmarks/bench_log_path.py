@@ -51,6 +51,8 @@ STATE_TARGETS = {"ekf": (0.005, 0.001), "pinn": (0.004, 0.001)}
 BUDGETS = {
     "quick": {"paper_seeds": 2, "vehicles": 1, "formats": ("tlog", "bin"), "velocities": ("noisy",),
               "other_format_seeds": 1},
+    "medium": {"paper_seeds": 5, "vehicles": 3, "formats": lp.FORMATS, "velocities": ("noisy", "smooth"),
+               "other_format_seeds": 1},
     "full": {"paper_seeds": 10, "vehicles": 5, "formats": lp.FORMATS, "velocities": ("noisy", "smooth"),
              "other_format_seeds": 3},
 }

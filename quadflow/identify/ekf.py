@@ -1604,6 +1604,7 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
         "density": dict(zip(Q_BLOCKS, (cfg.base_q * 10.0 ** fq).tolist())),
         "command_sigma_scale": 10.0 ** fu if have_u else 0.0,
         "meas_sigma_adapted": {c: float(math.sqrt(Rd[a])) for a, c in enumerate(pb.channels) if r_adapt[a]},
+        "meas_sigma_at_floor": [c for a, c in enumerate(pb.channels) if r_adapt[a] and Rd[a] <= rmins[a] * 1.0001],
         "objective_gain": float(best - ll_start) if math.isfinite(best - ll_start) else None,
         "evaluations": n_eval, "samples": int(sub.Y.shape[0]), "seconds": time.perf_counter() - t0,
         "at_upper_bound": at_upper,
@@ -1788,9 +1789,19 @@ def fit(
     ist = _innovation_stats(Nu, out.Sd, channels)
     nis_c_tol = 3.0 * math.sqrt(2.0 / K) + cfg.nis_channel_tol
     rho_tol = 3.0 / math.sqrt(K) + cfg.white_tol
-    bad_nis_c = {c: v for c, v in ist["nis"].items() if abs(v - 1.0) > nis_c_tol}
-    bad_rho = {c: v for c, v in ist["lag1"].items() if abs(v) > rho_tol}
+    # a channel more precise than the lowest noise the filter allows (R matched down to its floor and still
+    # NIS well below 1: a noise-free simulated channel) is used conservatively; its innovations are not tested
+    floor_ch = set(pb.q_info.get("meas_sigma_at_floor", []) or [])
+    precise = {c for c in floor_ch if ist["nis"].get(c, 1.0) < 1.0 - nis_c_tol}
+    bad_nis_c = {c: v for c, v in ist["nis"].items() if abs(v - 1.0) > nis_c_tol and c not in precise}
+    bad_rho = {c: v for c, v in ist["lag1"].items() if abs(v) > rho_tol and c not in precise}
     white_ok = not bad_rho
+    if precise:
+        warnings.append("channels " + ", ".join(sorted(precise, key=STATE_NAMES.index)) + " are more precise than "
+                        "the lowest measurement noise the filter allows (mean normalised innovation square "
+                        + ", ".join(f"{ist['nis'][c]:.2f}" for c in sorted(precise, key=STATE_NAMES.index))
+                        + " at the floor r_min_*): used conservatively, their innovations are not tested")
+    ist["untested_precise_channels"] = sorted(precise, key=STATE_NAMES.index)
     ist.update({"nis_tolerance": nis_c_tol, "lag1_tolerance": rho_tol})
     zstd = np.sqrt(np.maximum(Pdiag[:, 12:], 0.0))
     nis_ratio = max(1.0, nis_mean / m)

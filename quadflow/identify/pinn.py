@@ -1248,10 +1248,12 @@ def output_error_refine(model: QuadModel, Y: np.ndarray, ch: Sequence[int], U: n
         return Ss
 
     def residual(Ss: np.ndarray) -> np.ndarray:
-        return np.where(M, Yz[idx] - Ss[:, :, ch], 0.0)
+        with np.errstate(all="ignore"):
+            return np.where(M, Yz[idx] - Ss[:, :, ch], 0.0)
 
     def cost(e: np.ndarray, w: np.ndarray) -> float:
-        c = float(np.sum(w * e * e))
+        with np.errstate(all="ignore"):  # a diverging trial simulation is rejected, not an error
+            c = float(np.sum(w * e * e))
         return c if math.isfinite(c) else math.inf
 
     def linearise(Ss: np.ndarray, theta: np.ndarray, w: np.ndarray, e: np.ndarray, want_u: bool = False
