@@ -405,3 +405,23 @@ def test_px4_default_rotor_geometry_is_not_an_arm_length(tmp_path: Path) -> None
     real = {**ca, **{f"CA_ROTOR{i}_P{a}": 0.15 * ca[f"CA_ROTOR{i}_P{a}"] for i in range(4) for a in "XY"}}
     info2 = inspect_log(write_ulog(_px4_flight(6.0), tmp_path / "airframe.ulg", params=real))
     assert "mean radius 0.212 m" in info2.frame
+
+
+@pytest.mark.parametrize("writer", ["write_tlog", "write_dataflash", "write_ulog"])
+def test_exact_zero_velocity_during_a_level_hover_is_not_invalid(tmp_path, writer):
+    """An autopilot's smooth velocity estimate is exactly 0 while a vehicle hovers level; attitude noise (0.01 rad,
+    yaw near the 0/360 deg wrap of DataFlash ATT) is not motion: vx, vy stay states."""
+    from quadflow.params import ARDUPILOT_QUAD_X, PX4_QUAD_X
+    from quadflow.pipeline import load_source
+    from quadflow.sources import writers
+    from quadflow.sources.cosim import fly
+
+    lay = PX4_QUAD_X if writer == "write_ulog" else ARDUPILOT_QUAD_X
+    noise = {"x": 0.05, "y": 0.05, "z": 0.05, "phi": 0.01, "theta": 0.01, "psi": 0.01}
+    f = fly("paper", duration=8.0, layout=lay, noise=noise, seed=1)
+    assert np.all(f.states[["vx", "vy"]].to_numpy()[:100] == 0.0)  # the opening hover: exactly 0
+    ext = {"write_tlog": ".tlog", "write_dataflash": ".bin", "write_ulog": ".ulg"}[writer]
+    path = getattr(writers, writer)(f, tmp_path / f"hover{ext}", values="measured")
+    (fl,) = load_source(path)
+    assert {"vx", "vy", "vz"} <= set(fl.observed_channels())
+    assert not any("exactly 0" in n for n in fl.meta.notes)

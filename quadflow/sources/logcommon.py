@@ -771,6 +771,14 @@ tilts or turns by more than :data:`ZERO_MOTION` is not an estimate."""
 ZERO_MOTION = math.radians(2.0)
 
 
+def _moving_average(v: np.ndarray, k: int) -> np.ndarray:
+    """Trailing running mean of the rows of ``v`` (n, m) over ``k`` samples ('valid' part; ``v`` if shorter)."""
+    if k <= 1 or v.shape[0] < k:
+        return v
+    c = np.cumsum(np.vstack([np.zeros((1, v.shape[1])), v]), axis=0)
+    return (c[k:] - c[:-k]) / k
+
+
 def zero_validity(s: Series | None, cols: Sequence[int], why: str, att: Series | None = None) -> Series | None:
     """A validity step series for ``s[:, cols]``: 0 where all the columns are exactly 0.0 for at least
     :data:`ZERO_RUN_S` and 3 samples in a row while the attitude shows motion (roll or pitch beyond
@@ -795,7 +803,9 @@ def zero_validity(s: Series | None, cols: Sequence[int], why: str, att: Series |
             if w.shape[0] == 0:
                 continue
             tilt = float(np.median(np.max(np.abs(w[:, :2]), axis=1)))
-            turn = float(np.max(_angle_dev(w, w[0]))) if w.shape[0] > 1 else 0.0
+            # the turn from a 0.2 s moving average: attitude noise alone (0.01 rad white) must not count as motion
+            ws = _moving_average(np.unwrap(w, axis=0), max(1, int(round(0.2 * att.median_rate()))))
+            turn = float(np.max(_angle_dev(ws, ws[0]))) if ws.shape[0] > 1 else 0.0
             if tilt <= ZERO_MOTION and turn <= ZERO_MOTION:
                 continue
         bad[a:b] = True
