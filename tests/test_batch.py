@@ -345,14 +345,15 @@ def test_summary_and_mission_pages_in_a_headless_browser(mixed_run, tmp_path):
     src = tmp_path / "one"
     src.mkdir()
     shutil.copy(SAMPLES / "sample_px4.ulg", src / "p.ulg")
-    no_pos = SHARED / "fleet" / "22-12-2014_41.BIN"  # attitude only: the figures of x, y, z cannot be drawn
+    no_pos = SHARED / "fleet" / "22-12-2014_41.BIN"  # attitude only: no figures of x, y, z, but the others
     if no_pos.is_file():
         shutil.copy(no_pos, src / "no_position.BIN")
     res = run_batch(src, tmp_path / "out", settings=BatchSettings(methods=("lsq",), figures=True), workers=0)
     for r in res.rows:
-        if r["source"] == "no_position.BIN":  # the report is still written, without figures, and says why
-            assert r["report"] and "no figures" in r["warnings"], r
-            assert (res.out_dir / r["report"] / "report.json").is_file()
+        if r["source"] == "no_position.BIN":  # the report is written with the figures the data allow
+            assert r["report"] and (res.out_dir / r["report"] / "report.json").is_file(), r
+            figs = {p.name for p in (res.out_dir / r["report"] / "figures").glob("fig*.png")}
+            assert figs and not any(n.endswith(("_x.png", "_y.png", "_z.png")) for n in figs), figs
     (row,) = [r for r in res.rows if r["source"] == "p.ulg"]
     mpage = res.out_dir / row["report_html"]
     m = _Links()
