@@ -49,6 +49,18 @@ def reference_of(flight: Flight, name: str) -> tuple[np.ndarray, str]:
     return y[:, 0], "measured"
 
 
+def _limit(ax: Any, v: np.ndarray, pad: float = 0.15) -> None:
+    """Set ``ax``'s y range to the values ``v`` with a margin (nothing when ``v`` is empty or flat)."""
+    if v.size == 0:
+        return
+    lo, hi = float(np.min(v)), float(np.max(v))
+    span = hi - lo
+    if not np.isfinite(span):
+        return
+    m = pad * span if span > 0 else max(abs(hi), 1e-3) * pad
+    ax.set_ylim(lo - m, hi + m)
+
+
 def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], name: str,
                 axes: Sequence[Any] | None = None) -> Sequence[Any]:
     """One of the paper's Figures 3-8: output ``name`` of each method against the reference, and the errors.
@@ -63,13 +75,29 @@ def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], nam
     if name in flight.measurements.columns:
         ax0.plot(t, flight.measurements[name].to_numpy(), ".", ms=1.5, color="0.7", label="measured")
     ax0.plot(t, ref, "k-", lw=1.2, label=kind)
+    keep0 = [ref[np.isfinite(ref)]]
+    keep1: list[np.ndarray] = []
+    drifted = []
     for method, r in results.items():
-        if name not in r.states.columns:
+        if name not in r.states.columns or r.status == "failed":
             continue
         y = r.states[name].to_numpy()[: len(t)]
         lab = method.upper() + (" (free run)" if r.states_kind == "free_run" else "")
         ax0.plot(t[: len(y)], y, lw=1.0, label=lab)
-        ax1.plot(t[: len(y)], y - ref[: len(y)], lw=0.9, label=lab)
+        e = y - ref[: len(y)]
+        ax1.plot(t[: len(y)], e, lw=0.9, label=lab)
+        if r.states_kind == "free_run":
+            drifted.append(lab)
+        else:
+            keep0.append(y[np.isfinite(y)])
+            keep1.append(e[np.isfinite(e)])
+    # the axes follow the reference and the reconstructions: an open-loop free run that drifts away (metres in
+    # seconds) would flatten everything else; it leaves the frame, and the title says so
+    _limit(ax0, np.concatenate(keep0) if keep0 else np.zeros(0))
+    if keep1:
+        _limit(ax1, np.concatenate(keep1))
+    if drifted:
+        ax0.set_title(f"{', '.join(drifted)} drift beyond the frame (open loop)", fontsize=8)
     unit = STATE_UNITS.get(name, "")
     ax0.set_ylabel(f"{_LABELS.get(name, name)} [{unit}]")
     ax1.set_ylabel(f"error [{unit}]")
@@ -127,16 +155,35 @@ def plot_loss_history(result: IdentificationResult, ax: Any = None) -> Any:
     if hist is None:
         ax.text(0.5, 0.5, "no loss history", ha="center", transform=ax.transAxes)
         return ax
-    items = hist.items() if isinstance(hist, Mapping) else [("loss", hist)]
-    for key, vals in items:
-        if key in ("iteration", "step"):
-            continue
-        v = np.asarray(vals, dtype=float)
-        if v.ndim == 1 and v.size:
-            ax.semilogy(np.arange(v.size), np.abs(v) + 1e-30, lw=1.0, label=str(key))
-    ax.set_xlabel("iteration")
+    items = list(hist.items()) if isinstance(hist, Mapping) else [("loss", hist)]
+    cols = list(result.diagnostics.get("history_columns") or [])
+    stages = [(k, np.asarray(v, dtype=float)) for k, v in items]
+    if cols and stages and all(v.ndim == 2 and v.shape[1] == len(cols) for _, v in stages if v.size):
+        # one table per training stage (rows: iterations; columns: history_columns): one curve per loss term over
+        # the stages in order, the stage boundaries marked
+        table = np.vstack([v for _, v in stages if v.size])
+        x = np.arange(table.shape[0])
+        for j, name in enumerate(cols):
+            if name in ("iteration", "step", "gamma"):
+                continue
+            ax.semilogy(x, np.abs(table[:, j]) + 1e-30, lw=1.0, label=name)
+        at = 0
+        for k, v in stages:
+            if v.size:
+                ax.axvline(at, color="0.8", lw=0.6)
+                ax.text(at, 1.0, f" {k}", transform=ax.get_xaxis_transform(), fontsize=7, va="top", color="0.4")
+                at += v.shape[0]
+        ax.set_xlabel("logged step (stages in order)")
+    else:
+        for key, vals in stages:
+            if key in ("iteration", "step"):
+                continue
+            if vals.ndim == 1 and vals.size:
+                ax.semilogy(np.arange(vals.size), np.abs(vals) + 1e-30, lw=1.0, label=str(key))
+        ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     return ax
 
 
