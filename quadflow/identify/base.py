@@ -489,9 +489,8 @@ def make_result(
 
     groups = {}
     for i, g in enumerate(GROUP_NAMES):
-        tv = None
         if not finite:
-            groups[g] = Estimate(g, None, None, GROUP_UNITS[g], STATUS_UNDETERMINED, "estimate failed", tv)
+            groups[g] = Estimate(g, None, None, GROUP_UNITS[g], STATUS_UNDETERMINED, "estimate failed")
             continue
         sd = _std(theta_cov, i)
         st = _status(float(theta[i]), sd)
@@ -504,9 +503,9 @@ def make_result(
             why = ("no uncertainty was estimated" if sd is None else
                    f"relative std {sd / abs(theta[i]):.0%} > {UNDETERMINED_REL_STD:.0%}")
             groups[g] = Estimate(g, None, None, GROUP_UNITS[g], st,
-                                 (note + "; " if note else "") + f"{why}: the data do not determine it", tv)
+                                 (note + "; " if note else "") + f"{why}: the data do not determine it")
         else:
-            groups[g] = Estimate(g, float(theta[i]), sd, GROUP_UNITS[g], st, note, tv)
+            groups[g] = Estimate(g, float(theta[i]), sd, GROUP_UNITS[g], st, note)
 
     det = determined(known)
     if param_values is not None:
@@ -521,15 +520,14 @@ def make_result(
     undetermined_groups = {g for g, e in groups.items() if e.value is None}
     params = {}
     for p in PARAM_NAMES:
-        tv = None
         if p in known:
-            params[p] = Estimate(p, float(known[p]), 0.0, PARAM_UNITS[p], STATUS_KNOWN, "given as known", tv)
+            params[p] = Estimate(p, float(known[p]), 0.0, PARAM_UNITS[p], STATUS_KNOWN, "given as known")
         elif not det[p]:
             params[p] = Estimate(p, None, None, PARAM_UNITS[p], STATUS_UNIDENTIFIABLE,
                                  "not identifiable from motion data without anchors: "
-                                 + _anchor_hint(p, known), tv)
+                                 + _anchor_hint(p, known))
         elif p not in vals:
-            params[p] = Estimate(p, None, None, PARAM_UNITS[p], STATUS_UNDETERMINED, "estimate failed", tv)
+            params[p] = Estimate(p, None, None, PARAM_UNITS[p], STATUS_UNDETERMINED, "estimate failed")
         else:
             sd = stds.get(p)
             st = _status(vals[p], sd)
@@ -541,19 +539,18 @@ def make_result(
                 note = "via Jz/Jx, which hangs on the gyroscopic coupling"
             if st == STATUS_UNDETERMINED:
                 params[p] = Estimate(p, None, None, PARAM_UNITS[p], st,
-                                     (note + "; " if note else "") + "the data do not determine it", tv)
+                                     (note + "; " if note else "") + "the data do not determine it")
             else:
-                params[p] = Estimate(p, vals[p], sd, PARAM_UNITS[p], st, note, tv)
+                params[p] = Estimate(p, vals[p], sd, PARAM_UNITS[p], st, note)
 
     derived = {}
     if finite:
         for name, (v, sd, unit, desc) in derived_figures(theta, theta_cov, flight.meta.layout, gravity).items():
             st = _status(v, sd)
-            tv = None
             if st == STATUS_UNDETERMINED:
-                derived[name] = Estimate(name, None, None, unit, st, desc + "; the data do not determine it", tv)
+                derived[name] = Estimate(name, None, None, unit, st, desc + "; the data do not determine it")
             else:
-                derived[name] = Estimate(name, v, sd, unit, st, desc, tv)
+                derived[name] = Estimate(name, v, sd, unit, st, desc)
     if status != FitStatus.CONVERGED:
         groups, params, derived = (_mark_unreliable(d, status, message) for d in (groups, params, derived))
     for e in list(groups.values()) + list(params.values()):
