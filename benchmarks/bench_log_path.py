@@ -135,7 +135,7 @@ def check(summary: dict[str, Any]) -> list[str]:
 
 
 def markdown(o: dict[str, Any]) -> str:
-    L = [f"# Log-path benchmark ({o['budget']})", "", f"Run {o['date']} on {o['machine']['platform']}, "
+    L = [f"# Log-path benchmark ({o['budget']}, {o.get('flights', 'same')} flights)", "", f"Run {o['date']} on {o['machine']['platform']}, "
          f"{o['machine']['cpus']} CPUs ({o['machine']['note']}); {o['n_cases']} logs, {o['elapsed_s']:.0f} s in all.",
          "", "Flights written as logs, read back with `load_source`, noise estimated from the data, anchors m and d "
          "given, truth used for scoring only. RMS relative error, RMS of error/sigma (calibrated: 0.5-2) and 95 % "
@@ -175,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", choices=sorted(BUDGETS), default="full")
     ap.add_argument("--methods", default="lsq,ekf,pinn")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "log_path.json")
+    ap.add_argument("--flights", choices=("distinct", "same"), default="distinct",
+                    help="distinct (default): each seed flies its own 0.3 %% dither, so seeds are distinct flights; "
+                         "same: the paper scenario exactly, seeds differing only in measurement noise")
     a = ap.parse_args(argv)
     methods = tuple(m for m in a.methods.split(",") if m)
     budget = BUDGETS[a.budget]
@@ -183,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     cases = _cases(budget)
     with tempfile.TemporaryDirectory(prefix="quadflow-logpath-") as tmp:
         for i, (veh, seed, fmt, vel) in enumerate(cases):
-            case = lp.make_case(seed, fmt, Path(tmp), vehicle=veh, velocities=vel)
+            case = lp.make_case(seed, fmt, Path(tmp), vehicle=veh, velocities=vel, flights=a.flights)
             known = {"m": case.truth.m, "d": case.truth.d}
             for m in methods:
                 base = {"case": case.name, "vehicle": veh, "seed": seed, "format": fmt, "velocities": vel,
@@ -200,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{sc.elapsed_s:.1f} s, states {sc.state_mae}", flush=True)
             case.path.unlink(missing_ok=True)
     summary = summarise(rows)
-    o = {"benchmark": "bench_log_path", "budget": a.budget,
+    o = {"benchmark": "bench_log_path", "budget": a.budget, "flights": a.flights,
          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
          "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
                      "note": "shared 2-core machine: times are wall-clock under load"},

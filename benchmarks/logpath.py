@@ -71,15 +71,31 @@ class Case:
     boot_s: float = BOOT_S
 
 
-def fly_case(seed: int, *, vehicle: str = "paper", velocities: str = "noisy", layout: Any = None) -> tuple[Flight, QuadParams]:
+DITHER_RMS = 0.003
+"""RMS per rotor (command units) of the multisine dither that makes each seed's flight distinct (``flights=
+"distinct"``): 0.3 % of full command, 0.5-8 Hz, phases from the seed. Without it every noise seed flies
+bit-identical commands (the controller flies the truth), so all seeds share one PWM-rounding error and a
+coverage count over seeds cannot see that error."""
+
+
+def fly_case(seed: int, *, vehicle: str = "paper", velocities: str = "noisy", layout: Any = None,
+             flights: str = "distinct") -> tuple[Flight, QuadParams]:
     """Fly the paper mission for noise seed ``seed`` on the Table 1 vehicle (``vehicle="paper"``) or on random
-    plausible vehicle ``seed`` (``vehicle="random"``)."""
+    plausible vehicle ``seed`` (``vehicle="random"``). ``flights="distinct"`` (default) adds a small per-seed
+    dither (:data:`DITHER_RMS`) so that every seed is its own flight; ``"same"`` flies the paper scenario
+    exactly, the seeds differing only in measurement noise."""
+    from quadflow.control import Excitation
     from quadflow.sources.cosim import fly
+
+    if flights not in ("distinct", "same"):
+        raise ValueError(f"flights must be 'distinct' or 'same', got {flights!r}")
+    exc = (Excitation(kind="multisine", amplitude=DITHER_RMS, f_min=0.5, f_max=8.0, n_freqs=12, t_start=2.0,
+                      seed=10_000 + seed) if flights == "distinct" else None)
 
     params = TABLE1 if vehicle == "paper" else random_vehicle(np.random.default_rng(1000 + seed))
     lay = layout if layout is not None else (PLUS_PAPER if vehicle == "paper" else ARDUPILOT_QUAD_X)
     noise = NOISY if velocities == "noisy" else SMOOTH_VEL
-    flight = fly("paper", params=params, layout=lay, noise=noise, seed=seed)
+    flight = fly("paper", params=params, layout=lay, noise=noise, seed=seed, excitation=exc)
     return flight, params
 
 
@@ -106,14 +122,15 @@ def write_case(flight: Flight, params: QuadParams, fmt: str, folder: Path, name:
                 saturation=sat)
 
 
-def make_case(seed: int, fmt: str, folder: Path, *, vehicle: str = "paper", velocities: str = "noisy") -> Case:
+def make_case(seed: int, fmt: str, folder: Path, *, vehicle: str = "paper", velocities: str = "noisy",
+              flights: str = "distinct") -> Case:
     """Fly, then write one log (the ULog and pymavlink cases fly a quad X; the others the vehicle's layout)."""
     layout = None
     if fmt == "ulg":
         layout = PX4_QUAD_X
     elif fmt == "tlog-pymavlink":
         layout = ARDUPILOT_QUAD_X
-    flight, params = fly_case(seed, vehicle=vehicle, velocities=velocities, layout=layout)
+    flight, params = fly_case(seed, vehicle=vehicle, velocities=velocities, layout=layout, flights=flights)
     return write_case(flight, params, fmt, folder, f"{vehicle}-s{seed}-{velocities}-{fmt.replace('-', '_')}",
                       velocities)
 
