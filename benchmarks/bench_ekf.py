@@ -87,7 +87,8 @@ def run_one(vehicle: str, seed: int, fmt: str, velocities: str, folder: Path) ->
            "channels": d.get("channels"), "meas_sigma": d.get("meas_sigma"),
            "adaptation": {k: pn.get(k) for k in ("factors_decades", "density", "command_sigma_scale", "evaluations",
                                                  "seconds", "at_upper_bound", "objective_gain")},
-           "nis_mean_per_channel": d.get("nis_mean", float("nan")) / max(len(d.get("channels") or [1]), 1),
+           "nis_mean_per_channel": d.get("nis_mean", float("nan")) / max(d.get("nis_channels")
+                                                                          or len(d.get("channels") or [1]), 1),
            "max_abs_lag1": max(abs(v) for v in d["innovation_stats"]["lag1"].values())
            if "innovation_stats" in d else None,
            "truth": case.truth.as_dict()}
@@ -168,6 +169,79 @@ def pooled_summaries(rows: list[dict], vels: list[str]) -> dict:
                 s["formats"] = sorted({r["format"] for r in grp})
                 pooled[f"{vehicle}/pooled/{vel}"] = s
     return pooled
+
+
+# ------------------------------------------------------------------------------------------------ calibration
+CAL_QUANTITIES = UNKNOWN + GROUP_NAMES
+
+
+def calibration_summary(rows: list[dict]) -> dict:
+    """Calibration over distinct flights (one vehicle kind x velocity mode, formats pooled): per reported
+    parameter and group RMS(error/sigma), 95 % coverage, worst |error/sigma| and RMS / worst relative error;
+    converged count. A row's physical parameters are in ``params``, its groups in ``groups``."""
+    out: dict = {"n": len(rows), "converged": int(sum(r["status"] == "converged" for r in rows)),
+                 "formats": sorted({r["format"] for r in rows}), "quantities": {}}
+    for q in CAL_QUANTITIES:
+        key = "params" if q in UNKNOWN else "groups"
+        ent = [r[key][q] for r in rows if q in r[key] and r[key][q].get("z") is not None]
+        z = np.array([e["z"] for e in ent], dtype=float)
+        rel = np.array([e["rel"] for e in ent], dtype=float)
+        if not z.size:
+            continue
+        out["quantities"][q] = {"n": int(z.size), "rms_z": float(np.sqrt(np.mean(z**2))),
+                                "coverage95": float(np.mean(np.abs(z) <= 1.959964)),
+                                "worst_abs_z": float(np.max(np.abs(z))), "rms_rel_error": float(np.sqrt(np.mean(rel**2))),
+                                "worst_abs_rel_error": float(np.max(np.abs(rel)))}
+    qs = out["quantities"].values()
+    out["calibrated"] = bool(qs) and all(0.5 <= v["rms_z"] <= 2.0 and v["coverage95"] >= 0.85 for v in qs)
+    return out
+
+
+def calibration_run(paper_seeds: list[int], random_seeds: list[int], formats: list[str], vels: list[str],
+                    folder: Path) -> dict:
+    """The EKF's calibration over distinct flights (``logpath`` flies each seed its own flight: per-seed dither)
+    for every (vehicle kind, velocity mode): each seed written in ``formats[0]``, the first two seeds also in
+    every other format (a few .bin / .ulg / pymavlink tlogs beside the tlogs)."""
+    rows: list[dict] = []
+    for vel in vels:
+        for vehicle, seeds in (("paper", paper_seeds), ("random", random_seeds)):
+            for i, s in enumerate(seeds):
+                fmts = [formats[0]] + (list(formats[1:]) if i < 2 else [])
+                for fmt in fmts:
+                    try:
+                        row = run_one(vehicle, s, fmt, vel, folder)
+                    except Exception as e:  # recorded, not hidden
+                        rows.append({"vehicle": vehicle, "seed": s, "format": fmt, "velocities": vel,
+                                     "error": f"{type(e).__name__}: {e}"})
+                        print("ERROR", rows[-1], flush=True)
+                        continue
+                    rows.append(row)
+                    print(f"cal {vel:6s} {vehicle:6s} s{s:<3d} {fmt:14s} {row['status']:13s} "
+                          + " ".join(f"{p} {100 * row['params'][p]['rel']:+.3f}% z{row['params'][p]['z']:+.2f}"
+                                     for p in UNKNOWN) + f" {row['fit_wall_s']:.1f}s", flush=True)
+    summ = {}
+    order = {"tlog": 0, "tlog-pymavlink": 1, "ulg": 2, "bin": 3}
+    dup: list[float] = []
+    for vel in vels:
+        for vehicle in ("paper", "random"):
+            # each distinct flight once: DataFlash carries the tlog's flight and command levels (same layout)
+            seen: dict = {}
+            for r in sorted((r for r in rows if "error" not in r and r["vehicle"] == vehicle
+                             and r["velocities"] == vel), key=lambda r: order.get(r["format"], 9)):
+                key = (r["seed"], _flight_layout(vehicle, r["format"]))
+                if key in seen:
+                    dup += [abs(r["params"][p]["z"] - seen[key]["params"][p]["z"]) for p in UNKNOWN]
+                    continue
+                seen[key] = r
+            if seen:
+                summ[f"{vehicle}/{vel}"] = calibration_summary(list(seen.values()))
+    return {"duplicate_flights_max_abs_dz": max(dup) if dup else None,
+            "paper_seeds": paper_seeds, "random_seeds": random_seeds, "formats": formats,
+            "note": "each seed flies its own flight (logpath flights='distinct': 0.3 % multisine dither, phases from "
+                    "the seed); every seed in the first format, the first two seeds also in each other format; the "
+                    "ULog and pymavlink cases fly a quad X (other flights), a DataFlash log repeats its tlog's "
+                    "flight and is counted once; m and d given",
+            "summaries": summ, "cases": rows}
 
 
 # ------------------------------------------------------------------------------------------------ first fit
@@ -274,6 +348,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-first-fit", action="store_true", help="skip the fresh-process timing")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ekf.json")
+    ap.add_argument("--calibration", action="store_true",
+                    help="run only the calibration over distinct flights and merge it into --out (the other "
+                         "sections of --out are kept)")
+    ap.add_argument("--no-calibration", action="store_true", help="skip the calibration run")
+    ap.add_argument("--cal-seeds", type=int, default=10, help="calibration: paper-vehicle seeds 0..N-1")
+    ap.add_argument("--cal-random", default="0,1,2,3,4,5,6,7,8,9", help="calibration: random-vehicle seeds")
+    ap.add_argument("--cal-formats", default="tlog,ulg,tlog-pymavlink,bin", help="calibration: first format for "
+                    "every seed, the others for the first two seeds (.bin repeats the tlog's flight: compared, not "
+                    "counted twice)")
     ap.add_argument("--resummarise", action="store_true",
                     help="recompute the summaries and the Markdown from the cases in --out (no fitting)")
     a = ap.parse_args(argv)
@@ -292,6 +375,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     t_all = time.perf_counter()
     ekf.warm_up()
+    cal_args = ([*range(a.cal_seeds)], [int(s) for s in a.cal_random.split(",") if s],
+                [f for f in a.cal_formats.split(",") if f], [v for v in a.velocities.split(",") if v])
+    if a.calibration:
+        o = json.loads(a.out.read_text()) if a.out.exists() else {}
+        with tempfile.TemporaryDirectory(prefix="bench-ekf-cal-") as tmp:
+            cal = calibration_run(*cal_args, Path(tmp))
+        cal["date"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        cal["total_s"] = time.perf_counter() - t_all
+        o["calibration"] = cal
+        o.setdefault("date", cal["date"])
+        o.setdefault("machine", {"platform": platform.platform(), "note": "shared 2-core machine"})
+        atomic_write_text(a.out, json.dumps(o, indent=1, default=float))
+        atomic_write_text(a.out.with_suffix(".md"), _markdown(o))
+        print(f"calibration merged into {a.out} and {a.out.with_suffix('.md')} in {cal['total_s']:.0f} s")
+        return 0
     formats = [f for f in a.formats.split(",") if f]
     vels = [v for v in a.velocities.split(",") if v]
     rseeds = [int(s) for s in a.random.split(",") if s]
@@ -350,6 +448,8 @@ def main(argv: list[str] | None = None) -> int:
         out["pooled"] = pooled_summaries(rows, vels)
         out["cases"] = rows
         out["speed"] = speed_vs_filterpy(folder, a.repeat)
+        if not a.no_calibration:
+            out["calibration"] = calibration_run(*cal_args, folder)
     out["total_s"] = time.perf_counter() - t_all
     atomic_write_text(a.out, json.dumps(out, indent=1, default=float))
     atomic_write_text(a.out.with_suffix(".md"), _markdown(out))
@@ -368,7 +468,7 @@ def _markdown(o: dict) -> str:
          "(`known=`), noise from the reader; scored against the truth. Targets: paper vehicle Jx, Jy <= 0.5 %, "
          "Jz <= 1 %, b <= 0.05 %, k <= 1.5 %, smoothed states <= 5 mm / 1 mrad (random vehicles 2x); "
          "calibration RMS(error/sigma) in [0.5, 2] and 95 % coverage >= 85 %.", ""]
-    for key, s in o["summaries"].items():
+    for key, s in o.get("summaries", {}).items():
         L += [f"## {key} ({s['n']} flights; converged {s['converged_fraction']:.0%}; fit {s['fit_wall_s_mean']:.1f} s "
               f"wall, {s['fit_cpu_s_mean']:.1f} s CPU)", "",
               "| quantity | RMS rel. error | target | mean rel. error | mean rel. sigma | RMS error/sigma "
@@ -397,6 +497,26 @@ def _markdown(o: dict) -> str:
                 f"{_pct(s['params'][p]['rms_rel_error'])} / {s['params'][p]['rms_z']:.2f} / "
                 f"{s['params'][p]['coverage95']:.0%}" for p in UNKNOWN) + " |")
         L.append("")
+    cal = o.get("calibration")
+    if cal:
+        L += [f"## Calibration over distinct flights ({cal.get('date', o['date'])})", "",
+              f"{cal['note']}. Paper seeds {cal['paper_seeds']}, random vehicles {cal['random_seeds']}, formats "
+              f"{', '.join(cal['formats'])}. Target: RMS(error/sigma) in [0.5, 2] and 95 % coverage >= 85 % for "
+              "every reported quantity.", "",
+              "| vehicle/velocities | n | converged | quantity | RMS z | 95 % coverage | worst abs z "
+              "| RMS rel. error | worst rel. error |", "|---|---|---|---|---|---|---|---|---|"]
+        for key, s in cal["summaries"].items():
+            first = True
+            for q, v in s["quantities"].items():
+                head = f"| {key} | {s['n']} | {s['converged']}/{s['n']} |" if first else "| | | |"
+                first = False
+                L.append(f"{head} {q} | {v['rms_z']:.2f} | {v['coverage95']:.0%} | {v['worst_abs_z']:.2f} | "
+                         f"{_pct(v['rms_rel_error'])} | {_pct(v['worst_abs_rel_error'])} |")
+        if cal.get("duplicate_flights_max_abs_dz") is not None:
+            L += ["", "The same flight as DataFlash and as tlog: largest difference of error/sigma "
+                  f"{cal['duplicate_flights_max_abs_dz']:.2g}."]
+        L += ["", "Calibrated (every quantity within the target): " + ", ".join(
+            f"{k} {s['calibrated']}" for k, s in cal["summaries"].items()) + ".", ""]
     ff = o.get("first_fit")
     if ff:
         L += ["## First fit in a fresh process (15 s paper tlog, m and d known)", "",
@@ -407,7 +527,9 @@ def _markdown(o: dict) -> str:
             else:
                 L.append(f"| {k} | {v['import_s']:.1f} | {v['first_fit_s']:.1f} | {v['second_fit_s']:.1f} |")
         L.append("")
-    s = o["speed"]
+    s = o.get("speed")
+    if not s:
+        return "\n".join(L)
     L += [f"## Filter speed ({s['n_steps']} steps, {s['state_dim']} states, {s['channels']} channels; best of N, "
           "CPU time)", ""]
     for k in ("numba", "numpy", "filterpy"):

@@ -21,7 +21,7 @@ squares assumes), 8 flights each, paper and random vehicles alternating:
   errors, as a filtered estimate has.
 
 Run: ``python benchmarks/bench_lsq.py [--paper 10] [--random 10] [--stress 8] [--out benchmarks/results/lsq.json]``;
-``--lsq-file F`` scores another implementation of ``quadflow/identify/lsq.py`` on the same cases (e.g. ``git show
+``--lsq-file F`` scores another (single-file) implementation of least squares on the same cases (e.g. ``git show
 46912d3:quadflow/identify/lsq.py > /tmp/lsq_old.py`` for the numbers before issue 7); ``--before R.json`` adds a
 before/after table to the .md (``--report-only`` rewrites the .md from the JSON without running).
 """
@@ -179,6 +179,7 @@ def _compare_md(doc: dict[str, Any], before: dict[str, Any]) -> list[str]:
 
 def _md(doc: dict[str, Any], before: dict[str, Any] | None = None) -> str:
     lines = [f"# Least squares on the log path ({doc['implementation']})", "",
+             f"{doc.get('date', '')}, {doc['machine'].get('platform', '')}; flights: {doc.get('flights', 'same')}", "",
              doc["scenario"], "", "Targets (issue 7, item 3): RMS z per group in [0.5, 2] and 95 % coverage >= 85 %.",
              "", "| set | n | group | RMS error % | mean sigma % | RMS z | max abs z | 95 % coverage |",
              "|---|---|---|---|---|---|---|---|"]
@@ -190,8 +191,8 @@ def _md(doc: dict[str, Any], before: dict[str, Any] | None = None) -> str:
                          f"{(e['max_abs_z'] or float('nan')):.2f} | {100 * (e['coverage_95'] or 0):.0f} % |")
     lines += ["", f"Pooled over the brief's groups: RMS z {doc['pooled']['rms_z']:.2f}, coverage "
               f"{100 * doc['pooled']['coverage_95']:.0f} % ({doc['pooled']['n']} group estimates). Targets per "
-              f"group over all the brief's flights: {'met' if doc['targets_met'] else 'NOT met'}; in every set of "
-              f"10 separately: {'met' if doc['targets_met_in_every_set'] else 'not met'} (with 10 flights one "
+              f"group over all the brief's flights: {'met' if doc['targets_met'] else 'NOT met'}; in every set "
+              f"separately: {'met' if doc['targets_met_in_every_set'] else 'not met'} (with 10 flights one "
               "miss is 90 %, two 80 %: at 95 % true coverage two or more misses happen in 9 % of sets).", "",
               f"Fit time (median over cases, log already read): {doc['time_per_fit_s']['median']:.2f} s "
               f"(max {doc['time_per_fit_s']['max']:.2f} s) on {doc['machine']['cpu_count']} shared cores.", ""]
@@ -208,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="first random-vehicle seed (default 10: noise draws independent of the paper seeds 0-9)")
     ap.add_argument("--stress", type=int, default=8, help="flights per stress variant (0: none)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "lsq.json")
-    ap.add_argument("--lsq-file", type=Path, default=None, help="score this lsq.py instead of quadflow's")
+    ap.add_argument("--lsq-file", type=Path, default=None,
+                    help="score this single-file lsq.py (e.g. from git history) instead of quadflow's package")
     ap.add_argument("--before", type=Path, default=None,
                     help="results JSON of an earlier run (e.g. with --lsq-file): a before/after table in the .md")
     ap.add_argument("--report-only", action="store_true", help="rewrite the .md from --out's JSON, run nothing")
@@ -258,7 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     times = [r["fit_s"] for v in list(rows.values()) + list(stress.values()) for r in v]
     doc = {
         "benchmark": "lsq (log path)",
-        "implementation": str(args.lsq_file) if args.lsq_file else "quadflow/identify/lsq.py",
+        "date": time.strftime("%Y-%m-%d %H:%M %Z"),
+        "flights": "distinct (benchmarks/logpath.py: a 0.3 % multisine dither per seed)",
+        "implementation": str(args.lsq_file) if args.lsq_file else "quadflow/identify/lsq/",
         "scenario": ("paper mission 15 s @ 100 Hz flown in closed loop, written as tlog / pymavlink tlog / DataFlash / "
                      "ULog (rotating with the seed), read with load_source, lsq.fit(known=None); noise from the "
                      "reader; paper vehicle seeds 0-%d, random vehicles %d-%d; noisy: white noise 0.05 m, 0.05 m/s, "
@@ -267,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         "summary": {"all (brief)": per_group, **summary}, "summary_stress": summary_stress, "pooled": pooled,
         "targets_met": bool(met), "targets_met_in_every_set": bool(met_sets),
         "time_per_fit_s": {"median": float(np.median(times)), "max": float(np.max(times))},
-        "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(), "loadavg_start": list(load0),
+        "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpu_count": os.cpu_count(), "loadavg_start": list(load0),
                     "loadavg_end": list(os.getloadavg()),
                     "note": "shared 2-core machine with other engineers' jobs running: timings are pessimistic"},
         "cases": rows, "stress_cases": stress,

@@ -8,11 +8,14 @@ Run: ``nice -n 5 python benchmarks/bench_real_rotation.py [LOG ...]``.
 from __future__ import annotations
 
 import json
+import platform
 import sys
+from datetime import datetime, timezone
 import time
 from pathlib import Path
 
 from quadflow.identify import fit
+from quadflow.identify.rotation import consistency, hover_check
 from quadflow.sources.logs import read_log
 
 HERE = Path(__file__).resolve().parent
@@ -40,10 +43,14 @@ def run(paths: list[Path]) -> list[dict]:
                             "lag_range_s": d.get("lag_range_s"), "delay_range_s": d.get("delay_range_s"),
                             "r2_in_band": {k: v["r2_in_band"] for k, v in d["axes"].items()},
                             "prediction": {h: {"ratio": v["ratio"], "ratio_roll_pitch": v["ratio_roll_pitch"]}
-                                           for h, v in d["prediction"].items() if isinstance(v, dict)}})
+                                           for h, v in d["prediction"].items() if isinstance(v, dict)},
+                            "best_possible_ratio": d.get("best_possible_ratio"), "closed_loop": d.get("closed_loop"),
+                            "gyro_noise_rms": d.get("gyro_noise_rms"), "mixer_check": d.get("mixer_check"),
+                            "hover": hover_check(r, f)})
             row["groups"] = {g: {"value": r.groups[g].value, "std": r.groups[g].std,
                                  "rel_std": (r.groups[g].std / r.groups[g].value if r.groups[g].value else None),
                                  "status": str(r.groups[g].status), "note": r.groups[g].note} for g in GROUPS}
+            row["label"] = f"{p.name} {f.meta.mission}"
             row["elapsed_s"] = round(time.perf_counter() - t0, 2)
             rows.append(row)
     return rows
@@ -72,17 +79,59 @@ def markdown(rows: list[dict]) -> str:
                    f"{r['band_hz'][0]:.2g}–{r['band_hz'][1]:.3g} | {r['lag_s'] * 1e3:.0f} | {r['delay_s'] * 1e3:.0f} | "
                    f"{g(r, 'db_over_Jx')} | {g(r, 'db_over_Jy')} | {g(r, 'k_over_Jz')} | {g(r, 'b_over_m')} | "
                    f"{rr[0]} | {rr[1]} |")
+    out += ["", "Why the torque groups are withheld: best-possible 0.1 s ratio (gain and trim fitted on the hold-out "
+            "itself), in-band correlation of the regressor with the rate (feedback), share of the in-band angular "
+            "acceleration the model explains, gyro noise per sample; and the hover thrust g/(4 b/m) against the "
+            "autopilot's figure.", "",
+            "| log | seg | best ratio (r, p, y) | corr(r, w) (r, p, y) | explained % (r, p, y) | gyro noise rad/s | "
+            "hover | autopilot figure | diff % |", "|" + "---|" * 9]
+    for r in rows:
+        if "error" in r or "best_possible_ratio" not in r:
+            continue
+        b, c = r["best_possible_ratio"] or {}, r["closed_loop"] or {}
+        ax = ("roll", "pitch", "yaw")
+        hv = r["hover"]
+        ref = hv.get("compared_with")
+        out.append(f"| {r['log']} | {r['segment']} | " + ", ".join(f"{b[a]['ratio']:.2f}" for a in ax if a in b)
+                   + " | " + ", ".join(f"{c[a]['corr_regressor_rate']:+.2f}" for a in ax if a in c)
+                   + " | " + ", ".join(f"{100 * (1 - c[a]['unexplained_share']):.0f}" for a in ax if a in c)
+                   + " | " + ", ".join(f"{x:.3g}" for x in r["gyro_noise_rms"] or [])
+                   + f" | {hv['hover']:.3f} | " + (f"{ref} {hv['references'][ref]:.3f} | {100 * hv['rel_diff'][ref]:+.1f}"
+                                                    if ref else "— | —") + " |")
+    return "\n".join(out) + "\n"
+
+
+def fleet_markdown(cons: dict) -> str:
+    out = ["", "## Cross-flight consistency: fleet/ (8 ArduCopter flights, Erle PXF; not necessarily one airframe)", "",
+           f"Pairs whose difference exceeds {cons['n_sigma']} combined sigma are flagged "
+           "(quadflow.identify.rotation.consistency).", "",
+           "| group | n | mean ± sigma (all) | spread (sd) | rel. spread | median rel sigma | chi2/dof | flagged pairs "
+           "| identified n |", "|" + "---|" * 9]
+    for g, info in cons["groups"].items():
+        a = info.get("all", {})
+        if a.get("n", 0) < 2 or "mean" not in a:
+            out.append(f"| {g} | {info['n']} | — | — | — | — | — | — | {info.get('identified', {}).get('n', 0)} |")
+            continue
+        out.append(f"| {g} | {a['n']} | {a['mean']:.3g} ± {a['mean_std']:.2g} | {a['spread_std']:.3g} | "
+                   f"{100 * a['rel_spread']:.0f} % | {100 * a['median_rel_std']:.0f} % | {a['chi2_dof']:.1f} | "
+                   f"{len(a['disagree'])} | {info.get('identified', {}).get('n', 0)} |")
     return "\n".join(out) + "\n"
 
 
 def main() -> None:
     paths = [Path(a) for a in sys.argv[1:]] or sorted(p for p in LOGS.iterdir()
                                                      if p.suffix.lower() in (".bin", ".log", ".ulg", ".tlog"))
+    fleet = sorted((LOGS / "fleet").glob("*.[bB][iI][nN]")) if not sys.argv[1:] else []
     rows = run(paths)
+    frows = run(fleet)
+    cons = consistency([r for r in frows if "error" not in r])
     res = HERE / "results"
-    (res / "real_rotation.json").write_text(json.dumps(rows, indent=1, default=str))
-    (res / "real_rotation.md").write_text(markdown(rows))
-    print(markdown(rows))
+    stamp = f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}, {platform.node()} (shared 2 cores)"
+    (res / "real_rotation.json").write_text(json.dumps({"date": stamp, "logs": rows, "fleet": frows,
+                                                         "fleet_consistency": cons}, indent=1, default=str))
+    md = f"{stamp}\n\n" + markdown(rows) + "\n## fleet/\n\n" + markdown(frows).split("\n", 2)[2] + fleet_markdown(cons)
+    (res / "real_rotation.md").write_text(md)
+    print(md)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ simulation stays here and is used only by :func:`score`.
 
 Formats:
 
-- ``tlog``: quadflow's own MAVLink writer (:func:`quadflow.sources.writers.write_tlog`, ArduPilot);
+- ``tlog``: quadflow's own MAVLink writer (:func:`quadflow.writers.write_tlog`, ArduPilot);
 - ``tlog-pymavlink``: a tlog encoded here with pymavlink's MAVLink encoder directly (HEARTBEAT, PARAM_VALUE,
   ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW), PWM computed here from ArduPilot's documented output
   mapping, so that a mistake shared by quadflow's writer and reader cannot hide;
@@ -101,7 +101,7 @@ def fly_case(seed: int, *, vehicle: str = "paper", velocities: str = "noisy", la
 
 def write_case(flight: Flight, params: QuadParams, fmt: str, folder: Path, name: str, velocities: str) -> Case:
     """Write ``flight`` (its measured channels) as a log of format ``fmt`` in ``folder``."""
-    from quadflow.sources import writers
+    from quadflow import writers
 
     folder.mkdir(parents=True, exist_ok=True)
     if fmt == "tlog":

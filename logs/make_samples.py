@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--rate and --duration must be > 0, --seed >= 0")
 
     from quadflow.errors import QuadflowError
-    from quadflow.sources.writers import write_dataflash, write_tlog, write_ulog
+    from quadflow.writers import write_dataflash, write_tlog, write_ulog
 
     try:
         ardu = _fly("ardupilot_quad_x", args.rate, args.duration, args.seed)

@@ -43,7 +43,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
 from typing import IO, Any
 
-from .errors import QuadflowError
+from .errors import OutputRefused, QuadflowError
 
 DEFAULT_FILE_MODE = 0o644
 DEFAULT_DIR_MODE = 0o755
@@ -146,8 +146,8 @@ def check_file_replaceable(path: str | os.PathLike[str], *, force: bool = False,
         if p.is_dir() or not p.is_file():
             raise QuadflowError(f"{p}: exists and is {_what_is(p)}; give a file name for the output")
         if not force and not is_ours(p):
-            raise QuadflowError(f"{p}: exists and is not {what}; quadflow does not overwrite it: choose another "
-                                "name, or use --force (force=True) to replace it")
+            raise OutputRefused(p, f"{p}: exists and is not {what}; quadflow does not overwrite it: choose another "
+                                "name, or use {override} to replace it")
     return p
 
 
@@ -241,12 +241,12 @@ def foreign_entries(folder: str | os.PathLike[str], *, limit: int = _MAX_LISTED 
     return out
 
 
-def _refusal(folder: Path, foreign: list[str]) -> QuadflowError:
+def _refusal(folder: Path, foreign: list[str]) -> OutputRefused:
     shown = ", ".join(foreign[:_MAX_LISTED]) + (", ..." if len(foreign) > _MAX_LISTED else "")
-    return QuadflowError(
+    return OutputRefused(folder,
         f"{folder}: the folder holds files quadflow did not write ({shown}); quadflow only replaces a report "
         f"folder it made itself (marked by its {MANIFEST_NAME}). Choose another output folder (e.g. "
-        f"{folder / 'quadflow-report'}), or add --force (force=True) to write the report into this folder: only "
+        f"{folder / 'quadflow-report'}), or add {{override}} to write the report into this folder: only "
         "quadflow's own report files are then replaced, everything else is left as it is")
 
 

@@ -1,6 +1,7 @@
 """The ``quadflow`` command line: a thin layer over library functions.
 
-Exit codes: 0 success; 1 some input failed (the message names it); 2 usage error (argparse).
+Exit codes (:class:`ExitCode`): 0 success; 1 an input failed or identification failed in a mission (the message
+names the file and the problem); 2 usage error (argparse); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -9,12 +10,27 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, QuadflowError
+from .errors import ConfigError, OutputRefused, QuadflowError
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+class ExitCode(IntEnum):
+    """The exit status of a ``quadflow`` command (the README's table)."""
+
+    OK = 0
+    """Success (a method that ran but did not converge is not a failure)."""
+    FAILED = 1
+    """An input failed (unreadable, missing, refused output folder) or identification failed in a mission."""
+    USAGE = 2
+    """The command line is wrong (argparse's own code)."""
+    INTERRUPTED = 130
+    """Ctrl-C (128 + SIGINT)."""
+
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = ExitCode.OK, ExitCode.FAILED, ExitCode.USAGE
 
 
 def _kv_floats(text: str, what: str) -> dict[str, float]:
@@ -92,7 +108,7 @@ def _pinn_config(args: argparse.Namespace) -> Any:
 
 def _add_fmu_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fmu", default=None, help="FMU file to fly (default: build quadflow's own)")
-    p.add_argument("--mapping", default=None, help="variable mapping JSON for another quadrotor FMU (fmu/mappings/)")
+    p.add_argument("--mapping", default=None, help="variable mapping JSON for another quadrotor FMU (examples: quadflow/sources/fmu/mappings/)")
     p.add_argument("--params", default="", help="parameters to set, e.g. m=1.2,b=8 (the FMU's own values are kept "
                    "otherwise; the Python model's are Table 1's)")
 
@@ -151,6 +167,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def _identify_and_write(flights: list[Any], args: argparse.Namespace, out_root: Path | None) -> int:
+    from .identify.base import FitStatus
     from .pipeline import identify_and_report, mission_text
 
     configs = {}
@@ -164,7 +181,7 @@ def _identify_and_write(flights: list[Any], args: argparse.Namespace, out_root: 
     for rep, where in done:
         print(mission_text(rep))
         # a mission fails when any requested method failed: raised (failures) or returned no estimate
-        if rep.failures or not rep.results or any(r.status == "failed" for r in rep.results.values()):
+        if rep.failures or not rep.results or any(r.status == FitStatus.FAILED for r in rep.results.values()):
             failed.append(rep.name)
         if where is not None:
             print(f"report written to {where}")
@@ -232,9 +249,9 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from .batch import BatchSettings, run_batch
 
     src = Path(args.folder).expanduser()
-    if not src.exists():
+    if not src.exists():  # bad input, not bad usage: exit 1 like any input that cannot be read
         print(f"quadflow batch: error: {src}: no such folder or file", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_FAILED
     configs = {}
     pc = _pinn_config(args)
     if pc is not None:
@@ -372,7 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
                    help="fraction of each mission held out for the free-run prediction (default 0.2)")
     p.add_argument("--rate", type=float, default=None, help="log resampling rate [Hz] (default: from the data)")
-    p.add_argument("--no-figures", action="store_true", help="do not draw the per-mission figures")
+    p.add_argument("--no-figures", action="store_true", help="do not draw figures: neither the per-mission figures "
+                   "nor the fleet plots of the summary")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary paths and counts as JSON at the end")
     p.set_defaults(func=cmd_batch)
@@ -384,16 +402,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
+    except OutputRefused as e:  # the override is the command-line flag here, not the library's force=True
+        print(f"quadflow {args.command}: error: {e.message_for(cli=True)}", file=sys.stderr)
+        return ExitCode.FAILED
     except QuadflowError as e:
         print(f"quadflow {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_FAILED
+        return ExitCode.FAILED
     except OSError as e:  # a file system problem outside quadflow's own writers
         where = f"{e.filename}: " if e.filename else ""
         print(f"quadflow {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return ExitCode.INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,6 +15,36 @@ class QuadflowError(Exception):
     """Base class of every error quadflow raises on bad input or a failed operation."""
 
 
+class OutputRefused(QuadflowError):
+    """quadflow will not write to an output path without being told to (it holds files quadflow did not write).
+
+    The message names the path and says how to override; the override is spelt for the caller: ``force=True``
+    for the library (``str(e)``), the command-line flag for the CLI (:meth:`message_for`). ``message`` holds the
+    text with a ``{override}`` placeholder.
+    """
+
+    def __init__(self, path: str | Path, message: str, *, override_api: str = "force=True",
+                 override_cli: str = "--force") -> None:
+        self.path = Path(path)
+        self.message = message
+        self.override_api, self.override_cli = override_api, override_cli
+        super().__init__(self.message_for(cli=False))
+
+    def message_for(self, *, cli: bool) -> str:
+        """The message with the override spelt for the command line (``cli``) or the library."""
+        return self.message.replace("{override}", self.override_cli if cli else self.override_api)
+
+
+class OutputLocked(QuadflowError):
+    """Another process is writing into the same output folder (its lock file is held)."""
+
+    def __init__(self, folder: str | Path, holder: str, lock_file: str | Path) -> None:
+        self.folder, self.holder, self.lock_file = Path(folder), holder, Path(lock_file)
+        super().__init__(f"{self.folder}: another quadflow batch is writing into this folder ({holder}); wait for "
+                         "it to finish or choose another output folder (-o DIR). The lock is released when that "
+                         f"process ends; lock file: {self.lock_file}")
+
+
 class ConfigError(QuadflowError, ValueError):
     """An argument, option or parameter value is invalid (unknown name, out of range, inconsistent)."""
 

@@ -23,7 +23,6 @@ Files: ``Flight.save(path)`` writes one ``.npz`` holding float64 arrays and a JS
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
@@ -34,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from ._atomic import atomic_write
+from ._validate import check_number
 from .errors import ConfigError, FlightError
 from .model import INPUT_NAMES, OUTPUT_NAMES, STATE_NAMES, STATE_UNITS
 from .params import PARAM_NAMES, PLUS_PAPER, QuadParams, RotorLayout, check_names
@@ -324,8 +324,10 @@ class Flight:
         for k, v in m.noise.items():
             if k not in self._meas.columns and k not in STATE_NAMES:
                 raise FlightError(f"meta.noise names channel {k!r}, which is neither a measurement nor a state")
-            if not (math.isfinite(float(v)) and float(v) >= 0):
-                raise FlightError(f"meta.noise[{k!r}] must be finite and >= 0, got {v!r}")
+            try:
+                check_number(v, f"meta.noise[{k!r}]", lo=0.0)
+            except ConfigError as e:
+                raise FlightError(f"{e}{where}") from None
         for k, v in m.noise_method.items():
             if k not in self._meas.columns and k not in STATE_NAMES:
                 raise FlightError(f"meta.noise_method names channel {k!r}, which is neither a measurement nor a "
@@ -542,4 +544,32 @@ def _frame(data: Any, names: Sequence[str], n: int, what: str, allow_missing: bo
     return out
 
 
-__all__ = ["FRAME_DESCRIPTION", "KNOWN_UNITS", "SOURCE_KINDS", "Flight", "FlightMeta", "Stream"]
+def autopilot_text(autopilot: str, firmware: str) -> str:
+    """The autopilot and its firmware in words, the autopilot named once: ``("PX4", "PX4 v1.14")`` and
+    ``("PX4", "v1.14")`` both give ``"PX4 v1.14"`` (logs often repeat the name in their firmware string)."""
+    autopilot, firmware = str(autopilot or "").strip(), str(firmware or "").strip()
+    while autopilot and firmware.lower().startswith(autopilot.lower()) and (
+            len(firmware) == len(autopilot) or not firmware[len(autopilot)].isalnum()):
+        firmware = firmware[len(autopilot):].strip()
+    return " ".join(x for x in (autopilot, firmware) if x)
+
+
+def frame_text(frame: str) -> str:
+    """A log's frame description without a repeated label: ``"Frame: QUAD/X"`` gives ``"QUAD/X"``."""
+    f = str(frame or "").strip()
+    while f.lower().startswith("frame:") or f.lower().startswith("frame "):
+        f = f[6:].strip()
+    return f
+
+
+def vehicle_text(autopilot: str, firmware: str = "", board: str = "", frame: str = "") -> str:
+    """``FlightMeta.vehicle`` for a log: ``"<autopilot> <firmware>; board <board>; frame <frame>"``, each part
+    present only when known, the autopilot and the word frame never doubled (:func:`autopilot_text`,
+    :func:`frame_text`)."""
+    fr = frame_text(frame)
+    return "; ".join(x for x in (autopilot_text(autopilot, firmware), board and f"board {board}",
+                                 fr and f"frame {fr}") if x)
+
+
+__all__ = ["FRAME_DESCRIPTION", "KNOWN_UNITS", "SOURCE_KINDS", "Flight", "FlightMeta", "Stream", "autopilot_text",
+           "frame_text", "vehicle_text"]

@@ -286,12 +286,13 @@ def summary_page(rows: Sequence[Mapping[str, Any]], *, settings: Any, plots: Seq
                  n_logs: int | None = None) -> str:
     """The batch summary page: counts and settings, the missions that are not ok with their reasons, the fleet
     plots (``plots``: image paths relative to the page), the fleet statistics and one table row per mission
-    linking to its page and report folder. ``rows`` are :func:`quadflow.batch.run_batch` rows."""
+    linking to its page (``report_html``) and report folder. ``rows`` are :func:`quadflow.batch.run_batch` rows."""
+    from .batch.task import Outcome
     from .report import _fmt_num
 
     methods = list(settings.methods)
     n = len(rows)
-    bad = [r for r in rows if r.get("outcome") != "ok"]
+    bad = [r for r in rows if r.get("outcome") != Outcome.OK]
     resumed = sum(1 for r in rows if r.get("resumed"))
     body = [f"<h1>quadflow batch: {esc(source or 'logs')}</h1>"]
     known = ", ".join(f"{k}={v:g}" for k, v in settings.known.items()) or "none"
@@ -352,7 +353,7 @@ def summary_page(rows: Sequence[Mapping[str, Any]], *, settings: Any, plots: Seq
             links[(i, 1)] = str(r["report_html"])
         if r.get("report"):
             links[(i, 2)] = str(r["report"]) + "/"
-        classes.append(" ".join(c for c in ("failed" if r.get("outcome") != "ok" else "",
+        classes.append(" ".join(c for c in ("failed" if r.get("outcome") != Outcome.OK else "",
                                             "resumed" if r.get("resumed") else "") if c))
     body.append("<h2>Missions</h2>")
     body.append(render_html(Table(title=f"{n} row(s): the source links to the mission's page, the mission to its "

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ._validate import check_number
 from .errors import ConfigError
 from .flight import Flight
 from .model import OUTPUT_NAMES, STATE_NAMES, QuadModel
@@ -268,15 +269,13 @@ def free_run_prediction(
         raise ConfigError("give t_split or fraction, not both")
     if fraction is None and t_split is None:
         fraction = 0.8
-    if fraction is not None and not (isinstance(fraction, (int, float)) and 0.0 <= fraction < 1.0):
-        raise ConfigError(f"fraction must be in [0, 1), got {fraction!r}")
+    if fraction is not None:
+        check_number(fraction, "fraction", lo=0.0, hi=1.0, hi_open=True)
     if t_split is None:
         t_split = float(flight.t[0] + fraction * flight.duration)
-    if not (isinstance(t_split, (int, float)) and math.isfinite(t_split)):
-        raise ConfigError(f"t_split must be a finite time [s], got {t_split!r}")
-    if horizon_s is not None and not (isinstance(horizon_s, (int, float)) and math.isfinite(horizon_s)
-                                      and horizon_s > 0):
-        raise ConfigError(f"horizon_s must be None or a finite number > 0 [s], got {horizon_s!r}")
+    t_split = check_number(t_split, "t_split", unit="s")
+    if horizon_s is not None:
+        check_number(horizon_s, "horizon_s (None or a number)", lo=0.0, lo_open=True, unit="s")
     th = np.asarray(theta, dtype=float).reshape(-1)
     if th.shape != (5,) or not np.all(np.isfinite(th)):
         raise ConfigError(f"theta must be 5 finite group values, got {th!r}")

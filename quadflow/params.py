@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from ._validate import check_number
 from .errors import ConfigError
 
 PARAM_NAMES: tuple[str, ...] = ("m", "d", "Jx", "Jy", "Jz", "b", "k")
@@ -96,8 +97,9 @@ class QuadParams:
                 fv = float(v)
             except (TypeError, ValueError):
                 raise ConfigError(f"QuadParams.{f.name} must be a number, got {v!r}") from None
-            if not math.isfinite(fv) or fv <= 0.0:
-                raise ConfigError(f"QuadParams.{f.name} must be finite and > 0, got {v!r}")
+            if isinstance(v, bool):
+                raise ConfigError(f"QuadParams.{f.name} must be a number, got {v!r}")
+            check_number(fv, f"QuadParams.{f.name}", lo=0.0, lo_open=True, unit=PARAM_UNITS.get(f.name, ""))
             object.__setattr__(self, f.name, fv)
 
     @classmethod

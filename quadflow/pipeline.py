@@ -8,7 +8,8 @@ keyword-only options, returning result objects. Identifiers never open files; th
   does not stop the others), computes the paper's indices of each reconstruction and the free-run prediction
   of each identified model on the held-out part, and returns a :class:`MissionReport`.
 - :func:`write_mission` writes a mission's report directory safely: only into a new, empty or quadflow-made
-  folder (see :mod:`quadflow._atomic`), staged, then committed.
+  folder (see :mod:`quadflow._atomic`), staged, then committed; its self-contained HTML page
+  (:data:`MISSION_PAGE`) is one of its files.
 - :func:`run_demo` is the main job: fly the paper mission on quadflow's FMU, identify, report.
 """
 
@@ -25,14 +26,28 @@ import numpy as np
 import pandas as pd
 
 from ._atomic import ReportFolder, check_report_folder
+from ._validate import check_number
 from .errors import ConfigError, QuadflowError
 from .flight import Flight
 from .identify import METHODS
 from .identify import fit as fit_method
-from .identify.base import FitStatus, IdentificationResult, cross_check, model_for
-from .metrics import CONVENTIONS, FreeRunResult, free_run_prediction, indices_from_result_states
+from .identify.base import (
+    FitStatus,
+    IdentificationResult,
+    StatesKind,
+    cross_check,
+    model_for,
+)
+from .metrics import (
+    CONVENTIONS,
+    FreeRunResult,
+    free_run_prediction,
+    indices_from_result_states,
+)
 
 DEFAULT_METHODS: tuple[str, ...] = ("lsq", "ekf", "pinn")
+MISSION_PAGE = "report.html"
+"""The mission's self-contained HTML page inside its report folder (:func:`quadflow.html.mission_html`)."""
 DEMO_KNOWN: dict[str, float] = {"m": 0.65, "d": 0.165}
 """Anchors the demo passes explicitly: m and d of the paper's Table 1 (its EKF is told them)."""
 
@@ -127,8 +142,8 @@ def identify_flight(
         raise ConfigError(f"unknown method(s) {bad}; choose from {list(METHODS)}")
     if convention not in CONVENTIONS:
         raise ConfigError(f"convention must be one of {sorted(CONVENTIONS)}, got {convention!r}")
-    if not (0.0 <= holdout <= 0.5):
-        raise ConfigError(f"holdout must be within [0, 0.5], got {holdout!r}")
+    check_number(holdout, "holdout", lo=0.0, hi=0.5)
+    check_number(horizon_s, "horizon_s", lo=0.0, lo_open=True, unit="s")
     configs = dict(configs or {})
     unknown_cfg = [k for k in configs if k not in METHODS]
     if unknown_cfg:
@@ -167,7 +182,7 @@ def identify_flight(
     for method, r in results.items():
         if r.status == FitStatus.FAILED:
             continue  # no estimate: its states are not a reconstruction worth scoring, and no model to free-run
-        if r.states_kind != "reconstruction":
+        if r.states_kind != StatesKind.RECONSTRUCTION:
             notes.append(f"{method}: its states are a free run of the identified model over the whole fitted part "
                          "(an open-loop quadrotor drifts away in seconds); see the windowed free-run tables")
         else:
@@ -180,7 +195,8 @@ def identify_flight(
             notes.append(f"{method}: no free-run prediction: the fit gave no complete set of positive groups "
                          f"({r.message})")
         elif r.status != FitStatus.FAILED:
-            model = model_for(flight, small_angle=bool(r.config.get("small_angle", False)))
+            # the model the groups belong to, as the identifier fitted it (layout, small-angle setting, gravity)
+            model = r.model if r.model is not None else model_for(flight, gravity=r.gravity)
             try:
                 free[method] = free_run_prediction(model, flight, r.theta, t_split=t_split, horizon_s=horizon_s,
                                                    convention=convention, label=method)
@@ -259,7 +275,8 @@ def reference_comparison(report: MissionReport) -> list[str]:
     return lines if refs else []
 
 
-def _write_mission_files(report: MissionReport, folder: Path, *, figures: bool) -> None:
+def _write_mission_files(report: MissionReport, folder: Path, *, figures: bool,
+                         html_links: Sequence[tuple[str, str]] = ()) -> None:
     """Write the files of one mission report into ``folder`` (a staging folder of :class:`ReportFolder`)."""
     from .report import write_json
 
@@ -280,13 +297,20 @@ def _write_mission_files(report: MissionReport, folder: Path, *, figures: bool) 
         from .viz import mission_figures
 
         mission_figures(report.train, report.results, folder / "figures")
+    from .html import mission_html
+
+    links = [*html_links, ("report.txt", "report.txt"), ("report.md", "report.md"), ("report.json", "report.json")]
+    page = mission_html(report, figures_dir=folder / "figures" if figures else None, links=links)
+    (folder / MISSION_PAGE).write_text(page, encoding="utf-8")
 
 
 def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, figures: bool = True,
-                  force: bool = False) -> Path:
-    """Write a mission's report directory: ``report.json``, ``report.txt``, ``report.md``, one CSV of
-    reconstructed states per method, the flight itself (``flight.npz``), with ``figures`` the paper's
-    Figures 3-8 and the identifier diagnostics as PNG, and ``quadflow-manifest.json`` listing them.
+                  force: bool = False, html_links: Sequence[tuple[str, str]] = ()) -> Path:
+    """Write a mission's report directory: ``report.json``, ``report.txt``, ``report.md``, ``report.html`` (the
+    self-contained page, figures embedded; ``html_links`` are ``(text, relative URL)`` pairs listed at its top,
+    e.g. a batch summary), one CSV of reconstructed states per method, the flight itself (``flight.npz``), with
+    ``figures`` the paper's Figures 3-8 and the identifier diagnostics as PNG, and ``quadflow-manifest.json``
+    listing them.
 
     ``out_dir`` may be new, an empty folder or a report folder quadflow made (its manifest says so); a folder
     holding anything else is refused (:class:`QuadflowError`) unless ``force``, which replaces only quadflow's
@@ -295,7 +319,7 @@ def write_mission(report: MissionReport, out_dir: str | os.PathLike[str], *, fig
     else behind. Returns the folder (resolved).
     """
     with ReportFolder(out_dir, force=force, kind="mission-report") as rf:
-        _write_mission_files(report, rf.path, figures=figures)
+        _write_mission_files(report, rf.path, figures=figures, html_links=html_links)
     return rf.final
 
 
@@ -356,6 +380,6 @@ def run_demo(out_dir: str | os.PathLike[str] = "quadflow-demo", *, methods: Sequ
     return report, where
 
 
-__all__ = ["DEFAULT_METHODS", "DEMO_KNOWN", "MissionReport", "fly_paper_mission_on_fmu", "identify_and_report", "identify_flight",
+__all__ = ["DEFAULT_METHODS", "DEMO_KNOWN", "MISSION_PAGE", "MissionReport", "fly_paper_mission_on_fmu", "identify_and_report", "identify_flight",
            "reference_comparison",
            "load_source", "mission_text", "run_demo", "write_mission"]

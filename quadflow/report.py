@@ -20,12 +20,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from ._atomic import atomic_write_text
+from ._validate import json_safe
 from .errors import ConfigError
-from .identify.base import Estimate, IdentificationResult
+from .identify.base import Estimate, EstimateStatus, IdentificationResult
 from .metrics import INDEX_NAMES
 from .params import GROUP_NAMES, PARAM_NAMES
 
@@ -144,7 +144,7 @@ def parameter_table(results: IdentificationResult | Sequence[IdentificationResul
             data[(lab, "status")].append(e.status)
             if has_truth:
                 re_ = e.rel_error
-                data[(lab, "error_%")].append(DASH if re_ is None or e.status == "known" else 100.0 * re_)
+                data[(lab, "error_%")].append(DASH if re_ is None or e.status == EstimateStatus.KNOWN else 100.0 * re_)
     df = pd.DataFrame(data, index=pd.Index([n for _, n in order], name="quantity"))
     df.columns = pd.MultiIndex.from_tuples(df.columns)
     df.attrs["methods"] = labs
@@ -310,22 +310,8 @@ def format_index_tables(indices: Mapping[str, pd.DataFrame], *, variables: Seque
 
 
 def _jsonable(v: Any) -> Any:
-    if isinstance(v, Mapping):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    if isinstance(v, (str, int, bool)) or v is None:
-        return v
-    if isinstance(v, pd.DataFrame):
-        return f"table{v.shape}"
-    return str(v)
+    """JSON-able form of report values: the shared sanitiser (:func:`quadflow._validate.json_safe`)."""
+    return json_safe(v)
 
 
 def _param_records(results: list[IdentificationResult], labs: list[str]) -> dict[str, Any]:

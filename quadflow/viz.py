@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from .flight import Flight
-from .identify.base import IdentificationResult
+from .identify.base import FitStatus, IdentificationResult, StatesKind
 from .model import OUTPUT_NAMES, STATE_UNITS
 
 _LABELS = {"x": "x", "y": "y", "z": "z", "phi": "roll φ", "theta": "pitch θ", "psi": "yaw ψ"}
@@ -79,14 +79,14 @@ def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], nam
     keep1: list[np.ndarray] = []
     drifted = []
     for method, r in results.items():
-        if name not in r.states.columns or r.status == "failed":
+        if name not in r.states.columns or r.status == FitStatus.FAILED:
             continue
         y = r.states[name].to_numpy()[: len(t)]
-        lab = method.upper() + (" (free run)" if r.states_kind == "free_run" else "")
+        lab = method.upper() + (" (free run)" if r.states_kind == StatesKind.FREE_RUN else "")
         ax0.plot(t[: len(y)], y, lw=1.0, label=lab)
         e = y - ref[: len(y)]
         ax1.plot(t[: len(y)], e, lw=0.9, label=lab)
-        if r.states_kind == "free_run":
+        if r.states_kind == StatesKind.FREE_RUN:
             drifted.append(lab)
         else:
             keep0.append(y[np.isfinite(y)])

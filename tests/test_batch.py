@@ -26,6 +26,7 @@ from quadflow.batch import (
     safe_component,
 )
 from quadflow.cli import main
+from quadflow.errors import OutputLocked, QuadflowError
 from quadflow.identify.base import RELIABLE_STATUSES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -190,7 +191,9 @@ def test_exit_codes(tmp_path, capsys):
     empty = tmp_path / "nothing"
     empty.mkdir()
     assert main(["batch", str(empty), "-o", str(tmp_path / "o2"), "--methods", "lsq", "-q"]) == 1
-    assert main(["batch", str(tmp_path / "missing"), "-o", str(tmp_path / "o3"), "-q"]) == 2
+    # a missing folder is bad input like an unreadable log (1, the README's exit codes), not a usage error (2)
+    assert main(["batch", str(tmp_path / "missing"), "-o", str(tmp_path / "o3"), "-q"]) == 1
+    assert f"{tmp_path / 'missing'}: no such folder" in capsys.readouterr().err
     for argv in (["batch", str(good)], ["batch", str(good), "-o", "x", "--workers", "-1"],
                  ["batch", str(good), "-o", "x", "--methods", "nope"], ["batch", str(good), "-o", "x", "--bogus"]):
         with pytest.raises(SystemExit) as e:
@@ -202,7 +205,12 @@ def test_exit_codes(tmp_path, capsys):
     (foreign / "thesis.tex").write_text("precious")
     assert main(["batch", str(good), "-o", str(foreign), "--methods", "lsq", "--no-figures", "--workers", "0",
                  "-q"]) == 1
-    assert "not a quadflow batch output" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "not a quadflow batch output" in err
+    assert "--force" in err and "force=True" not in err  # the CLI names its flag, not the library's argument
+    with pytest.raises(QuadflowError, match=r"force=True") as refused:
+        run_batch(good, foreign, settings=LSQ, workers=0)
+    assert "--force" not in str(refused.value)  # and the library its argument
     assert main(["batch", str(good), "-o", str(foreign), "--methods", "lsq", "--no-figures", "--workers", "0",
                  "-q", "--force"]) == 0
     assert (foreign / "thesis.tex").read_text() == "precious"
@@ -329,9 +337,9 @@ def test_summary_and_mission_pages_in_a_headless_browser(mixed_run, tmp_path):
     page = out / "index.html"
     parsed = _Links()
     parsed.feed(_dom(page))
-    plots = [i for i in parsed.imgs if i.get("src", "").startswith("fleet/")]
-    assert len(plots) == 7 and all(i.get("data-loaded") == "1" for i in plots)
-    assert parsed.body.get("data-images-broken") == "0" and parsed.body.get("data-images-ok") == "7"
+    # --no-figures: no fleet plots either
+    assert not [i for i in parsed.imgs if i.get("src", "").startswith("fleet/")]
+    assert not (out / "fleet").exists()
     missions = parsed.tables[-1]  # the last table: one row per mission
     assert len(missions) == len(df) + 1
     sources = [r[1] for r in missions[1:]]
@@ -349,6 +357,12 @@ def test_summary_and_mission_pages_in_a_headless_browser(mixed_run, tmp_path):
     if no_pos.is_file():
         shutil.copy(no_pos, src / "no_position.BIN")
     res = run_batch(src, tmp_path / "out", settings=BatchSettings(methods=("lsq",), figures=True), workers=0)
+    summary = _Links()
+    summary.feed(_dom(res.summary_html))
+    plots = [i for i in summary.imgs if i.get("src", "").startswith("fleet/")]
+    assert len(plots) == 7 and all(i.get("data-loaded") == "1" for i in plots)
+    assert summary.body.get("data-images-broken") == "0" and summary.body.get("data-images-ok") == "7"
+    _check_links(res.summary_html, summary)
     for r in res.rows:
         if r["source"] == "no_position.BIN":  # the report is written with the figures the data allow
             assert r["report"] and (res.out_dir / r["report"] / "report.json").is_file(), r
@@ -356,6 +370,10 @@ def test_summary_and_mission_pages_in_a_headless_browser(mixed_run, tmp_path):
             assert figs and not any(n.endswith(("_x.png", "_y.png", "_z.png")) for n in figs), figs
     (row,) = [r for r in res.rows if r["source"] == "p.ulg"]
     mpage = res.out_dir / row["report_html"]
+    # the page is a file of the report folder (the manifest lists it), not a file beside it
+    assert row["report_html"] == row["report"] + "/report.html"
+    assert "report.html" in json.loads((res.out_dir / row["report"] / "quadflow-manifest.json").read_text())["files"]
+    assert not list((res.out_dir / row["report"]).parent.glob("*.html"))
     m = _Links()
     m.feed(_dom(mpage))
     figs = list((res.out_dir / row["report"] / "figures").glob("*.png"))
@@ -391,7 +409,9 @@ def test_html_escapes_and_links_stay_relative():
 def test_progress_bar_only_on_a_terminal_and_thread_env_restored(monkeypatch):
     import io
 
-    from quadflow.batch import THREAD_ENV_VARS, _Progress, _thread_env
+    from quadflow.batch import THREAD_ENV_VARS
+    from quadflow.batch.executors import thread_env as _thread_env
+    from quadflow.batch.run import _Progress
 
     buf = io.StringIO()
     bar = _Progress(3, enabled=True, stream=buf)
@@ -421,3 +441,103 @@ def test_settings_fingerprint_and_validation():
                 {"read_options": {"rat": 50}}):
         with pytest.raises(ConfigError):
             BatchSettings(**bad)
+
+
+# ---------------------------------------------------------------------------------------------- one batch per folder
+_HOLD_LOCK = """
+import sys, time
+from pathlib import Path
+from quadflow.batch import batch_lock
+with batch_lock(Path(sys.argv[1])):
+    print("locked", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_a_second_batch_into_the_same_folder_is_refused_while_the_first_runs(tmp_path, capsys):
+    import sys
+
+    src = tmp_path / "logs"
+    src.mkdir()
+    shutil.copy(SAMPLES / "sample_px4.ulg", src / "one.ulg")
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(OutputLocked) as e:
+            run_batch(src, out, settings=LSQ, workers=0)
+        msg = str(e.value)
+        assert str(out.resolve()) in msg and f"pid {holder.pid}" in msg and "another quadflow batch" in msg
+        assert not (out / MARKER_NAME).exists()  # refused before it touched anything
+        assert main(["batch", str(src), "-o", str(out), "--methods", "lsq", "--no-figures", "--workers", "0",
+                     "-q"]) == 1
+        assert f"pid {holder.pid}" in capsys.readouterr().err
+    finally:
+        holder.kill()
+        holder.wait()
+    # the lock goes with its process, however it ended (killed here): the next batch runs, and frees it again
+    res = run_batch(src, out, settings=LSQ, workers=0)
+    assert res.ok and not (out / ".quadflow-batch.lock").exists()
+    res = run_batch(src, out, settings=LSQ, workers=0)
+    assert res.n_resumed == 1
+
+
+# ---------------------------------------------------------------------------------------------- fleet plots
+def _fleet_rows() -> list[dict]:
+    rows = []
+    for i, v in enumerate((4.1, 4.3, None), start=1):
+        rows.append({"source": f"log{i}.bin", "segment": 1, "vehicle": "ArduPilot; frame QUAD/X", "outcome": "ok",
+                     "ref_value": 0.4, "lsq.b_over_m": v, "lsq.b_over_m.std": None if v is None else 0.05,
+                     "lsq.hover_thrust": None if v is None else 9.81 / (4 * v), "lsq.hover_thrust.std": 0.01})
+    return rows
+
+
+def test_no_figures_means_no_fleet_plots_and_removes_old_ones(tmp_path):
+    from quadflow.batch import write_summary
+
+    out = tmp_path / "out"
+    out.mkdir()
+    rows = _fleet_rows()
+    write_summary(rows, out, settings=BatchSettings(methods=("lsq",), figures=True))
+    assert len(list((out / "fleet").glob("*.png"))) == 7 and "fleet/" in (out / "index.html").read_text()
+    (out / "fleet" / "mine.txt").write_text("the user's")  # not quadflow's: stays
+    write_summary(rows, out, settings=BatchSettings(methods=("lsq",), figures=False))
+    assert not list((out / "fleet").glob("*.png")) and (out / "fleet" / "mine.txt").is_file()
+    assert "fleet/" not in (out / "index.html").read_text()
+
+
+_BACKEND_CHECK = """
+import sys
+import matplotlib
+matplotlib.use("svg")
+from quadflow.batch import fleet_plots
+paths = fleet_plots(ROWS, ["lsq"], sys.argv[1])
+assert len(paths) == 7, paths
+print(matplotlib.get_backend(), "matplotlib.pyplot" in sys.modules)
+"""
+
+
+def test_fleet_plots_leave_the_callers_matplotlib_alone(tmp_path):
+    import sys
+
+    code = _BACKEND_CHECK.replace("ROWS", repr(_fleet_rows()))
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "fleet")], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["svg", "False"]  # the caller's backend kept, pyplot never imported
+
+
+# ---------------------------------------------------------------------------------------------- summary facts
+def test_vehicle_and_firmware_name_the_autopilot_and_the_frame_once():
+    from types import SimpleNamespace
+
+    from quadflow.batch.task import split_vehicle
+
+    ardu = SimpleNamespace(extra={"autopilot": "ArduPilot"}, source_kind="dataflash_bin",
+                           vehicle="ArduPilot ArduCopter V3.3-dev (bd817897); frame Frame: QUAD, quad X (FRAME=1)")
+    assert split_vehicle(ardu) == ("ArduPilot", "ArduCopter V3.3-dev (bd817897)",
+                                   "ArduPilot; frame QUAD, quad X (FRAME=1)")
+    px4 = SimpleNamespace(extra={"autopilot": "PX4"}, source_kind="ulog",
+                          vehicle="PX4 PX4 quadflow; board QUADFLOW_SIM")
+    assert split_vehicle(px4) == ("PX4", "quadflow", "PX4; board QUADFLOW_SIM")

@@ -94,15 +94,20 @@ BOOT_S = 10.0
 
 
 def log_path_case(folder: Path, seed: int, *, velocities: str = "noisy", duration: float = 8.0,
-                  params: QuadParams = TABLE1) -> tuple[Flight, Flight]:
+                  params: QuadParams = TABLE1, distinct: bool = False) -> tuple[Flight, Flight]:
     """Fly the paper mission, write it as an ArduPilot tlog (measured values; velocities noise-free with
-    ``velocities="smooth"``), read it back as a user would. Returns (simulation, the flight read from the log)."""
+    ``velocities="smooth"``), read it back as a user would. Returns (simulation, the flight read from the log).
+    ``distinct``: a 0.3 % multisine command dither with phases from the seed makes each seed its own flight
+    (else the seeds differ only in measurement noise and share one PWM-rounding error)."""
+    from quadflow.control import Excitation
     from quadflow.pipeline import load_source
     from quadflow.sources.cosim import fly
-    from quadflow.sources.writers import write_tlog
+    from quadflow.writers import write_tlog
 
     noise = dict(LOG_NOISE) if velocities == "noisy" else {k: v for k, v in LOG_NOISE.items() if k[0] != "v"}
-    sim = fly("paper", params=params, layout=PLUS_PAPER, noise=noise, seed=seed, duration=duration)
+    exc = (Excitation(kind="multisine", amplitude=0.003, f_min=0.5, f_max=8.0, n_freqs=12, t_start=2.0,
+                      seed=10_000 + seed) if distinct else None)
+    sim = fly("paper", params=params, layout=PLUS_PAPER, noise=noise, seed=seed, duration=duration, excitation=exc)
     path = write_tlog(sim, folder / f"s{seed}-{velocities}.tlog", values="measured", remap_motors=True,
                       boot_time_s=BOOT_S)
     read = load_source(path)
@@ -555,19 +560,50 @@ def test_log_without_velocities(log_cases):
 
 
 def test_log_with_smooth_velocities(tmp_path):
-    """Velocities written noise-free (an autopilot's smooth estimate): the reader's noise estimate for them is a
-    resolution floor; R starts at the floor (2 cm/s) and covariance matching lowers it to what the innovations
-    show; the errors are within the targets or sigma is not smaller than a third of the error."""
+    """Velocities written noise-free (an autopilot's smooth estimate): the reader's noise estimate for them is their
+    float32 resolution; R starts at the floor (2 cm/s) and covariance matching lowers it to its lowest allowed
+    value (r_min_vel, 1e-6 m/s). The horizontal velocities are then more precise than the filter allows (normalised
+    innovation squares ~0.5: an upper bound on R, used conservatively) and are not tested; the other channels are
+    consistent, so the fit converges (before: every such fit was not_converged, its joint mean NIS pulled below the
+    band by the floored channels). Errors within the targets and |error| / sigma <= 3.5."""
     sim, read = log_path_case(tmp_path, 2, velocities="smooth")
     r = ekf.fit(read, known=MD).with_truth(sim.meta.true_params)
-    assert r.status in ("converged", "not_converged") and r.message
-    ms = r.diagnostics["meas_sigma"]
+    d = r.diagnostics
+    assert r.status == "converged", r.message
+    ms = d["meas_sigma"]
     vch = [c for c in ("vx", "vy", "vz") if c in ms]
     assert vch and all(ms[c] < 0.002 for c in vch), ms
+    untested = d["innovation_stats"]["untested_precise_channels"]
+    assert untested and set(untested) <= set(vch), untested
+    assert d["nis_channels"] == len(d["channels"]) - len(untested)
+    lo, hi = d["nis_bounds"]
+    assert lo <= d["nis_mean"] <= hi  # the tested channels' sum (per channel ~1)
+    assert d["nis_mean_joint"] / len(d["channels"]) < d["nis_mean"] / d["nis_channels"]  # the floored pull it down
+    assert all(f == 1.0 for f in d["sigma_inflation"]["whiteness"])  # normalised innovations of tested channels
     target = {"Jx": 0.005, "Jy": 0.005, "Jz": 0.01, "b": 0.0005, "k": 0.015}
     for p in UNKNOWN:
         e = r.params[p]
-        assert abs(e.rel_error) <= target[p] or e.std >= abs(e.value - e.truth) / 3, (p, e.rel_error, e.std)
+        assert abs(e.rel_error) <= target[p], (p, e.rel_error)
+        assert abs(e.value - e.truth) <= 3.5 * e.std, (p, e.rel_error, e.std / e.value)
+
+
+def test_log_path_calibration_distinct_flights(tmp_path):
+    """Calibration on a few distinct flights (per-seed command dither), smooth and noisy velocities, 8 s each:
+    every fit converged, every |error| / sigma <= 3.5, and RMS(error / sigma) over the 5 parameters x 3 flights
+    of each mode within [0.3, 2.5] (the benchmark's 10 + 5 flights x 15 s: benchmarks/results/ekf.md)."""
+    for vel in ("smooth", "noisy"):
+        zs = []
+        for seed in (11, 12, 13):
+            sim, read = log_path_case(tmp_path, seed, velocities=vel, distinct=True)
+            r = ekf.fit(read, known=MD).with_truth(sim.meta.true_params)
+            assert r.status == "converged", (vel, seed, r.message)
+            for p in UNKNOWN:
+                e = r.params[p]
+                z = (e.value - e.truth) / e.std
+                assert abs(z) <= 3.5, (vel, seed, p, e.rel_error, e.std / e.value)
+                zs.append(z)
+        rms = math.sqrt(float(np.mean(np.square(zs))))
+        assert 0.3 <= rms <= 2.5, (vel, rms, zs)
 
 
 # ------------------------------------------------------------------------------------------------ bad input

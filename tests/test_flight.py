@@ -193,3 +193,17 @@ def test_save_to_unwritable_place_is_a_clear_error(tmp_path):
     blocker.write_text("x")
     with pytest.raises(QuadflowError, match="cannot write"):
         make_flight().save(blocker / "sub" / "a.npz")
+
+
+def test_vehicle_text_names_the_autopilot_and_the_frame_once():
+    from quadflow.flight import autopilot_text, frame_text, vehicle_text
+
+    assert autopilot_text("PX4", "PX4 quadflow") == "PX4 quadflow"  # `quadflow info` printed "PX4 PX4 quadflow"
+    assert autopilot_text("PX4", "v1.14.0") == "PX4 v1.14.0"
+    assert autopilot_text("PX4", "PX4quad") == "PX4 PX4quad"  # only a whole word is the autopilot's name
+    assert autopilot_text("ArduPilot", "ArduCopter V3.3") == "ArduPilot ArduCopter V3.3"
+    assert autopilot_text("", "") == ""
+    assert frame_text("Frame: QUAD/X") == "QUAD/X" and frame_text("QUAD/X") == "QUAD/X"
+    assert vehicle_text("ArduPilot", "ArduCopter V3.3", "", "Frame: QUAD, quad X (FRAME=1)") == (
+        "ArduPilot ArduCopter V3.3; frame QUAD, quad X (FRAME=1)")
+    assert vehicle_text("PX4", "PX4 v1.14", "PX4_FMU_V5", "") == "PX4 v1.14; board PX4_FMU_V5"

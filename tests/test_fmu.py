@@ -23,6 +23,7 @@ from quadflow.model import STATE_NAMES, QuadModel
 from quadflow.params import LAYOUTS, PLUS_PAPER, PX4_QUAD_X, TABLE1, QuadParams, RotorLayout
 from quadflow.sources.fmu import (
     FMU_SOURCE_DIR,
+    MAPPINGS_DIR,
     MODEL_IDENTIFIER,
     FmuMapping,
     FmuPlant,
@@ -94,7 +95,7 @@ def test_build_is_cached_and_rebuilt_on_force(fmu_path: Path) -> None:
 
 
 def test_rebuilt_when_sources_change_and_compile_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import quadflow.sources.fmu as qfmu
+    import quadflow.sources.fmu.build as qfmu
 
     src = tmp_path / "fmu"
     shutil.copytree(FMU_SOURCE_DIR, src, ignore=shutil.ignore_patterns("build"))
@@ -166,7 +167,7 @@ def test_value_references_and_guid_agree_between_c_xml_readme() -> None:
     guid = re.search(r'#define MODEL_GUID "([^"]+)"', c_src).group(1)
     assert md.guid == guid
     # the XML start values are the C start values: read them back from a fresh instance
-    readme = (FMU_SOURCE_DIR / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "fmu" / "README.md").read_text()
     for v in md.modelVariables:
         assert re.search(rf"\|\s*`{re.escape(v.name)}`\s*\|\s*{v.valueReference}\s*\|", readme), v.name
 
@@ -340,8 +341,8 @@ def test_ned_mapping_converts(fmu_path: Path, tmp_path: Path) -> None:
 
 
 def test_shipped_mapping_files_load() -> None:
-    assert FmuMapping.load(FMU_SOURCE_DIR / "mappings" / "quadflow_quadrotor.json") == FmuMapping.default()
-    ex = FmuMapping.load(FMU_SOURCE_DIR / "mappings" / "example_ned_deg.json")
+    assert FmuMapping.load(MAPPINGS_DIR / "quadflow_quadrotor.json") == FmuMapping.default()
+    ex = FmuMapping.load(MAPPINGS_DIR / "example_ned_deg.json")
     assert ex.frame == "ned" and ex.states[6] == VarMap("euler_deg[1]", unit="deg") and set(ex.parameters) == {"m", "b"}
 
 
@@ -643,3 +644,22 @@ def test_diverging_state_is_an_fmu_error(fmu_path: Path) -> None:
             p.step([0.5] * 4, DT)
         p.reset([0.0] * 12, TABLE1, PLUS_PAPER)  # and it recovers
         assert p.step([0.0] * 4, DT) is not None
+
+
+def test_mapping_units_are_checked_against_the_fmus_declared_units(fmu_path: Path, tmp_path: Path) -> None:
+    """A mapping's unit is compared with the unit the FMU declares by meaning, not spelling: another spelling of
+    the same unit is accepted, another unit of the same dimension (a scale conflict) is refused naming both."""
+    base = FmuMapping.default().to_dict()
+
+    def plant_with(key: str, spec: dict, name: str) -> FmuPlant:
+        d = json.loads(json.dumps(base))
+        d["states"][key] = spec
+        p = tmp_path / name
+        p.write_text(json.dumps(d))
+        return FmuPlant(fmu_path, p)
+
+    with plant_with("w1", {"name": "w1", "unit": "rad.s-1"}, "spelling.json") as plant:  # FMU declares rad/s
+        plant.reset(np.zeros(12), TABLE1, PLUS_PAPER)
+        assert plant.step([0.5] * 4, DT)[9] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(MappingError, match=r"conflict\.json.*unit mismatch.*'w1'.*'rad/s'.*'deg/s'"):
+        plant_with("w1", {"name": "w1", "unit": "deg/s"}, "conflict.json")

@@ -1,10 +1,10 @@
 """FMUs quadflow did not build, flown through mapping files (issue 14).
 
 - ``../shared/fmus/UAV.fmu`` (20-sim; throttle + attitude set-points + yaw-rate; drag; battery; places itself at
-  (5, 5, 0.5)) through ``fmu/mappings/uav_20sim_setpoints.json``: the paper mission and the hover steps in closed
+  (5, 5, 0.5)) through ``quadflow/sources/fmu/mappings/uav_20sim_setpoints.json``: the paper mission and the hover steps in closed
   loop within 0.5 m of the (offset) reference, and a report that says what set-point data can and cannot determine.
 - ``fmu/thirdparty/quadrotor_ned.py`` exported by pythonfmu (NED/FRD, quaternion, rotor speeds in rpm, body rates in
-  deg/s; PX4 quad-X) through ``fmu/mappings/thirdparty_quadrotor_ned.json``: it flies, and least squares recovers its
+  deg/s; PX4 quad-X) through ``quadflow/sources/fmu/mappings/thirdparty_quadrotor_ned.json``: it flies, and least squares recovers its
   rotor-level groups within 1 % of its own parameter values; its other input modes and outputs check the input
   adapters (rotor thrusts, thrust + torques) and output adapters (ZYX in degrees, XYZ, Euler-angle rates).
 - A source-only FMU is compiled with fmpy.build.build_platform_binary; bad mappings fail naming the FMU's variables;
@@ -28,12 +28,12 @@ from quadflow.control import get_mission
 from quadflow.errors import FMUError, MappingError
 from quadflow.params import GROUP_NAMES, PX4_QUAD_X
 from quadflow.sources.cosim import fly, fly_fmu
-from quadflow.sources.fmu import FMU_SOURCE_DIR, FmuMapping, FmuPlant
+from quadflow.sources.fmu import MAPPINGS_DIR, FmuMapping, FmuPlant
 
 UAV = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "UAV.fmu"
-UAV_MAP = FMU_SOURCE_DIR / "mappings" / "uav_20sim_setpoints.json"
-TP_MODEL = FMU_SOURCE_DIR / "thirdparty" / "quadrotor_ned.py"
-TP_MAP = FMU_SOURCE_DIR / "mappings" / "thirdparty_quadrotor_ned.json"
+UAV_MAP = MAPPINGS_DIR / "uav_20sim_setpoints.json"
+TP_MODEL = Path(__file__).resolve().parents[1] / "fmu" / "thirdparty" / "quadrotor_ned.py"
+TP_MAP = MAPPINGS_DIR / "thirdparty_quadrotor_ned.json"
 
 needs_uav = pytest.mark.skipif(not UAV.is_file(), reason=f"{UAV} not present")
 

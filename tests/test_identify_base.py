@@ -114,8 +114,8 @@ def test_prior_rejects_malformed_bounds():
         Prior.build(None, {"m": 1.0}, None)
     with pytest.raises(ConfigError, match="bounds for m"):
         Prior.build(None, {"m": ("a", 2.0)}, None)
-    with pytest.raises(ConfigError, match="must be a number"):
-        Prior.build({"m": True}, None, None)
+    with pytest.raises(ConfigError, match="known m must be a finite number"):
+        Prior.build({"m": True}, None, None)  # a bool is not a number
 
 
 # ------------------------------------------------------------------ statuses, truth, cross-check

@@ -15,9 +15,8 @@ import pytest
 
 from quadflow.errors import LogReadError
 from quadflow.flight import Flight
-from quadflow.sources.logcommon import (
-    ThrustCurve, euler_ned_to_zup, quat_to_euler_zyx, rotation_zyx, unwrap_angle, vec_ned_to_zup,
-)
+from quadflow.frames import euler_ned_to_zup, rotation_zyx, vec_ned_to_zup
+from quadflow.sources.rawlog import ThrustCurve, quat_to_euler_zyx, unwrap_angle
 from quadflow.sources.logs import detect_kind, format_info, ingest, inspect_log, read_log
 
 LOGS = Path(__file__).resolve().parents[2] / "shared" / "logs"
@@ -573,3 +572,76 @@ def test_mixer_signs_match_the_measured_rotation(name: str) -> None:
     assert np.all(r > 0.1), r
     # the '+' layout (the wrong numbering for these X frames) explains roll and pitch less well
     assert np.all(r[:2] > corr(ARDUPILOT_QUAD_PLUS)[:2]), (r, corr(ARDUPILOT_QUAD_PLUS))
+
+
+# ---------------------------------------------------------------------------------------------------- layout
+_SOURCE_MODULES = ("quadflow.sources.logs", "quadflow.sources.tlog", "quadflow.sources.dataflash",
+                   "quadflow.sources.ulog", "quadflow.sources.rawlog", "quadflow.sources.bytescan",
+                   "quadflow.sources.airborne", "quadflow.sources.convert", "quadflow.autopilots.ardupilot",
+                   "quadflow.autopilots.px4", "quadflow.autopilots.common", "quadflow.writers")
+
+
+def _quadflow_imports(module: str) -> set[str]:
+    """The quadflow modules ``module`` imports anywhere in its source (top level or inside functions)."""
+    import ast
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    assert spec is not None and spec.origin is not None
+    tree = ast.parse(Path(spec.origin).read_text())
+    package = module if spec.submodule_search_locations else module.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                name = f"{base}.{node.module}" if node.module else base
+            else:
+                name = node.module or ""
+            names = [name] + [f"{name}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        out |= {n for n in names if n.startswith("quadflow.") and _is_module(n)}
+    return out
+
+
+def _is_module(name: str) -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, AttributeError, ValueError):  # a name imported from a module, not a submodule
+        return False
+
+
+@pytest.mark.parametrize("module", _SOURCE_MODULES)
+def test_each_source_module_imports_alone_without_a_cycle(module: str) -> None:
+    """Each reader, the autopilot conventions and the writers import in a fresh interpreter on their own, and no
+    chain of their quadflow imports leads back to the module (the tlog/ulog readers used to import each other)."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    seen: set[str] = set()
+    stack = [(module, (module,))]
+    while stack:
+        mod, chain = stack.pop()
+        for dep in _quadflow_imports(mod):
+            if dep == module:
+                pytest.fail(f"import cycle: {' -> '.join(chain + (dep,))}")
+            if dep not in seen and (dep.startswith("quadflow.sources") or dep.startswith("quadflow.autopilots")
+                                    or dep.startswith("quadflow.writers")):
+                seen.add(dep)
+                stack.append((dep, chain + (dep,)))
+
+
+def test_autopilot_conventions_import_no_reader_or_writer() -> None:
+    for mod in ("quadflow.autopilots.ardupilot", "quadflow.autopilots.px4", "quadflow.autopilots.common"):
+        deps = _quadflow_imports(mod)
+        assert not {d for d in deps if d.split(".")[:3] in (["quadflow", "sources", "tlog"],
+                                                           ["quadflow", "sources", "dataflash"],
+                                                           ["quadflow", "sources", "ulog"])
+                    or d.startswith("quadflow.writers")}, deps

@@ -275,7 +275,7 @@ def _ground_then_flight_log(path: Path, *, takeoff: float | None = 14.0, landing
     (climb at 0.5 m/s, roll/pitch oscillating by a few degrees), landing at ``landing`` (at rest from then, at a
     new rest attitude), motors at hover thrust 1 s more, then idle, disarmed at 46 s. ``takeoff=None``: the
     vehicle never moves (tied down). Position and velocity are exactly 0 before ``zero_position_until``."""
-    from quadflow.sources.writers import ardupilot_pwm_from_u
+    from quadflow.writers import ardupilot_pwm_from_u
 
     rng = np.random.default_rng(seed)
     lines = [_FMT.strip()] + [f"PARM, 1000, {k}, {v}" for k, v in _PARAMS.items()]
@@ -369,7 +369,7 @@ def _px4_flight(duration: float = 8.0) -> Flight:
 
 
 def test_px4_xy_valid_zero_is_not_a_position(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    from quadflow.sources.writers import write_ulog
+    from quadflow.writers import write_ulog
 
     path = write_ulog(_px4_flight(), tmp_path / "deadreckoning.ulg")
     data = bytearray(path.read_bytes())
@@ -390,7 +390,7 @@ def test_px4_xy_valid_zero_is_not_a_position(tmp_path: Path, capsys: pytest.Capt
 
 
 def test_px4_default_rotor_geometry_is_not_an_arm_length(tmp_path: Path) -> None:
-    from quadflow.sources.writers import write_ulog
+    from quadflow.writers import write_ulog
 
     ca = {"CA_ROTOR_COUNT": 4}
     for i, (x, y, km) in enumerate([(1, 1, 0.05), (-1, -1, 0.05), (1, -1, -0.05), (-1, 1, -0.05)]):
@@ -413,7 +413,7 @@ def test_exact_zero_velocity_during_a_level_hover_is_not_invalid(tmp_path, write
     yaw near the 0/360 deg wrap of DataFlash ATT) is not motion: vx, vy stay states."""
     from quadflow.params import ARDUPILOT_QUAD_X, PX4_QUAD_X
     from quadflow.pipeline import load_source
-    from quadflow.sources import writers
+    from quadflow import writers
     from quadflow.sources.cosim import fly
 
     lay = PX4_QUAD_X if writer == "write_ulog" else ARDUPILOT_QUAD_X
@@ -425,3 +425,22 @@ def test_exact_zero_velocity_during_a_level_hover_is_not_invalid(tmp_path, write
     (fl,) = load_source(path)
     assert {"vx", "vy", "vz"} <= set(fl.observed_channels())
     assert not any("exactly 0" in n for n in fl.meta.notes)
+
+
+def test_damaged_dataflash_leaves_file_descriptor_2_silent(tmp_path: Path) -> None:
+    """Reading does not redirect file descriptor 2 (no process-wide side effect): the byte scan hands pymavlink's
+    compiled indexer only valid records, so nothing reaches C-level stderr even for a damaged log."""
+    import subprocess
+    import sys
+
+    src = _need(LOGS / "16.BIN")
+    data = src.read_bytes()
+    mid = len(data) // 2
+    p = tmp_path / "flipped.bin"
+    p.write_bytes(_flip(data, 1000, mid - 50_000, mid + 50_000, seed=8))
+    code = ("import sys; from quadflow.sources.logs import read_log; fl = read_log(sys.argv[1]); "
+            "print(len(fl), sum('damaged' in n for n in fl[0].meta.notes))")
+    res = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["1", "1"] or int(res.stdout.split()[1]) >= 1, res.stdout
+    assert res.stderr == "", res.stderr[:2000]

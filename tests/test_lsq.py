@@ -10,6 +10,8 @@ import pytest
 from quadflow.errors import ConfigError, IdentificationError
 from quadflow.flight import Flight, FlightMeta
 from quadflow.identify import lsq
+from quadflow.identify.lsq import equations, groups
+from quadflow.numerics import rates_from_euler
 from quadflow.model import OUTPUT_NAMES, STATE_NAMES, QuadModel
 from quadflow.params import GROUP_NAMES, PARAM_NAMES, TABLE1
 from quadflow.sources import cosim
@@ -45,25 +47,58 @@ def test_regressors_reproduce_model_f(rng):
     S = rng.normal(size=(50, 12)) * 0.5
     U = rng.uniform(0.3, 0.9, size=(50, 4))
     th = TRUTH * rng.uniform(0.7, 1.3, size=5)
-    reg = lsq._regressors(m, S, U)
+    reg = equations._regressors(m, S, U)
     f = m.f(0.0, S, U, th)
-    c = lsq._c_of(th[[1, 2, 4]])
+    c = groups.coupling_coefficients(th[1], th[2], th[4])
     np.testing.assert_allclose(reg["thrust"] * th[0] - np.array([0, 0, m.gravity]), f[:, 3:6], atol=1e-12)
     np.testing.assert_allclose(reg["torque"] * th[1:4] + reg["coupling"] * c, f[:, 9:12], atol=1e-12)
+
+
+def test_coupling_jacobian_is_the_derivative_of_the_coupling_coefficients(rng):
+    """groups.coupling_jacobian (read off the model's Jacobian) against central differences of the coefficients."""
+    for _ in range(5):
+        gx, gy, rz = TRUTH[[1, 2, 4]] * rng.uniform(0.5, 1.5, size=3)
+        J = groups.coupling_jacobian(gx, gy, rz)
+        fd = np.empty((3, 3))
+        for j in range(3):
+            v = np.array([gx, gy, rz])
+            h = 1e-6 * v[j]
+            vp, vm = v.copy(), v.copy()
+            vp[j] += h
+            vm[j] -= h
+            fd[:, j] = (groups.coupling_coefficients(*vp) - groups.coupling_coefficients(*vm)) / (2 * h)
+        np.testing.assert_allclose(J, fd, rtol=1e-7, atol=1e-10)
+
+
+def test_thrust_regressor_angle_derivative_is_the_model_jacobian(rng):
+    """What _eiv_thrust uses as d thrust / d alpha (the model's A at b/m = 1) is the derivative of the regressor."""
+    from quadflow import sensitivity
+
+    m = QuadModel()
+    S = rng.normal(size=(20, 12)) * 0.5
+    U = rng.uniform(0.3, 0.9, size=(20, 4))
+    A, _ = sensitivity.model_jacobians(m, S, U, np.array([1.0, 1.0, 1.0, 1.0, 2.0]))
+    for j in range(3):
+        h = 1e-6
+        Sp, Sm = S.copy(), S.copy()
+        Sp[:, 6 + j] += h
+        Sm[:, 6 + j] -= h
+        fd = (equations._regressors(m, Sp, U)["thrust"] - equations._regressors(m, Sm, U)["thrust"]) / (2 * h)
+        np.testing.assert_allclose(A[:, 3:6, 6 + j], fd, rtol=1e-7, atol=1e-8)
 
 
 def test_rates_from_euler_inverts_model_euler_rate_matrix(rng):
     m = QuadModel()
     S = rng.normal(size=(40, 12)) * 0.6
     ad = m.f(0.0, S, np.full((40, 4), 0.5), TRUTH)[:, 6:9]
-    np.testing.assert_allclose(lsq._rates_from_euler(S[:, 6:9], ad), S[:, 9:12], atol=1e-12)
+    np.testing.assert_allclose(rates_from_euler(S[:, 6:9], ad), S[:, 9:12], atol=1e-12)
 
 
 @pytest.mark.parametrize("J", [4, 7, 30])
 def test_kernel_discrete_identities(J):
     """sum c2 y = int g y'' exactly for y = a + b t + t^2/2 (y'' = 1: int g = sum w); -sum c1 dbar = int g delta'."""
     dt = 0.01
-    c2, c1, w = lsq._kernel(J, dt)
+    c2, c1, w = equations._kernel(J, dt)
     tau = np.arange(-J, J + 1) * dt
     y = 3.0 + 2.0 * tau + 0.5 * tau**2
     assert float(c2 @ y) == pytest.approx(float(w.sum()), rel=1e-10)

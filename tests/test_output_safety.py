@@ -17,7 +17,7 @@ import pytest
 import quadflow._atomic as atomic
 from quadflow._atomic import MANIFEST_NAME, ReportFolder, check_report_folder, read_manifest
 from quadflow.cli import main
-from quadflow.errors import QuadflowError
+from quadflow.errors import OutputRefused, QuadflowError
 from quadflow.flight import Flight
 from quadflow.pipeline import identify_and_report, identify_flight, write_mission
 from quadflow.sources.cosim import fly
@@ -82,8 +82,12 @@ def test_folder_with_user_files_and_the_input_log_is_refused(tmp_path, capsys, f
     err = capsys.readouterr().err
     assert str(d) in err and "16.BIN" in err and "notes.txt" in err and "mine/" in err
     assert "--force" in err and "another output folder" in err
+    assert "force=True" not in err  # the CLI names the flag the user must pass, not the library's argument
     assert snapshot(d) == before and sorted(p.name for p in d.iterdir()) == ["16.BIN", "input.npz", "mine",
                                                                              "notes.txt"]
+    with pytest.raises(OutputRefused, match=r"force=True") as e:  # the library names its argument
+        check_report_folder(d)
+    assert "--force" not in str(e.value) and e.value.path == d.resolve()
 
 
 def test_refused_before_any_work(tmp_path, monkeypatch, capsys, flight_file):

@@ -302,7 +302,7 @@ def _log_flight(folder: Path, noise: dict[str, float], name: str) -> Flight:
     """The 6-9.5 s segment of the paper mission on an ArduPilot quad X, written as a tlog with the measured values
     (quadflow's writer) and read back as a user's log."""
     from quadflow.pipeline import load_source
-    from quadflow.sources import writers
+    from quadflow import writers
 
     fl = cosim.fly("paper", seed=3, duration=9.5, noise=noise, layout=ARDUPILOT_QUAD_X).slice(6.0, 9.5)
     path = writers.write_tlog(fl, folder / f"{name}.tlog", values="measured")

@@ -14,7 +14,7 @@ from quadflow.identify.base import EstimateStatus, FitStatus
 from quadflow.params import ARDUPILOT_QUAD_X
 from quadflow.sources.cosim import PythonPlant, fly
 from quadflow.sources.logs import read_log
-from quadflow.sources.writers import write_dataflash
+from quadflow.writers import write_dataflash
 
 LOGS = Path(__file__).resolve().parents[2] / "shared" / "logs"
 LAG, DELAY_STEPS, DT = 0.03, 4, 0.005
@@ -61,6 +61,72 @@ def test_simulated_log_recovery(sim_log):
     eff_delay = DELAY_STEPS * DT + DT / 2  # the plant holds each command over its step
     assert abs(d["delay_s"] / eff_delay - 1) <= 0.2
     assert d["prediction"]["0.1s"]["ratio_roll_pitch"] > 10
+
+
+@pytest.fixture(scope="module")
+def sim_slow_log(tmp_path_factory):
+    """Realistic rates: RCOU 10 Hz, mixer inputs and rates (RATE) 50 Hz, IMU 200 Hz; gyro noise on the rates."""
+    fl = fly("paper", plant=PythonPlant(motor_lag=0.04, delay_steps=4), layout=ARDUPILOT_QUAD_X, dt=DT,
+             duration=40.0, noise={"w1": 0.02, "w2": 0.02, "w3": 0.02}, seed=3,
+             excitation=Excitation(amplitude=0.02, f_min=0.3, f_max=8.0, t_start=1.0, seed=3))
+    p = tmp_path_factory.mktemp("rot") / "slow.bin"
+    write_dataflash(fl, p, values="measured", message_rates={"RCOU": 10, "RATE": 50, "ATT": 50, "IMU": 200,
+                                                             "XKF1": 10, "POS": 10, "CTUN": 10})
+    return fl.meta.true_params.groups(), read_log(p, min_segment=5)[0]
+
+
+def test_mixer_reconstruction_at_realistic_rates(sim_slow_log):
+    truth, f = sim_slow_log
+    assert round(f.streams["mixer"].median_rate()) == 50 and round(f.streams["motors"].median_rate()) == 10
+    r = fit(f, "rotation", config={"gyro": "rates"})
+    d = r.diagnostics
+    mc = d["mixer_check"]
+    assert mc["used"] and min(mc["r2"]) > 0.99, mc  # the writer's mixer inputs reproduce RCOU (PWM rounding only)
+    assert d["command_source"].startswith("mixer") and d["grid_rate_hz"] == pytest.approx(50, rel=0.02)
+    for i, g, tol in ((1, "db_over_Jx", 0.05), (2, "db_over_Jy", 0.05), (3, "k_over_Jz", 0.10)):
+        e = r.groups[g]
+        assert abs(e.value / truth[i] - 1) < tol, (g, e.value, truth[i])
+    assert min(d["prediction"]["0.1s"]["ratio"][:2]) > 2
+
+
+@pytest.mark.xfail(strict=True, reason="known (issue 10): at 50 Hz lag and delay are not separated (delay 35 ms for 22.5, "
+                   "lag/delay trade-off in the 0.3-4 Hz band) and the roll/pitch gains are biased 3-5 % low; the "
+                   "HAC sigma (~1 %) does not cover it")
+def test_sigma_covers_error_at_realistic_rates(sim_slow_log):
+    truth, f = sim_slow_log
+    r = fit(f, "rotation", config={"gyro": "rates"})
+    d = r.diagnostics
+    assert abs(d["lag_s"] / 0.04 - 1) <= 0.2 and abs(d["delay_s"] / (4 * DT + DT / 2) - 1) <= 0.2, d
+    for i, g in ((1, "db_over_Jx"), (2, "db_over_Jy")):
+        e = r.groups[g]
+        assert abs(e.value - truth[i]) < 3 * e.std, (g, e.value, e.std, truth[i])
+
+
+def test_gate_withholds_unexcited_flight(tmp_path):
+    """Hover without excitation: the commands barely move, so no torque group may be called identified."""
+    fl = fly("hover_steps", plant=PythonPlant(motor_lag=0.03, delay_steps=4), layout=ARDUPILOT_QUAD_X, dt=DT,
+             duration=30.0, noise={"w1": 0.02, "w2": 0.02, "w3": 0.02}, seed=5)
+    p = tmp_path / "hover.bin"
+    write_dataflash(fl, p, values="measured", message_rates={"RCOU": 10, "RATE": 50, "ATT": 50, "IMU": 200,
+                                                             "XKF1": 10, "POS": 10, "CTUN": 10})
+    f = read_log(p, min_segment=5)[0]
+    r = fit(f, "rotation", config={"gyro": "rates"})
+    for g in ("db_over_Jx", "db_over_Jy"):
+        e = r.groups[g]
+        assert e.status != EstimateStatus.IDENTIFIED, (g, e)
+        assert "prediction" in e.note and "hold-out itself" in e.note, e.note
+
+
+def test_consistency_flags_disagreement():
+    from quadflow.identify.rotation import consistency
+
+    rows = [{"label": "a", "groups": {"db_over_Jx": {"value": 10.0, "std": 0.5, "status": "identified"}}},
+            {"label": "b", "groups": {"db_over_Jx": {"value": 10.4, "std": 0.5, "status": "identified"}}},
+            {"label": "c", "groups": {"db_over_Jx": {"value": 14.0, "std": 0.5, "status": "unreliable"}}}]
+    c = consistency(rows, groups=("db_over_Jx",))["groups"]["db_over_Jx"]
+    assert c["identified"]["consistent"] and c["identified"]["n"] == 2
+    assert not c["all"]["consistent"]
+    assert {frozenset((p["a"], p["b"])) for p in c["all"]["disagree"]} == {frozenset("ac"), frozenset("bc")}
 
 
 @pytest.mark.skipif(not (LOGS / "log171.bin").is_file(), reason="shared logs not present")

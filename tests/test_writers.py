@@ -1,4 +1,4 @@
-"""Tests of quadflow.sources.writers: the files are read back directly with pymavlink and pyulog (the firmware
+"""Tests of quadflow.writers: the files are read back directly with pymavlink and pyulog (the firmware
 conventions, independent of quadflow's readers) and, where quadflow's reader exists, round-tripped through
 ``quadflow.sources.logs.read_log``.
 
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import math
+import os
 import struct
 from pathlib import Path
 
@@ -23,7 +24,9 @@ import pytest
 from quadflow import TABLE1, Flight, FlightMeta, QuadModel
 from quadflow.errors import ConfigError, QuadflowError
 from quadflow.params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PLUS_PAPER, PX4_QUAD_X, RotorLayout
-from quadflow.sources import writers as W
+from quadflow import writers as W
+from quadflow.autopilots.common import thrust_curve_inverse
+from quadflow.writers.common import specific_force_frd, wrap_pi
 
 F32 = 1e-6
 CDEG = math.radians(0.005) + 1e-9
@@ -123,7 +126,7 @@ def test_sim_flight_exercises_the_formats(flight: Flight) -> None:
     """The test flight must tilt, turn and cross the yaw wrap, or the checks below prove little."""
     s = flight.S
     assert np.abs(s[:, 6]).max() > 0.02 and np.abs(s[:, 7]).max() > 0.02
-    yaw_ned = W._wrap_pi(-s[:, 8])
+    yaw_ned = wrap_pi(-s[:, 8])
     assert np.any(np.abs(np.diff(yaw_ned)) > np.pi), "yaw should cross the +-pi wrap"
     assert 0.5 < flight.U.min() and flight.U.max() < 0.9
 
@@ -152,7 +155,7 @@ def test_ardupilot_pwm_inverts_the_reader_normalisation(expo: float) -> None:
     assert pwm.dtype.kind == "i" and pwm.min() == 1150 and pwm.max() == 1950
     back = ardupilot_u(pwm.astype(float), p)
     # quantisation: 0.5 us in PWM -> da = 0.5/800; du = dT/(2u) with dT = (1 - e + 2 e a) da
-    a = W._thrust_curve_inverse(u * u, expo)
+    a = thrust_curve_inverse(u * u, expo)
     # (first order; x1.1 covers the curvature of sqrt at a half-microsecond tie)
     bound = 1.1 * (1 - expo + 2 * expo * a) * (0.5 / 800) / (2 * np.maximum(u, 1e-3)) + 1e-9
     ok = u > 0.05  # near u = 0 sqrt amplifies the quantum; checked separately
@@ -207,7 +210,7 @@ def test_tlog_read_by_pymavlink(flight: Flight, tmp_path: Path) -> None:
     imu = msgs["RAW_IMU"]  # ArduPilot scales RAW_IMU: mG and mrad/s
     assert len(imu) == n
     acc = np.array([[m.xacc, m.yacc, m.zacc] for m in imu]) * 9.80665e-3  # mG of standard gravity
-    np.testing.assert_allclose(acc, W._specific_force_frd(flight.t, flight.S[:, 3:6], flight.S[:, 6:9]),
+    np.testing.assert_allclose(acc, specific_force_frd(flight.t, flight.S[:, 3:6], flight.S[:, 6:9]),
                                atol=0.5 * 9.80665e-3 + 1e-9)
     np.testing.assert_allclose(np.array([[m.xgyro, m.ygyro, m.zgyro] for m in imu]) * 1e-3, ref["rates"],
                                atol=0.5e-3 + 1e-9)
@@ -288,7 +291,7 @@ def test_dataflash_read_by_dfreader(flight: Flight, tmp_path: Path) -> None:
     imu = rows["IMU"]
     np.testing.assert_allclose([[m.GyrX, m.GyrY, m.GyrZ] for m in imu], ref["rates"], atol=F32)
     np.testing.assert_allclose([[m.AccX, m.AccY, m.AccZ] for m in imu],
-                               W._specific_force_frd(flight.t, flight.S[:, 3:6], flight.S[:, 6:9]), atol=1e-5)
+                               specific_force_frd(flight.t, flight.S[:, 3:6], flight.S[:, 6:9]), atol=1e-5)
 
 
 def test_dataflash_also_opens_through_mavutil(flight: Flight, tmp_path: Path) -> None:
@@ -461,7 +464,7 @@ def test_failed_write_leaves_old_file_and_no_temp(flight: Flight, tmp_path: Path
     def boom(src: str, dst: str) -> None:
         raise OSError("disk full (simulated)")
 
-    monkeypatch.setattr(W.os, "replace", boom)
+    monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(QuadflowError, match="simulated"):  # quadflow._atomic: OSError -> QuadflowError
         W.write_dataflash(flight, path, params={"MOT_PWM_MIN": 1100.0})
     assert path.read_bytes() == before
@@ -527,7 +530,7 @@ def test_round_trip_through_read_log(fmt: str, cosim_flight: Flight, flight: Fli
         errors[name] = _compare(fl, back, angle_tol=tol_a, u_tol=tol_u, what=path.name)
         n = min(back.n, fl.n)
         acc = back.measurements[["acc_x", "acc_y", "acc_z"]].to_numpy()[:n]
-        f_flu = W._specific_force_frd(fl.t, fl.S[:, 3:6], fl.S[:, 6:9])[:n] * [1, -1, -1]
+        f_flu = specific_force_frd(fl.t, fl.S[:, 3:6], fl.S[:, 6:9])[:n] * [1, -1, -1]
         acc_tol = 0.5 * 9.80665e-3 + 1e-9 if fmt == "tlog" else 1e-5  # RAW_IMU is int16 mG
         np.testing.assert_allclose(acc, f_flu, atol=acc_tol, err_msg=f"{path.name} acc")
         np.testing.assert_allclose(back.meta.references.get("MOT_THST_HOVER", back.meta.references.get(

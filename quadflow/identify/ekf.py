@@ -50,7 +50,7 @@ in-memory simulation. Yaw and roll innovations are wrapped to [-pi, pi).
 
 Parameters carry no random walk by default (``q_param = 0``): the final covariance of ``z`` is the filter's
 information about constant parameters. It is reported as the parameter covariance, multiplied by
-``max(1, mean NIS / m)``; for a log also by the AR(1) factor of coloured innovations
+``max(1, mean NIS / m)``; for a log also by the AR(1) factor of coloured (normalised) innovations
 (``whiteness_correction``) and widened by a disagreement with least squares when the innovations show model error.
 
 States: the Rauch-Tung-Striebel smoother runs after the filter by default (``smoother=True``); the reported
@@ -64,6 +64,14 @@ normalised innovation square and lag-1 autocorrelation are consistent (tolerance
 and ``3 / sqrt(N) + white_tol``); no process-noise factor sits at its upper bound; each estimated parameter's
 relative std is below ``conv_max_rel_std``, shrank below ``conv_shrink`` of its prior and did not drift over the
 last ``conv_tail`` of the record; and the estimates lie within their bounds. The message names every failed check.
+
+A channel *more precise than the filter allows* (R matched down to its floor ``r_min_*`` and its normalised
+innovation square still well below 1: an autopilot's smooth velocity estimate, noise-free in a simulation, float32
+resolution ~3e-8 m/s) is used with that floor as an upper bound on its noise: conservative for the parameters. Its
+innovations are not tested, and the mean-NIS test and the AR(1) factor then use the other channels only (sum of
+their normalised innovation squares): the floored channels' squares (~0.5 on horizontal velocities; ~0.01 in
+hover, where the prediction is exact to the floor) would otherwise pull the joint mean NIS below its band on every
+such flight although every tested channel is consistent.
 
 Real logs (model error: drag, motor lag, thrust curve, wind, the autopilot's own filtering): the same machinery
 raises Q and the whiteness check fails (lag-1 autocorrelation 0.4-1.0): such a fit is ``not_converged`` with that
@@ -1793,6 +1801,17 @@ def fit(
     # NIS well below 1: a noise-free simulated channel) is used conservatively; its innovations are not tested
     floor_ch = set(pb.q_info.get("meas_sigma_at_floor", []) or [])
     precise = {c for c in floor_ch if ist["nis"].get(c, 1.0) < 1.0 - nis_c_tol}
+    nis_joint, m_test = nis_mean, m
+    if precise:
+        # the joint NIS counts the precise channels, whose R is a floor above their noise (an upper bound: their
+        # normalised squares sit well below 1 by construction); the consistency test is then that of the tested
+        # channels alone: the sum of their normalised innovation squares (a channel at a floor is no evidence
+        # on Q or on the model)
+        tested = [j for j, c in enumerate(channels) if c not in precise]
+        e = Nu[1:, tested] / np.sqrt(np.maximum(out.Sd[1:, tested], 1e-300))
+        m_test = len(tested)
+        nis_mean, nis_bounds, nis_ok = _nis_test(np.sum(e * e, axis=1), m_test, cfg.nis_alpha, cfg.nis_tol)
+        ist["nis_test_channels"] = [channels[j] for j in tested]
     bad_nis_c = {c: v for c, v in ist["nis"].items() if abs(v - 1.0) > nis_c_tol and c not in precise}
     bad_rho = {c: v for c, v in ist["lag1"].items() if abs(v) > rho_tol and c not in precise}
     white_ok = not bad_rho
@@ -1804,13 +1823,15 @@ def fit(
     ist["untested_precise_channels"] = sorted(precise, key=STATE_NAMES.index)
     ist.update({"nis_tolerance": nis_c_tol, "lag1_tolerance": rho_tol})
     zstd = np.sqrt(np.maximum(Pdiag[:, 12:], 0.0))
-    nis_ratio = max(1.0, nis_mean / m)
+    nis_ratio = max(1.0, nis_mean / m_test)
     inflation: dict[str, Any] = {"nis": nis_ratio}
     Cz = Cz * nis_ratio
     zstd = zstd * math.sqrt(nis_ratio)
     white: dict[str, Any] = {}
     if pb.kind == "log" and cfg.whiteness_correction:
-        white = _whiteness(spec, channels, Nu[1:])
+        e_all = Nu[1:] / np.sqrt(np.maximum(out.Sd[1:], 1e-300))
+        keep = [j for j, c in enumerate(channels) if c not in precise] or list(range(len(channels)))
+        white = _whiteness(spec, tuple(channels[j] for j in keep), e_all[:, keep])
         fac = np.sqrt(np.asarray(white["variance_factor"]))
         Cz = Cz * np.outer(fac, fac)
         zstd = zstd * fac
@@ -1847,8 +1868,8 @@ def fit(
     if not nis_ok:
         side = ("too large: innovations exceed what P and R predict (model error, bad initial guess or Q too small)"
                 if nis_mean > nis_bounds[1] else "too small: Q or R larger than the data need")
-        notes.append(f"mean NIS {nis_mean:.3f} outside [{nis_bounds[0]:.3f}, {nis_bounds[1]:.3f}] for {m} channels "
-                     f"and {K} steps, {side}")
+        notes.append(f"mean NIS {nis_mean:.3f} outside [{nis_bounds[0]:.3f}, {nis_bounds[1]:.3f}] for {m_test} "
+                     f"channels and {K} steps, {side}")
     if bad_nis_c:
         notes.append("normalised innovation square off 1 by more than "
                      f"{nis_c_tol:.2f} on " + ", ".join(f"{c} ({v:.2f})" for c, v in bad_nis_c.items()))
@@ -1902,10 +1923,15 @@ def fit(
                    f"{known_note}." + noise_note + tail_note)
     else:
         status = "converged"
-        message = (f"EKF converged ({N - 1} steps, {cfg.discretization}, mean NIS {nis_mean / m:.3f} x {m} channels, "
-                   f"innovations white: max |lag-1| {max(abs(v) for v in ist['lag1'].values()):.2f}); initial guess "
+        message = (f"EKF converged ({N - 1} steps, {cfg.discretization}, mean NIS {nis_mean / m_test:.3f} x {m_test} "
+                   "channels, "
+                   f"innovations white: max |lag-1| "
+                   f"{max(abs(v) for c, v in ist['lag1'].items() if c not in precise):.2f}"
+                   + (f", {', '.join(sorted(precise, key=STATE_NAMES.index))} at their noise floor not tested"
+                      if precise else "") + "); initial guess "
                    f"from {init_source}; {known_note}." + noise_note + tail_note)
     diag = {**base_diag, "param_history": hist, "innovations": innov, "nis": nis, "nis_mean": nis_mean,
+            "nis_channels": m_test, "nis_mean_joint": nis_joint,
             "nis_bounds": nis_bounds, "nis_consistent": nis_ok, "innovation_stats": ist, "whiteness_ok": white_ok,
             "log_likelihood": float(loglik), "checks": checks, "smoothed": store, "param_log_cov": Cz,
             "sigma_inflation": inflation}
@@ -1934,7 +1960,11 @@ _RHO_MAX = 0.99
 
 
 def _whiteness(spec: AugmentedSpec, channels: tuple[str, ...], nu: np.ndarray) -> dict[str, Any]:
-    """Lag-1 autocorrelation of the innovations (K, m) per channel and the variance factor per estimated quantity.
+    """Lag-1 autocorrelation of the normalised innovations ``nu / sqrt(S)`` (K, m) per channel and the variance
+    factor per estimated quantity. Normalised, because the filter weights each innovation by ``S^-1``: the raw
+    innovations of a channel whose ``S`` changes over the record (a precise channel in hover and in manoeuvres)
+    have an autocorrelation that the steps the filter counts least dominate (on smooth velocities raw 0.74 where
+    the normalised ones show 0.2).
 
     The filter's covariance assumes white innovations; model error on a log makes them correlated, so each step
     carries less information than the filter counts. The AR(1) effective-sample-size factor

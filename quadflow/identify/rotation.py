@@ -2,7 +2,7 @@
 
 Numerical core only (no I/O, no plotting). Works on a :class:`~quadflow.flight.Flight`'s native-rate
 ``streams`` (``gyro`` FLU [rad/s], ``acc`` FLU specific force [m/s^2], ``motors`` commands u1..u4 at the motor
-sample times; a log reader keeps them, :mod:`quadflow.sources.logcommon`) and falls back to the uniform grid
+sample times; a log reader keeps them, :mod:`quadflow.sources.rawlog`) and falls back to the uniform grid
 (``w1..w3`` observations, ``u1..u4``) when a stream is missing.
 
 Model (per axis, body FLU, gyroscopic coupling and aerodynamic damping neglected)::
@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -49,6 +49,7 @@ from ..errors import ConfigError
 from ..flight import Flight
 from ..model import GRAVITY, STATE_NAMES
 from .base import EstimateStatus, FitStatus, IdentificationResult, make_result
+from .mixer import reconstruct
 
 AXES = ("roll", "pitch", "yaw")
 AXIS_GROUP = {"roll": "db_over_Jx", "pitch": "db_over_Jy", "yaw": "k_over_Jz"}
@@ -75,6 +76,12 @@ class RotationConfig:
     edge_s: float = 1.0
     """Samples this close to either end are left out of the fit (filter transients) [s]."""
     use_yaw_in_search: bool = True
+    gyro: str = "auto"
+    """Body-rate stream: ``"gyro"`` (IMU), ``"rates"`` (the autopilot's rate message), ``"auto"``: the faster."""
+    commands: str = "auto"
+    """Torque regressors from ``"motors"`` (logged outputs), ``"mixer"`` (mixer inputs calibrated on the motors,
+    :mod:`quadflow.identify.mixer`) or ``"auto"``: the mixer when it is logged faster than the motors and reproduces
+    them (R^2 >= :data:`quadflow.identify.mixer.MIN_R2`)."""
 
     def __post_init__(self) -> None:
         if not (0.0 < self.holdout < 0.9):
@@ -83,6 +90,10 @@ class RotationConfig:
             raise ConfigError("RotationConfig.lags and delays must be non-empty and >= 0")
         if not (self.f_low > 0):
             raise ConfigError(f"RotationConfig.f_low must be > 0 Hz, got {self.f_low!r}")
+        if self.gyro not in ("auto", "gyro", "rates"):
+            raise ConfigError(f"RotationConfig.gyro must be 'auto', 'gyro' or 'rates', got {self.gyro!r}")
+        if self.commands not in ("auto", "motors", "mixer"):
+            raise ConfigError(f"RotationConfig.commands must be 'auto', 'motors' or 'mixer', got {self.commands!r}")
 
 
 # ------------------------------------------------------------------------------------------------ signals
@@ -94,23 +105,31 @@ class _Signals:
     gyro_source: str
     acc_z: np.ndarray | None
     tu: np.ndarray         # command sample times
-    T: np.ndarray          # (m, 4) thrust fractions u^2 at tu
+    Rc: np.ndarray         # (m, 4) regressors at tu: [sum T, roll, pitch, yaw lever sums] (T = u^2)
     cmd_source: str
     cmd_rate: float
+    mixer_check: dict[str, Any] | None
+    base: np.ndarray | None = None   # regressors interpolated onto the grid (cache)
 
 
-def _signals(flight: Flight) -> _Signals:
+def _rate(tt: np.ndarray) -> float:
+    return float(1.0 / np.median(np.diff(tt)))
+
+
+def _signals(flight: Flight, cfg: RotationConfig | None = None) -> _Signals:
+    cfg = cfg or RotationConfig()
     st = flight.streams
-    if "gyro" in st and st["gyro"].n > 50:
-        g = st["gyro"]
-        tg, vg, gsrc = g.t, g.v[:, :3], f"stream gyro ({g.source}, {g.median_rate():.3g} Hz)"
-    elif "rates" in st and st["rates"].n > 50:
-        g = st["rates"]
-        tg, vg, gsrc = g.t, g.v[:, :3], f"stream rates ({g.source}, {g.median_rate():.3g} Hz)"
+    cands = [k for k in ("gyro", "rates") if k in st and st[k].n > 50 and cfg.gyro in ("auto", k)]
+    if cfg.gyro != "auto" and not cands:
+        raise ValueError(f"RotationConfig.gyro={cfg.gyro!r}: the flight has no such stream (streams: {sorted(st)})")
+    if cands:
+        k = max(cands, key=lambda c: (st[c].median_rate(), c == "gyro"))
+        g = st[k]
+        tg, vg, gsrc = g.t, g.v[:, :3], f"stream {k} ({g.source}, {g.median_rate():.3g} Hz)"
     else:
         y, _ = flight.observations(("w1", "w2", "w3"))
         tg, vg, gsrc = flight.t, y, f"grid w1..w3 ({flight.meta.sample_rate:.3g} Hz)"
-    fs = float(1.0 / np.median(np.diff(tg)))
+    fs = _rate(tg)
     n = int(math.floor((tg[-1] - tg[0]) * fs)) + 1
     t = tg[0] + np.arange(n) / fs
     gyro = np.column_stack([np.interp(t, tg, vg[:, j]) for j in range(3)])
@@ -120,13 +139,37 @@ def _signals(flight: Flight) -> _Signals:
         acc_z = np.interp(t, a.t, a.v[:, 2])
     elif "acc_z" in flight.measurements.columns:
         acc_z = np.interp(t, flight.t, flight.measurements["acc_z"].to_numpy())
+    A = flight.meta.layout.mixer_matrix()
     if "motors" in st and st["motors"].n > 10:
         m = st["motors"]
         tu, U, csrc = m.t, m.v[:, :4], f"stream motors ({m.source}, {m.median_rate():.3g} Hz)"
     else:
         tu, U, csrc = flight.t, flight.U, f"grid u1..u4 ({flight.meta.sample_rate:.3g} Hz)"
-    cmd_rate = float(1.0 / np.median(np.diff(tu)))
-    return _Signals(t, fs, gyro, gsrc, acc_z, tu, np.clip(U, 0.0, None) ** 2, csrc, cmd_rate)
+    T = np.clip(U, 0.0, None) ** 2
+    Rc = T @ A.T
+    check = None
+    want_mix = cfg.commands in ("auto", "mixer")
+    if want_mix and "mixer" in st and st["mixer"].n > 50 and len(flight.meta.layout.xy) == 4:
+        mx = st["mixer"]
+        try:
+            rec = reconstruct(mx.t, mx.v[:, :3], tu, T, flight.meta.layout)
+        except ValueError as e:
+            check = {"usable": False, "error": str(e)}
+            rec = None
+        if rec is not None:
+            check = dict(rec.info)
+            faster = rec.info["mixer_rate_hz"] > 1.2 * _rate(tu)
+            check["used"] = bool(cfg.commands == "mixer" or (rec.usable and faster))
+            if check["used"]:
+                tsum = np.interp(mx.t, tu, Rc[:, 0])
+                Rc = np.column_stack([tsum, rec.r])
+                tu = rec.t
+                csrc = (f"mixer ({mx.source}, {rec.info['mixer_rate_hz']:.3g} Hz) calibrated on {csrc}: R^2 "
+                        + ", ".join(f"{v:.3f}" for v in rec.info["r2"]))
+    elif cfg.commands == "mixer":
+        raise ValueError(f"RotationConfig.commands='mixer': the flight has no four-rotor mixer stream "
+                         f"(streams: {sorted(st)})")
+    return _Signals(t, fs, gyro, gsrc, acc_z, tu, Rc, csrc, _rate(tu), check)
 
 
 def _hold(tu: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -140,19 +183,26 @@ def _interp(tu: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
-    """Thrust fractions (n, 4) on the grid, delayed and through the first-order lag.
+    """Regressors (n, 4: sum of thrust fractions, roll, pitch, yaw lever sums) on the grid, delayed and through
+    the first-order lag (linear, so the same as lagging each rotor's thrust).
 
     The logged motor outputs are samples of a signal the autopilot updates faster than it logs it: they are
     interpolated linearly between samples (a held sample would lag by half a log period); the fit passes the
     gyro through the same sample-and-interpolate operator (:func:`_fit_gyro`), so the interpolation's low-pass
     cancels from the equation."""
-    Td = _interp(sg.tu, sg.T, sg.t - delay)
+    Td = _interp(sg.tu, sg.Rc, sg.t - delay)
     if lag <= 0:
         return Td
     a = math.exp(-1.0 / (sg.fs * lag))
     zi = (a * Td[0])[None, :]
     out, _ = signal.lfilter([1.0 - a], [1.0, -a], Td, axis=0, zi=zi)
     return out
+
+
+def _base_regressors(sg: _Signals) -> np.ndarray:
+    if sg.base is None:
+        sg.base = _interp(sg.tu, sg.Rc, sg.t)
+    return sg.base
 
 
 def _fit_gyro(sg: _Signals) -> np.ndarray:
@@ -170,6 +220,16 @@ def _bandpass(fs: float, lo: float, hi: float) -> np.ndarray:
 
 def _deriv(x: np.ndarray, fs: float) -> np.ndarray:
     return np.gradient(x, 1.0 / fs, axis=0)
+
+
+def _simpson(x: np.ndarray) -> np.ndarray:
+    """The regressor as the central difference sees it: ``(w[k+1] - w[k-1]) / 2h`` is exactly the mean of ``w'`` over
+    ``[t-h, t+h]``, i.e. ``theta`` times the mean of ``r`` there, which Simpson's rule ``(r[k-1] + 4 r[k] +
+    r[k+1]) / 6`` gives (response ``(2 + cos wh) / 3`` against the exact ``sin(wh) / wh``: 0.05 % apart at
+    ``wh = 0.5``); without it the differentiated gyro loses ``1 - sin(wh)/wh`` (4 % at 3.75 Hz and 50 Hz)."""
+    y = x.copy()
+    y[1:-1] = (x[:-2] + 4.0 * x[1:-1] + x[2:]) / 6.0
+    return y
 
 
 def _choose_band(sg: _Signals, R: np.ndarray, cfg: RotationConfig) -> tuple[float, float, dict[str, Any]]:
@@ -232,15 +292,14 @@ def _hac_var(x: np.ndarray, e: np.ndarray, max_lag: int) -> tuple[float, int]:
 def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, Any]:
     """The numerical core: groups, lag, delay, band, sigmas and the prediction check as a plain dict."""
     cfg = config or RotationConfig()
-    sg = _signals(flight)
+    sg = _signals(flight, cfg)
     n = len(sg.t)
-    A = flight.meta.layout.mixer_matrix()
     n_train = int(round(n * (1.0 - cfg.holdout)))
     edge = int(round(cfg.edge_s * sg.fs))
     if n_train - 2 * edge < 10 * sg.fs or n - n_train < 2 * sg.fs:
         raise ValueError(f"flight too short for the rotation estimator ({n / sg.fs:.1f} s at {sg.fs:.3g} Hz)")
     tr = slice(edge, n_train - edge)
-    R0 = _effective(sg, 0.0, 0.0) @ A.T
+    R0 = _effective(sg, 0.0, 0.0)
     lo, hi, band_info = _choose_band(sg, R0, cfg)
     sos = _bandpass(sg.fs, lo, hi)
     wdot_bp = _deriv(signal.sosfiltfilt(sos, _fit_gyro(sg), axis=0), sg.fs)
@@ -250,7 +309,7 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     grid = np.full((len(cfg.lags), len(cfg.delays)), np.inf)
     for i, lag in enumerate(cfg.lags):
         for j, dl in enumerate(cfg.delays):
-            Rb = signal.sosfiltfilt(sos, _effective(sg, lag, dl) @ A.T, axis=0)[tr]
+            Rb = signal.sosfiltfilt(sos, _simpson(_effective(sg, lag, dl)), axis=0)[tr]
             cost = 0.0
             for ax in axes_search:
                 x, y = Rb[:, ax + 1], ydat[:, ax]
@@ -264,9 +323,8 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     lag_range = (float(np.array(cfg.lags)[near.any(axis=1)].min()), float(np.array(cfg.lags)[near.any(axis=1)].max()))
     delay_range = (float(np.array(cfg.delays)[near.any(axis=0)].min()),
                    float(np.array(cfg.delays)[near.any(axis=0)].max()))
-    Teff = _effective(sg, lag, delay)
-    R = Teff @ A.T
-    Rb = signal.sosfiltfilt(sos, R, axis=0)[tr]
+    R = _effective(sg, lag, delay)
+    Rb = signal.sosfiltfilt(sos, _simpson(R), axis=0)[tr]
     max_lag = int(5 * sg.fs)
     axes: dict[str, dict[str, Any]] = {}
     for ax, name in enumerate(AXES):
@@ -294,11 +352,49 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
         bm = {"value": th, "std": math.sqrt(var), "hac_lags": L,
               "hover_thrust_fraction": float(GRAVITY / th / 4.0) if th > 0 else math.nan}
     pred = _predict(sg, R, axes, bias, n_train, cfg)
+    # why a prediction may fail: closed-loop indicators (module docstring, "Diagnostics")
+    wb = signal.sosfiltfilt(sos, _fit_gyro(sg), axis=0)[tr]
+    closed = {}
+    for ax, name in enumerate(AXES):
+        x = Rb[:, ax + 1]
+        closed[name] = {"corr_regressor_rate": float(np.corrcoef(x, wb[:, ax])[0, 1]),
+                        "corr_regressor_acceleration": float(np.corrcoef(x, ydat[:, ax])[0, 1]),
+                        "unexplained_share": float(1.0 - axes[name]["r2_in_band"])}
+    best = _best_possible(sg, R, n_train, cfg)
     return {"axes": axes, "b_over_m": bm, "lag_s": lag, "delay_s": delay, "lag_range_s": lag_range,
             "delay_range_s": delay_range, "band_hz": [lo, hi], "band_rule": band_info, "grid_rate_hz": sg.fs,
             "command_rate_hz": sg.cmd_rate, "gyro_source": sg.gyro_source, "command_source": sg.cmd_source,
             "trim_torque": bias.tolist(), "prediction": pred, "train_s": float((n_train - 2 * edge) / sg.fs),
-            "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin}
+            "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin, "mixer_check": sg.mixer_check,
+            "closed_loop": closed, "best_possible_ratio": best, "gyro_noise_rms": _noise_rms(sg.gyro).tolist()}
+
+
+def _noise_rms(w: np.ndarray) -> np.ndarray:
+    """White-noise level of each gyro axis from third differences (var(d3) = 20 sigma^2)."""
+    d3 = np.diff(w, n=3, axis=0)
+    return np.sqrt(np.mean(d3 ** 2, axis=0) / 20.0)
+
+
+def _best_possible(sg: _Signals, R: np.ndarray, n_train: int, cfg: RotationConfig) -> dict[str, Any]:
+    """Upper bound of the model structure: the shortest-horizon prediction ratio with the gain and trim fitted *on
+    the hold-out itself* (least squares of the rate change over the horizon on the integrated regressor and a
+    constant). When even this stays near 1, no torque gain can improve on holding the rate: the rate changes over
+    the horizon are not explained by the commands (disturbance torques, closed-loop feedback, noise)."""
+    H = cfg.horizons[0]
+    h = max(1, int(round(H * sg.fs)))
+    k = np.arange(n_train, len(sg.t) - h)
+    if k.size < 10:
+        return {}
+    C = np.concatenate([np.zeros((1, 4)), np.cumsum(0.5 * (R[1:] + R[:-1]) / sg.fs, axis=0)])
+    out: dict[str, Any] = {"horizon_s": h / sg.fs}
+    for ax, name in enumerate(AXES):
+        dw = sg.gyro[k + h, ax] - sg.gyro[k, ax]
+        X = np.column_stack([C[k + h, ax + 1] - C[k, ax + 1], np.full(k.size, h / sg.fs)])
+        th, *_ = np.linalg.lstsq(X, dw, rcond=None)
+        e = dw - X @ th
+        out[name] = {"ratio": float(np.sqrt(np.mean(dw ** 2)) / max(float(np.sqrt(np.mean(e ** 2))), 1e-300)),
+                     "gain": float(th[0])}
+    return out
 
 
 def _predict(sg: _Signals, R: np.ndarray, axes: Mapping[str, Mapping[str, Any]], bias: np.ndarray, n_train: int,
@@ -374,10 +470,95 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
             continue
         ratio = pred[hkey]["ratio"][i]
         if ratio < cfg.min_prediction_gain:
-            r = r.relabel(g, EstimateStatus.UNRELIABLE,
-                          f"does not improve the {hkey} rate prediction enough (null/model RMS {ratio:.2f} < "
-                          f"{cfg.min_prediction_gain})")
+            r = r.relabel(g, EstimateStatus.UNRELIABLE, _why(res, name, hkey, ratio, cfg))
     return r
 
 
-__all__ = ["RotationConfig", "estimate", "fit"]
+def _why(res: Mapping[str, Any], axis: str, hkey: str, ratio: float, cfg: RotationConfig) -> str:
+    """The gate's note: the numbers that say why the group does not improve the prediction."""
+    txt = (f"does not improve the {hkey} rate prediction enough (null/model RMS {ratio:.2f} < "
+           f"{cfg.min_prediction_gain})")
+    best = res.get("best_possible_ratio", {}).get(axis)
+    cl = res.get("closed_loop", {}).get(axis)
+    ax = AXES.index(axis)
+    if best is not None:
+        txt += f"; even the gain fitted on the hold-out itself reaches only {best['ratio']:.2f}"
+        if best["ratio"] < cfg.min_prediction_gain:
+            txt += " (the rate changes over the horizon are not explained by the commands"
+            if cl is not None:
+                txt += (f": in band the regressor correlates {cl['corr_regressor_rate']:+.2f} with the rate itself "
+                        f"(feedback) and explains {100 * (1 - cl['unexplained_share']):.0f} % of the angular "
+                        "acceleration")
+            txt += ")"
+    if res["command_rate_hz"] < 20:
+        txt += f"; commands at {res['command_rate_hz']:.3g} Hz"
+    nz = res.get("gyro_noise_rms")
+    if nz is not None:
+        txt += f"; gyro noise {nz[ax]:.3g} rad/s per sample at {res['grid_rate_hz']:.3g} Hz"
+    return txt
+
+
+def hover_check(result: IdentificationResult, flight: Flight) -> dict[str, Any]:
+    """The identified hover thrust fraction ``g / (4 b/m)`` against the autopilot's own figures in
+    ``flight.meta.references`` (MOT_THST_HOVER, CTUN.ThH, THR_MID, MPC_THR_HOVER, hover_thrust_estimate, ...):
+    relative differences; ``within_5pct`` against the first learned figure present."""
+    d = result.diagnostics or {}
+    bm = d.get("b_over_m")
+    if not bm:
+        return {"hover": None, "note": "no b/m (no accelerometer)"}
+    n_rot = len(flight.meta.layout.xy)
+    h = float(GRAVITY / bm["value"] / n_rot) if bm["value"] > 0 else math.nan
+    h_sd = h * bm["std"] / bm["value"] if bm["value"] > 0 else math.nan
+    refs = {k: float(v) for k, v in (flight.meta.references or {}).items() if isinstance(v, (int, float))}
+    rel = {k: h / v - 1.0 for k, v in refs.items() if v > 0}
+    learned = next((k for k in ("MOT_THST_HOVER", "CTUN.ThH_median", "hover_thrust_estimate", "MPC_THR_HOVER",
+                                "THR_MID", "CTUN.ThO_median", "CTUN.ThrOut_median") if k in rel), None)
+    return {"hover": h, "hover_std": h_sd, "references": refs, "rel_diff": rel, "compared_with": learned,
+            "within_5pct": (abs(rel[learned]) <= 0.05) if learned else None}
+
+
+def consistency(results: Sequence[Mapping[str, Any]], n_sigma: float = 2.0,
+                groups: Sequence[str] = ("db_over_Jx", "db_over_Jy", "k_over_Jz", "b_over_m")) -> dict[str, Any]:
+    """Cross-flight consistency of the groups (issue 10 item 6).
+
+    ``results``: one mapping per flight with ``"label"`` and ``"groups"`` ``{group: {"value", "std", "status"}}``
+    (as the benchmark rows, or ``{g: asdict(result.groups[g])}``). Per group: the flights with a finite value and
+    sigma, the inverse-variance mean and its sigma, the spread (standard deviation of the values), chi^2 / dof about
+    the mean, and every pair whose difference exceeds ``n_sigma`` times its combined sigma (flagged). Only
+    flights where the group is identified or weak enter the ``identified_*`` figures."""
+    out: dict[str, Any] = {"n_sigma": n_sigma, "groups": {}}
+    for g in groups:
+        rows = []
+        for r in results:
+            e = (r.get("groups") or {}).get(g)
+            if not e or e.get("value") is None or e.get("std") is None:
+                continue
+            v, sd = float(e["value"]), float(e["std"])
+            if math.isfinite(v) and math.isfinite(sd) and sd > 0:
+                rows.append((str(r.get("label", "?")), v, sd, str(e.get("status", ""))))
+        info: dict[str, Any] = {"n": len(rows), "flights": [{"label": a, "value": v, "std": sd, "status": st}
+                                                            for a, v, sd, st in rows]}
+        for key, sel in (("all", rows), ("identified", [x for x in rows if x[3] in ("identified", "weak")])):
+            if len(sel) < 2:
+                info[key] = {"n": len(sel)}
+                continue
+            v = np.array([x[1] for x in sel])
+            sd = np.array([x[2] for x in sel])
+            w = 1.0 / sd ** 2
+            mean = float(w @ v / w.sum())
+            chi2 = float(np.sum(((v - mean) / sd) ** 2))
+            pairs = []
+            for i in range(len(sel)):
+                for j in range(i + 1, len(sel)):
+                    z = abs(v[i] - v[j]) / math.hypot(sd[i], sd[j])
+                    if z > n_sigma:
+                        pairs.append({"a": sel[i][0], "b": sel[j][0], "z": float(z)})
+            info[key] = {"n": len(sel), "mean": mean, "mean_std": float(1.0 / math.sqrt(w.sum())),
+                         "spread_std": float(v.std(ddof=1)), "rel_spread": float(v.std(ddof=1) / abs(v.mean())),
+                         "median_rel_std": float(np.median(sd / np.abs(v))), "chi2_dof": chi2 / (len(sel) - 1),
+                         "disagree": pairs, "consistent": not pairs}
+        out["groups"][g] = info
+    return out
+
+
+__all__ = ["RotationConfig", "consistency", "estimate", "fit", "hover_check"]

@@ -1,9 +1,14 @@
-"""Where Flights come from: flight logs (pymavlink, pyulog), FMU co-simulation (fmpy), and log writers.
+"""Where Flights come from: flight logs (pymavlink, pyulog) and FMU co-simulation (fmpy).
 
 - :mod:`quadflow.sources.logs`: ``read_log``, ``inspect_log``, ``ingest``, ``detect_kind`` (.tlog, .bin, .log, .ulg)
+  - format parsers, each filling a RawLog: :mod:`~quadflow.sources.tlog`, :mod:`~quadflow.sources.dataflash`,
+    :mod:`~quadflow.sources.ulog` (autopilot conventions: :mod:`quadflow.autopilots`)
+  - :mod:`~quadflow.sources.rawlog` (RawLog, Series, ThrustCurve), :mod:`~quadflow.sources.bytescan` (damaged
+    input), :mod:`~quadflow.sources.airborne` (segments), :mod:`~quadflow.sources.convert` (RawLog -> Flights)
 - :mod:`quadflow.sources.cosim`: ``fly`` (closed-loop co-simulation), ``PythonPlant``
 - :mod:`quadflow.sources.fmu`: ``build_fmu``, ``FmuPlant``, ``FmuMapping``
-- :mod:`quadflow.sources.writers`: ``write_tlog``, ``write_dataflash``, ``write_ulog``
+
+The log writers (sinks) are :mod:`quadflow.writers`.
 
 Names are imported on first use, so ``import quadflow.sources`` loads neither fmpy nor pymavlink.
 """
@@ -17,7 +22,6 @@ _WHERE = {
     "read_log": "logs", "inspect_log": "logs", "ingest": "logs", "detect_kind": "logs", "format_info": "logs",
     "fly": "cosim", "PythonPlant": "cosim", "simulate_to_file": "cosim",
     "build_fmu": "fmu", "FmuPlant": "fmu", "FmuMapping": "fmu",
-    "write_tlog": "writers", "write_dataflash": "writers", "write_ulog": "writers",
 }
 
 __all__ = sorted(_WHERE)

@@ -8,12 +8,12 @@
   tlog cut at an arbitrary byte).
 - :func:`inspect_log` -> :class:`LogInfo`: what is in a log, without building Flights.
 - :func:`read_log` -> one :class:`~quadflow.flight.Flight` per airborne segment, in the model convention
-  (conversions: :mod:`quadflow.sources.logcommon`).
+  (conversions: :mod:`quadflow.sources.convert`).
 - :func:`format_info` (``quadflow info``) and :func:`ingest` (``quadflow ingest``) for the CLI.
 
 Anything but a regular file (a named pipe, a device, a socket, a folder, a symbolic-link loop) is refused before
 it is opened (:func:`check_regular_file`). Damaged files are read as far as their valid records go (see
-:mod:`quadflow.sources.logcommon`, "Damaged input"): what was skipped is listed by ``info`` and in the Flight's
+:mod:`quadflow.sources.convert`, "Damaged input"): what was skipped is listed by ``info`` and in the Flight's
 notes. Every failure is a :class:`~quadflow.errors.LogReadError` naming the file, what was looked for and what was
 found.
 """
@@ -26,9 +26,6 @@ import io
 import math
 import os
 import stat
-import sys
-import tempfile
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,8 +33,9 @@ from typing import Any
 from ..errors import ConfigError, FlightError, LogReadError
 from ..flight import Flight
 from ..params import RotorLayout, get_layout
-from .logcommon import (RawLog, airborne_pieces, build_flights, hover_summary, invalid_channels, segment_references,
-                        truncated)
+from .airborne import airborne_pieces
+from .convert import build_flights, hover_summary, segment_references, truncated
+from .rawlog import RawLog, invalid_channels
 
 KINDS = ("tlog", "dataflash_bin", "dataflash_log", "ulog")
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -160,10 +158,12 @@ def _extract(path: Path, kind: str) -> RawLog:
         from .ulog import read_ulog
 
         return read_ulog(path)
-    from .mavlink import read_dataflash, read_tlog
-
     if kind == "tlog":
+        from .tlog import read_tlog
+
         return read_tlog(path)
+    from .dataflash import read_dataflash
+
     return read_dataflash(path, kind)
 
 
@@ -183,36 +183,18 @@ class _ParserChatter(io.TextIOBase):
         return len(s)
 
 
-@contextlib.contextmanager
-def _captured_fd2(chatter: _ParserChatter) -> Iterator[None]:
-    """Send file descriptor 2 to a temporary file while parsing (pymavlink's compiled DataFlash indexer prints
-    one line per bad byte with C stdio, past any Python-level redirection); the text goes to ``chatter``.
-
-    Process-wide while it lasts (the parse of one file): other threads' stderr output is collected too."""
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError, AttributeError):
-        yield
-        return
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), 2)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            tmp.seek(0)
-            chatter.write(tmp.read(200_000).decode("utf-8", "replace"))
-
-
 def _raw(path: str | os.PathLike[str]) -> RawLog:
     p = Path(path)
     kind = detect_kind(p)
     chatter = _ParserChatter()
     try:
-        # the parsers print warnings on corrupt records; they become one entry of raw.problems instead
-        with _captured_fd2(chatter), contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
+        # pymavlink and pyulog print (instead of raising or warning) about records they cannot use; the only hook
+        # for that is the standard library's redirect of sys.stdout/sys.stderr, for the duration of this one parse
+        # (Python-level only: file descriptors are untouched). Their compiled DataFlash indexer writes to C stderr
+        # only on a bad header or an unknown message type, which cannot reach it: the byte scan
+        # (quadflow.sources.bytescan) hands the parsers only chained records of FMT-defined types
+        # (tests/test_logs_hostile.py checks that a damaged log leaves file descriptor 2 silent).
+        with contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
             raw = _extract(p, kind)
         raw.sanitize()
         if chatter.lines:
@@ -244,7 +226,7 @@ def read_log(path: str | os.PathLike[str], *, rate: float | None = None, min_seg
         Rotor layout (object or preset name) overriding the one derived from the log's frame parameters.
     thrust_curve
         None / "log" (the log's own thrust model), "pwm" (u = throttle fraction), a float (expo override) or
-        a dict of :class:`~quadflow.sources.logcommon.ThrustCurve` fields.
+        a dict of :class:`~quadflow.sources.rawlog.ThrustCurve` fields.
     gap_factor
         A channel with no sample for more than this many of its own median periods has a gap (meta.gaps).
     idle_margin

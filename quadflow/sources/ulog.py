@@ -1,7 +1,7 @@
 """PX4 ULog (.ulg) via pyulog.
 
-Extracts a :class:`~quadflow.sources.logcommon.RawLog` in PX4's frames (NED world, FRD body) on the log's clock
-(``timestamp`` [us] since boot, converted to s here); :func:`quadflow.sources.logcommon.build_flights` converts.
+Extracts a :class:`~quadflow.sources.rawlog.RawLog` in PX4's frames (NED world, FRD body) on the log's clock
+(``timestamp`` [us] since boot, converted to s here); :func:`quadflow.sources.convert.build_flights` converts.
 
 Topics used (first instance unless said): motors ``actuator_motors`` (control[0..3], thrust fractions 0..1,
 newer PX4) else ``actuator_outputs`` (the instance whose first four outputs vary most; PWM with PWM_MAIN_MIN/MAX,
@@ -18,97 +18,25 @@ from __future__ import annotations
 import math
 import re
 import struct
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..autopilots.px4 import px4_thrust_curve, px4_vehicle
 from ..errors import LogReadError
-from ..params import PX4_QUAD_X, RotorLayout
-from .logcommon import (VALIDITY_GROUPS, ByteScan, RawLog, RecordScanner, Series, ThrustCurve, combine_validity, mapped,
-                        median_rate, quat_to_euler_zyx, scan_records, valid_copy, zero_validity)
+from .bytescan import ByteScan, RecordScanner, mapped, scan_records, valid_copy
+from .rawlog import (
+    VALIDITY_GROUPS,
+    RawLog,
+    Series,
+    combine_validity,
+    median_rate,
+    quat_to_euler_zyx,
+    zero_validity,
+)
 
-UAVCAN_MAX = 8191.0
 MOTOR_LOOKED_FOR_ULOG = ("actuator_motors", "actuator_outputs")
-
-
-def px4_vehicle(raw: RawLog, mav_type: int | None = None) -> None:
-    """Vehicle type, frame and layout of a PX4 log from MAV_TYPE / SYS_AUTOSTART / CA_ROTOR* parameters."""
-    p = raw.params
-    mt = mav_type if mav_type is not None else (int(p["MAV_TYPE"]) if "MAV_TYPE" in p else None)
-    ast = int(p["SYS_AUTOSTART"]) if "SYS_AUTOSTART" in p else None
-    from .mavlink import MAV_TYPES
-
-    frame = []
-    if ast is not None:
-        frame.append(f"SYS_AUTOSTART={ast}")
-    if mt is not None:
-        frame.append(f"MAV_TYPE={mt}")
-    raw.frame = ", ".join(frame)
-    nrot = int(p["CA_ROTOR_COUNT"]) if "CA_ROTOR_COUNT" in p else None
-    if mt is not None and mt not in (0, 2):
-        raw.vehicle_type = MAV_TYPES.get(mt, f"MAV_TYPE {mt}")
-        raw.is_quad = False
-        return
-    if nrot is not None and nrot != 4:
-        raw.vehicle_type = f"multirotor with {nrot} rotors (CA_ROTOR_COUNT)"
-        raw.is_quad = False
-        return
-    if ast is not None and not (4000 <= ast < 5000) and mt is None:
-        raw.vehicle_type = f"airframe {ast} (not in the 4xxx quadrotor range)"
-        raw.is_quad = False
-        return
-    raw.vehicle_type = "quadrotor"
-    raw.is_quad = True
-    if nrot == 4 and all(f"CA_ROTOR{i}_PX" in p and f"CA_ROTOR{i}_PY" in p for i in range(4)):
-        xy_frd = [(p[f"CA_ROTOR{i}_PX"], p[f"CA_ROTOR{i}_PY"]) for i in range(4)]
-        d = float(np.mean([math.hypot(x, y) for x, y in xy_frd])) or 1.0
-        km = [p.get(f"CA_ROTOR{i}_KM", 0.05) for i in range(4)]
-        # PX4's parameter defaults are +-1 (a normalised square), not metres: only an airframe file that sets
-        # them gives the geometry; the directions (hence the layout) hold either way
-        normalised = all(abs(abs(v) - 1.0) < 1e-6 for xy in xy_frd for v in xy)
-        raw.layout = RotorLayout(
-            name="px4_ca_rotors", xy=tuple((x / d, -y / d) for x, y in xy_frd),
-            yaw_sign=tuple(-1 if k > 0 else 1 for k in km),
-            description=("from CA_ROTOR0..3_PX/PY/KM (FRD -> FLU; KM > 0 = CCW); positions "
-                         + ("normalised (+-1 defaults, not metres)" if normalised else f"/ {d:.3f} m")))
-        if normalised:
-            raw.extra["rotor_geometry"] = "normalised (CA_ROTOR*_PX/PY = +-1, PX4's defaults): no arm length"
-            raw.frame += ", CA_ROTOR* geometry normalised (PX/PY = +-1, the defaults: directions only, no arm length)"
-            raw.notes.append("CA_ROTOR*_PX/PY hold PX4's normalised defaults (+-1): the rotor directions give the "
-                             "layout, but they are not metres and give no arm length")
-        else:
-            raw.extra["rotor_radius_m"] = d
-            raw.frame += f", CA_ROTOR* geometry (mean radius {d:.3f} m, from the airframe's parameters)"
-        return
-    raw.layout = PX4_QUAD_X
-    if ast is not None and ast != 4001:
-        raw.notes.append(f"SYS_AUTOSTART={ast} is a 4xxx (quadrotor) airframe other than 4001: PX4 quad X motor "
-                         "numbering assumed (1 front-right, 2 rear-left, 3 front-left, 4 rear-right)")
-    elif ast is None:
-        raw.notes.append("no SYS_AUTOSTART in the log: PX4 quad X numbering assumed")
-
-
-def px4_thrust_curve(params: Mapping[str, float], notes: list[str], *, uavcan: bool,
-                     normalized: bool = False) -> ThrustCurve:
-    """PX4 thrust model: PWM_MAIN_MIN/MAX (or 0..8191 UAVCAN, or already normalised) and THR_MDL_FAC."""
-    f = float(params.get("THR_MDL_FAC", 0.0))
-    f = min(max(f, 0.0), 1.0)
-    src = {"expo": "THR_MDL_FAC" if "THR_MDL_FAC" in params else "default 0"}
-    if normalized:
-        return ThrustCurve(kind="px4_normalized", out_min=0.0, out_max=1.0, expo=0.0,
-                           sources={"out": "actuator_motors (thrust fraction)"})
-    if uavcan:
-        notes.append("motor outputs on the UAVCAN ESC scale 0..8191")
-        return ThrustCurve(kind="px4_uavcan", out_min=0.0, out_max=UAVCAN_MAX, expo=f,
-                           sources={**src, "out": "UAVCAN 0..8191"})
-    lo = params.get("PWM_MAIN_MIN", params.get("PWM_MAIN_MIN1", 1000.0))
-    hi = params.get("PWM_MAIN_MAX", params.get("PWM_MAIN_MAX1", 2000.0))
-    if not (hi > lo > 0):
-        lo, hi = 1000.0, 2000.0
-    return ThrustCurve(kind="px4_pwm", out_min=float(lo), out_max=float(hi), expo=f,
-                       sources={**src, "out_min": "PWM_MAIN_MIN", "out_max": "PWM_MAIN_MAX"})
 
 
 # ---------------------------------------------------------------------------------------------------- framing
