@@ -190,7 +190,8 @@ def calibration_summary(rows: list[dict]) -> dict:
             continue
         out["quantities"][q] = {"n": int(z.size), "rms_z": float(np.sqrt(np.mean(z**2))),
                                 "coverage95": float(np.mean(np.abs(z) <= 1.959964)),
-                                "worst_abs_z": float(np.max(np.abs(z))), "rms_rel_error": float(np.sqrt(np.mean(rel**2))),
+                                "worst_abs_z": float(np.max(np.abs(z))),
+                                "rms_rel_error": float(np.sqrt(np.mean(rel**2))),
                                 "worst_abs_rel_error": float(np.max(np.abs(rel)))}
     qs = out["quantities"].values()
     out["calibrated"] = bool(qs) and all(0.5 <= v["rms_z"] <= 2.0 and v["coverage95"] >= 0.85 for v in qs)

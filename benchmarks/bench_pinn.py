@@ -13,7 +13,19 @@ estimate, noise estimated from the data, PWM commands quantised to whole microse
   ~10 % of the samples (``--saturating-seeds``), told nothing; targets at twice the tolerance;
 - ``paper_smooth_velocities``: the paper vehicle with noise-free velocity channels (an autopilot's smooth
   estimate), told nothing;
-- ``pymavlink`` (``--pymavlink N``): paper-vehicle flights as quad-X tlogs made with pymavlink's encoder.
+- ``pymavlink`` (``--pymavlink N``): paper-vehicle flights as quad-X tlogs made with pymavlink's encoder;
+- ``calibration`` (``--calibration P,S,R``): calibration (RMS error/sigma, 95 % coverage) over many more flights
+  than the full fits afford: P paper-vehicle flights (noisy velocities), S with smooth velocities and R random
+  vehicles, each through the log path, fitted by the output-error stage alone (:func:`oe_only`: the stage that
+  decides the reported groups and their covariance, started from the measured states and the LSQ initial guess
+  instead of the networks' trajectory). Where a full fit of the same flight exists in this run its groups are
+  compared with the stage-only ones (``consistency``: the largest difference in reported sigmas), which is what
+  makes the stage-only count stand for ``pinn.fit``. Physical parameters with m, d given follow from the groups
+  by the exact log-linear relations (``PARAM_FROM_GROUPS``) with the groups' covariance.
+
+Every seed flies its own flight (``logpath.fly_case(..., flights="distinct")``: 0.3 % multisine dither with the
+seed's phases); ``--flights same`` flies the paper scenario exactly, the seeds then share one command sequence
+and one PWM-rounding error, so a coverage count over them sees that error once.
 
 Reported per section: RMS relative error per group (and parameter with m, d), the networks' own estimate
 (``theta_pinn``, before the output-error refinement) for comparison, RMS of error/sigma per group and the 95 %
@@ -26,6 +38,8 @@ Usage::
     python benchmarks/bench_pinn.py                       # the full run (10 + 10 + 4 + 2 + 10 fits)
     python benchmarks/bench_pinn.py --seeds 2 --vehicle-seeds 0 --saturating-seeds 0 --smooth 1 \
         --out /tmp/pinn.json
+    python benchmarks/bench_pinn.py --seeds 0 --no-known --vehicle-seeds '' --saturating-seeds '' --smooth 0 \
+        --calibration 30,20,20 --out /tmp/pinn-cal.json   # the stage-only calibration count alone
 
 Writes ``benchmarks/results/pinn.json`` and ``pinn.md`` (atomically).
 """
@@ -70,7 +84,7 @@ vehicles (thrust-to-weight 1.6-3) never saturate on the paper mission; at 1.2 se
 9.5 % of the samples."""
 
 
-def saturating_case(seed: int, folder: Path) -> lp.Case:
+def saturating_case(seed: int, folder: Path, flights: str = "distinct") -> lp.Case:
     """Random vehicle ``seed`` with its thrust (b, k) scaled to thrust-to-weight :data:`SATURATING_TW`, flown on the
     paper mission (ArduPilot quad X, noisy velocities) and written as a tlog through the harness."""
     import dataclasses
@@ -80,7 +94,11 @@ def saturating_case(seed: int, folder: Path) -> lp.Case:
     p = lp.random_vehicle(np.random.default_rng(1000 + seed))
     f = SATURATING_TW / (4 * p.b / (p.m * 9.81))
     p = dataclasses.replace(p, b=p.b * f, k=p.k * f)
-    flight = fly("paper", params=p, layout=lp.ARDUPILOT_QUAD_X, noise=lp.NOISY, seed=seed)
+    from quadflow.control import Excitation
+
+    exc = (Excitation(kind="multisine", amplitude=lp.DITHER_RMS, f_min=0.5, f_max=8.0, n_freqs=12, t_start=2.0,
+                      seed=10_000 + seed) if flights == "distinct" else None)  # as logpath.fly_case
+    flight = fly("paper", params=p, layout=lp.ARDUPILOT_QUAD_X, noise=lp.NOISY, seed=seed, excitation=exc)
     return lp.write_case(flight, p, "tlog", folder, f"saturating-s{seed}-noisy-tlog", "noisy")
 
 
@@ -187,6 +205,104 @@ def _verdict(agg: dict[str, Any], factor: float, with_params: bool) -> dict[str,
     return v
 
 
+# ------------------------------------------------------------------------------------------ stage-only calibration
+PARAM_FROM_GROUPS = {"Jx": (1, -1, 0, 0, 0), "Jy": (1, 0, -1, 0, 0), "Jz": (1, -1, 0, 0, 1), "k": (1, -1, 0, 1, 1),
+                     "b": (1, 0, 0, 0, 0)}
+"""With m and d given, log p = c . log(groups) + const: b = m (b/m), Jx = d b / (d b/Jx), Jz = (Jz/Jx) Jx,
+k = (k/Jz) Jz (exact, so a parameter's relative error and variance follow from the groups')."""
+
+
+def oe_only(fl: Any, known: dict[str, float] | None = None) -> Any:
+    """The output-error stage of ``pinn.fit`` on its own (:func:`pinn.output_error_refine` with the inputs ``fit``
+    gives it: the observed channels, the flight's noise figures, the training floors, the detected command
+    quantum, the default segment and block), started from the measured states (missing ones from smoothed
+    derivatives) and the LSQ initial guess instead of the networks' trajectory and groups."""
+    from quadflow.identify.base import Prior, model_for
+
+    cfg = PINNConfig()
+    prior = Prior.build(known, None, None)
+    warnings: list[str] = []
+    chans, Y, sig0 = pinn._observations(fl, warnings)
+    sig0 = np.array([s if s > 0 else pinn._noise_from_data(Y[:, i]) for i, s in enumerate(sig0)])
+    spread = np.array([pinn._spread(Y[:, i]) for i in range(len(chans))])
+    sig_train = np.maximum(sig0, np.maximum(cfg.sigma_floor * spread, 1e-9))
+    sig_min = np.maximum(sig0, 1e-7 * spread)
+    model = model_for(fl, small_angle=cfg.small_angle)
+    theta0, _ = pinn._initial_theta(fl, prior, cfg, model, warnings)
+    ch = [pinn.STATE_NAMES.index(c) for c in chans]
+    S0 = pinn._pseudo_states(fl, chans, Y, cfg.small_angle) if len(ch) < 12 else np.zeros((fl.n, 12))
+    S0[:, ch] = pinn._fill_missing(Y)
+    return pinn.output_error_refine(
+        model, Y, ch, fl.U, fl.dt, theta0, S0, segment=cfg.cov_segment or fl.duration, sigma=sig_train,
+        sigma_min=sig_min, free=pinn._free_groups(prior.known), bounds=pinn._group_bounds(prior),
+        iters=cfg.polish_iters, substeps=cfg.rk4_substeps, block=cfg.cov_block,
+        quantum=pinn.input_quantum(fl.U))
+
+
+def _calib_row(section: str, case: lp.Case, oe: Any, wall: float) -> dict[str, Any]:
+    tg = case.truth.groups()
+    th, C = np.asarray(oe.theta, float), np.asarray(oe.cov, float)
+    sd = np.sqrt(np.diag(C))
+    groups = {g: {"value": float(th[i]), "std": float(sd[i]), "truth": float(tg[i]),
+                  "rel": float(th[i] / tg[i] - 1), "z": float((th[i] - tg[i]) / sd[i])}
+              for i, g in enumerate(GROUP_NAMES)}
+    Cr = C / np.outer(tg, tg)
+    params = {}
+    for p, c in PARAM_FROM_GROUPS.items():
+        a = np.asarray(c, float)
+        r, s = float(a @ np.log(th / tg)), float(math.sqrt(a @ Cr @ a))
+        params[p] = {"rel": r, "rel_std": s, "z": r / s}
+    return {"section": section, "case": case.name, "converged": bool(oe.converged), "groups": groups,
+            "params_m_d_given": params, "tau": oe.tau.tolist(), "hac_factor": oe.parts.get("hac_factor"),
+            "std_parts": oe.parts, "wall_s": wall}
+
+
+def _calib_aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    def stats(zs: list[float]) -> dict[str, float]:
+        z = np.asarray(zs, float)
+        rz, cv = float(math.sqrt(np.mean(z * z))), float(np.mean(np.abs(z) <= 1.959964))
+        return {"rms_z": rz, "coverage95": cv, "mean_z": float(np.mean(z)),
+                "met": TARGET_Z[0] <= rz <= TARGET_Z[1] and cv >= TARGET_COVERAGE}
+    out: dict[str, Any] = {"n": len(rows), "converged": sum(r["converged"] for r in rows)}
+    out["groups"] = {g: {**stats([r["groups"][g]["z"] for r in rows]),
+                         "rms_rel": _rms([r["groups"][g]["rel"] for r in rows])} for g in GROUP_NAMES}
+    out["params_m_d_given"] = {p: {**stats([r["params_m_d_given"][p]["z"] for r in rows]),
+                                   "rms_rel": _rms([r["params_m_d_given"][p]["rel"] for r in rows])}
+                               for p in PARAM_FROM_GROUPS}
+    return out
+
+
+def calibration_run(counts: tuple[int, int, int], folder: Path, flights: str,
+                    full: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """The stage-only calibration count (module docstring) and its consistency with this run's full fits."""
+    from quadflow.pipeline import load_source
+
+    rows: dict[str, list[dict[str, Any]]] = {"paper_noisy": [], "paper_smooth": [], "random": []}
+    spec = (("paper_noisy", "paper", "noisy"), ("paper_smooth", "paper", "smooth"), ("random", "random", "noisy"))
+    for n, (key, veh, vel) in zip(counts, spec):
+        for s in range(n):
+            case = lp.make_case(s, "tlog", folder, vehicle=veh, velocities=vel, flights=flights)
+            fl = load_source(case.path)[0]
+            t0 = time.perf_counter()
+            oe = oe_only(fl)
+            row = _calib_row(key, case, oe, time.perf_counter() - t0)
+            rows[key].append(row)
+            print(f"calibration {key:13s} {case.name:30s} z " + " ".join(
+                f"{row['groups'][g]['z']:+.2f}" for g in GROUP_NAMES), flush=True)
+    full_by_case = {r["case"]: r for k in ("paper_blind", "paper_smooth_velocities", "random_vehicles")
+                    for r in full.get(k, [])}
+    diffs = []
+    for key, rs in rows.items():
+        for r in rs:
+            f = full_by_case.get(r["case"])
+            if f is not None:
+                d = max(abs(f["groups"][g]["value"] - r["groups"][g]["value"]) / f["groups"][g]["std"]
+                        for g in GROUP_NAMES)
+                diffs.append({"case": r["case"], "max_diff_over_sigma": float(d)})
+    agg = {k: _calib_aggregate(v) for k, v in rows.items() if v}
+    return {"aggregate": agg, "runs": rows, "consistency": diffs}
+
+
 def _pct(x: float | None, digits: int = 3) -> str:
     return "-" if x is None else f"{100 * x:.{digits}f} %"
 
@@ -239,6 +355,9 @@ def markdown(rep: dict[str, Any]) -> str:
         miss = [f"{k} ({_miss(v)})" for k, v in ver.items() if not v["met"]]
         L.append("- targets: " + ("all met" if not miss else "NOT met: " + "; ".join(miss)))
         L.append("")
+    cal = rep.get("calibration")
+    if cal:
+        L += _calibration_md(cal, rep.get("args", {}).get("flights", "distinct"))
     L += ["## Per flight", "", "| section | flight | sat. | status | " + " | ".join(GROUP_NAMES) +
           " | pos MAE mm | ang MAE mrad | CPU s |", "|---|---|---|---|" + "---|" * (len(GROUP_NAMES) + 3)]
     for key, rows in rep["runs"].items():
@@ -251,6 +370,31 @@ def markdown(rep: dict[str, Any]) -> str:
                      f" | {r['cpu_s']:.1f} |")
     L += ["", "(each cell: relative error (error / reported sigma))", ""]
     return "\n".join(L) + "\n"
+
+
+def _calibration_md(cal: dict[str, Any], flights: str) -> list[str]:
+    titles = {"paper_noisy": "paper vehicle, noisy velocities", "paper_smooth": "paper vehicle, smooth velocities",
+              "random": "random vehicles (quad X)"}
+    L = ["## Calibration over many flights: the output-error stage alone", "",
+         f"Flights: {flights} (one flight per seed{' with its own 0.3 % dither' if flights == 'distinct' else ''}), "
+         "each written as a tlog and read back; the stage that decides `pinn.fit`'s groups and covariance run on its "
+         "own from the measured states and the LSQ guess (`oe_only`). Physical parameters: m, d given, from the "
+         "groups (exact log-linear relations). Cells: RMS error/sigma, 95 % coverage (target 0.5-2, >= 85 %).", "",
+         "| flights | n | " + " | ".join(GROUP_NAMES) + " | " + " | ".join(PARAM_FROM_GROUPS) + " |",
+         "|---|---|" + "---|" * (len(GROUP_NAMES) + len(PARAM_FROM_GROUPS))]
+    for key, agg in cal["aggregate"].items():
+        cells = [f"{v['rms_z']:.2f}, {100 * v['coverage95']:.0f} %" + ("" if v["met"] else " **miss**")
+                 for v in list(agg["groups"].values()) + list(agg["params_m_d_given"].values())]
+        L.append(f"| {titles.get(key, key)} | {agg['n']} | " + " | ".join(cells) + " |")
+    L += ["", "RMS relative error: " + "; ".join(
+        f"{titles.get(k, k)}: " + ", ".join(f"{g} {_pct(v['rms_rel'])}" for g, v in agg["groups"].items())
+        for k, agg in cal["aggregate"].items())]
+    if cal["consistency"]:
+        worst = max(cal["consistency"], key=lambda d: d["max_diff_over_sigma"])
+        L += ["", f"Consistency with the full fits of the same flights in this run ({len(cal['consistency'])} "
+              f"flights): largest group difference {worst['max_diff_over_sigma']:.2g} sigma ({worst['case']})."]
+    L.append("")
+    return L
 
 
 def _miss(v: dict[str, Any]) -> str:
@@ -277,12 +421,13 @@ def _write_atomic(path: Path, text: str) -> None:
         raise
 
 
-def finish(runs: dict[str, list[dict[str, Any]]], meta: dict[str, Any], out: Path) -> dict[str, Any]:
+def finish(runs: dict[str, list[dict[str, Any]]], meta: dict[str, Any], out: Path,
+           calibration: dict[str, Any] | None = None) -> dict[str, Any]:
     """Aggregate ``runs``, judge them against the targets, write ``out`` (JSON) and its Markdown twin."""
-    agg = {k: _aggregate(v, with_params=(k == "paper_known_m_d")) for k, v in runs.items()}
+    agg = {k: _aggregate(v, with_params=(k == "paper_known_m_d")) for k, v in runs.items() if v}
     verdict = {k: _verdict(agg[k], 2.0 if k == "random_vehicles" else 1.0, k == "paper_known_m_d")
                for k in agg if agg[k]}
-    rep = {**meta, "aggregate": agg, "verdict": verdict, "runs": runs}
+    rep = {**meta, "aggregate": agg, "verdict": verdict, "runs": runs, "calibration": calibration}
     _write_atomic(out, json.dumps(rep, indent=1, default=float) + "\n")
     _write_atomic(out.with_suffix(".md"), markdown(rep))
     return rep
@@ -298,6 +443,10 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"random vehicles rescaled to thrust-to-weight {SATURATING_TW} (saturating), comma separated")
     ap.add_argument("--smooth", type=int, default=10, help="paper seeds with noise-free velocity channels")
     ap.add_argument("--pymavlink", type=int, default=0, help="paper seeds as pymavlink-encoded quad-X tlogs")
+    ap.add_argument("--calibration", default="0,0,0",
+                    help="stage-only calibration count: paper noisy, paper smooth, random-vehicle flights (P,S,R)")
+    ap.add_argument("--flights", choices=("distinct", "same"), default="distinct",
+                    help="distinct flights per seed (default) or the exact paper scenario for every seed")
     ap.add_argument("--load-note", default="")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "pinn.json")
     ap.add_argument("--logs", type=Path, default=None, help="folder for the logs (default: a temporary one)")
@@ -317,21 +466,26 @@ def main(argv: list[str] | None = None) -> int:
               f"cpu {row['cpu_s']:.1f}s wall {row['wall_s']:.1f}s", flush=True)
 
     for s in range(a.seeds):
-        case = lp.make_case(s, "tlog", folder, vehicle="paper", velocities="noisy")
+        case = lp.make_case(s, "tlog", folder, vehicle="paper", velocities="noisy", flights=a.flights)
         one("paper_blind", case, None)
         if not a.no_known:
             one("paper_known_m_d", case, {"m": TABLE1.m, "d": TABLE1.d})
     for s in [int(x) for x in a.vehicle_seeds.split(",") if x.strip()]:
-        case = lp.make_case(s, "tlog", folder, vehicle="random", velocities="noisy")
+        case = lp.make_case(s, "tlog", folder, vehicle="random", velocities="noisy", flights=a.flights)
         one("random_vehicles", case, None)
     for s in [int(x) for x in a.saturating_seeds.split(",") if x.strip()]:
-        one("random_vehicles", saturating_case(s, folder), None)
+        one("random_vehicles", saturating_case(s, folder, a.flights), None)
     for s in range(a.smooth):
-        case = lp.make_case(s, "tlog", folder, vehicle="paper", velocities="smooth")
+        case = lp.make_case(s, "tlog", folder, vehicle="paper", velocities="smooth", flights=a.flights)
         one("paper_smooth_velocities", case, None)
     for s in range(a.pymavlink):
-        case = lp.make_case(s, "tlog-pymavlink", folder, vehicle="paper", velocities="noisy")
+        case = lp.make_case(s, "tlog-pymavlink", folder, vehicle="paper", velocities="noisy",
+                           flights=a.flights)
         one("pymavlink", case, None)
+    counts = tuple(int(x) for x in a.calibration.split(","))
+    if len(counts) != 3 or min(counts) < 0:
+        raise SystemExit(f"--calibration wants three counts P,S,R >= 0, got {a.calibration!r}")
+    calib = calibration_run(counts, folder, a.flights, runs) if sum(counts) else None
     load1 = os.getloadavg()
     note = (f"load average {load0[0]:.1f} at start, {load1[0]:.1f} at end on {os.cpu_count()} CPUs"
             + (" (machine shared with other developers: wall times are inflated)" if max(load0[0], load1[0]) > 1.5
@@ -347,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
                     "time_s": TARGET_TIME_S, "rms_z": TARGET_Z, "coverage95": TARGET_COVERAGE,
                     "random_vehicles": "twice the tolerance"},
     }
-    rep = finish(runs, meta, a.out)
+    rep = finish(runs, meta, a.out, calib)
     print(markdown(rep))
     return 0
 

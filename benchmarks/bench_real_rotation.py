@@ -73,6 +73,10 @@ def markdown(rows: list[dict]) -> str:
         if "error" in r:
             out.append(f"| {r['log']} | — | — | {r['error'][:120]} |" + " |" * 9)
             continue
+        if "band_hz" not in r:
+            out.append(f"| {r['log']} | {r['segment']} | {r['duration_s']} | {r['status']}: {r['message'][:120]} |"
+                       + " |" * 9)
+            continue
         pr = r.get("prediction", {})
         rr = [", ".join(f"{x:.2f}" for x in pr[h]["ratio"]) if h in pr else "—" for h in ("0.1s", "0.3s")]
         out.append(f"| {r['log']} | {r['segment']} | {r['duration_s']} | {r.get('commands', '')} | "

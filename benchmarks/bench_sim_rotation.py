@@ -109,7 +109,7 @@ def markdown(res: dict) -> str:
                    f"{g('k_over_Jz')} | {g('b_over_m')} | "
                    + ", ".join(f"{x:.1f}" for x in r["prediction"]["0.1s"]) + " |")
     out += ["", "Summary (counts out of n; RMS z should lie in [0.5, 2]):", "", "```",
-            json.dumps(res["summary"], indent=1), "```"]
+            json.dumps(res["summary"], indent=1, default=int), "```"]
     return "\n".join(out) + "\n"
 
 

@@ -458,3 +458,28 @@ def test_not_converged_labels_nothing_identified(flight):
     r = pinn.fit(flight, config=TINY.with_(gamma=0.0))
     assert r.status == "not_converged"
     assert all(str(e.status) != "identified" for e in r.groups.values())
+
+
+def test_command_rounding_term_predicts_the_rounding_error(flight):
+    """Errors in the inputs (issue 7): a log stores the commands rounded to whole microseconds (1/800 of the
+    command here); the covariance's input term (white rounding error q^2/12 propagated through the segment
+    dynamics) must predict the error this rounding causes in the groups. Same data, the commands rounded on
+    lattices with random offsets (independent rounding errors); the group error against the exact commands over
+    the predicted input sigma has RMS ~1 (asserted within [0.5, 2] over 8 x 5 draws)."""
+    model = QuadModel()
+    rng = np.random.default_rng(5)
+    sig = np.array([NOISY[c] for c in STATE_NAMES])
+    S = _simulate(model, flight.S[0], flight.U, flight.dt, 0.0)
+    Y = S + rng.normal(size=S.shape) * sig
+    kw = dict(segment=1.0, sigma=sig, sigma_min=sig)
+    exact = pinn.output_error_refine(model, Y, list(range(12)), flight.U, flight.dt, TRUE, S, **kw)
+    q = 1.0 / 800
+    ratios = []
+    for _ in range(8):
+        c = rng.uniform(0, q, size=4)
+        Uq = np.round((flight.U + c) / q) * q - c
+        assert pinn.input_quantum(Uq + c) == pytest.approx(q, rel=1e-6)
+        oe = pinn.output_error_refine(model, Y, list(range(12)), Uq, flight.dt, TRUE, S, quantum=q, **kw)
+        ratios.append((oe.theta - exact.theta) / np.asarray(oe.parts["input"]))
+    rms = float(np.sqrt(np.mean(np.square(ratios))))
+    assert 0.5 <= rms <= 2.0, (rms, np.round(ratios, 2))

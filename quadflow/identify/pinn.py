@@ -67,9 +67,16 @@ Uncertainty (``theta_cov``): the Gauss-Newton covariance of that problem at the 
 per-channel noise and autocorrelation factors; each group's variance is raised to the block-score (sandwich)
 estimate over ``cov_block`` (0.5 s) blocks where that is larger (correlated or misfitting residuals); plus the
 propagated white rounding error of quantised commands (a log stores PWM in whole microseconds: the command moves
-in steps of ~1/800, :func:`input_quantum`; that error biases Jz/Jx by ~0.3 % on the paper mission, which the
-noise-only covariance does not cover). Without refinement the step from the PINN's estimate to the output-error
-optimum is added to the covariance as an error of its own.
+in steps of ~1/800, :func:`input_quantum`; on the paper mission it is the largest part of Jz/Jx's sigma, 0.24 %
+of 0.29 %, which the noise-only covariance does not cover). Without refinement the step from the PINN's estimate
+to the output-error optimum is added to the covariance as an error of its own.
+
+Calibration (``benchmarks/bench_pinn.py``, section "calibration": distinct flights through the log path, 30 paper
+/ 15-20 smooth-velocity / 15-20 random-vehicle flights): RMS error/sigma 0.55-1.2 and 95 % coverage >= 90 % on
+every group and on Jx, Jy, Jz, b, k with m, d given. Flown with identical commands for every noise seed (the exact
+paper scenario) the seeds share one rounding error (Jz/Jx -1.25 input sigma on every seed), and a coverage count
+over them sees that one draw (Jz, k 70 %); the rounding error of the groups against the exact commands is
+predicted by the input term to within RMS 0.9-1.4 (``tests/test_pinn.py``: 1.1 on a 3 s flight).
 
 Status: "converged" only when the network stages finished (no divergence, no failed L-BFGS run, no time limit),
 the output-error Gauss-Newton step on the groups is below 1 % of their standard deviation, and the state jumps

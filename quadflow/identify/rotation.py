@@ -511,8 +511,9 @@ def hover_check(result: IdentificationResult, flight: Flight) -> dict[str, Any]:
     h_sd = h * bm["std"] / bm["value"] if bm["value"] > 0 else math.nan
     refs = {k: float(v) for k, v in (flight.meta.references or {}).items() if isinstance(v, (int, float))}
     rel = {k: h / v - 1.0 for k, v in refs.items() if v > 0}
-    learned = next((k for k in ("MOT_THST_HOVER", "CTUN.ThH_median", "hover_thrust_estimate", "MPC_THR_HOVER",
-                                "THR_MID", "CTUN.ThO_median", "CTUN.ThrOut_median") if k in rel), None)
+    # learned figures first, then the median throttle in flight, then set-up parameters (THR_MID is a stick setting)
+    learned = next((k for k in ("MOT_THST_HOVER", "CTUN.ThH_median", "hover_thrust_estimate", "CTUN.ThO_median",
+                                "CTUN.ThrOut_median", "MPC_THR_HOVER", "TRIM_THROTTLE", "THR_MID") if k in rel), None)
     return {"hover": h, "hover_std": h_sd, "references": refs, "rel_diff": rel, "compared_with": learned,
             "within_5pct": (abs(rel[learned]) <= 0.05) if learned else None}
 

@@ -1,4 +1,5 @@
-"""Sinks: write a Flight as real autopilot log files: MAVLink ``.tlog``, PX4 ULog ``.ulg``, ArduPilot DataFlash ``.bin``.
+"""Sinks: write a Flight as real autopilot log files: MAVLink ``.tlog``, PX4 ULog ``.ulg``, ArduPilot DataFlash
+``.bin``.
 
 These writers let quadflow produce logs from its own co-simulation (``logs/``, ``logs/make_samples.py``) so that
 the log readers and the batch pipeline have files whose truth is known. Each writer is the exact inverse of the

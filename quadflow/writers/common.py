@@ -1,5 +1,6 @@
 """What the three log writers share: a Flight validated and converted to the autopilot's frames (:class:`Track`),
-parameter merging, path checks, quaternions and the accelerometer's specific force. Conventions: :mod:`quadflow.writers`.
+parameter merging, path checks, quaternions and the accelerometer's specific force. Conventions:
+:mod:`quadflow.writers`.
 """
 from __future__ import annotations
 

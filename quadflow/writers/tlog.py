@@ -1,4 +1,5 @@
-"""Write a Flight as a MAVLink telemetry log (.tlog), ArduPilot or PX4 dialect (conventions: :mod:`quadflow.writers`)."""
+"""Write a Flight as a MAVLink telemetry log (.tlog), ArduPilot or PX4 flavour
+(conventions: :mod:`quadflow.writers`)."""
 
 from __future__ import annotations
 

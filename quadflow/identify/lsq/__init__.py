@@ -57,12 +57,15 @@ small. Each block's covariance (:func:`_block_cov`) has two parts, and each para
   The white-noise variance times ``R`` is used where it is larger (the ratio, not the raw HAC, because with few
   independent kernel windows a raw HAC is biased low; the ratio shares that bias with its white-noise reference).
 
-On the log path (``benchmarks/bench_lsq.py``: 10 paper seeds and 10 random vehicles, noisy and smooth velocity
-channels, four log formats, 40 flights) RMS z per group is 0.81-1.00 with 95 % coverage 95-100 % (0.64-1.22 and
->= 90 % in each set of 10); with unmodelled drag in the plant the drag nuisance (below) keeps b/m unbiased. Not
-covered: a 30 ms rotor lag biases b/m by ~0.05 % (~5 sigma) without a trace in the residuals. The linear estimates are mapped to the five groups by a
-minimum-distance (weighted Gauss-Newton) fit of ``(b/m, Gx, Gy, Gz, c1(theta), c2(theta), c3(theta))`` with
-``Jz/Jx`` in log space (kept positive), whose inverse Fisher matrix is the group covariance (delta method).
+On the log path (``benchmarks/bench_lsq.py``, distinct flights per seed: 20 paper seeds and 20 random vehicles,
+noisy and smooth velocity channels, four log formats, 80 flights) RMS z per group is 0.85-0.98 with 95 % coverage
+98-99 % (0.73-1.17 and >= 90 % in each set of 20); with unmodelled linear drag the drag nuisance (below) keeps b/m
+unbiased. Not covered: a 30 ms rotor lag biases b/m by ~0.05 % (~5 sigma) and leaves the torque groups' sigma
+~3x conservative; quadratic drag 0.1 |v| v leaves b/m's sigma ~1.7x small.
+
+The linear estimates are mapped to the five groups by a minimum-distance (weighted Gauss-Newton) fit of
+``(b/m, Gx, Gy, Gz, c1(theta), c2(theta), c3(theta))`` with ``Jz/Jx`` in log space (kept positive),
+whose inverse Fisher matrix is the group covariance (delta method).
 
 What the flight has; drag
 -------------------------

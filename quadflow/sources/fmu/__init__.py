@@ -2,12 +2,14 @@
 plant.
 
 * :func:`build_fmu` (:mod:`.build`) compiles ``quadrotor/src/quadrotor.c`` (package data) with fmpy's
-  ``build_platform_binary`` and zips it with ``quadrotor/modelDescription.xml`` and the sources into ``quadflow_quadrotor.fmu`` (cached, rebuilt when a source
-  changes, validated with ``fmpy.validate_fmu``).
-* :class:`FmuPlant` (:mod:`.plant`) steps an FMU through fmpy's ``FMU2Slave`` with pre-built ctypes arrays (no per-step
-  allocation besides the returned list): ``reset(s0, params, layout)``, ``step(u, dt) -> state``, ``close()``.
-* :class:`FmuMapping` (:mod:`.mapping`; conventions and units: :mod:`.conventions`) says which FMU variables are the four inputs and the states (with scale, offset, unit and
-  frame), which adapter turns quadflow's commands into the FMU's inputs (rotor commands, rotor speeds, rotor
+  ``build_platform_binary`` and zips it with ``quadrotor/modelDescription.xml`` and the sources into
+  ``quadflow_quadrotor.fmu`` (cached, rebuilt when a source changes, validated with ``fmpy.validate_fmu``).
+* :class:`FmuPlant` (:mod:`.plant`) steps an FMU through fmpy's ``FMU2Slave`` with pre-built ctypes arrays (no
+  per-step allocation besides the returned list): ``reset(s0, params, layout)``, ``step(u, dt) -> state``,
+  ``close()``.
+* :class:`FmuMapping` (:mod:`.mapping`; conventions and units: :mod:`.conventions`) says which FMU variables are
+  the four inputs and the states (with scale, offset, unit, checked against the FMU's declared units, and frame),
+  which adapter turns quadflow's commands into the FMU's inputs (rotor commands, rotor speeds, rotor
   thrusts, thrust and torques, or thrust and attitude set-points: :data:`INPUT_ADAPTERS`) and its outputs into the
   model's states (Euler angles of either order or a quaternion; body or Euler-angle rates; NED or z-up frames), and
   optionally which are the physical parameters, rotor layout and initial state. A mapping file (JSON) makes any
