@@ -76,6 +76,10 @@ class RotationConfig:
     edge_s: float = 1.0
     """Samples this close to either end are left out of the fit (filter transients) [s]."""
     use_yaw_in_search: bool = True
+    gyroscopic: bool = True
+    """Fit the gyroscopic coupling ``c_i (w_j w_k)`` of each axis as a nuisance regressor (its coefficient, e.g.
+    ``(Jy - Jz) / Jx`` for roll, is reported but not a group). Neglecting it biases the gains 1-2 % low in a
+    manoeuvring flight, because in closed loop the products correlate with the commands."""
     gyro: str = "auto"
     """Body-rate stream: ``"gyro"`` (IMU), ``"rates"`` (the autopilot's rate message), ``"auto"``: the faster."""
     commands: str = "auto"
@@ -182,6 +186,18 @@ def _interp(tu: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(t, tu, v[:, j]) for j in range(v.shape[1])])
 
 
+def _spline(tu: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Cubic-spline interpolation of samples (tu, v) at t (held at the end values outside): the reconstruction of a
+    sampled, band-limited signal whose response stays flat to ~0.1 % up to a tenth of the sample rate, where linear
+    interpolation loses ``1 - (2 + cos wh) / 3`` between samples (1-3 % at 5 Hz from 50 Hz samples)."""
+    from scipy.interpolate import CubicSpline
+
+    keep = np.concatenate([[True], np.diff(tu) > 0])
+    cs = CubicSpline(tu[keep], v[keep], axis=0, bc_type="natural", extrapolate=False)
+    out = cs(np.clip(t, tu[0], tu[-1]))
+    return out
+
+
 def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
     """Regressors (n, 4: sum of thrust fractions, roll, pitch, yaw lever sums) on the grid, delayed and through
     the first-order lag (linear, so the same as lagging each rotor's thrust).
@@ -190,7 +206,7 @@ def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
     interpolated linearly between samples (a held sample would lag by half a log period); the fit passes the
     gyro through the same sample-and-interpolate operator (:func:`_fit_gyro`), so the interpolation's low-pass
     cancels from the equation."""
-    Td = _interp(sg.tu, sg.Rc, sg.t - delay)
+    Td = _spline(sg.tu, sg.Rc, sg.t - delay)
     if lag <= 0:
         return Td
     a = math.exp(-1.0 / (sg.fs * lag))
@@ -201,7 +217,7 @@ def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
 
 def _base_regressors(sg: _Signals) -> np.ndarray:
     if sg.base is None:
-        sg.base = _interp(sg.tu, sg.Rc, sg.t)
+        sg.base = _spline(sg.tu, sg.Rc, sg.t)
     return sg.base
 
 
@@ -211,7 +227,7 @@ def _fit_gyro(sg: _Signals) -> np.ndarray:
     if sg.cmd_rate >= 0.75 * sg.fs:
         return sg.gyro
     inside = (sg.tu >= sg.t[0]) & (sg.tu <= sg.t[-1])
-    return _interp(sg.tu[inside], _interp(sg.t, sg.gyro, sg.tu[inside]), sg.t)
+    return _spline(sg.tu[inside], _interp(sg.t, sg.gyro, sg.tu[inside]), sg.t)
 
 
 def _bandpass(fs: float, lo: float, hi: float) -> np.ndarray:
@@ -265,27 +281,39 @@ def _choose_band(sg: _Signals, R: np.ndarray, cfg: RotationConfig) -> tuple[floa
 
 def _hac_var(x: np.ndarray, e: np.ndarray, max_lag: int) -> tuple[float, int]:
     """Newey-West variance of the one-regressor LSQ slope; kernel length from the autocorrelation of x e."""
-    g = x * e
-    g = g - g.mean()
-    n = len(g)
+    V, L = _hac_cov(x[:, None], e, max_lag)
+    return float(V[0, 0]), L
+
+
+def _hac_cov(X: np.ndarray, e: np.ndarray, max_lag: int) -> tuple[np.ndarray, int]:
+    """Newey-West (Bartlett) sandwich covariance of the LSQ coefficients of ``X`` (n, p) with residual ``e``; the
+    kernel length is twice the first lag where the autocorrelation of the scores ``X e`` (first column) falls below
+    0.05."""
+    G = X * e[:, None]
+    G = G - G.mean(axis=0)
+    n = len(G)
+    g = G[:, 0]
     var0 = float(g @ g)
-    if var0 <= 0:
-        return 0.0, 0
-    L = 1
-    lim = min(max_lag, n // 5)
-    for lag in range(1, lim):
-        r = float(g[lag:] @ g[:-lag]) / var0
-        if abs(r) < 0.05:
-            L = lag
-            break
-    else:
-        L = lim
+    lim = max(1, min(max_lag, n // 5))
+    L = lim
+    if var0 > 0:
+        for lag in range(1, lim):
+            if abs(float(g[lag:] @ g[:-lag]) / var0) < 0.05:
+                L = lag
+                break
     L = min(max(2 * L, 1), lim)
-    s = var0
+    S = G.T @ G
     for lag in range(1, L + 1):
-        s += 2.0 * (1.0 - lag / (L + 1.0)) * float(g[lag:] @ g[:-lag])
-    sxx = float(x @ x)
-    return max(s, 0.0) / sxx ** 2, L
+        C = G[lag:].T @ G[:-lag]
+        S += (1.0 - lag / (L + 1.0)) * (C + C.T)
+    Qi = np.linalg.pinv(X.T @ X)
+    return Qi @ S @ Qi, L
+
+
+def _gyro_products(w: np.ndarray) -> np.ndarray:
+    """The gyroscopic regressors of the three axes: ``(w2 w3, w1 w3, w1 w2)`` (quadflow.model: ``w1' = gx tx +
+    (Jy - Jz)/Jx w2 w3`` etc.)."""
+    return np.column_stack([w[:, 1] * w[:, 2], w[:, 0] * w[:, 2], w[:, 0] * w[:, 1]])
 
 
 # ------------------------------------------------------------------------------------------------ the fit
@@ -306,15 +334,21 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     ydat = wdot_bp[tr]
     yvar = ydat.var(axis=0)
     axes_search = (0, 1, 2) if cfg.use_yaw_in_search else (0, 1)
+    P = _gyro_products(_fit_gyro(sg))
+    Pb = signal.sosfiltfilt(sos, _simpson(P), axis=0)[tr] if cfg.gyroscopic else None
+
+    def design(Rb: np.ndarray, ax: int) -> np.ndarray:
+        return np.column_stack([Rb[:, ax + 1], Pb[:, ax]]) if Pb is not None else Rb[:, ax + 1:ax + 2]
+
     grid = np.full((len(cfg.lags), len(cfg.delays)), np.inf)
     for i, lag in enumerate(cfg.lags):
         for j, dl in enumerate(cfg.delays):
             Rb = signal.sosfiltfilt(sos, _simpson(_effective(sg, lag, dl)), axis=0)[tr]
             cost = 0.0
             for ax in axes_search:
-                x, y = Rb[:, ax + 1], ydat[:, ax]
-                th = float(x @ y) / float(x @ x)
-                cost += float(np.mean((y - th * x) ** 2)) / yvar[ax]
+                X, y = design(Rb, ax), ydat[:, ax]
+                c, *_ = np.linalg.lstsq(X, y, rcond=None)
+                cost += float(np.mean((y - X @ c) ** 2)) / yvar[ax]
             grid[i, j] = cost
     i0, j0 = np.unravel_index(int(np.argmin(grid)), grid.shape)
     lag, delay = float(cfg.lags[i0]), float(cfg.delays[j0])
@@ -327,20 +361,27 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     Rb = signal.sosfiltfilt(sos, _simpson(R), axis=0)[tr]
     max_lag = int(5 * sg.fs)
     axes: dict[str, dict[str, Any]] = {}
+    gyro_coef = np.zeros(3)
     for ax, name in enumerate(AXES):
-        x, y = Rb[:, ax + 1], ydat[:, ax]
+        X, y = design(Rb, ax), ydat[:, ax]
+        c, *_ = np.linalg.lstsq(X, y, rcond=None)
+        e = y - X @ c
+        V, L = _hac_cov(X, e, max_lag)
+        x = X[:, 0]
         sxx = float(x @ x)
-        th = float(x @ y) / sxx if sxx > 0 else math.nan
-        e = y - th * x
-        var, L = _hac_var(x, e, max_lag)
-        ols_sd = math.sqrt(float(e @ e) / max(len(e) - 1, 1) / sxx) if sxx > 0 else math.nan
+        th = float(c[0])
+        ols_sd = math.sqrt(float(e @ e) / max(len(e) - X.shape[1], 1) * float(np.linalg.pinv(X.T @ X)[0, 0]))
         r2 = 1.0 - float(e @ e) / float(y @ y) if float(y @ y) > 0 else math.nan
-        axes[name] = {"value": th, "std": math.sqrt(var), "ols_std": ols_sd, "hac_lags": L, "r2_in_band": r2,
-                      "excitation_rms": float(np.sqrt(np.mean(x ** 2)))}
+        axes[name] = {"value": th, "std": math.sqrt(max(float(V[0, 0]), 0.0)), "ols_std": ols_sd, "hac_lags": L,
+                      "r2_in_band": r2, "excitation_rms": float(np.sqrt(sxx / len(x)))}
+        if Pb is not None:
+            gyro_coef[ax] = float(c[1])
+            axes[name]["gyroscopic_coef"] = float(c[1])
+            axes[name]["gyroscopic_coef_std"] = math.sqrt(max(float(V[1, 1]), 0.0))
     # trim torques (offsets) from the training part, unfiltered: mean of w' - theta r (gyro derivative, low-passed)
     sos_lp = signal.butter(2, hi, btype="lowpass", fs=sg.fs, output="sos")
     wdot_lp = _deriv(signal.sosfiltfilt(sos_lp, _fit_gyro(sg), axis=0), sg.fs)
-    bias = np.array([float(np.mean(wdot_lp[tr, ax] - axes[nm]["value"] * R[tr, ax + 1]))
+    bias = np.array([float(np.mean(wdot_lp[tr, ax] - axes[nm]["value"] * R[tr, ax + 1] - gyro_coef[ax] * P[tr, ax]))
                      for ax, nm in enumerate(AXES)])
     # hover thrust: acc_z = (b/m) sum(T) on the training part, low-passed (keeps DC)
     bm: dict[str, Any] | None = None
@@ -351,7 +392,7 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
         var, L = _hac_var(s, az - th * s, max_lag)
         bm = {"value": th, "std": math.sqrt(var), "hac_lags": L,
               "hover_thrust_fraction": float(GRAVITY / th / 4.0) if th > 0 else math.nan}
-    pred = _predict(sg, R, axes, bias, n_train, cfg)
+    pred = _predict(sg, R, axes, bias, n_train, cfg, gyro_coef * _gyro_products(sg.gyro))
     # why a prediction may fail: closed-loop indicators (module docstring, "Diagnostics")
     wb = signal.sosfiltfilt(sos, _fit_gyro(sg), axis=0)[tr]
     closed = {}
@@ -398,10 +439,11 @@ def _best_possible(sg: _Signals, R: np.ndarray, n_train: int, cfg: RotationConfi
 
 
 def _predict(sg: _Signals, R: np.ndarray, axes: Mapping[str, Mapping[str, Any]], bias: np.ndarray, n_train: int,
-             cfg: RotationConfig) -> dict[str, Any]:
-    """Rate prediction on the hold-out: model (integrated from the measured rate) vs the rate held."""
+             cfg: RotationConfig, extra: np.ndarray | float = 0.0) -> dict[str, Any]:
+    """Rate prediction on the hold-out: model (integrated from the measured rate) vs the rate held; ``extra``: the
+    gyroscopic terms (from the measured rates) added to the angular acceleration."""
     th = np.array([axes[nm]["value"] for nm in AXES])
-    wdot = R[:, 1:4] * th + bias
+    wdot = R[:, 1:4] * th + bias + extra
     F = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (wdot[1:] + wdot[:-1]) / sg.fs, axis=0)])
     out: dict[str, Any] = {"target": "raw gyro (unfiltered) at the end of each horizon; start: raw gyro"}
     for H in cfg.horizons:
