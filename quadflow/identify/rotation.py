@@ -206,7 +206,7 @@ def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
     interpolated linearly between samples (a held sample would lag by half a log period); the fit passes the
     gyro through the same sample-and-interpolate operator (:func:`_fit_gyro`), so the interpolation's low-pass
     cancels from the equation."""
-    Td = _spline(sg.tu, sg.Rc, sg.t - delay)
+    Td = _interp(sg.tu, sg.Rc, sg.t - delay)
     if lag <= 0:
         return Td
     a = math.exp(-1.0 / (sg.fs * lag))
@@ -217,7 +217,7 @@ def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
 
 def _base_regressors(sg: _Signals) -> np.ndarray:
     if sg.base is None:
-        sg.base = _spline(sg.tu, sg.Rc, sg.t)
+        sg.base = _interp(sg.tu, sg.Rc, sg.t)
     return sg.base
 
 
@@ -227,7 +227,7 @@ def _fit_gyro(sg: _Signals) -> np.ndarray:
     if sg.cmd_rate >= 0.75 * sg.fs:
         return sg.gyro
     inside = (sg.tu >= sg.t[0]) & (sg.tu <= sg.t[-1])
-    return _spline(sg.tu[inside], _interp(sg.t, sg.gyro, sg.tu[inside]), sg.t)
+    return _interp(sg.tu[inside], _interp(sg.t, sg.gyro, sg.tu[inside]), sg.t)
 
 
 def _bandpass(fs: float, lo: float, hi: float) -> np.ndarray:

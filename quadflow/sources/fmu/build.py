@@ -149,7 +149,10 @@ def build_fmu(output_dir: Path | str | None = None, *, force: bool = False) -> P
             tail = "\n".join(log.splitlines()[-40:])
             raise FMUError(f"compiling the FMU failed (exit {res.returncode}; fmpy.build.build_platform_binary "
                            f"with {cc}):\n{tail}".rstrip())
-        info = {"source_sha256": digest, "builder": f"fmpy.build.build_platform_binary (fmpy {fmpy.__version__})",
+        command = ["fmpy.build.build_platform_binary", f"CC={Path(cc).name}",
+                   *(f"-D{k}={v}" for k, v in CMAKE_OPTIONS.items())]
+        info = {"source_sha256": digest, "command": command,
+                "builder": f"fmpy.build.build_platform_binary (fmpy {fmpy.__version__})",
                 "compiler": Path(cc).name, "cmake_options": CMAKE_OPTIONS, "platform": fmpy.platform,
                 "build_output": log[-4000:]}
         staged = Path(tmp) / target.name  # assembled and validated in the build folder, then written atomically
