@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import signal
+from scipy import optimize, signal
 
 from ..errors import ConfigError
 from ..flight import Flight
@@ -76,6 +76,8 @@ class RotationConfig:
     edge_s: float = 1.0
     """Samples this close to either end are left out of the fit (filter transients) [s]."""
     use_yaw_in_search: bool = True
+    refine: bool = True
+    """Refine lag and delay continuously (Nelder-Mead on the profiled cost) from the best grid point."""
     gyroscopic: bool = True
     """Fit the gyroscopic coupling ``c_i (w_j w_k)`` of each axis as a nuisance regressor (its coefficient, e.g.
     ``(Jy - Jz) / Jx`` for roll, is reported but not a group). Neglecting it biases the gains 1-2 % low in a
@@ -202,22 +204,41 @@ def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
     """Regressors (n, 4: sum of thrust fractions, roll, pitch, yaw lever sums) on the grid, delayed and through
     the first-order lag (linear, so the same as lagging each rotor's thrust).
 
-    The logged motor outputs are samples of a signal the autopilot updates faster than it logs it: they are
-    interpolated linearly between samples (a held sample would lag by half a log period); the fit passes the
-    gyro through the same sample-and-interpolate operator (:func:`_fit_gyro`), so the interpolation's low-pass
-    cancels from the equation."""
-    Td = _interp(sg.tu, sg.Rc, sg.t - delay)
-    if lag <= 0:
-        return Td
-    a = math.exp(-1.0 / (sg.fs * lag))
-    zi = (a * Td[0])[None, :]
-    out, _ = signal.lfilter([1.0 - a], [1.0, -a], Td, axis=0, zi=zi)
+    The logged commands are samples of a signal the autopilot updates faster than it logs it; they are
+    reconstructed by a cubic spline (linear interpolation would attenuate them by ``sinc^2(f / f_s)``, 2 % at 4 Hz
+    from 50 Hz samples, which reads as a gain 2 % high), delayed, and lagged on a grid of at least 200 Hz (the lag's
+    discretisation error then stays below 0.1 %) before being taken at the grid times. The fit passes the gyro
+    through the same sample-and-reconstruct operator when the commands are logged slower (:func:`_fit_gyro`)."""
+    m = max(1, int(math.ceil(_FINE_HZ / sg.fs - 1e-9)))
+    if lag <= 0 or m == 1:
+        Td = _spline(sg.tu, sg.Rc, sg.t - delay)
+        return Td if lag <= 0 else _lag_filter(Td, sg.fs, lag)
+    tf = sg.t[0] + np.arange((len(sg.t) - 1) * m + 1) / (sg.fs * m)
+    return _lag_filter(_spline(sg.tu, sg.Rc, tf - delay), sg.fs * m, lag)[::m]
+
+
+_FINE_HZ = 200.0
+"""Smallest rate at which the motor lag is applied [Hz] (:func:`_effective`)."""
+
+
+def _lag_filter(x: np.ndarray, fs: float, lag: float) -> np.ndarray:
+    """First-order lag ``lag y' = x - y`` of samples ``x`` (n, p) at ``fs``, exact for an input linear between
+    samples (first-order-hold equivalent: ``y[k] = a y[k-1] + b0 x[k] + b1 x[k-1]``). The zero-order-hold form
+    ``y[k] = a y[k-1] + (1 - a) x[k]`` would advance the lagged signal by about half a sample (10 ms at 50 Hz),
+    which in the fit reads as a gain 1-2 % low."""
+    h = 1.0 / fs
+    a = math.exp(-h / lag)
+    c = (lag / h) * (1.0 - a)
+    b = np.array([1.0 - c, c - a])
+    den = np.array([1.0, -a])
+    zi = signal.lfilter_zi(b, den)[:, None] * x[0][None, :]
+    out, _ = signal.lfilter(b, den, x, axis=0, zi=zi)
     return out
 
 
 def _base_regressors(sg: _Signals) -> np.ndarray:
     if sg.base is None:
-        sg.base = _interp(sg.tu, sg.Rc, sg.t)
+        sg.base = _spline(sg.tu, sg.Rc, sg.t)
     return sg.base
 
 
@@ -227,7 +248,7 @@ def _fit_gyro(sg: _Signals) -> np.ndarray:
     if sg.cmd_rate >= 0.75 * sg.fs:
         return sg.gyro
     inside = (sg.tu >= sg.t[0]) & (sg.tu <= sg.t[-1])
-    return _interp(sg.tu[inside], _interp(sg.t, sg.gyro, sg.tu[inside]), sg.t)
+    return _spline(sg.tu[inside], _interp(sg.t, sg.gyro, sg.tu[inside]), sg.t)
 
 
 def _bandpass(fs: float, lo: float, hi: float) -> np.ndarray:
@@ -279,6 +300,62 @@ def _choose_band(sg: _Signals, R: np.ndarray, cfg: RotationConfig) -> tuple[floa
     return lo, float(hi), info
 
 
+def _joint_cov(bp: Any, lag: float, delay: float, lmax: float, dmax: float, Rb: np.ndarray, design: Any,
+               coefs: Sequence[np.ndarray], resid: Sequence[np.ndarray], yvar: np.ndarray,
+               axes_search: Sequence[int], max_lag: int) -> tuple[np.ndarray, int, int] | None:
+    """Sandwich (HAC) covariance of all parameters ``[theta_r, c_r, theta_p, c_p, theta_y, c_y, lag, delay]`` of the
+    weighted (1 / var(y) per axis, as the search cost) least squares, with the lag and delay columns of the Jacobian
+    from central differences of the band-passed regressors; scores are summed over the axes at each sample."""
+    h = 1e-3
+    l0, l1 = max(lag - h, 0.0), min(lag + h, lmax) if lmax > lag else lag + h
+    d0, d1 = max(delay - h, 0.0), min(delay + h, dmax) if dmax > delay else delay + h
+    dRl = (bp(l1, delay) - bp(l0, delay)) / (l1 - l0)
+    dRd = (bp(lag, d1) - bp(lag, d0)) / (d1 - d0)
+    kp = len(coefs[0])
+    n, npar = Rb.shape[0], 3 * kp + 2
+    H = np.zeros((npar, npar))
+    G = np.zeros((n, npar))
+    for ax in range(3):
+        J = np.zeros((n, npar))
+        J[:, ax * kp:(ax + 1) * kp] = design(Rb, ax)
+        if ax in axes_search:
+            J[:, -2] = coefs[ax][0] * dRl[:, ax + 1]
+            J[:, -1] = coefs[ax][0] * dRd[:, ax + 1]
+        w = 1.0 / float(yvar[ax])
+        H += w * (J.T @ J)
+        G += w * J * resid[ax][:, None]
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    S, L = _hac_scores(G, max_lag)
+    return Hi @ S @ Hi, kp, L
+
+
+def _hac_scores(G: np.ndarray, max_lag: int) -> tuple[np.ndarray, int]:
+    """Newey-West (Bartlett) long-run covariance of the score rows ``G`` (n, p); the kernel length is twice the
+    largest (over the columns) first lag where a column's autocorrelation falls below 0.05."""
+    G = G - G.mean(axis=0)
+    n = len(G)
+    lim = max(1, min(max_lag, n // 5))
+    Ls = []
+    for g in G.T:
+        var0 = float(g @ g)
+        L = lim
+        if var0 > 0:
+            for lag in range(1, lim):
+                if abs(float(g[lag:] @ g[:-lag]) / var0) < 0.05:
+                    L = lag
+                    break
+        Ls.append(L)
+    L = min(max(2 * max(Ls), 1), lim)
+    S = G.T @ G
+    for lag in range(1, L + 1):
+        C = G[lag:].T @ G[:-lag]
+        S += (1.0 - lag / (L + 1.0)) * (C + C.T)
+    return S, L
+
+
 def _hac_var(x: np.ndarray, e: np.ndarray, max_lag: int) -> tuple[float, int]:
     """Newey-West variance of the one-regressor LSQ slope; kernel length from the autocorrelation of x e."""
     V, L = _hac_cov(x[:, None], e, max_lag)
@@ -286,26 +363,8 @@ def _hac_var(x: np.ndarray, e: np.ndarray, max_lag: int) -> tuple[float, int]:
 
 
 def _hac_cov(X: np.ndarray, e: np.ndarray, max_lag: int) -> tuple[np.ndarray, int]:
-    """Newey-West (Bartlett) sandwich covariance of the LSQ coefficients of ``X`` (n, p) with residual ``e``; the
-    kernel length is twice the first lag where the autocorrelation of the scores ``X e`` (first column) falls below
-    0.05."""
-    G = X * e[:, None]
-    G = G - G.mean(axis=0)
-    n = len(G)
-    g = G[:, 0]
-    var0 = float(g @ g)
-    lim = max(1, min(max_lag, n // 5))
-    L = lim
-    if var0 > 0:
-        for lag in range(1, lim):
-            if abs(float(g[lag:] @ g[:-lag]) / var0) < 0.05:
-                L = lag
-                break
-    L = min(max(2 * L, 1), lim)
-    S = G.T @ G
-    for lag in range(1, L + 1):
-        C = G[lag:].T @ G[:-lag]
-        S += (1.0 - lag / (L + 1.0)) * (C + C.T)
+    """Newey-West (Bartlett) sandwich covariance of the LSQ coefficients of ``X`` (n, p) with residual ``e``."""
+    S, L = _hac_scores(X * e[:, None], max_lag)
     Qi = np.linalg.pinv(X.T @ X)
     return Qi @ S @ Qi, L
 
@@ -340,16 +399,21 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     def design(Rb: np.ndarray, ax: int) -> np.ndarray:
         return np.column_stack([Rb[:, ax + 1], Pb[:, ax]]) if Pb is not None else Rb[:, ax + 1:ax + 2]
 
+    def bp(lag: float, dl: float) -> np.ndarray:
+        return signal.sosfiltfilt(sos, _simpson(_effective(sg, lag, dl)), axis=0)[tr]
+
+    def cost_of(Rb: np.ndarray) -> float:
+        cost = 0.0
+        for ax in axes_search:
+            X, y = design(Rb, ax), ydat[:, ax]
+            c, *_ = np.linalg.lstsq(X, y, rcond=None)
+            cost += float(np.mean((y - X @ c) ** 2)) / yvar[ax]
+        return cost
+
     grid = np.full((len(cfg.lags), len(cfg.delays)), np.inf)
     for i, lag in enumerate(cfg.lags):
         for j, dl in enumerate(cfg.delays):
-            Rb = signal.sosfiltfilt(sos, _simpson(_effective(sg, lag, dl)), axis=0)[tr]
-            cost = 0.0
-            for ax in axes_search:
-                X, y = design(Rb, ax), ydat[:, ax]
-                c, *_ = np.linalg.lstsq(X, y, rcond=None)
-                cost += float(np.mean((y - X @ c) ** 2)) / yvar[ax]
-            grid[i, j] = cost
+            grid[i, j] = cost_of(bp(lag, dl))
     i0, j0 = np.unravel_index(int(np.argmin(grid)), grid.shape)
     lag, delay = float(cfg.lags[i0]), float(cfg.delays[j0])
     cmin = float(grid[i0, j0])
@@ -357,27 +421,60 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     lag_range = (float(np.array(cfg.lags)[near.any(axis=1)].min()), float(np.array(cfg.lags)[near.any(axis=1)].max()))
     delay_range = (float(np.array(cfg.delays)[near.any(axis=0)].min()),
                    float(np.array(cfg.delays)[near.any(axis=0)].max()))
+    # continuous refinement of (lag, delay) from the best grid point (the grid step, 5 ms, is a quarter of a 50 Hz
+    # sample: off-grid truths otherwise bias the gains by several per cent through the lag/delay trade-off)
+    lmax, dmax = float(max(cfg.lags)), float(max(cfg.delays))
+    refine_info: dict[str, Any] = {"grid_lag_s": lag, "grid_delay_s": delay, "grid_cost": cmin}
+    if cfg.refine:
+        def f(z: np.ndarray) -> float:
+            return cost_of(bp(float(np.clip(z[0], 0.0, lmax)), float(np.clip(z[1], 0.0, dmax))))
+
+        st = 0.5 * min(np.diff(sorted(set(cfg.lags))).min() if len(cfg.lags) > 1 else 0.005,
+                       np.diff(sorted(set(cfg.delays))).min() if len(cfg.delays) > 1 else 0.005)
+        z0 = np.array([lag, delay])
+        simplex = np.array([z0, z0 + [st, 0.0], z0 + [0.0, st]])
+        opt = optimize.minimize(f, z0, method="Nelder-Mead",
+                                options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-7 * cmin,
+                                         "maxfev": 120})
+        if opt.fun < cmin:
+            lag, delay = float(np.clip(opt.x[0], 0.0, lmax)), float(np.clip(opt.x[1], 0.0, dmax))
+            cmin = float(opt.fun)
+        refine_info.update({"evaluations": int(opt.nfev), "cost": cmin})
     R = _effective(sg, lag, delay)
     Rb = signal.sosfiltfilt(sos, _simpson(R), axis=0)[tr]
     max_lag = int(5 * sg.fs)
     axes: dict[str, dict[str, Any]] = {}
     gyro_coef = np.zeros(3)
+    coefs, resid = [], []
     for ax, name in enumerate(AXES):
         X, y = design(Rb, ax), ydat[:, ax]
         c, *_ = np.linalg.lstsq(X, y, rcond=None)
         e = y - X @ c
+        coefs.append(c)
+        resid.append(e)
         V, L = _hac_cov(X, e, max_lag)
         x = X[:, 0]
         sxx = float(x @ x)
         th = float(c[0])
         ols_sd = math.sqrt(float(e @ e) / max(len(e) - X.shape[1], 1) * float(np.linalg.pinv(X.T @ X)[0, 0]))
         r2 = 1.0 - float(e @ e) / float(y @ y) if float(y @ y) > 0 else math.nan
-        axes[name] = {"value": th, "std": math.sqrt(max(float(V[0, 0]), 0.0)), "ols_std": ols_sd, "hac_lags": L,
+        axes[name] = {"value": th, "std": math.sqrt(max(float(V[0, 0]), 0.0)), "std_lag_delay_fixed":
+                      math.sqrt(max(float(V[0, 0]), 0.0)), "ols_std": ols_sd, "hac_lags": L,
                       "r2_in_band": r2, "excitation_rms": float(np.sqrt(sxx / len(x)))}
         if Pb is not None:
             gyro_coef[ax] = float(c[1])
             axes[name]["gyroscopic_coef"] = float(c[1])
             axes[name]["gyroscopic_coef_std"] = math.sqrt(max(float(V[1, 1]), 0.0))
+    # joint sandwich over (gains, gyroscopic coefficients, lag, delay): the gains' sigma includes the lag/delay
+    # uncertainty (their trade-off is the dominant error at 50 Hz)
+    joint = _joint_cov(bp, lag, delay, lmax, dmax, Rb, design, coefs, resid, yvar, axes_search, max_lag)
+    if joint is not None:
+        Vj, kp, Lj = joint
+        for ax, name in enumerate(AXES):
+            axes[name]["std"] = math.sqrt(max(float(Vj[ax * kp, ax * kp]), 0.0))
+        lag_sd, delay_sd = math.sqrt(max(float(Vj[-2, -2]), 0.0)), math.sqrt(max(float(Vj[-1, -1]), 0.0))
+        refine_info.update({"lag_std_s": lag_sd, "delay_std_s": delay_sd, "hac_lags": Lj,
+                            "corr_lag_delay": float(Vj[-2, -1] / max(lag_sd * delay_sd, 1e-300))})
     # trim torques (offsets) from the training part, unfiltered: mean of w' - theta r (gyro derivative, low-passed)
     sos_lp = signal.butter(2, hi, btype="lowpass", fs=sg.fs, output="sos")
     wdot_lp = _deriv(signal.sosfiltfilt(sos_lp, _fit_gyro(sg), axis=0), sg.fs)
@@ -403,7 +500,7 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
                         "unexplained_share": float(1.0 - axes[name]["r2_in_band"])}
     best = _best_possible(sg, R, n_train, cfg)
     return {"axes": axes, "b_over_m": bm, "lag_s": lag, "delay_s": delay, "lag_range_s": lag_range,
-            "delay_range_s": delay_range, "band_hz": [lo, hi], "band_rule": band_info, "grid_rate_hz": sg.fs,
+            "delay_range_s": delay_range, "lag_delay_fit": refine_info, "band_hz": [lo, hi], "band_rule": band_info, "grid_rate_hz": sg.fs,
             "command_rate_hz": sg.cmd_rate, "gyro_source": sg.gyro_source, "command_source": sg.cmd_source,
             "trim_torque": bias.tolist(), "prediction": pred, "train_s": float((n_train - 2 * edge) / sg.fs),
             "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin, "mixer_check": sg.mixer_check,

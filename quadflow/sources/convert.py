@@ -83,8 +83,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .._validate import json_safe
 from ..errors import ConfigError, LogReadError
-from ..flight import Flight, FlightMeta
+from ..flight import Flight, FlightMeta, vehicle_text
 from ..frames import euler_ned_to_zup, vec_ned_to_zup
 from ..model import STATE_NAMES
 from ..numerics import noise_estimates
@@ -170,21 +171,6 @@ def _to_zup(key: str, v: np.ndarray) -> np.ndarray:
     if key in ("rates", "pos", "vel"):
         return vec_ned_to_zup(v)
     return v
-
-
-def _json(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        f = float(x)
-        return f if math.isfinite(f) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def segment_references(raw: RawLog, seg: tuple[float, float]) -> dict[str, float]:
@@ -364,15 +350,14 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
     refs = segment_references(raw, seg)
     hover = hover_summary(raw, seg)
     gaps_sorted = tuple(sorted(set(gaps)))
-    vehicle = "; ".join(x for x in (f"{raw.autopilot} {raw.firmware}".strip(), raw.board and f"board {raw.board}",
-                                    raw.frame and f"frame {raw.frame}") if x)
+    vehicle = vehicle_text(raw.autopilot, raw.firmware, raw.board, raw.frame)
     meta = FlightMeta(
         source_file=str(raw.path), source_kind=raw.kind, vehicle=vehicle, layout=lay, input_kind="normalized",
         sample_rate=float(rate), units=units, noise=noise, noise_estimated=True, noise_method=noise_method,
         segment=(float(grid[0]), float(grid[-1])),
-        state_source="autopilot_estimate", thrust_curve=_json(tc.describe()), references=_json(refs),
+        state_source="autopilot_estimate", thrust_curve=json_safe(tc.describe()), references=json_safe(refs),
         gaps=gaps_sorted, mission=f"segment {index}", notes=tuple(notes),
-        extra=_json({"hover": hover, "autopilot": raw.autopilot, "segment_index": index,
+        extra=json_safe({"hover": hover, "autopilot": raw.autopilot, "segment_index": index,
                      "motor_output_rate": r_mot, "attitude_rate": r_att, **raw.extra,
                      **({"airborne": airborne_facts(raw, sg, seg)} if sg is not None else {}),
                      "log_findings": findings}),

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError, FlightError, LogReadError
-from ..flight import Flight
+from ..flight import Flight, autopilot_text
 from ..params import RotorLayout, get_layout
 from .airborne import airborne_pieces
 from .convert import build_flights, hover_summary, segment_references, truncated
@@ -361,7 +361,7 @@ def inspect_log(path: str | os.PathLike[str], *, min_segment: float = DEFAULT_MI
 def format_info(info: LogInfo) -> str:
     """A human-readable multi-line summary of a :class:`LogInfo` (``quadflow info``)."""
     lines = [f"{info.path}", f"  format      {info.kind}",
-             f"  autopilot   {info.autopilot} {info.firmware}".rstrip()]
+             f"  autopilot   {autopilot_text(info.autopilot, info.firmware)}".rstrip()]
     if info.board:
         lines.append(f"  board       {info.board}")
     lines += [f"  vehicle     {info.vehicle_type}; {info.frame}; layout {info.layout or '?'}",

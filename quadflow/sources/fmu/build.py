@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ..._atomic import atomic_write
-from ...errors import FMUError
+from ...errors import FMUError, OutputRefused
 
 _HERE = Path(__file__).resolve().parent
 
@@ -123,9 +123,9 @@ def build_fmu(output_dir: Path | str | None = None, *, force: bool = False) -> P
     if target.is_file() and not force and _built_hash(target) == digest:
         return target
     if os.path.lexists(target) and (not target.is_file() or (_built_hash(target) is None and not force)):
-        raise FMUError(f"{target}: exists and is not an FMU quadflow built; quadflow does not overwrite it: choose "
-                       "another output folder (-o DIR), or use --force (force=True) to replace it"
-                       + ("" if target.is_file() else " (a folder is never replaced)"))
+        raise OutputRefused(target, f"{target}: exists and is not an FMU quadflow built; quadflow does not overwrite "
+                            "it: choose another output folder (-o DIR), or use {override} to replace it"
+                            + ("" if target.is_file() else " (a folder is never replaced)"))
     if shutil.which("cmake") is None:
         raise FMUError("building the FMU with fmpy.build.build_platform_binary needs CMake on PATH "
                        "(pip install cmake)")
