@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     res: dict = {
         "benchmark": ("closed-loop co-simulation, paper mission at 100 Hz (60 s = 6000 steps; python plant 15 s = "
                       "1500 steps), best of repeats, whole fly() call"),
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": {"python": sys.version.split()[0], "platform": platform.platform(),
                     "processor": platform.processor(), "cpu_count": os.cpu_count(), "pinned_cpu": pinned,
                     "loadavg_before": load_before},

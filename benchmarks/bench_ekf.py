@@ -55,6 +55,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import logpath  # noqa: E402
+
 from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.identify import ekf  # noqa: E402
 from quadflow.identify.ekf import EKFConfig  # noqa: E402
@@ -382,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         o = json.loads(a.out.read_text()) if a.out.exists() else {}
         with tempfile.TemporaryDirectory(prefix="bench-ekf-cal-") as tmp:
             cal = calibration_run(*cal_args, Path(tmp))
-        cal["date"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        cal["date"] = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         cal["total_s"] = time.perf_counter() - t_all
         o["calibration"] = cal
         o.setdefault("date", cal["date"])
@@ -396,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     rseeds = [int(s) for s in a.random.split(",") if s]
     out: dict = {
         "benchmark": "bench_ekf (log path)",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
                     "note": "shared 2-core machine, loaded by other engineers' jobs: wall times are inflated; CPU "
                             "times are the process's own"},

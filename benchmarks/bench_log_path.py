@@ -115,7 +115,7 @@ def check(summary: dict[str, Any]) -> list[str]:
     """Lines saying which targets are met (targets x2 for random vehicles; calibration [0.5, 2], coverage 85 %)."""
     lines = []
     for key, s in summary.items():
-        m, vel, veh = s["method"], s["velocities"], s["vehicle"]
+        m, veh = s["method"], s["vehicle"]
         fac = 2.0 if veh == "random" else 1.0
         for name, tq in s["quantities"].items():
             tgt = TARGETS.get(m, {}).get(name)
@@ -135,12 +135,13 @@ def check(summary: dict[str, Any]) -> list[str]:
 
 
 def markdown(o: dict[str, Any]) -> str:
-    L = [f"# Log-path benchmark ({o['budget']}, {o.get('flights', 'same')} flights)", "", f"Run {o['date']} on {o['machine']['platform']}, "
+    L = [f"# Log-path benchmark ({o['budget']}, {o.get('flights', 'same')} flights)", "",
+         f"Run {o['date']} on {o['machine']['platform']}, "
          f"{o['machine']['cpus']} CPUs ({o['machine']['note']}); {o['n_cases']} logs, {o['elapsed_s']:.0f} s in all.",
          "", "Flights written as logs, read back with `load_source`, noise estimated from the data, anchors m and d "
          "given, truth used for scoring only. RMS relative error, RMS of error/sigma (calibrated: 0.5-2) and 95 % "
          "coverage per quantity; random vehicles are judged at twice the targets.", ""]
-    for key, s in o["summary"].items():
+    for s in o["summary"].values():
         L.append(f"## {s['method']} — {s['vehicle']} vehicle, {s['velocities']} velocities ({s['n']} logs)")
         L.append("")
         L.append(f"status: {s['fit_status']}; time mean {s['time_mean_s']:.1f} s, max {s['time_max_s']:.1f} s")
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
             case.path.unlink(missing_ok=True)
     summary = summarise(rows)
     o = {"benchmark": "bench_log_path", "budget": a.budget, "flights": a.flights,
-         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
          "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
                      "note": "shared 2-core machine: times are wall-clock under load"},
          "n_cases": len(cases), "methods": list(methods), "summary": summary, "checks": check(summary),

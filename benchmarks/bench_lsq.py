@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import logpath as lp  # noqa: E402
+
 from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.flight import Flight  # noqa: E402
 from quadflow.params import ARDUPILOT_QUAD_X, GROUP_NAMES, PLUS_PAPER, PX4_QUAD_X, TABLE1  # noqa: E402
@@ -265,13 +266,14 @@ def main(argv: list[str] | None = None) -> int:
         "implementation": str(args.lsq_file) if args.lsq_file else "quadflow/identify/lsq/",
         "scenario": ("paper mission 15 s @ 100 Hz flown in closed loop, written as tlog / pymavlink tlog / DataFlash / "
                      "ULog (rotating with the seed), read with load_source, lsq.fit(known=None); noise from the "
-                     "reader; paper vehicle seeds 0-%d, random vehicles %d-%d; noisy: white noise 0.05 m, 0.05 m/s, "
-                     "0.01 rad, 0.01 rad/s on every channel; smooth: velocities noise-free"
-                     % (args.paper - 1, args.random_seed0, args.random_seed0 + args.random - 1)),
+                     f"reader; paper vehicle seeds 0-{args.paper - 1}, random vehicles {args.random_seed0}-"
+                     f"{args.random_seed0 + args.random - 1}; noisy: white noise 0.05 m, 0.05 m/s, "
+                     "0.01 rad, 0.01 rad/s on every channel; smooth: velocities noise-free"),
         "summary": {"all (brief)": per_group, **summary}, "summary_stress": summary_stress, "pooled": pooled,
         "targets_met": bool(met), "targets_met_in_every_set": bool(met_sets),
         "time_per_fit_s": {"median": float(np.median(times)), "max": float(np.max(times))},
-        "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpu_count": os.cpu_count(), "loadavg_start": list(load0),
+        "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpu_count": os.cpu_count(),
+                    "loadavg_start": list(load0),
                     "loadavg_end": list(os.getloadavg()),
                     "note": "shared 2-core machine with other engineers' jobs running: timings are pessimistic"},
         "cases": rows, "stress_cases": stress,

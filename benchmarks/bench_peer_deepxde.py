@@ -8,12 +8,13 @@ data); the whole record (15 s) and a 3 s window of it (``WINDOW``: 5-8 s, figure
   wall time ``w`` measured.
 - DeepXDE 1.x (``DDE_BACKEND=pytorch``, float64): one network of time (the paper's 4 x 80 tanh, Glorot normal; the
   input mapped to [-1, 1] and the outputs, states in units of each channel's noise sigma, scaled to O(1) by the
-  channel's spread, by DeepXDE's feature and output transforms), the physics residual ``ds/dt - QuadModel.f(s, u(t), theta)`` of all 12 states at ``N`` collocation
-  points (``u(t)``: the recorded commands, zero-order hold; the residual of each state normalised by its spread
-  over the half-record time scale), the data as one ``PointSetBC`` over the 12 channels in sigma units (the reader's noise
-  estimate: the whitened MSE), the five groups as ``dde.Variable`` (their logs, started where quadflow's PINN starts: its
-  least-squares estimate), trained with Adam (lr 1e-3) for 60 % of the budget ``w`` and L-BFGS for the rest
-  (stopped by a callback when the budget is spent). ``--budget-factor`` gives DeepXDE a multiple of ``w``.
+  channel's spread, by DeepXDE's feature and output transforms), the physics residual
+  ``ds/dt - QuadModel.f(s, u(t), theta)`` of all 12 states at ``N`` collocation points (``u(t)``: the recorded
+  commands, zero-order hold; the residual of each state normalised by its spread over the half-record time scale),
+  the data as one ``PointSetBC`` over the 12 channels in sigma units (the reader's noise estimate: the whitened MSE),
+  the five groups as ``dde.Variable`` (their logs, started where quadflow's PINN starts: its least-squares estimate),
+  trained with Adam (lr 1e-3) for 60 % of the budget ``w`` and L-BFGS for the rest (stopped by a callback when the
+  budget is spent). ``--budget-factor`` gives DeepXDE a multiple of ``w``.
   One fixed set of weights (``PHYSICS_WEIGHT``), not tuned per case.
 
 Scored against the truth kept by the harness: relative error of each group, reconstructed-state MAE (positions,
@@ -134,8 +135,8 @@ def fit_deepxde(fl: Any, theta0: np.ndarray, budget_s: float, *, seed: int = 0) 
         lbfgs_steps = int(m.train_state.step) - adam_steps
     theta = np.exp(np.array([float(v.detach()) for v in logv]))
     S = off + sig * np.asarray(m.predict(pts))
-    return {"theta": theta.tolist(), "t": t, "S": np.asarray(S), "wall_s": time.perf_counter() - t_start, "setup_s": setup_s,
-            "adam_steps": adam_steps, "lbfgs_iterations": lbfgs_steps, "network": "4x80 tanh",
+    return {"theta": theta.tolist(), "t": t, "S": np.asarray(S), "wall_s": time.perf_counter() - t_start,
+            "setup_s": setup_s, "adam_steps": adam_steps, "lbfgs_iterations": lbfgs_steps, "network": "4x80 tanh",
             "collocation": len(t), "physics_weight": PHYSICS_WEIGHT, "dde_version": dde.__version__}
 
 
@@ -201,7 +202,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def markdown(o: dict[str, Any]) -> str:
     L = ["# quadflow PINN vs DeepXDE (same inverse problem, equal wall budgets)", "",
          f"{o['date']}, {o['machine']['note']}. DeepXDE {o.get('dde_version', '?')}, torch backend, float64, one "
-         "thread each.", "", "| window | budget | method | worst group RMS error | b/m | d·b/Jx | d·b/Jy | k/Jz | Jz/Jx "
+         "thread each.", "",
+         "| window | budget | method | worst group RMS error | b/m | d·b/Jx | d·b/Jy | k/Jz | Jz/Jx "
          "| position MAE [mm] | angle MAE [mrad] | wall [s] |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in o["summary"].values():
         for who in ("quadflow", "deepxde"):

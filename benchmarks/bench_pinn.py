@@ -292,7 +292,7 @@ def calibration_run(counts: tuple[int, int, int], folder: Path, flights: str,
     full_by_case = {r["case"]: r for k in ("paper_blind", "paper_smooth_velocities", "random_vehicles")
                     for r in full.get(k, [])}
     diffs = []
-    for key, rs in rows.items():
+    for rs in rows.values():
         for r in rs:
             f = full_by_case.get(r["case"])
             if f is not None:

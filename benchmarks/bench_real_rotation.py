@@ -43,7 +43,11 @@ def run(paths: list[Path]) -> list[dict]:
                             "lag_range_s": d.get("lag_range_s"), "delay_range_s": d.get("delay_range_s"),
                             "r2_in_band": {k: v["r2_in_band"] for k, v in d["axes"].items()},
                             "prediction": {h: {"ratio": v["ratio"], "ratio_roll_pitch": v["ratio_roll_pitch"]}
-                                           for h, v in d["prediction"].items() if isinstance(v, dict)},
+                                           for h, v in d["prediction"].items() if h.endswith("s") and isinstance(v, dict)},
+                            "prediction_smoothed": {h: v["ratio"] for h, v in d["prediction"]["smoothed"].items()
+                                                    if h.endswith("s") and isinstance(v, dict)},
+                            "smoothed_cutoff_hz": d["prediction"]["smoothed"].get("cutoff_hz"),
+                            "lag_delay_fit": d.get("lag_delay_fit"),
                             "best_possible_ratio": d.get("best_possible_ratio"), "closed_loop": d.get("closed_loop"),
                             "gyro_noise_rms": d.get("gyro_noise_rms"), "mixer_check": d.get("mixer_check"),
                             "hover": hover_check(r, f)})
@@ -59,9 +63,10 @@ def run(paths: list[Path]) -> list[dict]:
 def markdown(rows: list[dict]) -> str:
     out = ["# Rotational identification on real logs (quadflow.identify.rotation)", "",
            "Prediction ratio = RMS(rate held) / RMS(model) on the held-out last 25 %, raw gyro, per axis "
-           "(roll, pitch, yaw); a torque group is identified only when its axis ratio at 0.1 s is >= 1.25.", "",
+           "(roll, pitch, yaw); smoothed: against the gyro low-passed zero-phase at the band's upper edge (the gate's "
+           "target); a torque group is identified only when its axis ratio (smoothed) at 0.1 s is >= 1.25.", "",
            "| log | seg | s | commands | band Hz | lag ms | delay ms | d·b/Jx | d·b/Jy | k/Jz | b/m | ratio 0.1 s | "
-           "ratio 0.3 s |", "|" + "---|" * 13]
+           "ratio 0.3 s | ratio 0.1 s smoothed |", "|" + "---|" * 14]
 
     def g(row: dict, k: str) -> str:
         e = row["groups"][k]

@@ -86,9 +86,10 @@ def decimate(fl: Any, every: int) -> Any:
                   dataclasses.replace(fl.meta, sample_rate=0.0))
 
 
-def _timed(fn: Any) -> tuple[Any, float, float]:
+def _timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float, float]:
+    """``fn(*args, **kwargs)``, its wall and CPU seconds."""
     w, c = time.perf_counter(), time.process_time()
-    out = fn()
+    out = fn(*args, **kwargs)
     return out, time.perf_counter() - w, time.process_time() - c
 
 
@@ -105,16 +106,16 @@ def run_setting(case: lp.Case, fl: Any, methods: list[str], label: dict[str, Any
         try:
             if m == "oe":
                 th0 = lsq_theta if lsq_theta is not None else np.asarray(fit(fl, "lsq").theta, float)
-                res, w, c = _timed(lambda: oe.fit_oe(fl, th0, segment_s=3.0, every=every_sparse))
+                res, w, c = _timed(oe.fit_oe, fl, th0, segment_s=3.0, every=every_sparse)
                 rel, status = (res.theta - tg) / tg, f"least_squares status {res.status}"
                 extra = {"rel_std": dict(zip(GROUP_NAMES, res.rel_std.tolist())), "chi2_dof": res.chi2_dof}
             elif m == "crb":
-                b, w, c = _timed(lambda: oe.crb(case.truth_flight, tg, lp.NOISY, segment_s=3.0,
-                                                every=max(every_sparse, label.get("every", 1))))
+                b, w, c = _timed(oe.crb, case.truth_flight, tg, lp.NOISY, segment_s=3.0,
+                                 every=max(every_sparse, label.get("every", 1)))
                 rows.append({**base, "crb_rel": dict(zip(GROUP_NAMES, b.tolist())), "wall_s": w, "cpu_s": c})
                 continue
             else:
-                r, w, c = _timed(lambda: fit(fl, m, known=known))
+                r, w, c = _timed(fit, fl, m, known=known)
                 if m == "lsq":
                     lsq_theta = np.asarray(r.theta, float)
                 rel, status = (np.asarray(r.theta, float) - tg) / tg, str(r.status)
@@ -177,8 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
         cases: dict[float, tuple[lp.Case, Any]] = {}
         for L in sorted(set(lengths) | ({a.fraction_record} if fracs else set())):
-            case, wcase, _ = _timed(lambda: make_long_case(a.seed, L, Path(tmp)))
-            fl, wread, _ = _timed(lambda: load_source(case.path)[0])
+            case, wcase, _ = _timed(make_long_case, a.seed, L, Path(tmp))
+            (fl, *_), wread, _ = _timed(load_source, case.path)
             cases[L] = (case, fl)
             print(f"record {L:g} s: fly + write {wcase:.1f} s, read {wread:.1f} s, {fl.n} samples", flush=True)
             rows.append({"setting": f"{L:g} s log", "method": "write+read", "n_samples": int(fl.n),

@@ -65,7 +65,14 @@ def one(c: dict, tmp: Path) -> dict:
            "gyro": d["gyro_source"], "commands": d["command_source"], "band_hz": d["band_hz"],
            "lag_s": d["lag_s"], "delay_s": d["delay_s"], "lag_err": d["lag_s"] / c["lag"] - 1,
            "delay_err": d["delay_s"] / eff_delay - 1, "mixer_check": d.get("mixer_check"),
-           "prediction": {h: v["ratio"] for h, v in d["prediction"].items() if isinstance(v, dict)},
+           "lag_std_s": d["lag_delay_fit"].get("lag_std_s"), "delay_std_s": d["lag_delay_fit"].get("delay_std_s"),
+           "lag_z": (d["lag_s"] - c["lag"]) / d["lag_delay_fit"]["lag_std_s"] if d["lag_delay_fit"].get("lag_std_s")
+           else math.nan,
+           "delay_z": (d["delay_s"] - eff_delay) / d["lag_delay_fit"]["delay_std_s"]
+           if d["lag_delay_fit"].get("delay_std_s") else math.nan,
+           "prediction": {h: v["ratio"] for h, v in d["prediction"].items() if h.endswith("s") and isinstance(v, dict)},
+           "prediction_smoothed": {h: v["ratio"] for h, v in d["prediction"]["smoothed"].items()
+                                   if h.endswith("s") and isinstance(v, dict)},
            "groups": {}}
     for g in GROUPS:
         e = r.groups[g]
@@ -84,7 +91,10 @@ def summary(rows: list[dict]) -> dict:
         d = {"n": len(sel),
              "lag_within_20pct": sum(abs(r["lag_err"]) <= 0.2 for r in sel),
              "delay_within_20pct": sum(abs(r["delay_err"]) <= 0.2 for r in sel),
-             "min_ratio_0.1s_roll_pitch": float(min(min(r["prediction"]["0.1s"][:2]) for r in sel))}
+             "min_ratio_0.1s_roll_pitch": float(min(min(r["prediction"]["0.1s"][:2]) for r in sel)),
+             "min_ratio_0.1s_smoothed": [float(min(r["prediction_smoothed"]["0.1s"][i] for r in sel)) for i in range(3)],
+             "rms_z_lag": float(np.sqrt(np.mean([r["lag_z"] ** 2 for r in sel]))),
+             "rms_z_delay": float(np.sqrt(np.mean([r["delay_z"] ** 2 for r in sel])))}
         for g in GROUPS:
             z = np.array([r["groups"][g]["z"] for r in sel])
             d[g] = {"within_tol": sum(r["groups"][g]["within_tol"] for r in sel),
@@ -99,15 +109,17 @@ def markdown(res: dict) -> str:
     out = ["# Rotational identification on simulated logs at realistic rates (issue 10)", "",
            f"{res['date']}, {res['machine']}; {res['note']}", "",
            "| seed | RCOU Hz | commands used | lag ms (true) | delay ms (true) | d·b/Jx err % (z) | d·b/Jy err % (z) "
-           "| k/Jz err % (z) | b/m err % (z) | ratio 0.1 s (r, p, y) |", "|" + "---|" * 10]
+           "| k/Jz err % (z) | b/m err % (z) | ratio 0.1 s raw (r, p, y) | ratio 0.1 s smoothed |", "|" + "---|" * 11]
     for r in res["rows"]:
         def g(k: str) -> str:
             e = r["groups"][k]
             return f"{100 * e['rel_err']:+.1f} ({e['z']:+.1f})"
-        out.append(f"| {r['seed']} | {r['rcou_hz']} | {r['commands'][:60]} | {1e3 * r['lag_s']:.0f} ({1e3 * r['lag']:.0f}) "
-                   f"| {1e3 * r['delay_s']:.0f} ({1e3 * r['true_delay_s']:.1f}) | {g('db_over_Jx')} | {g('db_over_Jy')} | "
-                   f"{g('k_over_Jz')} | {g('b_over_m')} | "
-                   + ", ".join(f"{x:.1f}" for x in r["prediction"]["0.1s"]) + " |")
+        out.append(f"| {r['seed']} | {r['rcou_hz']} | {r['commands'][:60]} | {1e3 * r['lag_s']:.1f}±"
+                   f"{1e3 * (r['lag_std_s'] or math.nan):.1f} ({1e3 * r['lag']:.0f}) "
+                   f"| {1e3 * r['delay_s']:.1f}±{1e3 * (r['delay_std_s'] or math.nan):.1f} ({1e3 * r['true_delay_s']:.1f}) "
+                   f"| {g('db_over_Jx')} | {g('db_over_Jy')} | {g('k_over_Jz')} | {g('b_over_m')} | "
+                   + ", ".join(f"{x:.1f}" for x in r["prediction"]["0.1s"]) + " | "
+                   + ", ".join(f"{x:.1f}" for x in r["prediction_smoothed"]["0.1s"]) + " |")
     out += ["", "Summary (counts out of n; RMS z should lie in [0.5, 2]):", "", "```",
             json.dumps(res["summary"], indent=1, default=int), "```"]
     return "\n".join(out) + "\n"

@@ -103,13 +103,14 @@ def headline(res: dict[str, Any]) -> dict[str, Any]:
     h: dict[str, Any] = {}
     d = res.get("deepxde")
     if d:
-        for key, s in d["summary"].items():
+        for s in d["summary"].values():
             if s["budget_factor"] != 1:
                 continue
             h[f"deepxde_{s['window']}"] = {
                 "quadflow_worst_group_pct": _r(100 * s["quadflow"]["worst_group_rms_rel"]),
                 "deepxde_worst_group_pct": _r(100 * s["deepxde"]["worst_group_rms_rel"]),
-                "error_ratio_ours_over_peer": _r(s["quadflow"]["worst_group_rms_rel"] / s["deepxde"]["worst_group_rms_rel"]),
+                "error_ratio_ours_over_peer": _r(s["quadflow"]["worst_group_rms_rel"]
+                                                 / s["deepxde"]["worst_group_rms_rel"]),
                 "quadflow_position_mm": _r(1000 * s["quadflow"]["mae_position_m"]),
                 "deepxde_position_mm": _r(1000 * s["deepxde"]["mae_position_m"]),
                 "position_ratio_ours_over_peer": _r(s["quadflow"]["mae_position_m"] / s["deepxde"]["mae_position_m"]),
@@ -165,7 +166,7 @@ def headline(res: dict[str, Any]) -> dict[str, Any]:
     lpr = res.get("log_path")
     if lpr:
         h["log_path"] = {}
-        for key, s in lpr["summary"].items():
+        for s in lpr["summary"].values():
             if s["vehicle"] == "paper" and s["velocities"] == "noisy":
                 h["log_path"][s["method"]] = {"n": s["n"], "time_mean_s": _r(s["time_mean_s"])}
     return h
@@ -222,7 +223,8 @@ def render_readme_section(R: dict[str, Any]) -> str:
     if sc:
         L += ["", "Cost and accuracy with the record length and the log rate (paper mission looped, seed 0; worst "
               "group error, wall seconds; \"failed\": the method refused or failed on it):", "",
-              "| record | least squares | EKF | output error | PINN | bound (worst group) |", "|---|---|---|---|---|---|"]
+              "| record | least squares | EKF | output error | PINN | bound (worst group) |",
+              "|---|---|---|---|---|---|"]
         for key, row in sc.items():
             cells = []
             for m in ("lsq", "ekf", "oe", "pinn"):
@@ -276,7 +278,7 @@ def collect(budget: str, runs: dict[str, Any], previous: dict[str, Any] | None) 
         benches.setdefault(name, {})
         r = res[name]
         benches[name]["result_date"] = None if r is None else (r.get("date") or r.get("date_utc"))
-    R = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "budget": budget,
+    R = {"date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "budget": budget,
          "git_commit": git_commit(), "machine": machine(), "versions": versions(), "benchmarks": benches,
          "skipped_in_quick": SKIPPED_IN_QUICK, "headline": headline({k: v for k, v in res.items() if v})}
     return R

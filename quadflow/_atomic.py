@@ -273,7 +273,7 @@ def _write_manifest(folder: Path, kind: str, files: Iterable[str], *, complete: 
     from . import __version__
 
     doc: dict[str, Any] = {"tool": "quadflow", "kind": kind, "schema": MANIFEST_SCHEMA, "version": __version__,
-                           "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                           "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                            "complete": complete, "files": sorted(files)}
     if kind == "mission-report-set":
         doc["reports"] = sorted(reports)
@@ -445,12 +445,12 @@ class ReportFolder:
                     _move(p, old / rel)
                     journal.append(("old", rel))
             _write_manifest(final, self.kind, files, complete=True, reports=self._subreports)
-        except BaseException:
+        except BaseException as err:
             problems = self._rollback(journal, prev_bytes)
             if problems:  # keep the stage: it holds what could not be put back
                 kept, self._stage = self._stage, None
                 raise QuadflowError(f"{final}: writing the report failed and the previous report could not be "
-                                    f"fully restored ({'; '.join(problems)}); its files are in {kept / 'old'}")
+                                    f"fully restored ({'; '.join(problems)}); its files are in {kept / 'old'}") from err
             raise
         # tidy: folders emptied by removed old files, stage folders of runs that died
         for rel in prev_files:

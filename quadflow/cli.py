@@ -108,7 +108,8 @@ def _pinn_config(args: argparse.Namespace) -> Any:
 
 def _add_fmu_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fmu", default=None, help="FMU file to fly (default: build quadflow's own)")
-    p.add_argument("--mapping", default=None, help="variable mapping JSON for another quadrotor FMU (examples: quadflow/sources/fmu/mappings/)")
+    p.add_argument("--mapping", default=None,
+                   help="variable mapping JSON for another quadrotor FMU (examples: quadflow/sources/fmu/mappings/)")
     p.add_argument("--params", default="", help="parameters to set, e.g. m=1.2,b=8 (the FMU's own values are kept "
                    "otherwise; the Python model's are Table 1's)")
 
@@ -292,8 +293,9 @@ def cmd_batch(args: argparse.Namespace) -> int:
 def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | None) -> None:
     p.add_argument("--methods", type=_methods, default="lsq,ekf,pinn",
                    help="comma-separated methods (lsq, ekf, pinn)")
-    p.add_argument("--known", type=_known, default={}, help="known parameters (anchors), e.g. m=0.65,d=0.165 (default: none for identify; "
-                   "the demo passes Table 1's m and d, as the paper's EKF is told)")
+    p.add_argument("--known", type=_known, default={},
+                   help="known parameters (anchors), e.g. m=0.65,d=0.165 (default: none for identify; the demo passes "
+                        "Table 1's m and d, as the paper's EKF is told)")
     p.add_argument("--gamma", type=_fraction(0.0, 1.0), default=None, help="PINN physics weight in [0, 1]")
     p.add_argument("--pinn", choices=("default", "fast", "paper"), default="default",
                    help="PINN configuration: default (windowed, integrated residual), fast (small budget), "
@@ -332,7 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fmu_options(p)
     p.add_argument("--layout", default=None, help="rotor layout preset (plus, px4_quad_x, ardupilot_quad_x, ...; "
                    "default: the FMU's own, plus for the Python model)")
-    p.add_argument("--noise", type=_noise, default=None, help="noise sigma per channel, e.g. x=0.05,phi=0.01 (default: paper)")
+    p.add_argument("--noise", type=_noise, default=None,
+                   help="noise sigma per channel, e.g. x=0.05,phi=0.01 (default: paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dt", type=float, default=0.01, help="communication step [s]")
     p.add_argument("--duration", type=float, default=None, help="flight length [s] (default: the mission's)")

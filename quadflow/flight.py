@@ -430,7 +430,8 @@ class Flight:
         start = float(self._t[idx[0]])
         seg0 = self.meta.segment[0] + start
         seg = (seg0, seg0 + float(self._t[idx[-1]] - start))
-        gaps = tuple((a - start, b - start) for a, b in self.meta.gaps if b >= self._t[idx[0]] and a <= self._t[idx[-1]])
+        gaps = tuple((a - start, b - start) for a, b in self.meta.gaps
+                     if b >= self._t[idx[0]] and a <= self._t[idx[-1]])
         t_end = float(self._t[idx[-1]])
         streams = {k: s.window(start, t_end, shift=start) for k, s in self._streams.items()}
         return Flight(self._t[idx] - start, self._inputs.iloc[idx], self._states.iloc[idx], self._meas.iloc[idx],
@@ -472,7 +473,7 @@ class Flight:
             "measurements": self._meas.to_numpy(dtype=np.float64).reshape(self.n, len(self._meas.columns)),
             "header": np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8),
         }
-        for i, (k, st) in enumerate(self._streams.items()):
+        for i, st in enumerate(self._streams.values()):
             arrays[f"stream{i}_t"] = st.t
             arrays[f"stream{i}_v"] = st.v
         return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))

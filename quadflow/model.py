@@ -253,7 +253,7 @@ def jacobians_into(A: np.ndarray, G: np.ndarray, s: Any, u: Any, theta: Any, mix
     """Exact Jacobians of :meth:`QuadModel.f` for ONE sample into ``A = df/ds`` (12, 12) and ``G = df/dtheta``
     (12, 5) (both overwritten): ``s`` (12,), ``u`` (4,), ``theta`` (5,), ``mix`` (4, 4) as in :func:`deriv_into`.
     Plain code: numba-compilable (with :data:`KERNEL_HELPERS`)."""
-    bm, gx, gy, gz, rz = theta[0], theta[1], theta[2], theta[3], theta[4]
+    bm, gx, gy, rz = theta[0], theta[1], theta[2], theta[4]  # theta[3] (gz) enters f linearly: only in G
     w1, w2, w3 = s[9], s[10], s[11]
     sph, cph, sth, cth, sps, cps = _sincos(s)
     U, tx, ty, tz = _mixed(u, mix)

@@ -380,6 +380,6 @@ def run_demo(out_dir: str | os.PathLike[str] = "quadflow-demo", *, methods: Sequ
     return report, where
 
 
-__all__ = ["DEFAULT_METHODS", "DEMO_KNOWN", "MISSION_PAGE", "MissionReport", "fly_paper_mission_on_fmu", "identify_and_report", "identify_flight",
-           "reference_comparison",
-           "load_source", "mission_text", "run_demo", "write_mission"]
+__all__ = ["DEFAULT_METHODS", "DEMO_KNOWN", "MISSION_PAGE", "MissionReport", "fly_paper_mission_on_fmu",
+           "identify_and_report", "identify_flight", "reference_comparison", "load_source", "mission_text", "run_demo",
+           "write_mission"]

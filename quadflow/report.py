@@ -342,7 +342,7 @@ def to_json(*, results: IdentificationResult | Sequence[IdentificationResult] | 
         for lab, r in zip(labs, res):
             d = r.to_dict()
             for grp in ("groups", "params", "derived"):
-                for k, e in d.get(grp, {}).items():
+                for e in d.get(grp, {}).values():
                     if e.get("value") is None:
                         e.update(value=None, std=None, ci95=None, rel_error=None)
             summaries[lab] = d
@@ -359,5 +359,6 @@ def to_json(*, results: IdentificationResult | Sequence[IdentificationResult] | 
 
 
 def write_json(path: str | os.PathLike[str], **kwargs: Any) -> Path:
-    """Write :func:`to_json` (same keyword arguments) to ``path`` atomically (:func:`quadflow._atomic.atomic_write_text`)."""
+    """Write :func:`to_json` (same keyword arguments) to ``path`` atomically
+    (:func:`quadflow._atomic.atomic_write_text`)."""
     return atomic_write_text(path, to_json(**kwargs))

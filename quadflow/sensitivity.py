@@ -23,9 +23,12 @@ The same function runs as plain Python on numpy arrays (``backend="numpy"``) and
 (``backend="numba"``; ``"auto"`` picks numba when installed). Its helpers are model.py's plain functions
 (registered with ``numba.extending.register_jitable``) and one matrix product :func:`_mm` whose compiled form
 is an ``numba.extending.overload`` (loops skipping the zeros of the sparse ``A``; numpy's ``dot`` in Python).
-The compiled entry points use numba's on-disk cache (``cache=True``) in the user cache folder; each is a closure
-over a fingerprint of model.py's kernel code (:func:`model_code_key`) because numba keys a cached function on
-its own source file only (an edited model.py must recompile).
+The compiled entry points use numba's on-disk cache (``cache=True``), where numba puts it: ``NUMBA_CACHE_DIR``
+when the *caller* set it (:func:`user_cache_dir` suggests a folder), else the package's ``__pycache__``, else
+numba's own user-wide cache folder. quadflow sets no environment variable (no process-wide side effect); numba's
+public API has no per-function cache folder. Each entry point is a closure over a fingerprint of model.py's
+kernel code (:func:`model_code_key`) because numba keys a cached function on its own source file only (an
+edited model.py must recompile); compiled callers in other files use :func:`core_code_key`.
 
 Python API
 ----------
@@ -64,9 +67,10 @@ ND_STATE, ND_THETA, ND_INPUT = 12, 17, 21
 
 # ====================================================================================================== compile cache
 def user_cache_dir() -> str:
-    """Folder of quadflow's numba cache: ``$QUADFLOW_CACHE_DIR/numba`` if set, else the platform's user cache
-    folder (``$XDG_CACHE_HOME`` or ``~/.cache`` on Linux, ``~/Library/Caches`` on macOS, ``%LOCALAPPDATA%`` on
-    Windows) + ``quadflow/numba``. (The same rule as ``quadflow.identify.ekf.user_cache_dir``.)"""
+    """A folder for quadflow's numba cache, for a caller (an application's entry point, a benchmark) to set as
+    ``NUMBA_CACHE_DIR`` before numba is imported: ``$QUADFLOW_CACHE_DIR/numba`` if set, else the platform's user
+    cache folder (``$XDG_CACHE_HOME`` or ``~/.cache`` on Linux, ``~/Library/Caches`` on macOS, ``%LOCALAPPDATA%``
+    on Windows) + ``quadflow/numba``. The library itself sets nothing."""
     base = os.environ.get("QUADFLOW_CACHE_DIR")
     if base:
         return os.path.join(base, "numba")
@@ -79,15 +83,11 @@ def user_cache_dir() -> str:
     return os.path.join(root, "quadflow", "numba")
 
 
-if "NUMBA_CACHE_DIR" not in os.environ and "numba" not in sys.modules:
-    # numba reads NUMBA_CACHE_DIR once, at import (this module may be the first to import it)
-    os.environ["NUMBA_CACHE_DIR"] = user_cache_dir()
-
-
-def model_code_key() -> str:
-    """Fingerprint (sha256 hex) of the model.py code compiled here: bytecode, constants and names of
-    :func:`quadflow.model.deriv_into`, :func:`quadflow.model.jacobians_into` and :data:`quadflow.model.KERNEL_HELPERS`
-    (numba's cache does not see edits in another file)."""
+def code_key(functions: Any) -> str:
+    """Fingerprint (sha256 hex) of the code of ``functions``: bytecode, constants (nested code included) and
+    names, in order. numba keys a cached function on its own source file only ("Cache invalidation fails to
+    recognize changes in functions defined in a different file", numba docs on ``cache=True``): an entry point
+    that compiles functions of other files is made a closure over such a key so that an edit recompiles."""
     h = hashlib.sha256()
 
     def add(code: types.CodeType) -> None:
@@ -99,9 +99,22 @@ def model_code_key() -> str:
             else:
                 h.update(repr(c).encode())
 
-    for fn in (deriv_into, jacobians_into, *_model.KERNEL_HELPERS):
+    for fn in functions:
         add(fn.__code__)
     return h.hexdigest()
+
+
+def model_code_key() -> str:
+    """:func:`code_key` of the model.py code compiled here: :func:`quadflow.model.deriv_into`,
+    :func:`quadflow.model.jacobians_into` and :data:`quadflow.model.KERNEL_HELPERS` (read at call time)."""
+    return code_key((deriv_into, jacobians_into, *_model.KERNEL_HELPERS))
+
+
+def core_code_key() -> str:
+    """:func:`code_key` of everything a compiled caller of this module's plain functions compiles in: model.py's
+    kernel code and this module's step (:data:`CORE_FUNCTIONS`). For entry points defined in other files (the
+    EKF's kernel), whose numba cache would not see an edit here or in model.py."""
+    return code_key((deriv_into, jacobians_into, *_model.KERNEL_HELPERS, *CORE_FUNCTIONS))
 
 
 try:  # optional accelerator: the same functions compiled
@@ -282,6 +295,17 @@ def jacobians_batch_into(A: np.ndarray, G: np.ndarray, S: np.ndarray, U: np.ndar
     """:func:`quadflow.model.jacobians_into` at every sample: ``A`` (N, 12, 12), ``G`` (N, 12, 5)."""
     for k in range(S.shape[0]):
         jacobians_into(A[k], G[k], S[k], U[k], th, mix, small_angle)
+
+
+matmul_into = _mm
+"""Public name of :func:`_mm` (``C = A @ B`` into ``C``; compiled: loops skipping the zeros of ``A``)."""
+
+input_jacobian_into = _input_jacobian_into
+"""Public name of :func:`_input_jacobian_into` (``B = df/du`` of one sample), for compiled callers (the EKF's
+command-resolution term)."""
+
+CORE_FUNCTIONS: tuple[Any, ...] = (_mm_loops, _input_jacobian_into, step_into, augmented_transition_into)
+"""This module's plain functions that compiled callers compile in (part of :func:`core_code_key`)."""
 
 
 # ====================================================================================================== compiled
@@ -495,6 +519,7 @@ def warm_up() -> None:
     model_jacobians(m, s[None], u[None], th)
 
 
-__all__ = ["HAVE_NUMBA", "ND_INPUT", "ND_STATE", "ND_THETA", "augmented_transition_into", "model_code_key",
+__all__ = ["CORE_FUNCTIONS", "HAVE_NUMBA", "ND_INPUT", "ND_STATE", "ND_THETA", "augmented_transition_into",
+           "code_key", "core_code_key", "input_jacobian_into", "matmul_into", "model_code_key",
            "model_jacobians", "rk4_step", "simulate", "simulate_into", "step_into", "step_jacobians", "steps_into",
            "transition", "user_cache_dir", "warm_up"]

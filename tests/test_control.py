@@ -9,13 +9,21 @@ import numpy as np
 import pytest
 
 from quadflow.control import (
-    HOVER_STEPS, MISSIONS, PAPER, Controller, ControllerConfig, Excitation, Mission, get_mission,
-    load_trajectory_csv, mission_names, random_quadrotor, wrap_angle,
+    HOVER_STEPS,
+    MISSIONS,
+    PAPER,
+    Controller,
+    ControllerConfig,
+    Excitation,
+    Mission,
+    get_mission,
+    load_trajectory_csv,
+    mission_names,
+    random_quadrotor,
+    wrap_angle,
 )
 from quadflow.errors import ConfigError
-from quadflow.params import (
-    ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PLUS_PAPER, PX4_QUAD_X, TABLE1, RotorLayout,
-)
+from quadflow.params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PLUS_PAPER, PX4_QUAD_X, TABLE1, RotorLayout
 from quadflow.sources.cosim import fly
 
 

@@ -1,12 +1,14 @@
 """FMUs quadflow did not build, flown through mapping files (issue 14).
 
 - ``../shared/fmus/UAV.fmu`` (20-sim; throttle + attitude set-points + yaw-rate; drag; battery; places itself at
-  (5, 5, 0.5)) through ``quadflow/sources/fmu/mappings/uav_20sim_setpoints.json``: the paper mission and the hover steps in closed
-  loop within 0.5 m of the (offset) reference, and a report that says what set-point data can and cannot determine.
+  (5, 5, 0.5)) through ``quadflow/sources/fmu/mappings/uav_20sim_setpoints.json``: the paper mission and the hover
+  steps in closed loop within 0.5 m of the (offset) reference, and a report that says what set-point data can and
+  cannot determine.
 - ``fmu/thirdparty/quadrotor_ned.py`` exported by pythonfmu (NED/FRD, quaternion, rotor speeds in rpm, body rates in
-  deg/s; PX4 quad-X) through ``quadflow/sources/fmu/mappings/thirdparty_quadrotor_ned.json``: it flies, and least squares recovers its
-  rotor-level groups within 1 % of its own parameter values; its other input modes and outputs check the input
-  adapters (rotor thrusts, thrust + torques) and output adapters (ZYX in degrees, XYZ, Euler-angle rates).
+  deg/s; PX4 quad-X) through ``quadflow/sources/fmu/mappings/thirdparty_quadrotor_ned.json``: it flies, and least
+  squares recovers its rotor-level groups within 1 % of its own parameter values; its other input modes and outputs
+  check the input adapters (rotor thrusts, thrust + torques) and output adapters (ZYX in degrees, XYZ, Euler-angle
+  rates).
 - A source-only FMU is compiled with fmpy.build.build_platform_binary; bad mappings fail naming the FMU's variables;
   a flight that fails mid-way is reported once.
 """

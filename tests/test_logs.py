@@ -16,8 +16,8 @@ import pytest
 from quadflow.errors import LogReadError
 from quadflow.flight import Flight
 from quadflow.frames import euler_ned_to_zup, rotation_zyx, vec_ned_to_zup
-from quadflow.sources.rawlog import ThrustCurve, quat_to_euler_zyx, unwrap_angle
 from quadflow.sources.logs import detect_kind, format_info, ingest, inspect_log, read_log
+from quadflow.sources.rawlog import ThrustCurve, quat_to_euler_zyx, unwrap_angle
 
 LOGS = Path(__file__).resolve().parents[2] / "shared" / "logs"
 

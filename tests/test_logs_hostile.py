@@ -411,9 +411,9 @@ def test_px4_default_rotor_geometry_is_not_an_arm_length(tmp_path: Path) -> None
 def test_exact_zero_velocity_during_a_level_hover_is_not_invalid(tmp_path, writer):
     """An autopilot's smooth velocity estimate is exactly 0 while a vehicle hovers level; attitude noise (0.01 rad,
     yaw near the 0/360 deg wrap of DataFlash ATT) is not motion: vx, vy stay states."""
+    from quadflow import writers
     from quadflow.params import ARDUPILOT_QUAD_X, PX4_QUAD_X
     from quadflow.pipeline import load_source
-    from quadflow import writers
     from quadflow.sources.cosim import fly
 
     lay = PX4_QUAD_X if writer == "write_ulog" else ARDUPILOT_QUAD_X

@@ -11,8 +11,8 @@ from quadflow.errors import ConfigError, IdentificationError
 from quadflow.flight import Flight, FlightMeta
 from quadflow.identify import lsq
 from quadflow.identify.lsq import equations, groups
-from quadflow.numerics import rates_from_euler
 from quadflow.model import OUTPUT_NAMES, STATE_NAMES, QuadModel
+from quadflow.numerics import rates_from_euler
 from quadflow.params import GROUP_NAMES, PARAM_NAMES, TABLE1
 from quadflow.sources import cosim
 

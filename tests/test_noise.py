@@ -176,9 +176,9 @@ def test_lagged_products_match_direct_sums():
 def test_log_reader_records_noise_method(tmp_path):
     """A tlog with white-noise positions/angles and noise-free (smooth) velocities: meta.noise_method says how each
     sigma was obtained, and the label survives a Flight save/load."""
+    from quadflow import writers
     from quadflow.flight import Flight
     from quadflow.pipeline import load_source
-    from quadflow import writers
     from quadflow.sources.cosim import fly
 
     noise = {"x": 0.05, "y": 0.05, "z": 0.05, "vx": 0.0, "vy": 0.0, "vz": 0.0, "phi": 0.01, "theta": 0.01,

@@ -89,17 +89,17 @@ def test_mixer_reconstruction_at_realistic_rates(sim_slow_log):
     assert min(d["prediction"]["0.1s"]["ratio"][:2]) > 2
 
 
-@pytest.mark.xfail(strict=True, reason="known (issue 10): at 50 Hz lag and delay are not separated (delay 35 ms for 22.5, "
-                   "lag/delay trade-off in the 0.3-4 Hz band) and the roll/pitch gains are biased 3-5 % low; the "
-                   "HAC sigma (~1 %) does not cover it")
 def test_sigma_covers_error_at_realistic_rates(sim_slow_log):
     truth, f = sim_slow_log
     r = fit(f, "rotation", config={"gyro": "rates"})
     d = r.diagnostics
-    assert abs(d["lag_s"] / 0.04 - 1) <= 0.2 and abs(d["delay_s"] / (4 * DT + DT / 2) - 1) <= 0.2, d
+    fitld = d["lag_delay_fit"]
+    assert abs(d["lag_s"] / 0.04 - 1) <= 0.2 and abs(d["delay_s"] / (4 * DT + DT / 2) - 1) <= 0.2, fitld
+    assert abs(d["lag_s"] - 0.04) < 4 * fitld["lag_std_s"] + 1e-3, fitld
     for i, g in ((1, "db_over_Jx"), (2, "db_over_Jy")):
         e = r.groups[g]
         assert abs(e.value - truth[i]) < 3 * e.std, (g, e.value, e.std, truth[i])
+        assert e.std < 0.05 * truth[i], (g, e.std)  # the joint sigma is not inflated into meaninglessness
 
 
 def test_gate_withholds_unexcited_flight(tmp_path):
@@ -135,8 +135,8 @@ def test_log171_prediction_gate_is_honest():
     r = fit(f, "rotation")
     d = r.diagnostics
     assert d["grid_rate_hz"] == pytest.approx(50, rel=0.05)
-    p = d["prediction"]["0.1s"]
-    assert p["starts"] > 1000
+    p = d["prediction"]["smoothed"]["0.1s"]  # the gate's target (RotationConfig.prediction_target)
+    assert p["starts"] > 1000 and d["prediction"]["0.1s"]["starts"] == p["starts"]
     for i, g in enumerate(("db_over_Jx", "db_over_Jy", "k_over_Jz")):
         e = r.groups[g]
         if p["ratio"][i] < r.config["min_prediction_gain"]:

@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 
 from quadflow import TABLE1, Flight, FlightMeta, QuadModel
-from quadflow.errors import ConfigError, QuadflowError
-from quadflow.params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PLUS_PAPER, PX4_QUAD_X, RotorLayout
 from quadflow import writers as W
 from quadflow.autopilots.common import thrust_curve_inverse
+from quadflow.errors import ConfigError, QuadflowError
+from quadflow.params import ARDUPILOT_QUAD_PLUS, ARDUPILOT_QUAD_X, PLUS_PAPER, PX4_QUAD_X, RotorLayout
 from quadflow.writers.common import specific_force_frd, wrap_pi
 
 F32 = 1e-6

@@ -52,9 +52,9 @@ class BatchResult:
         return bool(self.rows) and not self.failed
 
 
-_CORE_COLUMNS = ("source", "mission", "segment", "outcome", "reason", "warnings", "source_kind", "autopilot", "firmware",
-                 "vehicle", "duration_s", "t_start_s", "t_end_s", "sample_rate_hz", "motor_rate_hz", "ref_name",
-                 "ref_value", "ref_note")
+_CORE_COLUMNS = ("source", "mission", "segment", "outcome", "reason", "warnings", "source_kind", "autopilot",
+                 "firmware", "vehicle", "duration_s", "t_start_s", "t_end_s", "sample_rate_hz", "motor_rate_hz",
+                 "ref_name", "ref_value", "ref_note")
 _TAIL_COLUMNS = ("time_s", "read_s", "report", "report_html", "resumed", "log_id", "sha256", "settings",
                  "methods", "worker", "threads")
 RUN_COLUMNS = ("time_s", "read_s", "resumed", "worker", "threads")

@@ -154,7 +154,7 @@ def derived_figures(theta: np.ndarray, theta_cov: np.ndarray | None, layout: Rot
             continue
         std = None
         if theta_cov is not None:
-            J = _numjac(lambda g: np.array([fn(g)]), theta)
+            J = _numjac(lambda g: np.array([fn(g)]), theta)  # noqa: B023 -- called here, within the iteration
             std = float(math.sqrt(max((J @ theta_cov @ J.T)[0, 0], 0.0)))
         out[name] = (v, std, unit, desc)
     return out

@@ -198,7 +198,8 @@ class IdentificationResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable summary (no arrays of states; diagnostics reduced to scalars and short lists)."""
         return {
-            "method": self.method, "status": self.status.value, "message": self.message, "states_kind": self.states_kind.value,
+            "method": self.method, "status": self.status.value, "message": self.message,
+            "states_kind": self.states_kind.value,
             "warnings": list(self.warnings), "known": dict(self.known), "elapsed_s": self.elapsed_s,
             "groups": {k: e.to_dict() for k, e in self.groups.items()},
             "params": {k: e.to_dict() for k, e in self.params.items()},
@@ -362,7 +363,8 @@ def _mark_unreliable(ests: Mapping[str, Estimate], status: FitStatus, message: s
     why = f"the method did not converge ({status.value}: {message})" if message else \
         f"the method did not converge ({status.value})"
     for k, e in ests.items():
-        if e.value is not None and e.status not in (EstimateStatus.KNOWN, EstimateStatus.UNIDENTIFIABLE, EstimateStatus.UNDETERMINED):
+        if e.value is not None and e.status not in (EstimateStatus.KNOWN, EstimateStatus.UNIDENTIFIABLE,
+                                                    EstimateStatus.UNDETERMINED):
             note = f"{why}; {e.note}" if e.note else why
             e = dataclasses.replace(e, status=EstimateStatus.UNRELIABLE, note=note)
         out[k] = e

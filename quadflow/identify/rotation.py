@@ -72,6 +72,9 @@ class RotationConfig:
     holdout: float = 0.25
     horizons: tuple[float, ...] = (0.1, 0.3)
     min_prediction_gain: float = 1.25
+    prediction_target: str = "smoothed"
+    """What the gate compares with: ``"smoothed"`` (the gyro low-passed zero-phase at the band's upper edge; white
+    gyro noise then does not cap the ratio) or ``"raw"`` (the gyro as logged). Both are always reported."""
     """Axis prediction ratio (null RMS / model RMS) at the shortest horizon needed to call its group identified."""
     edge_s: float = 1.0
     """Samples this close to either end are left out of the fit (filter transients) [s]."""
@@ -96,6 +99,9 @@ class RotationConfig:
             raise ConfigError("RotationConfig.lags and delays must be non-empty and >= 0")
         if not (self.f_low > 0):
             raise ConfigError(f"RotationConfig.f_low must be > 0 Hz, got {self.f_low!r}")
+        if self.prediction_target not in ("smoothed", "raw"):
+            raise ConfigError(f"RotationConfig.prediction_target must be 'smoothed' or 'raw', got "
+                              f"{self.prediction_target!r}")
         if self.gyro not in ("auto", "gyro", "rates"):
             raise ConfigError(f"RotationConfig.gyro must be 'auto', 'gyro' or 'rates', got {self.gyro!r}")
         if self.commands not in ("auto", "motors", "mixer"):
@@ -465,6 +471,7 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
             gyro_coef[ax] = float(c[1])
             axes[name]["gyroscopic_coef"] = float(c[1])
             axes[name]["gyroscopic_coef_std"] = math.sqrt(max(float(V[1, 1]), 0.0))
+            axes[name]["gyroscopic_coef_physical"] = bool(abs(c[1]) <= 1.0)  # |(Jy - Jz) / Jx| <= 1 etc.
     # joint sandwich over (gains, gyroscopic coefficients, lag, delay): the gains' sigma includes the lag/delay
     # uncertainty (their trade-off is the dominant error at 50 Hz)
     joint = _joint_cov(bp, lag, delay, lmax, dmax, Rb, design, coefs, resid, yvar, axes_search, max_lag)
@@ -489,7 +496,17 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
         var, L = _hac_var(s, az - th * s, max_lag)
         bm = {"value": th, "std": math.sqrt(var), "hac_lags": L,
               "hover_thrust_fraction": float(GRAVITY / th / 4.0) if th > 0 else math.nan}
-    pred = _predict(sg, R, axes, bias, n_train, cfg, gyro_coef * _gyro_products(sg.gyro))
+    # the gyroscopic terms are a nuisance of the fit and stay out of the prediction check: it tests the torque
+    # groups (on real logs the fitted coefficients can leave the physical range |c| <= 1 and would "predict"
+    # through the other axes' rates)
+    pred = _predict(sg, R, axes, bias, n_train, cfg)
+    # the same check against the zero-phase low-passed gyro (cut-off: the band's upper edge), so that white gyro
+    # noise, which no model can predict, does not cap the ratio (it does for yaw, whose 0.1 s change is small)
+    w_s = signal.sosfiltfilt(sos_lp, sg.gyro, axis=0)
+    pred["smoothed"] = _predict(sg, R, axes, bias, n_train, cfg, w=w_s,
+                                target=f"gyro low-passed zero-phase (Butterworth 2, {hi:.3g} Hz, forward-backward) at "
+                                       "the end of each horizon; start: the same")
+    pred["smoothed"]["cutoff_hz"] = hi
     # why a prediction may fail: closed-loop indicators (module docstring, "Diagnostics")
     wb = signal.sosfiltfilt(sos, _fit_gyro(sg), axis=0)[tr]
     closed = {}
@@ -498,7 +515,7 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
         closed[name] = {"corr_regressor_rate": float(np.corrcoef(x, wb[:, ax])[0, 1]),
                         "corr_regressor_acceleration": float(np.corrcoef(x, ydat[:, ax])[0, 1]),
                         "unexplained_share": float(1.0 - axes[name]["r2_in_band"])}
-    best = _best_possible(sg, R, n_train, cfg)
+    best = _best_possible(sg, R, n_train, cfg, w_s if cfg.prediction_target == "smoothed" else sg.gyro)
     return {"axes": axes, "b_over_m": bm, "lag_s": lag, "delay_s": delay, "lag_range_s": lag_range,
             "delay_range_s": delay_range, "lag_delay_fit": refine_info, "band_hz": [lo, hi], "band_rule": band_info, "grid_rate_hz": sg.fs,
             "command_rate_hz": sg.cmd_rate, "gyro_source": sg.gyro_source, "command_source": sg.cmd_source,
@@ -513,7 +530,8 @@ def _noise_rms(w: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(d3 ** 2, axis=0) / 20.0)
 
 
-def _best_possible(sg: _Signals, R: np.ndarray, n_train: int, cfg: RotationConfig) -> dict[str, Any]:
+def _best_possible(sg: _Signals, R: np.ndarray, n_train: int, cfg: RotationConfig,
+                   w: np.ndarray | None = None) -> dict[str, Any]:
     """Upper bound of the model structure: the shortest-horizon prediction ratio with the gain and trim fitted *on
     the hold-out itself* (least squares of the rate change over the horizon on the integrated regressor and a
     constant). When even this stays near 1, no torque gain can improve on holding the rate: the rate changes over
@@ -526,7 +544,8 @@ def _best_possible(sg: _Signals, R: np.ndarray, n_train: int, cfg: RotationConfi
     C = np.concatenate([np.zeros((1, 4)), np.cumsum(0.5 * (R[1:] + R[:-1]) / sg.fs, axis=0)])
     out: dict[str, Any] = {"horizon_s": h / sg.fs}
     for ax, name in enumerate(AXES):
-        dw = sg.gyro[k + h, ax] - sg.gyro[k, ax]
+        ww = sg.gyro if w is None else w
+        dw = ww[k + h, ax] - ww[k, ax]
         X = np.column_stack([C[k + h, ax + 1] - C[k, ax + 1], np.full(k.size, h / sg.fs)])
         th, *_ = np.linalg.lstsq(X, dw, rcond=None)
         e = dw - X @ th
@@ -536,21 +555,25 @@ def _best_possible(sg: _Signals, R: np.ndarray, n_train: int, cfg: RotationConfi
 
 
 def _predict(sg: _Signals, R: np.ndarray, axes: Mapping[str, Mapping[str, Any]], bias: np.ndarray, n_train: int,
-             cfg: RotationConfig, extra: np.ndarray | float = 0.0) -> dict[str, Any]:
+             cfg: RotationConfig, extra: np.ndarray | float = 0.0, w: np.ndarray | None = None,
+             target: str = "raw gyro (unfiltered) at the end of each horizon; start: raw gyro") -> dict[str, Any]:
     """Rate prediction on the hold-out: model (integrated from the measured rate) vs the rate held; ``extra``: the
-    gyroscopic terms (from the measured rates) added to the angular acceleration."""
+    gyroscopic terms (from the measured rates) added to the angular acceleration; ``w``: the rates the prediction
+    starts from and is compared with (default the raw gyro)."""
     th = np.array([axes[nm]["value"] for nm in AXES])
-    wdot = R[:, 1:4] * th + bias + extra
+    wdot = R[:, 1:4] * th + bias
+    extra = np.broadcast_to(np.asarray(extra, dtype=float), (len(sg.t), 3))
     F = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (wdot[1:] + wdot[:-1]) / sg.fs, axis=0)])
-    out: dict[str, Any] = {"target": "raw gyro (unfiltered) at the end of each horizon; start: raw gyro"}
+    w = sg.gyro if w is None else w
+    out: dict[str, Any] = {"target": target}
     for H in cfg.horizons:
         h = max(1, int(round(H * sg.fs)))
         k = np.arange(n_train, len(sg.t) - h)
         if k.size < 10:
             continue
-        w0, w1 = sg.gyro[k], sg.gyro[k + h]
+        w0, w1 = w[k], w[k + h]
         e_null = w1 - w0
-        e_mod = w1 - (w0 + F[k + h] - F[k])
+        e_mod = w1 - (w0 + F[k + h] - F[k] + extra[k] * (h / sg.fs))  # gyroscopic terms held from the start
         rn = np.sqrt(np.mean(e_null ** 2, axis=0))
         rm = np.sqrt(np.mean(e_mod ** 2, axis=0))
         rp_n = math.sqrt(float(np.mean(e_null[:, :2] ** 2)))
@@ -601,6 +624,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
         r = r.relabel("b_over_m", EstimateStatus.UNDETERMINED, "no accelerometer: b/m not estimated")
     # the prediction gate: a torque group is identified only when it improves the short-horizon rate prediction
     pred = res["prediction"]
+    pred = pred["smoothed"] if cfg.prediction_target == "smoothed" else pred
     hkey = next((k for k in pred if k.endswith("s") and isinstance(pred[k], dict)), None)
     for i, name in enumerate(AXES):
         g = AXIS_GROUP[name]
@@ -615,7 +639,8 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
 
 def _why(res: Mapping[str, Any], axis: str, hkey: str, ratio: float, cfg: RotationConfig) -> str:
     """The gate's note: the numbers that say why the group does not improve the prediction."""
-    txt = (f"does not improve the {hkey} rate prediction enough (null/model RMS {ratio:.2f} < "
+    tgt = "low-passed gyro" if cfg.prediction_target == "smoothed" else "raw gyro"
+    txt = (f"does not improve the {hkey} rate prediction ({tgt}) enough (null/model RMS {ratio:.2f} < "
            f"{cfg.min_prediction_gain})")
     best = res.get("best_possible_ratio", {}).get(axis)
     cl = res.get("closed_loop", {}).get(axis)

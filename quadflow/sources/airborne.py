@@ -218,7 +218,6 @@ def detect_airborne(raw: RawLog, *, min_segment: float, merge_gap: float = 1.0, 
     reboots = np.array(sorted(float(x) for x in raw.extra.get("reboots", ()) if isinstance(x, (int, float))))
     boot_of = np.searchsorted(reboots, m.t, side="right") if reboots.size else np.zeros(m.n, dtype=np.int64)
     breaks = np.flatnonzero((between & (dt_active > join)) | (dt_active > hold) | (np.diff(boot_of[idx]) != 0))
-    t_first, t_last = float(m.t[0]), float(m.t[-1])
     for s0, e0 in zip(np.concatenate([[0], breaks + 1]), np.concatenate([breaks, [idx.size - 1]])):
         run = idx[s0:e0 + 1]
         c0, c1 = float(m.t[run[0]]), float(m.t[run[-1]])

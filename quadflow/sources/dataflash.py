@@ -62,7 +62,8 @@ DEG = math.pi / 180.0
 _EKF = ("C", "Core", "PN", "PE", "PD", "VN", "VE", "VD")
 DF_FIELDS: dict[str, tuple[str, ...] | None] = {
     "PARM": ("Name", "Value"), "MSG": ("Message",), "RCOU": None, "ATT": ("Roll", "Pitch", "Yaw"),
-    "RATE": ("R", "P", "Y", "ROut", "POut", "YOut"), "IMU": ("I", "Instance", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
+    "RATE": ("R", "P", "Y", "ROut", "POut", "YOut"),
+    "IMU": ("I", "Instance", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
     "EKF1": _EKF, "NKF1": _EKF, "XKF1": _EKF, "CTUN": ("ThO", "ThH", "ThrOut"), "CURR": ("Volt",),
     "BAT": ("Inst", "Instance", "Volt"), "BATT": ("Inst", "Instance", "Volt"), "MOTB": ("BatVolt",),
     "EV": ("Id",), "ARM": ("ArmState",), "GPS": ("I", "Instance", "Status"),

@@ -428,7 +428,7 @@ def ingest(path: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, for
     out = Path(out_dir)
     stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(path).name) or "log"
     paths: list[Path] = []
-    for i, f in enumerate(flights, start=1):
+    for i in range(1, len(flights) + 1):
         target = out / f"{stem}_seg{i}.flight.npz"
         if target in paths:
             raise ConfigError(f"ingest({str(path)!r}): {target} was already written by this call; refusing to "

@@ -317,7 +317,7 @@ def _tlog_series(raw: RawLog, by: dict[str, list[tuple[float, Any]]]) -> None:
         raw.autopilot = {3: "ArduPilot", 12: "PX4"}.get(ap, f"MAV_AUTOPILOT {ap}")
         raw.add("armed", _arr(hbs, lambda m: float(bool(m.base_mode & 128)), ("armed",), "HEARTBEAT.base_mode"))
     bytewise = raw.autopilot == "PX4"  # PX4 sends integer parameters bit-cast into the float (ArduPilot: cast)
-    for t, m in by.get("PARAM_VALUE", []):
+    for _t, m in by.get("PARAM_VALUE", []):
         if m is None:
             continue
         v = float(m.param_value)

@@ -77,8 +77,9 @@ def write_tlog(
     autopilot
         "ardupilot" (parameters :data:`ARDUPILOT_DEFAULTS` + FRAME_CLASS/FRAME_TYPE + MOT_THST_HOVER; quad X or
         quad +; MOT_THST_HOVER, like MPC_THR_HOVER, is the hover thrust fraction per rotor ``m g / (4 b)`` from
-        ``meta.true_params`` when known, else the flight's mean thrust fraction ``mean(u^2)``) or "px4" (:data:`PX4_DEFAULTS` + MPC_THR_HOVER; quad X only; SERVO_OUTPUT_RAW from
-        PWM_MAIN_MIN/MAX through THR_MDL_FAC).
+        ``meta.true_params`` when known, else the flight's mean thrust fraction ``mean(u^2)``) or "px4"
+        (:data:`PX4_DEFAULTS` + MPC_THR_HOVER; quad X only; SERVO_OUTPUT_RAW from PWM_MAIN_MIN/MAX through
+        THR_MDL_FAC).
     params
         Parameters to add or override (names as the autopilot spells them). The PWM conversion uses the merged
         values; a combination the writer cannot invert raises ConfigError.

@@ -15,6 +15,7 @@ import numpy as np
 from ...numerics import autocovariance, bartlett_weights, cross_products
 from .config import _NO_INFO
 
+
 def _solve_block(L: np.ndarray, X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, bool]:
     """Least squares L ~ X beta (rows stacked), with optional box bounds; returns (beta, bound_active)."""
     beta, *_ = np.linalg.lstsq(X, L, rcond=None)

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...model import QuadModel
 from ... import sensitivity
+from ...model import QuadModel
 from .config import _Q
+
 
 def _kernel(J: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Discrete kernel on 2J+1 samples, ``G_j = (1 - (j/J)^2)^4`` (zero at both ends), and its exact companions.

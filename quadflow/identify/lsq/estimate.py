@@ -30,6 +30,7 @@ from .covariance import _block_cov, _cond_scaled, _inv_scaled, _solve_block
 from .equations import _eiv_thrust, _kernel, _regressors
 from .groups import _to_groups
 
+
 def _status_message(beta: np.ndarray, theta: np.ndarray, theta_cov: np.ndarray | None, conds: dict[str, float],
                     unexcited: list[str], trans_src: str | None, rz_failed: bool, md_info: dict[str, Any],
                     inflation: dict[str, Any], n_rows: dict[str, int], cfg: LSQConfig, layout: str

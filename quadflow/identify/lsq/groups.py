@@ -80,7 +80,7 @@ def _to_groups(beta: np.ndarray, cov: np.ndarray, rz_init: float, rz_bounds: tup
     at_bound = False
     it = 0
     if ok:
-        for it in range(50):
+        for _ in range(50):
             r = beta - h(p)
             Hm = jac(p)
             Fi = Hm.T @ W @ Hm
