@@ -76,18 +76,19 @@ def markdown(rows: list[dict]) -> str:
 
     for r in rows:
         if "error" in r:
-            out.append(f"| {r['log']} | — | — | {r['error'][:120]} |" + " |" * 9)
+            out.append(f"| {r['log']} | — | — | {r['error'][:120]} |" + " |" * 10)
             continue
         if "band_hz" not in r:
             out.append(f"| {r['log']} | {r['segment']} | {r['duration_s']} | {r['status']}: {r['message'][:120]} |"
-                       + " |" * 9)
+                       + " |" * 10)
             continue
         pr = r.get("prediction", {})
         rr = [", ".join(f"{x:.2f}" for x in pr[h]["ratio"]) if h in pr else "—" for h in ("0.1s", "0.3s")]
         out.append(f"| {r['log']} | {r['segment']} | {r['duration_s']} | {r.get('commands', '')} | "
                    f"{r['band_hz'][0]:.2g}–{r['band_hz'][1]:.3g} | {r['lag_s'] * 1e3:.0f} | {r['delay_s'] * 1e3:.0f} | "
                    f"{g(r, 'db_over_Jx')} | {g(r, 'db_over_Jy')} | {g(r, 'k_over_Jz')} | {g(r, 'b_over_m')} | "
-                   f"{rr[0]} | {rr[1]} |")
+                   f"{rr[0]} | {rr[1]} | " + ", ".join(f"{x:.2f}" for x in r.get("prediction_smoothed", {}).get("0.1s", []))
+                   + " |")
     out += ["", "Why the torque groups are withheld: best-possible 0.1 s ratio (gain and trim fitted on the hold-out "
             "itself), in-band correlation of the regressor with the rate (feedback), share of the in-band angular "
             "acceleration the model explains, gyro noise per sample; and the hover thrust g/(4 b/m) against the "

@@ -41,7 +41,7 @@ import tempfile
 import zipfile
 from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 from .errors import OutputRefused, QuadflowError
 
@@ -211,8 +211,8 @@ def foreign_entries(folder: str | os.PathLike[str], *, limit: int = _MAX_LISTED 
         try:
             with os.scandir(d) as it:
                 entries = sorted(it, key=lambda e: e.name)
-        except OSError as e:
-            raise QuadflowError(f"{d}: cannot list the folder ({e.strerror or e})") from None
+        except OSError as err:
+            raise QuadflowError(f"{d}: cannot list the folder ({err.strerror or err})") from None
         for e in entries:
             if len(out) >= limit:
                 return
@@ -363,7 +363,7 @@ class ReportFolder:
             raise
         return self
 
-    def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> bool:
+    def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> Literal[False]:
         if exc is not None:
             self._cleanup()
             if isinstance(exc, OSError):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from enum import IntEnum
 from pathlib import Path
 from typing import Any
@@ -102,7 +102,9 @@ def _pinn_config(args: argparse.Namespace) -> Any:
         return None
     from .identify.pinn import PINNConfig
 
-    base = {"default": PINNConfig, "fast": PINNConfig.fast, "paper": PINNConfig.paper}[args.pinn]()
+    makers: dict[str, Callable[[], PINNConfig]] = {"default": PINNConfig, "fast": PINNConfig.fast,
+                                                   "paper": PINNConfig.paper}
+    base = makers[args.pinn]()
     return base if args.gamma is None else base.with_(gamma=args.gamma)
 
 

@@ -228,12 +228,12 @@ class Flight:
     ) -> None:
         meta = meta if meta is not None else FlightMeta()
         st: dict[str, Stream] = {}
-        for k, v in (streams or {}).items():
-            if not isinstance(v, Stream):
-                raise FlightError(f"stream {k!r} must be a quadflow.flight.Stream, got {type(v).__name__}")
-            if not str(k) or "/" in str(k):
-                raise FlightError(f"stream name {k!r} must be non-empty and contain no '/'")
-            st[str(k)] = v
+        for sk, sv in (streams or {}).items():
+            if not isinstance(sv, Stream):
+                raise FlightError(f"stream {sk!r} must be a quadflow.flight.Stream, got {type(sv).__name__}")
+            if not str(sk) or "/" in str(sk):
+                raise FlightError(f"stream name {sk!r} must be non-empty and contain no '/'")
+            st[str(sk)] = sv
         self._streams = st
         tt = np.asarray(t, dtype=np.float64).reshape(-1)
         n = tt.shape[0]
@@ -328,12 +328,12 @@ class Flight:
                 check_number(v, f"meta.noise[{k!r}]", lo=0.0)
             except ConfigError as e:
                 raise FlightError(f"{e}{where}") from None
-        for k, v in m.noise_method.items():
+        for k, how in m.noise_method.items():
             if k not in self._meas.columns and k not in STATE_NAMES:
                 raise FlightError(f"meta.noise_method names channel {k!r}, which is neither a measurement nor a "
                                   "state")
-            if not isinstance(v, str):
-                raise FlightError(f"meta.noise_method[{k!r}] must be a string, got {type(v).__name__}")
+            if not isinstance(how, str):
+                raise FlightError(f"meta.noise_method[{k!r}] must be a string, got {type(how).__name__}")
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -466,7 +466,7 @@ class Flight:
         if self._streams:  # optional: files without streams are exactly those of earlier versions
             header["streams"] = {k: {"names": list(s.names), "unit": s.unit, "source": s.source}
                                  for k, s in self._streams.items()}
-        arrays = {
+        arrays: dict[str, np.ndarray] = {  # numeric only: written, and read back, with allow_pickle=False
             "t": self._t,
             "inputs": self._inputs.to_numpy(dtype=np.float64),
             "states": self._states.to_numpy(dtype=np.float64),
@@ -476,7 +476,7 @@ class Flight:
         for i, st in enumerate(self._streams.values()):
             arrays[f"stream{i}_t"] = st.t
             arrays[f"stream{i}_v"] = st.v
-        return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+        return atomic_write(path, lambda fh: np.savez_compressed(fh, allow_pickle=False, **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Flight:
@@ -493,12 +493,13 @@ class Flight:
                 header = json.loads(bytes(z["header"]).decode("utf-8"))
                 t, u, s, meas = z["t"], z["inputs"], z["states"], z["measurements"]
                 spec = header.get("streams") if isinstance(header, dict) else None
+                if not isinstance(spec, dict):
+                    spec = {}
                 stream_arrays = {}
-                if isinstance(spec, dict):
-                    for i, k in enumerate(spec):
-                        if f"stream{i}_t" not in names or f"stream{i}_v" not in names:
-                            raise FlightError(f"{path}: stream {k!r} is listed but its arrays are missing")
-                        stream_arrays[k] = (z[f"stream{i}_t"], z[f"stream{i}_v"])
+                for i, k in enumerate(spec):
+                    if f"stream{i}_t" not in names or f"stream{i}_v" not in names:
+                        raise FlightError(f"{path}: stream {k!r} is listed but its arrays are missing")
+                    stream_arrays[k] = (z[f"stream{i}_t"], z[f"stream{i}_v"])
         except FlightError:
             raise
         except Exception as e:  # zipfile.BadZipFile, ValueError, OSError, JSON errors

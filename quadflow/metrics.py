@@ -271,7 +271,7 @@ def free_run_prediction(
         fraction = 0.8
     if fraction is not None:
         check_number(fraction, "fraction", lo=0.0, hi=1.0, hi_open=True)
-    if t_split is None:
+    if fraction is not None:  # here exactly when t_split is None
         t_split = float(flight.t[0] + fraction * flight.duration)
     t_split = check_number(t_split, "t_split", unit="s")
     if horizon_s is not None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -170,7 +171,7 @@ def _noise_one(y: np.ndarray, *, held_ok: bool = True) -> NoiseEstimate:
     ladder = _diff_ladder(y)
     s3 = ladder[2] if len(ladder) >= 3 else (ladder[-1] if ladder else math.nan)
     bound = float(min(ladder)) if ladder else math.nan
-    common = dict(ladder=tuple(ladder), floor=floor, step=q, held_fraction=held, white_bound=bound, n=n)
+    common: dict[str, Any] = dict(ladder=tuple(ladder), floor=floor, step=q, held_fraction=held, white_bound=bound, n=n)
     # rounding dominates: a quantised channel whose third-difference scale does not exceed its step
     if q > 0 and not s3 > q:
         return NoiseEstimate(floor, "quantised", f"rounding: {_fmt(q)} step (third-difference scale {_fmt(s3)} "

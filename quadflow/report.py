@@ -63,7 +63,8 @@ def _labels(results: Sequence[IdentificationResult], labels: Sequence[str] | Non
         if len(set(labels)) != len(labels):
             raise ConfigError(f"labels must be unique, got {list(labels)}")
         return [str(x) for x in labels]
-    out, seen = [], {}
+    out: list[str] = []
+    seen: dict[str, int] = {}
     for r in results:
         seen[r.method] = seen.get(r.method, 0) + 1
         out.append(r.method if seen[r.method] == 1 else f"{r.method}#{seen[r.method]}")
@@ -146,7 +147,7 @@ def parameter_table(results: IdentificationResult | Sequence[IdentificationResul
                 re_ = e.rel_error
                 data[(lab, "error_%")].append(DASH if re_ is None or e.status == EstimateStatus.KNOWN else 100.0 * re_)
     df = pd.DataFrame(data, index=pd.Index([n for _, n in order], name="quantity"))
-    df.columns = pd.MultiIndex.from_tuples(df.columns)
+    df.columns = pd.MultiIndex.from_tuples(list(data))  # data's keys, in the columns' order
     df.attrs["methods"] = labs
     df.attrs["truth_known"] = has_truth
     return df

@@ -123,8 +123,8 @@ try:  # optional accelerator: the same functions compiled
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - depends on the environment
-    _numba = None
-    _nbext = None
+    _numba = None  # type: ignore[assignment]  # the module or None: HAVE_NUMBA says which
+    _nbext = None  # type: ignore[assignment]
     HAVE_NUMBA = False
 
 
@@ -134,7 +134,7 @@ def _mm(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
     np.dot(A, B, out=C)
 
 
-def _mm_loops(A, B, C):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled (same signature as the overload)
+def _mm_loops(A, B, C):  # pragma: no cover - compiled (same signature as the overload)
     """``C = A @ B`` with plain loops skipping the zeros of ``A`` (the model's Jacobian is sparse; faster to
     compile and to run for 12 x 21 than a BLAS call)."""
     n, r = A.shape
@@ -154,6 +154,15 @@ def _input_jacobian_into(B: np.ndarray, s: np.ndarray, u: np.ndarray, th: np.nda
                          small_angle: bool, gravity: float, f0: np.ndarray, f1: np.ndarray, ue: np.ndarray) -> None:
     """``B = df/du`` (12, 4) at ONE sample: ``2 u_r (f(s, e_r) - f(s, 0))`` (exact: f is affine in each
     ``u_r^2``). ``f0``, ``f1`` (12,), ``ue`` (4,): work arrays."""
+    input_jacobian_into(B, s, u, th, mix, small_angle, gravity, 1.0, f0, f1, ue)
+
+
+def input_jacobian_into(B: np.ndarray, s: np.ndarray, u: np.ndarray, th: np.ndarray, mix: np.ndarray,
+                        small_angle: bool, gravity: float, scale: float, f0: np.ndarray, f1: np.ndarray,
+                        ue: np.ndarray) -> None:
+    """``B = scale df/du`` (12, 4) at ONE sample, column r ``(2 u_r scale) (f(s, e_r) - f(s, 0))`` (exact: f is
+    affine in each ``u_r^2``; ``scale = dt`` gives the effect of the command over one step, the EKF's
+    command-resolution term). ``f0``, ``f1`` (12,), ``ue`` (4,): work arrays. Plain code."""
     for r in range(4):
         ue[r] = 0.0
     deriv_into(f0, s, ue, th, mix, small_angle, gravity)
@@ -161,7 +170,7 @@ def _input_jacobian_into(B: np.ndarray, s: np.ndarray, u: np.ndarray, th: np.nda
         ue[r] = 1.0
         deriv_into(f1, s, ue, th, mix, small_angle, gravity)
         ue[r] = 0.0
-        c = 2.0 * u[r]
+        c = 2.0 * u[r] * scale
         for i in range(12):
             B[i, r] = c * (f1[i] - f0[i])
 
@@ -172,7 +181,20 @@ def step_into(sn: np.ndarray, D: np.ndarray, s: np.ndarray, u: np.ndarray, th: n
     groups ``th`` (5,), ``mix`` (4, 4) the layout's mixer matrix; ``D`` (12, nd) = ``d sn / d (s, th, u)``
     (module docstring; nd = 0 computes the step only). ``substeps`` RK4 steps of ``dt / substeps`` (``rk4``
     True) or explicit Euler steps. Plain code (numpy in Python, compiled by numba)."""
+    _step_core(sn, D, s, u, th, np.empty((5, 0)), mix, dt, substeps, gravity, small_angle, rk4)
+
+
+def _step_core(sn: np.ndarray, D: np.ndarray, s: np.ndarray, u: np.ndarray, th: np.ndarray, Gz: np.ndarray,
+               mix: np.ndarray, dt: float, substeps: int, gravity: float, small_angle: bool, rk4: bool) -> None:
+    """:func:`step_into` with the parameter columns optionally taken with respect to other parameters ``z``:
+    ``Gz`` (5, q) = ``d theta / d z``; q = 0: none (columns ``[12:17]`` are ``d/d theta``); q > 0: columns
+    ``[12:12+q]`` are ``d sn / d z``, the chain applied in every stage (``df/dz = G Gz``), as the EKF's
+    augmented transition has always propagated it (:func:`augmented_transition_into`); input columns, if any,
+    follow the parameter columns."""
     nd = D.shape[1]
+    q = Gz.shape[1]
+    npar = q if q > 0 else 5
+    GG = np.empty((12, npar))
     fo = np.empty(12)
     A = np.empty((12, 12))
     G = np.empty((12, 5))
@@ -213,10 +235,14 @@ def step_into(sn: np.ndarray, D: np.ndarray, s: np.ndarray, u: np.ndarray, th: n
                     Dx[:, :] = D + (c * h) * Dk
                 _mm(A, Dx, Dk)  # Dk = A dx/d(s, th, u) + the explicit parts below
                 if nd > 12:
-                    Dk[:, 12:17] += G
-                if nd > 17:
+                    if q > 0:
+                        _mm(G, Gz, GG)
+                        Dk[:, 12:12 + q] += GG
+                    else:
+                        Dk[:, 12:17] += G
+                if nd > 12 + npar:
                     _input_jacobian_into(Bu, x, u, th, mix, small_angle, gravity, f0, f1, ue)
-                    Dk[:, 17:21] += Bu
+                    Dk[:, 12 + npar:16 + npar] += Bu
                 Dsum += w * Dk
             kprev[:] = fo
             ksum += w * fo
@@ -235,7 +261,8 @@ def augmented_transition_into(x: np.ndarray, u: np.ndarray, Lu: np.ndarray, cvec
                               Phi: np.ndarray) -> None:
     """The EKF's augmented transition of ONE sample: ``x = [s (12), z (p)]`` with groups
     ``theta = exp(cvec + Lu z)`` (``Lu`` (5, p), ``cvec`` (5,)), parameters constant: ``xn`` (n,) the next state,
-    ``Phi`` (n, n) = ``d xn / d x`` exact (``d s'/d z = d s'/d theta diag(theta) Lu``). Plain code."""
+    ``Phi`` (n, n) = ``d xn / d x`` exact (``d s'/d z`` chained through every stage with ``d theta / d z =
+    diag(theta) Lu``: the EKF's arithmetic, bit for bit). Plain code."""
     n = x.shape[0]
     npar = n - 12
     th = np.empty(5)
@@ -244,19 +271,17 @@ def augmented_transition_into(x: np.ndarray, u: np.ndarray, Lu: np.ndarray, cvec
         for j in range(npar):
             acc += Lu[i, j] * x[12 + j]
         th[i] = math.exp(acc)
-    D = np.empty((12, ND_THETA))
+    Gz = np.empty((5, npar))  # d theta / d z = diag(theta) Lu
+    for i in range(5):
+        for j in range(npar):
+            Gz[i, j] = th[i] * Lu[i, j]
+    D = np.empty((12, n))
     sn = np.empty(12)
-    step_into(sn, D, x[:12], u, th, mix, dt, 1, gravity, small_angle, rk4)
+    _step_core(sn, D, x[:12], u, th, Gz, mix, dt, 1, gravity, small_angle, rk4)
     Phi[:, :] = 0.0
     for i in range(n):
         Phi[i, i] = 1.0
-    Phi[:12, :12] = D[:, :12]
-    for i in range(12):  # d s'/d z = d s'/d theta diag(theta) Lu
-        for j in range(npar):
-            acc = 0.0
-            for r in range(5):
-                acc += D[i, 12 + r] * (th[r] * Lu[r, j])
-            Phi[i, 12 + j] = acc
+    Phi[:12, :] = D
     xn[:12] = sn
     xn[12:] = x[12:]
 
@@ -300,17 +325,15 @@ def jacobians_batch_into(A: np.ndarray, G: np.ndarray, S: np.ndarray, U: np.ndar
 matmul_into = _mm
 """Public name of :func:`_mm` (``C = A @ B`` into ``C``; compiled: loops skipping the zeros of ``A``)."""
 
-input_jacobian_into = _input_jacobian_into
-"""Public name of :func:`_input_jacobian_into` (``B = df/du`` of one sample), for compiled callers (the EKF's
-command-resolution term)."""
 
-CORE_FUNCTIONS: tuple[Any, ...] = (_mm_loops, _input_jacobian_into, step_into, augmented_transition_into)
+CORE_FUNCTIONS: tuple[Any, ...] = (_mm_loops, input_jacobian_into, _input_jacobian_into, _step_core, step_into, augmented_transition_into)
 """This module's plain functions that compiled callers compile in (part of :func:`core_code_key`)."""
 
 
 # ====================================================================================================== compiled
 if HAVE_NUMBA:
-    for _helper in (deriv_into, jacobians_into, *_model.KERNEL_HELPERS, _input_jacobian_into, step_into,
+    for _helper in (deriv_into, jacobians_into, *_model.KERNEL_HELPERS, input_jacobian_into, _input_jacobian_into,
+                    _step_core, step_into,
                     augmented_transition_into, simulate_into):
         _nbext.register_jitable(_helper)
 

@@ -188,7 +188,7 @@ def test_one_step_jacobians_match_autograd(flight):
     Phi, Gam = pinn.one_step_jacobians(model, S, U, TRUE, flight.dt, substeps=2)
     for k in range(3):
         J = torch.autograd.functional.jacobian(
-            lambda s, t: model.rk4_step(s, torch.tensor(U[k]), t, flight.dt, 2),
+            lambda s, t, k=k: model.rk4_step(s, torch.tensor(U[k]), t, flight.dt, 2),
             (torch.tensor(S[k]), torch.tensor(TRUE)))
         np.testing.assert_allclose(Phi[k], J[0].numpy(), atol=1e-12)
         np.testing.assert_allclose(Gam[k], J[1].numpy(), atol=1e-12)
@@ -301,8 +301,8 @@ Z_MAX = 4.0
 def _log_flight(folder: Path, noise: dict[str, float], name: str) -> Flight:
     """The 6-9.5 s segment of the paper mission on an ArduPilot quad X, written as a tlog with the measured values
     (quadflow's writer) and read back as a user's log."""
-    from quadflow.pipeline import load_source
     from quadflow import writers
+    from quadflow.pipeline import load_source
 
     fl = cosim.fly("paper", seed=3, duration=9.5, noise=noise, layout=ARDUPILOT_QUAD_X).slice(6.0, 9.5)
     path = writers.write_tlog(fl, folder / f"{name}.tlog", values="measured")
@@ -404,7 +404,7 @@ def test_step_jacobians_are_exact(flight):
     np.testing.assert_allclose(G, Gam, atol=1e-12)
     for k in range(2):
         Ju = torch.autograd.functional.jacobian(
-            lambda u: model.rk4_step(torch.tensor(S[k]), u, torch.tensor(TRUE), flight.dt, 2), torch.tensor(U[k]))
+            lambda u, k=k: model.rk4_step(torch.tensor(S[k]), u, torch.tensor(TRUE), flight.dt, 2), torch.tensor(U[k]))
         np.testing.assert_allclose(B[k], Ju.numpy(), atol=1e-12)
 
 
@@ -483,3 +483,49 @@ def test_command_rounding_term_predicts_the_rounding_error(flight):
         ratios.append((oe.theta - exact.theta) / np.asarray(oe.parts["input"]))
     rms = float(np.sqrt(np.mean(np.square(ratios))))
     assert 0.5 <= rms <= 2.0, (rms, np.round(ratios, 2))
+
+
+# ------------------------------------------------------------------------------------------------ structure
+def test_config_sub_configs_and_flat_keywords_agree():
+    from dataclasses import replace
+
+    from quadflow.identify.pinn import NetworkConfig, StagesConfig
+
+    cfg = PINNConfig(network=NetworkConfig(window=0.5), lbfgs_iters=7)
+    assert cfg.window == cfg.network.window == 0.5 and cfg.stages.lbfgs_iters == cfg.lbfgs_iters == 7
+    assert cfg == PINNConfig(window=0.5, lbfgs_iters=7)
+    assert replace(cfg, gamma=0.5).weights.gamma == 0.5 and cfg.with_(hidden=8).network.hidden == 8
+    assert list(cfg.to_dict()) == list(PINNConfig.setting_names()) and cfg.to_dict()["window"] == 0.5
+    assert PINNConfig.from_mapping(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="PINNConfig.stages must be a StagesConfig"):
+        PINNConfig(stages=NetworkConfig())  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="lbfgs_iters"):
+        StagesConfig(lbfgs_iters=-1)
+
+
+def test_diagnostics_are_typed_and_read_as_a_mapping(result):
+    from quadflow.identify.pinn import PINNDiagnostics
+
+    d = result.diagnostics
+    assert isinstance(d, PINNDiagnostics)
+    assert d["theta_pinn"] == d.theta_pinn and d.get("holdout_mse") is None and "holdout_mse" in d
+    assert d["history_columns"] == ["iteration", "total", "data", "physics", "continuity", "gamma"]
+    assert all(h.shape[1] == 6 for h in d["history"].values())
+    assert set(dict(d)) == set(d.to_dict()) and "output_error" in d
+    with pytest.raises(KeyError):
+        d["no_such_item"]
+    assert result.to_dict()["diagnostics"]["n_windows"] == d.n_windows
+
+
+def test_torch_threads_context_manager_restores_after_an_error():
+    from quadflow.identify.pinn import torch_threads
+
+    before = torch.get_num_threads()
+    target = 1 if before != 1 else 2
+    with pytest.raises(RuntimeError):
+        with torch_threads(target) as n:
+            assert n == target and torch.get_num_threads() == target
+            raise RuntimeError("boom")
+    assert torch.get_num_threads() == before
+    with torch_threads(None) as n:
+        assert n == before == torch.get_num_threads()

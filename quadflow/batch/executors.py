@@ -53,7 +53,8 @@ def limit_threads(threads: int, *, torch_too: bool = False) -> dict[str, int]:
         try:
             import numba
 
-            numba.set_num_threads(min(threads, int(numba.config.NUMBA_NUM_THREADS)))
+            # numba.config sets its attributes at import time (from the environment): invisible to a type checker
+            numba.set_num_threads(min(threads, int(numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
             done["numba"] = int(numba.get_num_threads())
         except Exception:  # noqa: BLE001 - a numba without a threading layer: nothing to limit
             pass

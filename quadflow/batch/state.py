@@ -42,9 +42,7 @@ RECORD_FORMAT = "quadflow.batch-record"
 # ============================================================================================ the lock
 def _try_lock(fd: int) -> bool:
     """Take an exclusive, non-blocking lock on the open file ``fd``; False when another process holds it."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - Windows
+    if sys.platform == "win32":  # pragma: no cover - Windows (no fcntl)
         import msvcrt
 
         try:
@@ -52,6 +50,8 @@ def _try_lock(fd: int) -> bool:
         except OSError:
             return False
         return True
+    import fcntl
+
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

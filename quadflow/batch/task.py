@@ -167,13 +167,13 @@ def _mission_row(task: LogTask, index: int, flight: Any, read_s: float, sha: str
         row[f"{m}.time_s"] = float(r.elapsed_s)
         if r.status == FitStatus.FAILED:
             reasons.append(f"{m}: {r.message}")
-        for name, e in list(r.groups.items()) + list(r.params.items()) + list(r.derived.items()):
-            status = EstimateStatus(e.status)
-            reliable = conv and status in RELIABLE_STATUSES and e.value is not None
+        for name, est in list(r.groups.items()) + list(r.params.items()) + list(r.derived.items()):
+            status = EstimateStatus(est.status)
+            reliable = conv and status in RELIABLE_STATUSES and est.value is not None
             if not conv and status in RELIABLE_STATUSES and status != EstimateStatus.KNOWN:
                 status = EstimateStatus.UNRELIABLE
-            row[f"{m}.{name}"] = float(e.value) if reliable else None
-            row[f"{m}.{name}.std"] = fnum(e.std) if reliable else None
+            row[f"{m}.{name}"] = float(est.value) if reliable and est.value is not None else None
+            row[f"{m}.{name}.std"] = fnum(est.std) if reliable else None
             row[f"{m}.{name}.status"] = status.value
         h = row.get(f"{m}.hover_thrust")
         row[f"{m}.hover_vs_ref_pct"] = (100.0 * (h - ref_value) / ref_value
@@ -239,7 +239,7 @@ def process_log(task: LogTask) -> list[dict[str, Any]]:
     read_s = time.perf_counter() - t0
     if not flights:
         return [{**base, "reason": "no airborne mission in the log", "time_s": read_s}]
-    rows = []
+    rows: list[dict[str, Any]] = []
     share = read_s / len(flights)
     while flights:
         flight = flights.pop(0)  # drop each Flight once done: one mission in memory at a time

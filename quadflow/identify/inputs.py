@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -30,12 +31,13 @@ class Prior:
               initial: Mapping[str, float] | None) -> Prior:
         known = dict(known or {})
         given = dict(bounds or {})
-        bounds = {}
-        for k, v in given.items():
+        pairs: dict[str, Any] = {}  # (lo, hi) once checked below
+        for k, pair in given.items():
             try:
-                bounds[k] = tuple(v)
+                pairs[k] = tuple(pair)
             except TypeError:
-                raise ConfigError(f"bounds for {k} must be a pair (lo, hi), got {v!r}") from None
+                raise ConfigError(f"bounds for {k} must be a pair (lo, hi), got {pair!r}") from None
+        bounds = pairs
         initial = dict(initial or {})
         check_names(known, PARAM_NAMES, what="known parameter")
         check_names(bounds, PARAM_NAMES + GROUP_NAMES, what="bounded parameter")

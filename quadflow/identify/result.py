@@ -216,7 +216,7 @@ class IdentificationResult:
 def make_result(
     method: str,
     flight: Flight,
-    theta: np.ndarray,
+    theta: np.ndarray | None,
     theta_cov: np.ndarray | None,
     states: pd.DataFrame | np.ndarray,
     *,
@@ -296,10 +296,12 @@ def make_result(
     det = determined(known)
     if param_values is not None:
         vals = {p: float(param_values[p]) for p in PARAM_NAMES if det[p]}
-        stds = {p: (0.0 if p in known else (_std(param_cov, PARAM_NAMES.index(p)) if param_cov is not None else None))
-                for p in vals}
+        stds: dict[str, float | None] = {
+            p: (0.0 if p in known else (_std(param_cov, PARAM_NAMES.index(p)) if param_cov is not None else None))
+            for p in vals}
     elif finite:
-        vals, stds = physical_from_groups(theta, theta_cov, known)
+        vals, phys_stds = physical_from_groups(theta, theta_cov, known)
+        stds = dict(phys_stds)
         warnings.extend(anchor_conflicts(theta, theta_cov, known))
     else:
         vals, stds = {}, {}
@@ -340,7 +342,7 @@ def make_result(
     if status != FitStatus.CONVERGED:
         groups, params, derived = (_mark_unreliable(d, status, message) for d in (groups, params, derived))
     for e in list(groups.values()) + list(params.values()):
-        if e.status == EstimateStatus.WEAK:
+        if e.status == EstimateStatus.WEAK and e.std is not None and e.value is not None:
             warnings.append(f"{e.name} is weakly determined (relative std {e.std / abs(e.value):.1%})")
 
     if isinstance(states, np.ndarray):

@@ -5,13 +5,13 @@ Numerical core only (no I/O, no plotting). Works on a :class:`~quadflow.flight.F
 sample times; a log reader keeps them, :mod:`quadflow.sources.rawlog`) and falls back to the uniform grid
 (``w1..w3`` observations, ``u1..u4``) when a stream is missing.
 
-Model (per axis, body FLU, gyroscopic coupling and aerodynamic damping neglected)::
+Model (per axis, body FLU, aerodynamic damping neglected)::
 
-    T_i      = u_i^2 delayed by ``delay`` and through a first-order motor lag ``tau``:  tau T_eff' = T(t - delay) - T_eff
+    T_i      = u_i^2 delayed by ``delay`` and through a first-order motor lag ``tau``: tau T_eff' = T(t - delay) - T_eff
     r        = A @ T_eff          (A = layout.mixer_matrix(): [sum T, roll, pitch, yaw] lever sums)
-    w1'      = (d b / Jx) r_roll  + c1
-    w2'      = (d b / Jy) r_pitch + c2
-    w3'      = (k / Jz)   r_yaw   + c3
+    w1'      = (d b / Jx) r_roll  + g1 w2 w3 + c1          (g1 = (Jy - Jz)/Jx, fitted as a nuisance)
+    w2'      = (d b / Jy) r_pitch + g2 w1 w3 + c2          (g2 = (Jz - Jx)/Jy)
+    w3'      = (k / Jz)   r_yaw   + g3 w1 w2 + c3          (g3 = (Jx - Jy)/Jz)
     acc_z    = (b / m)    r_sum                       (specific force along body z, drag neglected)
 
 Estimation. The gyro is resampled (linearly) to a uniform grid at its own median rate; gyro and regressors go
@@ -20,17 +20,31 @@ differentiated (central differences), so the filter cancels from the equation wh
 c), drift and noise above the band are removed. ``f_high`` is chosen from the data: the highest frequency below
 0.4 x the slower of the gyro and command rates up to which the magnitude-squared coherence between the roll and
 pitch regressors and the angular accelerations stays at least :attr:`RotationConfig.coherence_min` (the report
-says which band). Lag and delay: grid search (as Eschmann et al. 2024) minimising the roll+pitch(+yaw) residual,
-each axis normalised by its own variance. Least squares per axis on the first ``1 - holdout`` of the flight; the
-standard deviation is the Newey-West (HAC, Bartlett kernel) sandwich, with the kernel length from the residual
-autocorrelation (filtered residuals are strongly correlated: an OLS sigma would be several times too small).
+says which band). The logged commands are reconstructed between samples by a cubic spline and lagged on a grid of
+at least 200 Hz with the exact first-order-hold discretisation (:func:`_effective`). Lag and delay: grid search
+(as Eschmann et al. 2024) minimising the roll+pitch(+yaw) residual, each axis normalised by its own variance,
+then refined continuously (Nelder-Mead on the profiled cost). Least squares per axis (gain and gyroscopic
+coefficient) on the first ``1 - holdout`` of the flight. The standard deviations are the Newey-West (HAC,
+Bartlett kernel) sandwich of the *joint* problem (gains, gyroscopic coefficients, lag, delay; lag/delay columns
+of the Jacobian by central differences, scores summed over the axes), so they include the lag/delay trade-off;
+the kernel length comes from the score autocorrelation (filtered residuals are strongly correlated: an OLS
+sigma would be several times too small). ``std_lag_delay_fixed`` keeps the per-axis sigma at fixed lag/delay.
+
+Controlled experiment (noise-free simulated log, lag and delay fixed at the truth; before these three steps the
+gains came out 1.5-2.7 % low): neglecting the gyroscopic term -1.6 / -1.2 % (roll / pitch, 200 Hz); the
+zero-order-hold form of the lag filter, ``y[k] = a y[k-1] + (1-a) x[k]`` (half a sample early), -1.0 / -1.3 % at
+50 Hz; linear interpolation of 50 Hz commands (``sinc^2`` attenuation) +1.4 / +1.9 % once the lag is exact. With
+all three fixed the noise-free errors are below 0.05 % at 50 Hz and 200 Hz, lag and delay exact.
 
 Validation. On the held-out last ``holdout`` of the flight the body rates are predicted over each horizon
 (default 0.1 s and 0.3 s) from every start sample, initialised with the measured (raw, unfiltered) gyro at the
 start and integrating the model on the recorded commands; the null model holds the rate. The ratio
-RMS(null error) / RMS(model error) per axis is reported; a torque group counts as identified only when its
-axis ratio at the shortest horizon is at least :attr:`RotationConfig.min_prediction_gain` (else it is
-labelled unreliable, with the numbers).
+RMS(null error) / RMS(model error) per axis is reported against two targets: the raw gyro, and the gyro
+low-passed zero-phase at the band's upper edge (``prediction["smoothed"]``; start and end both smoothed), where
+white gyro noise, which no model predicts, no longer caps the ratio. A torque group counts as identified only when
+its axis ratio at the shortest horizon, against :attr:`RotationConfig.prediction_target` (default the smoothed
+gyro), is at least :attr:`RotationConfig.min_prediction_gain` (else it is labelled unreliable, with the numbers).
+The gyroscopic terms stay out of the prediction (the check is about the torque groups).
 """
 
 from __future__ import annotations
@@ -503,9 +517,10 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     # the same check against the zero-phase low-passed gyro (cut-off: the band's upper edge), so that white gyro
     # noise, which no model can predict, does not cap the ratio (it does for yaw, whose 0.1 s change is small)
     w_s = signal.sosfiltfilt(sos_lp, sg.gyro, axis=0)
-    pred["smoothed"] = _predict(sg, R, axes, bias, n_train, cfg, w=w_s,
+    pred["smoothed"] = _predict(sg, R, axes, bias, n_train, cfg, w=w_s, smooth=sos_lp,
                                 target=f"gyro low-passed zero-phase (Butterworth 2, {hi:.3g} Hz, forward-backward) at "
-                                       "the end of each horizon; start: the same")
+                                       "the end of each horizon; start: the same; the model's integrated "
+                                       "acceleration through the same filter")
     pred["smoothed"]["cutoff_hz"] = hi
     # why a prediction may fail: closed-loop indicators (module docstring, "Diagnostics")
     wb = signal.sosfiltfilt(sos, _fit_gyro(sg), axis=0)[tr]
@@ -517,7 +532,8 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
                         "unexplained_share": float(1.0 - axes[name]["r2_in_band"])}
     best = _best_possible(sg, R, n_train, cfg, w_s if cfg.prediction_target == "smoothed" else sg.gyro)
     return {"axes": axes, "b_over_m": bm, "lag_s": lag, "delay_s": delay, "lag_range_s": lag_range,
-            "delay_range_s": delay_range, "lag_delay_fit": refine_info, "band_hz": [lo, hi], "band_rule": band_info, "grid_rate_hz": sg.fs,
+            "delay_range_s": delay_range, "lag_delay_fit": refine_info, "band_hz": [lo, hi], "band_rule": band_info,
+            "grid_rate_hz": sg.fs,
             "command_rate_hz": sg.cmd_rate, "gyro_source": sg.gyro_source, "command_source": sg.cmd_source,
             "trim_torque": bias.tolist(), "prediction": pred, "train_s": float((n_train - 2 * edge) / sg.fs),
             "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin, "mixer_check": sg.mixer_check,
@@ -556,14 +572,17 @@ def _best_possible(sg: _Signals, R: np.ndarray, n_train: int, cfg: RotationConfi
 
 def _predict(sg: _Signals, R: np.ndarray, axes: Mapping[str, Mapping[str, Any]], bias: np.ndarray, n_train: int,
              cfg: RotationConfig, extra: np.ndarray | float = 0.0, w: np.ndarray | None = None,
+             smooth: np.ndarray | None = None,
              target: str = "raw gyro (unfiltered) at the end of each horizon; start: raw gyro") -> dict[str, Any]:
-    """Rate prediction on the hold-out: model (integrated from the measured rate) vs the rate held; ``extra``: the
-    gyroscopic terms (from the measured rates) added to the angular acceleration; ``w``: the rates the prediction
-    starts from and is compared with (default the raw gyro)."""
+    """Rate prediction on the hold-out: model (integrated from the measured rate) vs the rate held; ``extra``: terms
+    added to the angular acceleration, taken at the start and held over the horizon (no measured rate after the
+    start is used); ``w``: the rates the prediction starts from and is compared with (default the raw gyro)."""
     th = np.array([axes[nm]["value"] for nm in AXES])
     wdot = R[:, 1:4] * th + bias
     extra = np.broadcast_to(np.asarray(extra, dtype=float), (len(sg.t), 3))
     F = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (wdot[1:] + wdot[:-1]) / sg.fs, axis=0)])
+    if smooth is not None:  # the target is low-passed: so is the model's integrated acceleration (a linear operator)
+        F = signal.sosfiltfilt(smooth, F, axis=0)
     w = sg.gyro if w is None else w
     out: dict[str, Any] = {"target": target}
     for H in cfg.horizons:

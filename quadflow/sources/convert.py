@@ -318,7 +318,7 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         findings.append(notes[-1])
     meas: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
-    for key, (names, unit, flip) in _MEAS_SPECS.items():
+    for key, (mnames, unit, flip) in _MEAS_SPECS.items():
         s = raw.series.get(key)
         if s is None or s.n < 2:
             continue
@@ -328,10 +328,10 @@ def _one_flight(raw: RawLog, seg: tuple[float, float], index: int, rate: float, 
         v = vec_ned_to_zup(w.v) if flip else w.v
         zs = Series(w.t, v, w.names, w.source)
         vals = resample_linear(zs, grid)
-        note_gaps(s, "measurements " + "/".join(names), False)
+        note_gaps(s, "measurements " + "/".join(mnames), False)
         inside = zs.window(*seg)
         ests = noise_estimates(inside.v)
-        for j, nm in enumerate(names[: vals.shape[1]]):
+        for j, nm in enumerate(mnames[: vals.shape[1]]):
             meas[nm] = vals[:, j]
             units[nm] = unit
             if math.isfinite(ests[j].sigma):

@@ -384,7 +384,7 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
         if "ThrOut" in ct[0][1]:
             s = _mk(ct, [("ThrOut",)], ("ThrOut",), "CTUN.ThrOut above THR_MIN")
             if s is not None:
-                raw.add("ref:CTUN.ThrOut", Series(s.t, old_throttle_to_demand(p, s.v), s.names, s.source))
+                raw.add("ref:CTUN.ThrOut", Series(s.t, np.asarray(old_throttle_to_demand(p, s.v)), s.names, s.source))
     # arming
     ev_t, ev_v = [], []
     for t, d in rows.get("EV", []):
@@ -397,13 +397,13 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
             ev_t.append(t)
             ev_v.append(1.0 if s else 0.0)
     if ev_t:
-        t = np.array(ev_t)
-        v = np.array(ev_v)
+        te = np.array(ev_t)
+        ve = np.array(ev_v)
         # before the first event the vehicle was in the opposite state
-        t0 = min(t.min(), min((r[0] for rr in rows.values() for r in rr if math.isfinite(r[0])), default=t.min()))
-        t = np.concatenate([[t0 - 1.0], t])
-        v = np.concatenate([[1.0 - v[np.argmin(t[1:])]], v])
-        raw.add("armed", Series.make(t, v, ("armed",), "EV 10/11, ARM"))
+        t0 = min(te.min(), min((r[0] for rr in rows.values() for r in rr if math.isfinite(r[0])), default=te.min()))
+        te = np.concatenate([[t0 - 1.0], te])
+        ve = np.concatenate([[1.0 - ve[np.argmin(te[1:])]], ve])
+        raw.add("armed", Series.make(te, ve, ("armed",), "EV 10/11, ARM"))
     else:
         raw.notes.append("no arming events (EV 10/11 or ARM) in the log: armed assumed throughout")
     raw.thrust_curve = ardupilot_thrust_curve(p, raw.notes, has_ratio=bool(motb) or "BAT" in rows or "CURR" in rows)

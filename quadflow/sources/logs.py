@@ -398,8 +398,8 @@ def format_info(info: LogInfo) -> str:
             lines.append(f"    {k:28s} {n:7d} ~{n / dur:8.3g} Hz (mean over the log)")
         else:
             lines.append(f"    {k:28s} {n:7d}         -")
-    for n in info.notes:
-        lines.append(f"  note: {n}")
+    for note in info.notes:
+        lines.append(f"  note: {note}")
     for pr in info.problems:
         lines.append(f"  PROBLEM: {pr}")
     return "\n".join(lines)

@@ -299,9 +299,9 @@ def read_ulog(path: str | Path) -> RawLog:
     va = _topic(ulog, "vehicle_attitude")
     q = _series(va, ["q[0]", "q[1]", "q[2]", "q[3]"], ("w", "x", "y", "z"), "vehicle_attitude.q")
     if q is not None:
-        e = Series.make(q.t, quat_to_euler_zyx(q.v), ("roll", "pitch", "yaw"), q.source)
-        e.dropped = q.dropped
-        raw.add("att", e)
+        att = Series.make(q.t, quat_to_euler_zyx(q.v), ("roll", "pitch", "yaw"), q.source)
+        att.dropped = q.dropped
+        raw.add("att", att)
     rates = _series(_topic(ulog, "vehicle_angular_velocity"), ["xyz[0]", "xyz[1]", "xyz[2]"], ("p", "q", "r"),
                     "vehicle_angular_velocity.xyz")
     if rates is None:
@@ -315,9 +315,9 @@ def read_ulog(path: str | Path) -> RawLog:
     raw.add("vel", _series(lp, ["vx", "vy", "vz"], ("vn", "ve", "vd"), "vehicle_local_position.vx/vy/vz"))
     # the estimator's own validity flags: dead reckoning (xy_valid = 0) is not a position
     for key, fld in (("pos_xy", "xy_valid"), ("pos_z", "z_valid"), ("vel_xy", "v_xy_valid"), ("vel_z", "v_z_valid")):
-        v = _series(lp, [fld], ("valid",), f"vehicle_local_position.{fld} = 0")
-        if v is not None and np.any(v.v < 0.5):
-            combine_validity(raw, key, v)
+        valid = _series(lp, [fld], ("valid",), f"vehicle_local_position.{fld} = 0")
+        if valid is not None and np.any(valid.v < 0.5):
+            combine_validity(raw, key, valid)
     for key, (series, cols, _states) in VALIDITY_GROUPS.items():
         why = f"vehicle_local_position {'/'.join(_states)} exactly 0: no estimate"
         combine_validity(raw, key, zero_validity(raw.series.get(series), cols, why, raw.series.get("att")))

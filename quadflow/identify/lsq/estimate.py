@@ -170,7 +170,9 @@ def fit(
             noise_how[c] = ("given in meta.noise" + (f" ({flight.meta.noise_method[c]})"
                                                      if c in flight.meta.noise_method else ""))
         else:
-            noise_how[c] = "estimated here: " + (est_t + est_a)[j].method
+            est = (est_t + est_a)[j]
+            assert est is not None  # sig_meta[j] == 0 for a channel in use: estimated above
+            noise_how[c] = "estimated here: " + est.method
     # positions for the smoothed states: measured, or the integral of the velocities (relative to the start)
     if trans_src == "velocities":
         P3 = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (T3[1:] + T3[:-1]) * dt, axis=0)])
@@ -216,7 +218,7 @@ def fit(
     unexcited: list[str] = []
     bnd = prior.bounds
     eiv_t = 0.0
-    drag = None
+    drag: dict[str, Any] | None = None
     sgt = _sg_len(win["smooth_window_trans"], dt, cfg.smooth_polyorder, n)
     # ---------------------------------------------------------------- translational block: b/m (+ drag)
     c2t, c1t, wt = _kernel(Jt, dt)
@@ -299,13 +301,14 @@ def fit(
         if not keep[1]:
             unexcited.append(f"c{i + 1}")
         dropped[idx_all[~keep]] = True
-        lo, hi = bnd.get(gnames[i], (-np.inf, np.inf))
+        lo_i, hi_i = bnd.get(gnames[i], (-np.inf, np.inf))
         b_i = np.array([1.0, 0.0])  # placeholders for dropped columns (uninformative variance below)
         C = np.diag([_NO_INFO**2, _NO_INFO**2])
-        cond, info, res = math.inf, {}, L
+        cond, res = math.inf, L
+        info: dict[str, Any] = {}
         if keep.any():
             Xk = X[:, keep]
-            bk, act = _solve_block(L, Xk, np.array([lo, -np.inf])[keep], np.array([hi, np.inf])[keep])
+            bk, act = _solve_block(L, Xk, np.array([lo_i, -np.inf])[keep], np.array([hi_i, np.inf])[keep])
             if act:
                 bound_active.append(gnames[i])
             cond = _cond_scaled(Xk.T @ Xk) if keep.all() else 1.0
@@ -337,9 +340,9 @@ def fit(
     # ---------------------------------------------------------------- status and warnings
     status, message = _status_message(beta, theta, theta_cov, conds, unexcited, trans_src, rz_failed, md_info,
                                       inflation, n_rows, cfg, flight.meta.layout.name)
-    for g, c in conds.items():
-        if cfg.warn_condition < c <= cfg.max_condition:
-            warnings.append(f"weak excitation of {g}: condition number {c:.3g} of its normal equations (torque and "
+    for g, cn in conds.items():
+        if cfg.warn_condition < cn <= cfg.max_condition:
+            warnings.append(f"weak excitation of {g}: condition number {cn:.3g} of its normal equations (torque and "
                             "gyroscopic-coupling regressors nearly collinear): fly faster rotations about the other "
                             "axes, or expect a large sigma")
     for g in bound_active:
@@ -398,12 +401,12 @@ def fit(
         "timing_s": {"fit": elapsed},
         "initial_use": "only as the Jz_over_Jx start of the minimum-distance step (linear LS needs no guess)",
     }
-    res = make_result("lsq", flight, theta, theta_cov, Sf, known=prior.known, status=status, message=message,
-                      diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),
-                      gravity=model.gravity, states_kind="free_run")
-    extra = _check_param_bounds(res, prior.bounds)
+    result = make_result("lsq", flight, theta, theta_cov, Sf, known=prior.known, status=status, message=message,
+                         diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),
+                         gravity=model.gravity, states_kind="free_run")
+    extra = _check_param_bounds(result, prior.bounds)
     if extra:
-        res = replace(res, warnings=tuple(dict.fromkeys(list(res.warnings) + extra)))
+        result = replace(result, warnings=tuple(dict.fromkeys(list(result.warnings) + extra)))
     if theta_cov is not None:
         # groups without any information (unexcited regressors) carry a placeholder through make_result (which
         # needs 5 positive numbers); the raw vector says NaN so that no caller mistakes it for an estimate
@@ -415,8 +418,8 @@ def fit(
             th_out[noinfo] = np.nan
             cov_out[noinfo, :] = np.nan
             cov_out[:, noinfo] = np.nan
-            res = replace(res, theta=th_out, theta_cov=cov_out)
-    return res
+            result = replace(result, theta=th_out, theta_cov=cov_out)
+    return result
 
 
 def _observed(flight: Flight) -> tuple[str, ...]:

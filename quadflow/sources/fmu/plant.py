@@ -9,7 +9,7 @@ import shutil
 import tempfile
 import weakref
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -351,17 +351,16 @@ class FmuPlant:
             self.layout = LAYOUTS[self.mapping.layout]
         if self._layout_override is not None:
             self.layout = self._layout_override
-        p = vals
         if self.mapping.input_kind == "rotor_speed":
             self._adapter = (opts["omega_max"],)
         elif self.mapping.input_kind == "rotor_thrust":
-            self._adapter = (p["b"],)
+            self._adapter = (vals["b"],)
         elif self.mapping.input_kind == "thrust_torque":
             if self.layout is None:
                 raise MappingError(f"{self.mapping.source}: inputs of kind 'thrust_torque' need the rotor layout: map "
                                    "xhat1..4, yhat1..4, yaw_sign1..4, give \"layout\": a preset, or pass layout=")
             A = self.layout.mixer_matrix()
-            b, d, k = p["b"], p["d"], p["k"]
+            b, d, k = vals["b"], vals["d"], vals["k"]
             self._adapter = tuple(float(v) for v in np.concatenate([A[0] * b, A[1] * d * b, A[2] * d * b, A[3] * k]))
 
     # ------------------------------------------------------------------ protocol
@@ -509,11 +508,13 @@ class FmuPlant:
         return (a[0] * q1 + a[1] * q2 + a[2] * q3 + a[3] * q4, a[4] * q1 + a[5] * q2 + a[6] * q3 + a[7] * q4,
                 a[8] * q1 + a[9] * q2 + a[10] * q3 + a[11] * q4, a[12] * q1 + a[13] * q2 + a[14] * q3 + a[15] * q4)
 
-    def _convert(self, raw: Sequence[float]) -> list[float]:
+    def _convert(self, raw: Iterable[float]) -> list[float]:
         """Generic output adapter: units and frame per variable, then the attitude (any Euler order or a
         quaternion) to ZYX Euler angles and the rates (body or Euler-angle rates) to FLU body rates."""
         v = [a * r + b for r, (a, b) in zip(raw, self._out_conv)]
         m = self.mapping
+        R: tuple[float, ...] | None
+        angles: list[float] | None
         if m.attitude == "quaternion":
             qw, qx, qy, qz = v[6:10]
             if m.quaternion == "world_to_body":
@@ -532,7 +533,9 @@ class FmuPlant:
                 psi = prev + ((psi - prev + math.pi) % (2.0 * math.pi) - math.pi)
             self._psi_prev = psi
         else:
-            phi, theta, psi = angles  # type: ignore[misc]
+            assert angles is not None  # R is None only for ZYX Euler angles
+            phi, theta, psi = angles
+        w: Sequence[float]
         if m.state_keys[-1] == "dpsi":
             assert angles is not None
             if m.euler_order == "XYZ":
