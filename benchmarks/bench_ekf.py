@@ -273,7 +273,7 @@ def first_fit_fresh_process(folder: Path) -> dict:
     out: dict = {}
     code = _FIRST_FIT.format(bench=str(ROOT / "benchmarks"), folder=str(folder))
     with tempfile.TemporaryDirectory(prefix="quadflow-cache-") as cache:
-        runs = [("cold_cache", {"QUADFLOW_CACHE_DIR": cache}), ("warm_cache", {"QUADFLOW_CACHE_DIR": cache}),
+        runs = [("cold_cache", {"NUMBA_CACHE_DIR": cache}), ("warm_cache", {"NUMBA_CACHE_DIR": cache}),
                 ("default_cache", {})]
         for name, extra in runs:
             env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "QUADFLOW_CACHE_DIR")}

@@ -68,6 +68,7 @@ import torch  # noqa: E402
 
 from quadflow.identify import pinn  # noqa: E402
 from quadflow.identify.pinn import PINNConfig  # noqa: E402
+from quadflow.model import STATE_NAMES  # noqa: E402
 from quadflow.params import GROUP_NAMES, TABLE1  # noqa: E402
 
 TARGET_GROUPS = {"b_over_m": 0.001, "db_over_Jx": 0.01, "db_over_Jy": 0.01, "k_over_Jz": 0.01, "Jz_over_Jx": 0.02}
@@ -222,19 +223,19 @@ def oe_only(fl: Any, known: dict[str, float] | None = None) -> Any:
     cfg = PINNConfig()
     prior = Prior.build(known, None, None)
     warnings: list[str] = []
-    chans, Y, sig0 = pinn._observations(fl, warnings)
-    sig0 = np.array([s if s > 0 else pinn._noise_from_data(Y[:, i]) for i, s in enumerate(sig0)])
-    spread = np.array([pinn._spread(Y[:, i]) for i in range(len(chans))])
+    chans, Y, sig0 = pinn.observations(fl, warnings)
+    sig0 = np.array([s if s > 0 else pinn.noise_from_data(Y[:, i]) for i, s in enumerate(sig0)])
+    spread = np.array([pinn.spread(Y[:, i]) for i in range(len(chans))])
     sig_train = np.maximum(sig0, np.maximum(cfg.sigma_floor * spread, 1e-9))
     sig_min = np.maximum(sig0, 1e-7 * spread)
     model = model_for(fl, small_angle=cfg.small_angle)
-    theta0, _ = pinn._initial_theta(fl, prior, cfg, model, warnings)
-    ch = [pinn.STATE_NAMES.index(c) for c in chans]
-    S0 = pinn._pseudo_states(fl, chans, Y, cfg.small_angle) if len(ch) < 12 else np.zeros((fl.n, 12))
-    S0[:, ch] = pinn._fill_missing(Y)
+    theta0, _ = pinn.initial_theta(fl, prior, cfg, model, warnings)
+    ch = [STATE_NAMES.index(c) for c in chans]
+    S0 = pinn.pseudo_states(fl, chans, Y, cfg.small_angle) if len(ch) < 12 else np.zeros((fl.n, 12))
+    S0[:, ch] = pinn.fill_missing(Y)
     return pinn.output_error_refine(
         model, Y, ch, fl.U, fl.dt, theta0, S0, segment=cfg.cov_segment or fl.duration, sigma=sig_train,
-        sigma_min=sig_min, free=pinn._free_groups(prior.known), bounds=pinn._group_bounds(prior),
+        sigma_min=sig_min, free=pinn.free_groups(prior.known), bounds=pinn.group_bounds(prior),
         iters=cfg.polish_iters, substeps=cfg.rk4_substeps, block=cfg.cov_block,
         quantum=pinn.input_quantum(fl.U))
 

@@ -151,27 +151,33 @@ def _random_points(rng, k=20):
 @pytest.mark.parametrize("layout", [PLUS_PAPER, PX4_QUAD_X])
 @pytest.mark.parametrize("small_angle", [False, True])
 def test_kernel_dynamics_equal_quadmodel(layout, small_angle, rng):
-    """The compiled dynamics are the model's own: f, A, G equal QuadModel to 1e-12 (relative to scale)."""
+    """The compiled transition (the one sensitivity core) steps the model's own dynamics: its Euler step is
+    ``s + dt f`` with ``Phi = I + dt A`` and ``dt G diag(theta)`` on the log-groups, f, A, G of QuadModel (1e-12)."""
     model = QuadModel(layout=layout, small_angle=small_angle)
     mix = np.ascontiguousarray(layout.mixer_matrix())
-    fo, A, G = np.empty(12), np.empty((12, 12)), np.empty((12, 5))
+    spec = ekf.AugmentedSpec.build({})
+    dt = 0.01
     for s, u, th in _random_points(rng):
-        ekf._k_fjac(s, u, th, mix, model.gravity, small_angle, fo, A, G)
+        x = np.concatenate([s, np.log(th)])
+        xn, Phi = np.empty(17), np.empty((17, 17))
+        ekf.k_transition(x, u, spec.Lu, spec.c, mix, dt, model.gravity, small_angle, False, xn, Phi)
+        f = model.f(0.0, s, u, th)
         A0, G0 = model.jacobians(s, u, th)
-        np.testing.assert_allclose(fo, model.f(0.0, s, u, th), rtol=0, atol=1e-12 * (1 + np.abs(fo).max()))
-        np.testing.assert_allclose(A, A0, rtol=0, atol=1e-12 * (1 + np.abs(A0).max()))
-        np.testing.assert_allclose(G, G0, rtol=0, atol=1e-12 * (1 + np.abs(G0).max()))
+        np.testing.assert_allclose((xn[:12] - s) / dt, f, rtol=0, atol=1e-9 * (1 + np.abs(f).max()))
+        np.testing.assert_allclose((Phi[:12, :12] - np.eye(12)) / dt, A0, rtol=0, atol=1e-12 * (1 + np.abs(A0).max()))
+        np.testing.assert_allclose(Phi[:12, 12:] / dt, G0 * th, rtol=0, atol=1e-12 * (1 + np.abs(G0 * th).max()))
 
 
 def test_kernel_cache_key_follows_model_code(monkeypatch):
-    """numba's on-disk cache of the kernel is keyed on model.py's kernel code too (numba alone keys it on ekf.py):
-    the key is stable, changes when a kernel function of model.py changes (even by one constant), and is a cell
-    of every compiled entry point's closure (numba hashes closure cells into its cache index). The cache lives
-    in the user cache folder unless NUMBA_CACHE_DIR was set by the user."""
+    """numba's on-disk cache of the kernel is keyed on the model.py and sensitivity.py code it compiles in too
+    (numba alone keys it on kernel.py): the key is stable, changes when a kernel function of model.py changes
+    (even by one constant), and is a cell of every compiled entry point's closure (numba hashes closure cells
+    into its cache index). The entry points are cached (cache=True: numba reports a cache folder)."""
     from quadflow import model
+    from quadflow import sensitivity as sens
 
-    k0 = ekf._model_code_key()
-    assert k0 == ekf._model_code_key()
+    k0 = sens.core_code_key()
+    assert k0 == sens.core_code_key() == ekf.KERNEL_KEY
 
     def helper_a(x):
         return 2.0 * x
@@ -180,16 +186,32 @@ def test_kernel_cache_key_follows_model_code(monkeypatch):
         return 3.0 * x
 
     monkeypatch.setattr(model, "KERNEL_HELPERS", (*model.KERNEL_HELPERS, helper_a))
-    ka = ekf._model_code_key()
+    ka = sens.core_code_key()
     monkeypatch.setattr(model, "KERNEL_HELPERS", (*model.KERNEL_HELPERS[:-1], helper_b))
-    assert len({k0, ka, ekf._model_code_key()}) == 3
-    assert ekf._MODEL_KEY_INT == int(k0[:15], 16)
-    for fn in (ekf._k_filter, ekf._k_fjac, ekf._k_transition, ekf._k_rts):
+    assert len({k0, ka, sens.core_code_key()}) == 3
+    monkeypatch.setattr(sens, "CORE_FUNCTIONS", (*sens.CORE_FUNCTIONS[:-1], helper_a))
+    assert sens.core_code_key() not in {k0, ka}
+    assert ekf.KERNEL_KEY_INT == int(k0[:15], 16)
+    for fn in (ekf.k_filter, ekf.k_transition, ekf.k_rts):
         py = getattr(fn, "py_func", fn)
-        assert [c.cell_contents for c in py.__closure__] == [ekf._MODEL_KEY_INT]
-    if ekf.HAVE_NUMBA:
-        assert type(ekf._k_filter._cache).__name__ == "FunctionCache"  # cache=True (not numba's NullCache)
-        assert os.environ.get("NUMBA_CACHE_DIR")  # set by quadflow (user cache folder) or by the user
+        assert [c.cell_contents for c in py.__closure__] == [ekf.KERNEL_KEY_INT]
+        if ekf.HAVE_NUMBA:
+            assert fn.stats.cache_path  # cache=True (numba's NullCache has no folder)
+
+
+def test_import_sets_no_environment_variable(tmp_path):
+    """Importing and running the EKF changes no process-wide setting: no NUMBA_CACHE_DIR (numba's own cache
+    locations, or the caller's NUMBA_CACHE_DIR)."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "QUADFLOW_CACHE_DIR")}
+    code = ("import os; before = dict(os.environ); from quadflow.identify import ekf; ekf.warm_up(); "
+            "print(sorted(set(os.environ.items()) ^ set(before.items())))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600,
+                         cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
 
 
 def test_warm_up_compiles_or_loads_the_kernel():
@@ -255,7 +277,7 @@ def test_transition_jacobian_exact(disc, known, rng):
         x = np.concatenate([s, z])
         xn, Phi = ekf.transition_numpy(model, x, u, spec, 0.01, disc)
         xn2, Phi2 = np.empty_like(x), np.empty((x.size, x.size))
-        ekf._k_transition(x, u, spec.Lu, spec.c, mix, 0.01, model.gravity, False, disc == "rk4", xn2, Phi2)
+        ekf.k_transition(x, u, spec.Lu, spec.c, mix, 0.01, model.gravity, False, disc == "rk4", xn2, Phi2)
         np.testing.assert_allclose(xn2, xn, rtol=0, atol=1e-12)
         np.testing.assert_allclose(Phi2, Phi, rtol=0, atol=1e-12)
         fd = np.empty_like(Phi)
@@ -379,12 +401,12 @@ def test_nis_region_narrows_with_record_length():
     falls as 1/sqrt(K) towards 2 nis_tol m; mean NIS 3.8 for m = 4 passes at K = 1500 (it did not before)."""
     widths = []
     for K in (100, 1000, 10000):
-        _, (lo, hi), _ = ekf._nis_test(np.full(K, 4.0), 4, 0.01, 0.1)
+        _, (lo, hi), _ = ekf.nis_test(np.full(K, 4.0), 4, 0.01, 0.1)
         widths.append(hi - lo)
     assert widths[0] > widths[1] > widths[2] > 0.8
     assert (widths[0] - 0.8) / (widths[2] - 0.8) == pytest.approx(10.0, rel=0.05)
-    assert ekf._nis_test(np.full(1500, 3.8), 4, 0.01, 0.1)[2]
-    assert not ekf._nis_test(np.full(1500, 3.8), 4, 0.01, 0.0)[2]
+    assert ekf.nis_test(np.full(1500, 3.8), 4, 0.01, 0.1)[2]
+    assert not ekf.nis_test(np.full(1500, 3.8), 4, 0.01, 0.0)[2]
 
 
 def test_wrong_noise_is_flagged(flight):
@@ -748,14 +770,14 @@ def test_real_log_old_settings_diverge_with_time(log16):
 
 
 def test_cross_check_unit():
-    """_cross_check_lsq: a 50 % disagreement of 10 sigma is a reason and enlarges that group's variance; a 1 %
+    """cross_check_lsq: a 50 % disagreement of 10 sigma is a reason and enlarges that group's variance; a 1 %
     one of 10 sigma only enlarges it; agreement changes nothing."""
     spec = ekf.AugmentedSpec.build({})
     th = TABLE1.groups()
     z = np.log(th * np.array([1.5, 1.0, 1.01, 1.0, 1.0]))
     Cz = np.diag([0.01**2, 0.01**2, 0.0005**2, 0.01**2, 0.01**2])
     cov_l = np.diag((0.001 * th) ** 2)
-    out, reasons, Cz2 = ekf._cross_check_lsq(spec, z, Cz, (th, cov_l), 4.0, 0.05)
+    out, reasons, Cz2 = ekf.cross_check_lsq(spec, z, Cz, (th, cov_l), 4.0, 0.05)
     assert len(reasons) == 1 and "b_over_m" in reasons[0] and "db_over_Jy" not in reasons[0]
     assert Cz2[0, 0] == pytest.approx(Cz[0, 0] + math.log(1.5) ** 2)
     assert Cz2[2, 2] == pytest.approx(Cz[2, 2] + math.log(1.01) ** 2)

@@ -9,7 +9,6 @@ import pytest
 from quadflow import sensitivity as sens
 from quadflow.errors import ConfigError
 from quadflow.model import QuadModel
-from quadflow.numerics import rates_from_euler
 from quadflow.params import ARDUPILOT_QUAD_X, PLUS_PAPER, TABLE1
 
 BACKENDS = ["numpy"] + (["numba"] if sens.HAVE_NUMBA else [])
@@ -27,24 +26,6 @@ def _case(rng: np.random.Generator, n: int = 12) -> tuple[np.ndarray, np.ndarray
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300))
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("mi", range(len(MODELS)))
-@pytest.mark.parametrize("substeps", [1, 3])
-def test_step_jacobians_equal_pinn_copies(rng, backend, mi, substeps):
-    """pinn.one_step_jacobians (analytic chain, per sample) and pinn.step_jacobians (complex step, with inputs)."""
-    from quadflow.identify import pinn
-
-    model = MODELS[mi]
-    S, U, th = _case(rng)
-    Phi, Gam, Bu = sens.step_jacobians(model, S, U, th, 0.01, substeps, inputs=True, backend=backend)
-    P1, G1 = pinn.one_step_jacobians(model, S, U, th, 0.01, substeps)
-    P2, G2, B2 = pinn.step_jacobians(model, S, U, th, 0.01, substeps, inputs=True)
-    assert _rel(Phi, P1) <= TOL and _rel(Gam, G1) <= TOL
-    assert _rel(Phi, P2) <= TOL and _rel(Gam, G2) <= TOL and _rel(Bu, B2) <= TOL
-    Phi0, Gam0 = sens.step_jacobians(model, S, U, th, 0.01, substeps, backend=backend)
-    assert np.array_equal(Phi0, Phi) and np.array_equal(Gam0, Gam)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -150,16 +131,6 @@ def test_numba_equals_numpy(rng):
     b = sens.step_jacobians(model, S, U, th, 0.01, 2, inputs=True, next_states=True, backend="numba")
     for x, y in zip(a, b):
         assert _rel(x, y) <= 1e-14
-
-
-def test_pinn_euler_rates_map_onto_numerics_rates_from_euler(rng):
-    """pinn._euler_rates_to_body is numerics.rates_from_euler (full model) or the identity (small angle)."""
-    from quadflow.identify import pinn
-
-    a = rng.normal(size=(30, 3)) * 0.5
-    ad = rng.normal(size=(30, 3))
-    np.testing.assert_allclose(pinn._euler_rates_to_body(a, ad, False), rates_from_euler(a, ad), rtol=0, atol=1e-15)
-    np.testing.assert_array_equal(pinn._euler_rates_to_body(a, ad, True), ad)
 
 
 def test_bad_arguments_are_errors_naming_the_argument():

@@ -99,6 +99,18 @@ class RotationConfig:
     """Fit the gyroscopic coupling ``c_i (w_j w_k)`` of each axis as a nuisance regressor (its coefficient, e.g.
     ``(Jy - Jz) / Jx`` for roll, is reported but not a group). Neglecting it biases the gains 1-2 % low in a
     manoeuvring flight, because in closed loop the products correlate with the commands."""
+    estimator: str = "auto"
+    """``"ols"`` (least squares), ``"iv"`` (two-stage least squares on the instruments) or ``"auto"``: 2SLS when the
+    Durbin-Wu-Hausman test finds feedback (|t| >= :attr:`dwh_t`) with strong instruments (first-stage F >=
+    :attr:`min_first_stage_F`) on roll or pitch, else least squares (module docstring, "Closed loop")."""
+    instruments: str = "auto"
+    """``"rate_sp"`` (logged rate set-points), ``"lagged_commands"`` or ``"auto"``: the set-points when logged."""
+    iv_sp_lags: tuple[float, ...] = (0.0, 0.04, 0.08)
+    """Lags of the rate set-point instruments [s]."""
+    iv_cmd_lags: tuple[float, ...] = (0.15, 0.25, 0.35)
+    """Lags of the command instruments [s] (longer than the rate loop's reaction)."""
+    min_first_stage_F: float = 10.0
+    dwh_t: float = 1.96
     gyro: str = "auto"
     """Body-rate stream: ``"gyro"`` (IMU), ``"rates"`` (the autopilot's rate message), ``"auto"``: the faster."""
     commands: str = "auto"
@@ -118,6 +130,11 @@ class RotationConfig:
                               f"{self.prediction_target!r}")
         if self.gyro not in ("auto", "gyro", "rates"):
             raise ConfigError(f"RotationConfig.gyro must be 'auto', 'gyro' or 'rates', got {self.gyro!r}")
+        if self.estimator not in ("auto", "ols", "iv"):
+            raise ConfigError(f"RotationConfig.estimator must be 'auto', 'ols' or 'iv', got {self.estimator!r}")
+        if self.instruments not in ("auto", "rate_sp", "lagged_commands"):
+            raise ConfigError(f"RotationConfig.instruments must be 'auto', 'rate_sp' or 'lagged_commands', got "
+                              f"{self.instruments!r}")
         if self.commands not in ("auto", "motors", "mixer"):
             raise ConfigError(f"RotationConfig.commands must be 'auto', 'motors' or 'mixer', got {self.commands!r}")
 
@@ -136,6 +153,8 @@ class _Signals:
     cmd_rate: float
     mixer_check: dict[str, Any] | None
     base: np.ndarray | None = None   # regressors interpolated onto the grid (cache)
+    rate_sp: np.ndarray | None = None  # (n, 3) FLU rate set-points on the grid (instruments), if logged
+    rate_sp_source: str = ""
 
 
 def _rate(tt: np.ndarray) -> float:
@@ -195,7 +214,12 @@ def _signals(flight: Flight, cfg: RotationConfig | None = None) -> _Signals:
     elif cfg.commands == "mixer":
         raise ValueError(f"RotationConfig.commands='mixer': the flight has no four-rotor mixer stream "
                          f"(streams: {sorted(st)})")
-    return _Signals(t, fs, gyro, gsrc, acc_z, tu, Rc, csrc, _rate(tu), check)
+    out = _Signals(t, fs, gyro, gsrc, acc_z, tu, Rc, csrc, _rate(tu), check)
+    sp = st.get("rate_sp")
+    if sp is not None and sp.n > 50 and np.any(np.abs(sp.v[:, :3]) > 0):
+        out.rate_sp = _interp(sp.t, sp.v[:, :3], t)
+        out.rate_sp_source = f"stream rate_sp ({sp.source}, {sp.median_rate():.3g} Hz)"
+    return out
 
 
 def _hold(tu: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -395,6 +419,144 @@ def _gyro_products(w: np.ndarray) -> np.ndarray:
     return np.column_stack([w[:, 1] * w[:, 2], w[:, 0] * w[:, 2], w[:, 0] * w[:, 1]])
 
 
+def _search(costs: Mapping[str, Any], bp: Any, cfg: RotationConfig) -> dict[str, tuple[Any, ...]]:
+    """Grid search of (lag, delay) for each named cost of the band-passed regressors (one filtering per grid point
+    shared by all costs), then a continuous refinement (Nelder-Mead) of each from its best grid point (the grid
+    step, 5 ms, is a quarter of a 50 Hz sample: off-grid truths otherwise bias the gains by several per cent through
+    the lag/delay trade-off). Returns per cost ``(lag, delay, cost, lag_range, delay_range, info)``."""
+    grids = {k: np.full((len(cfg.lags), len(cfg.delays)), np.inf) for k in costs}
+    for i, lag in enumerate(cfg.lags):
+        for j, dl in enumerate(cfg.delays):
+            Rb = bp(lag, dl)
+            for k, fn in costs.items():
+                grids[k][i, j] = fn(Rb)
+    lmax, dmax = float(max(cfg.lags)), float(max(cfg.delays))
+    out: dict[str, tuple[Any, ...]] = {}
+    for k, fn in costs.items():
+        grid = grids[k]
+        i0, j0 = np.unravel_index(int(np.argmin(grid)), grid.shape)
+        lag, delay = float(cfg.lags[i0]), float(cfg.delays[j0])
+        cmin = float(grid[i0, j0])
+        near = grid <= cmin * 1.01
+        lag_range = (float(np.array(cfg.lags)[near.any(axis=1)].min()),
+                     float(np.array(cfg.lags)[near.any(axis=1)].max()))
+        delay_range = (float(np.array(cfg.delays)[near.any(axis=0)].min()),
+                       float(np.array(cfg.delays)[near.any(axis=0)].max()))
+        info: dict[str, Any] = {"grid_lag_s": lag, "grid_delay_s": delay, "grid_cost": cmin}
+        if cfg.refine:
+            def f(z: np.ndarray, fn: Any = fn) -> float:
+                return fn(bp(float(np.clip(z[0], 0.0, lmax)), float(np.clip(z[1], 0.0, dmax))))
+
+            st = 0.5 * min(np.diff(sorted(set(cfg.lags))).min() if len(cfg.lags) > 1 else 0.005,
+                           np.diff(sorted(set(cfg.delays))).min() if len(cfg.delays) > 1 else 0.005)
+            z0 = np.array([lag, delay])
+            simplex = np.array([z0, z0 + [st, 0.0], z0 + [0.0, st]])
+            opt = optimize.minimize(f, z0, method="Nelder-Mead",
+                                    options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-7 * cmin,
+                                             "maxfev": 120})
+            if opt.fun < cmin:
+                lag, delay = float(np.clip(opt.x[0], 0.0, lmax)), float(np.clip(opt.x[1], 0.0, dmax))
+                cmin = float(opt.fun)
+            info.update({"evaluations": int(opt.nfev), "cost": cmin})
+        out[k] = (lag, delay, cmin, lag_range, delay_range, info)
+    return out
+
+
+@dataclass
+class _Instruments:
+    Z: list[np.ndarray]        # per axis (n_train, q_excluded): the excluded instruments
+    Q: list[np.ndarray]        # per axis orthonormal basis of [excluded, included (gyroscopic product)]
+    source: str
+
+
+def _instruments(sg: _Signals, sos: np.ndarray, tr: slice, Pb: np.ndarray | None,
+                 cfg: RotationConfig) -> _Instruments | None:
+    """The excluded instruments per axis (module docstring, "Closed loop"): the logged rate set-point of the axis
+    at the lags :attr:`RotationConfig.iv_sp_lags`, or, without set-points, the axis's torque regressor (lag and
+    delay 0) lagged by :attr:`RotationConfig.iv_cmd_lags`; band-passed by the fit's filter. None when
+    ``cfg.estimator == "ols"`` or no instrument is available."""
+    if cfg.estimator == "ols":
+        return None
+    n = len(sg.t)
+    if sg.rate_sp is not None and cfg.instruments in ("auto", "rate_sp"):
+        base, lags, src = sg.rate_sp, cfg.iv_sp_lags, f"rate set-points ({sg.rate_sp_source})"
+        cols = (0, 1, 2)
+    elif cfg.instruments in ("auto", "lagged_commands"):
+        base, lags, src = _spline(sg.tu, sg.Rc, sg.t)[:, 1:4], cfg.iv_cmd_lags, "torque regressors"
+        cols = (0, 1, 2)
+    else:
+        return None
+    src += " lagged " + ", ".join(f"{1e3 * v:.0f}" for v in lags) + " ms"
+    idx = np.arange(n)
+    Zs, Qs = [], []
+    for ax in range(3):
+        Zc = []
+        for L in lags:
+            k = int(round(L * sg.fs))
+            x = base[np.clip(idx - k, 0, n - 1), cols[ax]]
+            Zc.append(signal.sosfiltfilt(sos, x)[tr])
+        Z = np.column_stack(Zc)
+        full = np.column_stack([Z, Pb[:, ax]]) if Pb is not None else Z
+        q, _ = np.linalg.qr(full / np.maximum(full.std(axis=0), 1e-300))
+        Zs.append(Z)
+        Qs.append(q)
+    return _Instruments(Zs, Qs, src)
+
+
+def _iv_cost(Rb: np.ndarray, ydat: np.ndarray, design: Any, ins: _Instruments, axes_search: Sequence[int]) -> float:
+    """Two-stage least squares as least squares on the instrument-projected data (P = Q Q'): the normalised
+    residual of P y on P X, summed over the axes (profiled over the gains: the IV criterion for lag and delay)."""
+    cost = 0.0
+    for ax in axes_search:
+        Q = ins.Q[ax]
+        X, y = design(Rb, ax), ydat[:, ax]
+        qx, qy = Q.T @ X, Q.T @ y
+        c, *_ = np.linalg.lstsq(qx, qy, rcond=None)
+        cost += float(np.sum((qy - qx @ c) ** 2)) / max(float(qy @ qy), 1e-300)
+    return cost
+
+
+def _iv_fit(X: np.ndarray, y: np.ndarray, Z: np.ndarray, Q: np.ndarray, max_lag: int) -> dict[str, Any]:
+    """2SLS of ``y`` on ``X`` (column 0 endogenous, the rest included instruments) with excluded instruments ``Z``
+    (``Q``: orthonormal basis of ``[Z, X[:, 1:]]``): coefficients, Newey-West sandwich ``(Xh'X)^-1 S (X'Xh)^-1``
+    with ``S`` the HAC long-run covariance of ``Xh e``; first stage (HAC-robust Wald F of the excluded instruments
+    and their partial R^2); Durbin-Wu-Hausman by control function (HAC t of the first-stage residual added to the
+    OLS regression)."""
+    Xh = Q @ (Q.T @ X)
+    A = Xh.T @ X
+    c = np.linalg.solve(A, Xh.T @ y)
+    e = y - X @ c
+    S, L = _hac_scores(Xh * e[:, None], max_lag)
+    Ai = np.linalg.inv(A)
+    V = Ai @ S @ Ai.T
+    # first stage: X0 on [Z, included]
+    W = np.column_stack([Z, X[:, 1:]])
+    pi, *_ = np.linalg.lstsq(W, X[:, 0], rcond=None)
+    v = X[:, 0] - W @ pi
+    Vp, _ = _hac_cov(W, v, max_lag)
+    q = Z.shape[1]
+    pz, Vz = pi[:q], Vp[:q, :q]
+    try:
+        F = float(pz @ np.linalg.solve(Vz, pz)) / q
+    except np.linalg.LinAlgError:
+        F = math.nan
+    if X.shape[1] > 1:
+        g, *_ = np.linalg.lstsq(X[:, 1:], X[:, 0], rcond=None)
+        rss_r = float(np.sum((X[:, 0] - X[:, 1:] @ g) ** 2))
+    else:
+        rss_r = float(X[:, 0] @ X[:, 0])
+    partial_r2 = 1.0 - float(v @ v) / max(rss_r, 1e-300)
+    # Durbin-Wu-Hausman (control function): y on [X, v]; t of v's coefficient (HAC)
+    Xc = np.column_stack([X, v])
+    cc, *_ = np.linalg.lstsq(Xc, y, rcond=None)
+    ec = y - Xc @ cc
+    Vc, _ = _hac_cov(Xc, ec, max_lag)
+    t_dwh = float(cc[-1] / math.sqrt(max(float(Vc[-1, -1]), 1e-300)))
+    r2 = 1.0 - float(e @ e) / float(y @ y) if float(y @ y) > 0 else math.nan
+    return {"coef": c, "cov": V, "resid": e, "hac_lags": L, "first_stage_F": F, "partial_r2": partial_r2,
+            "n_instruments": q, "dwh_t": t_dwh, "r2_in_band": r2}
+
+
 # ------------------------------------------------------------------------------------------------ the fit
 def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, Any]:
     """The numerical core: groups, lag, delay, band, sigmas and the prediction check as a plain dict."""
@@ -430,36 +592,13 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
             cost += float(np.mean((y - X @ c) ** 2)) / yvar[ax]
         return cost
 
-    grid = np.full((len(cfg.lags), len(cfg.delays)), np.inf)
-    for i, lag in enumerate(cfg.lags):
-        for j, dl in enumerate(cfg.delays):
-            grid[i, j] = cost_of(bp(lag, dl))
-    i0, j0 = np.unravel_index(int(np.argmin(grid)), grid.shape)
-    lag, delay = float(cfg.lags[i0]), float(cfg.delays[j0])
-    cmin = float(grid[i0, j0])
-    near = grid <= cmin * 1.01
-    lag_range = (float(np.array(cfg.lags)[near.any(axis=1)].min()), float(np.array(cfg.lags)[near.any(axis=1)].max()))
-    delay_range = (float(np.array(cfg.delays)[near.any(axis=0)].min()),
-                   float(np.array(cfg.delays)[near.any(axis=0)].max()))
-    # continuous refinement of (lag, delay) from the best grid point (the grid step, 5 ms, is a quarter of a 50 Hz
-    # sample: off-grid truths otherwise bias the gains by several per cent through the lag/delay trade-off)
+    instr = _instruments(sg, sos, tr, Pb, cfg)
+    costs: dict[str, Any] = {"ols": cost_of}
+    if instr is not None:
+        costs["iv"] = lambda Rb: _iv_cost(Rb, ydat, design, instr, axes_search)
+    srch = _search(costs, bp, cfg)
+    lag, delay, cmin, lag_range, delay_range, refine_info = srch["ols"]
     lmax, dmax = float(max(cfg.lags)), float(max(cfg.delays))
-    refine_info: dict[str, Any] = {"grid_lag_s": lag, "grid_delay_s": delay, "grid_cost": cmin}
-    if cfg.refine:
-        def f(z: np.ndarray) -> float:
-            return cost_of(bp(float(np.clip(z[0], 0.0, lmax)), float(np.clip(z[1], 0.0, dmax))))
-
-        st = 0.5 * min(np.diff(sorted(set(cfg.lags))).min() if len(cfg.lags) > 1 else 0.005,
-                       np.diff(sorted(set(cfg.delays))).min() if len(cfg.delays) > 1 else 0.005)
-        z0 = np.array([lag, delay])
-        simplex = np.array([z0, z0 + [st, 0.0], z0 + [0.0, st]])
-        opt = optimize.minimize(f, z0, method="Nelder-Mead",
-                                options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-7 * cmin,
-                                         "maxfev": 120})
-        if opt.fun < cmin:
-            lag, delay = float(np.clip(opt.x[0], 0.0, lmax)), float(np.clip(opt.x[1], 0.0, dmax))
-            cmin = float(opt.fun)
-        refine_info.update({"evaluations": int(opt.nfev), "cost": cmin})
     R = _effective(sg, lag, delay)
     Rb = signal.sosfiltfilt(sos, _simpson(R), axis=0)[tr]
     max_lag = int(5 * sg.fs)
@@ -496,6 +635,56 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
         lag_sd, delay_sd = math.sqrt(max(float(Vj[-2, -2]), 0.0)), math.sqrt(max(float(Vj[-1, -1]), 0.0))
         refine_info.update({"lag_std_s": lag_sd, "delay_std_s": delay_sd, "hac_lags": Lj,
                             "corr_lag_delay": float(Vj[-2, -1] / max(lag_sd * delay_sd, 1e-300))})
+    # closed loop: two-stage least squares on instruments, the Durbin-Wu-Hausman test and the choice (docstring)
+    iv_info: dict[str, Any] = {"estimator_config": cfg.estimator, "used": False}
+    if instr is None:
+        iv_info["reason"] = ("estimator='ols'" if cfg.estimator == "ols" else
+                             "no instrument: no rate set-points logged and lagged commands not allowed")
+    else:
+        lag_iv, delay_iv, cost_iv, lr_iv, dr_iv, info_iv = srch["iv"]
+        R_iv = _effective(sg, lag_iv, delay_iv)
+        Rb_iv = signal.sosfiltfilt(sos, _simpson(R_iv), axis=0)[tr]
+        per: dict[str, Any] = {}
+        for ax, name in enumerate(AXES):
+            fi = _iv_fit(design(Rb_iv, ax), ydat[:, ax], instr.Z[ax], instr.Q[ax], max_lag)
+            sd_fixed = math.sqrt(max(float(fi["cov"][0, 0]), 0.0))
+            # lag/delay share of the variance: taken from the OLS joint sandwich (approximation, docstring)
+            extra = max(axes[name]["std"] ** 2 - axes[name]["std_lag_delay_fixed"] ** 2, 0.0)
+            per[name] = {"value": float(fi["coef"][0]), "std": math.sqrt(sd_fixed ** 2 + extra),
+                         "std_lag_delay_fixed": sd_fixed, "hac_lags": fi["hac_lags"],
+                         "first_stage_F": fi["first_stage_F"], "partial_r2": fi["partial_r2"],
+                         "n_instruments": fi["n_instruments"], "dwh_t": fi["dwh_t"], "r2_in_band": fi["r2_in_band"],
+                         "strong": bool(fi["first_stage_F"] >= cfg.min_first_stage_F),
+                         "feedback": bool(abs(fi["dwh_t"]) >= cfg.dwh_t),
+                         "gyroscopic_coef": float(fi["coef"][1]) if Pb is not None else 0.0}
+        rp = [per[nm] for nm in AXES[:2]]
+        if cfg.estimator == "iv":
+            use = True
+            why = "estimator='iv'"
+        else:
+            use = any(p_["strong"] and p_["feedback"] for p_ in rp)
+            why = ("Durbin-Wu-Hausman |t| >= {:g} with first-stage F >= {:g} on roll or pitch".format(
+                cfg.dwh_t, cfg.min_first_stage_F) if use else
+                   "no feedback evidence with strong instruments on roll or pitch (|t_DWH| < {:g} or F < {:g})".format(
+                       cfg.dwh_t, cfg.min_first_stage_F))
+        iv_info.update({"used": bool(use), "rule": why, "instruments": instr.source, "lag_s": lag_iv,
+                        "delay_s": delay_iv, "lag_range_s": lr_iv, "delay_range_s": dr_iv, "search": info_iv,
+                        "axes": per, "ols": {nm: {"value": axes[nm]["value"], "std": axes[nm]["std"]} for nm in AXES},
+                        "ols_lag_s": lag, "ols_delay_s": delay})
+        if use:
+            lag, delay, lag_range, delay_range, cmin = lag_iv, delay_iv, lr_iv, dr_iv, cost_iv
+            refine_info = {**info_iv, "criterion": "2SLS (instrument-projected residual)",
+                           **{k: refine_info[k] for k in ("lag_std_s", "delay_std_s") if k in refine_info},
+                           "std_note": "lag/delay sigma from the OLS joint sandwich (approximation)"}
+            R, Rb = R_iv, Rb_iv
+            for ax, name in enumerate(AXES):
+                axes[name].update({"ols_value": axes[name]["value"], "ols_value_std": axes[name]["std"],
+                                   "value": per[name]["value"], "std": per[name]["std"],
+                                   "std_lag_delay_fixed": per[name]["std_lag_delay_fixed"],
+                                   "r2_in_band": per[name]["r2_in_band"], "estimator": "2SLS"})
+                if Pb is not None:
+                    gyro_coef[ax] = per[name]["gyroscopic_coef"]
+                    axes[name]["gyroscopic_coef"] = per[name]["gyroscopic_coef"]
     # trim torques (offsets) from the training part, unfiltered: mean of w' - theta r (gyro derivative, low-passed)
     sos_lp = signal.butter(2, hi, btype="lowpass", fs=sg.fs, output="sos")
     wdot_lp = _deriv(signal.sosfiltfilt(sos_lp, _fit_gyro(sg), axis=0), sg.fs)
@@ -537,7 +726,7 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
             "command_rate_hz": sg.cmd_rate, "gyro_source": sg.gyro_source, "command_source": sg.cmd_source,
             "trim_torque": bias.tolist(), "prediction": pred, "train_s": float((n_train - 2 * edge) / sg.fs),
             "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin, "mixer_check": sg.mixer_check,
-            "closed_loop": closed, "best_possible_ratio": best, "gyro_noise_rms": _noise_rms(sg.gyro).tolist()}
+            "closed_loop": closed, "iv": iv_info, "best_possible_ratio": best, "gyro_noise_rms": _noise_rms(sg.gyro).tolist()}
 
 
 def _noise_rms(w: np.ndarray) -> np.ndarray:

@@ -126,6 +126,7 @@ _STREAM_SPECS: dict[str, tuple[str, str, str]] = {
     "gyro": ("gyro", "rad/s", "flip"),
     "acc": ("acc", "m/s^2", "flip"),
     "rates": ("rates", "rad/s", "flip"),
+    "rate_sp": ("rate_sp", "rad/s", "flip"),
     "battery_voltage": ("battery_voltage", "V", ""),
     "rotor_speed": ("rotor_speed", "rad/s", ""),
     "mixer": ("mixer", "1", "rpy"),

@@ -542,9 +542,12 @@ def fly(
         isfinite = math.isfinite
         if setpoint:
             lo_hi = [(lo, hi) for lo, hi in plant.input_bounds]
+        rsp: list[Any] | None = [None] * n if hasattr(ctrl, "rate_setpoint") else None
         for k in range(n):
             states[k] = s
             u = command(s, ref_rows[k])
+            if rsp is not None:
+                rsp[k] = ctrl.rate_setpoint
             if exc_rows is not None and not setpoint:
                 e = exc_rows[k]
                 u = tuple(min(1.0, max(0.0, ui + ei)) for ui, ei in zip(u, e))
@@ -649,7 +652,14 @@ def fly(
                f"{excitation.f_min:g}-{excitation.f_max:g} Hz, from t = {excitation.t_start:g} s", *notes),
         extra=extra,
     )
-    return Flight(t, U, S, meas if meas else None, meta)
+    # the controller's body-rate set-points at the sample times (an autopilot logs them: RATE.RDes/PDes/YDes)
+    streams = None
+    if rsp is not None:
+        from ..flight import Stream
+
+        streams = {"rate_sp": Stream(t, np.asarray(rsp, dtype=np.float64), ("wd1", "wd2", "wd3"), "rad/s",
+                                     "controller rate set-points")}
+    return Flight(t, U, S, meas if meas else None, meta, streams=streams)
 
 
 def fly_fmu(mission: str | os.PathLike[str] | Mission = "paper", *, fmu: str | os.PathLike[str] | None = None,

@@ -62,7 +62,7 @@ DEG = math.pi / 180.0
 _EKF = ("C", "Core", "PN", "PE", "PD", "VN", "VE", "VD")
 DF_FIELDS: dict[str, tuple[str, ...] | None] = {
     "PARM": ("Name", "Value"), "MSG": ("Message",), "RCOU": None, "ATT": ("Roll", "Pitch", "Yaw"),
-    "RATE": ("R", "P", "Y", "ROut", "POut", "YOut"),
+    "RATE": ("R", "P", "Y", "ROut", "POut", "YOut", "RDes", "PDes", "YDes"),
     "IMU": ("I", "Instance", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
     "EKF1": _EKF, "NKF1": _EKF, "XKF1": _EKF, "CTUN": ("ThO", "ThH", "ThrOut"), "CURR": ("Volt",),
     "BAT": ("Inst", "Instance", "Volt"), "BATT": ("Inst", "Instance", "Volt"), "MOTB": ("BatVolt",),
@@ -343,6 +343,9 @@ def _df_series(raw: RawLog, rows: dict[str, list[tuple[float, dict[str, Any]]]])
     # the mixer's roll/pitch/yaw inputs at the attitude-loop rate (FRD sense; kept native in Flight.streams)
     raw.add("mixer", _mk(rows.get("RATE", []), [("ROut",), ("POut",), ("YOut",)], ("roll", "pitch", "yaw"),
                          "RATE.ROut/POut/YOut"))
+    # the attitude loop's rate set-points (FRD deg/s; kept native in Flight.streams as rate_sp)
+    raw.add("rate_sp", _mk(rows.get("RATE", []), [("RDes",), ("PDes",), ("YDes",)], ("p", "q", "r"),
+                           "RATE.RDes/PDes/YDes", DEG))
     for ek in ("XKF1", "NKF1", "EKF1"):
         rr = _instance0(rows.get(ek, []), "C", "Core")
         if rr:
@@ -462,4 +465,7 @@ def _rate_units(raw: RawLog) -> None:
             scale, why = 0.01, f"firmware {raw.firmware}"
     if scale is not None:
         raw.series["rates"] = Series(r.t, r.v * scale, r.names, r.source + " [cdeg/s]")
+        sp = raw.series.get("rate_sp")
+        if sp is not None:
+            raw.series["rate_sp"] = Series(sp.t, sp.v * scale, sp.names, sp.source + " [cdeg/s]")
         raw.notes.append(f"RATE.R/P/Y logged in centidegrees/s ({why}): scaled by 1/100")

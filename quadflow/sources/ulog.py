@@ -333,6 +333,8 @@ def read_ulog(path: str | Path) -> RawLog:
     elif th is not None:
         th = Series(th.t, -th.v, th.names, th.source)
     raw.add("torque_sp", ts)
+    raw.add("rate_sp", _series(_topic(ulog, "vehicle_rates_setpoint"), ["roll", "pitch", "yaw"], ("p", "q", "r"),
+                               "vehicle_rates_setpoint.roll/pitch/yaw"))
     raw.add("thrust_sp", th)
     sc = _topic(ulog, "sensor_combined")
     raw.add("gyro", _series(sc, ["gyro_rad[0]", "gyro_rad[1]", "gyro_rad[2]"], ("gx", "gy", "gz"),

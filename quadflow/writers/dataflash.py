@@ -73,7 +73,8 @@ def write_dataflash(
     ``origin`` on a flat earth, Alt [m] AMSL, RelHomeAlt/RelOriginAlt [m] up), RCOU (C1..C4 PWM [us],
     C5..C14 0), CTUN (ThO = mean thrust fraction, ThH = MOT_THST_HOVER, Alt [m] up, CRt [cm/s] up), IMU
     (GyrX..Z body rates [rad/s], AccX..Z specific force [m/s^2], FRD, float); BAT once a second. Fields
-    quadflow has no value for (desired attitudes and rates) are 0; RATE.ROut/POut/YOut are the mixer inputs that
+    quadflow has no value for (desired attitudes) are 0; RATE.RDes/PDes/YDes are the Flight's ``rate_sp`` stream
+    (the simulated controller's rate set-points) where it has one, else 0; RATE.ROut/POut/YOut are the mixer inputs that
     give the commands through ArduPilot's motor matrix (:func:`quadflow.identify.mixer.ardupilot_mixer_inputs`).
 
     Parameters are those of :func:`write_tlog` with ``autopilot="ardupilot"``; ``origin`` is
@@ -119,6 +120,13 @@ def write_dataflash(
     pitch_c = i16(tr.euler[:, 1] * deg * 100.0, what, "ATT.Pitch")
     yaw_c = np.rint(np.mod(tr.euler[:, 2] * deg, 360.0) * 100.0).astype(np.int64) % 36000
     rates_d = tr.rates * deg
+    # rate set-points (RATE.RDes/PDes/YDes, FRD deg/s) from the Flight's ``rate_sp`` stream (the simulated
+    # controller records it), interpolated at the sample times; 0 when the Flight has none
+    des_d = np.zeros((n, 3))
+    rsp = flight.streams.get("rate_sp")
+    if rsp is not None and rsp.n >= 2:
+        des_d = np.column_stack([np.interp(flight.t, rsp.t, rsp.v[:, j]) for j in range(3)]) * deg
+        des_d[:, 1:] = -des_d[:, 1:]  # FLU -> FRD
     up = -tr.pos[:, 2]
     vz_up = -tr.vel[:, 2]
     acc_up = np.gradient(vz_up, flight.t) * 100.0 if n > 2 else np.zeros(n)
@@ -155,8 +163,9 @@ def write_dataflash(
         if due("ATT", k):
             emit("ATT", tu, 0, int(roll_c[k]), 0, int(pitch_c[k]), 0, int(yaw_c[k]), 0, 0)
         if due("RATE", k):
-            emit("RATE", tu, 0.0, float(rates_d[k, 0]), float(mix[k, 1]), 0.0, float(rates_d[k, 1]), float(mix[k, 2]),
-                 0.0, float(rates_d[k, 2]), float(mix[k, 3]), 0.0, float(acc_up[k]), 0.0)
+            emit("RATE", tu, float(des_d[k, 0]), float(rates_d[k, 0]), float(mix[k, 1]), float(des_d[k, 1]),
+                 float(rates_d[k, 1]), float(mix[k, 2]), float(des_d[k, 2]), float(rates_d[k, 2]), float(mix[k, 3]),
+                 0.0, float(acc_up[k]), 0.0)
         if due("XKF1", k):
             emit("XKF1", tu, int(roll_c[k]), int(pitch_c[k]), int(yaw_c[k]),
                  float(tr.vel[k, 0]), float(tr.vel[k, 1]), float(tr.vel[k, 2]), 0.0,

@@ -134,16 +134,11 @@ one_step_jacobians = step_jacobians
 """Former name of the PINN's per-sample Jacobian chain: now :func:`quadflow.sensitivity.step_jacobians`
 (``(model, S, U, theta, dt, substeps)`` -> ``(dPhi/ds, dPhi/dtheta)``), the one sensitivity core."""
 
-# Earlier private names, still read by benchmarks/bench_pinn.py (its output-error-only runs)
-from ...model import STATE_NAMES as STATE_NAMES  # noqa: E402
-
-_observations, _noise_from_data, _spread, _fill_missing = observations, noise_from_data, spread, fill_missing
-_pseudo_states, _initial_theta, _free_groups, _group_bounds = pseudo_states, initial_theta, free_groups, group_bounds
-_euler_rates_to_body = euler_rates_to_body
-
 __all__ = [
-    "DEFAULT_SPACE", "GAP_TOL", "HISTORY_COLUMNS", "METHOD", "MISFIT_TOL", "NetworkConfig", "OutputErrorFit",
-    "PINNConfig", "PINNDiagnostics", "PhysicsConfig", "PolishConfig", "RandomSearchResult", "RuntimeConfig",
-    "StagesConfig", "UncertaintyConfig", "WeightsConfig", "fit", "input_quantum", "one_step_jacobians",
-    "output_error_covariance", "output_error_refine", "random_search", "step_jacobians", "torch_threads",
+    "DEFAULT_SPACE", "euler_rates_to_body", "fill_missing", "fit", "free_groups", "GAP_TOL", "group_bounds",
+    "HISTORY_COLUMNS", "initial_theta", "input_quantum", "METHOD", "MISFIT_TOL", "NetworkConfig", "noise_from_data",
+    "observations", "one_step_jacobians", "output_error_covariance", "output_error_refine", "OutputErrorFit",
+    "PhysicsConfig", "PINNConfig", "PINNDiagnostics", "PolishConfig", "pseudo_states", "random_search",
+    "RandomSearchResult", "RuntimeConfig", "spread", "StagesConfig", "step_jacobians", "torch_threads",
+    "UncertaintyConfig", "WeightsConfig",
 ]
