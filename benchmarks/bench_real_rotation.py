@@ -23,6 +23,15 @@ LOGS = HERE.parents[1] / "shared" / "logs"
 GROUPS = ("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz")
 
 
+def _iv_summary(iv: dict) -> dict:
+    """2SLS per axis (value, sigma, first-stage F, partial R^2, Durbin-Wu-Hausman t) next to least squares."""
+    out = {k: iv.get(k) for k in ("used", "rule", "instruments", "reason", "lag_s", "delay_s")}
+    out["axes"] = {ax: {k: a.get(k) for k in ("value", "std", "first_stage_F", "partial_r2", "dwh_t", "strong",
+                                              "feedback")} for ax, a in (iv.get("axes") or {}).items()}
+    out["ols"] = iv.get("ols")
+    return out
+
+
 def run(paths: list[Path]) -> list[dict]:
     rows = []
     for p in paths:
@@ -50,7 +59,8 @@ def run(paths: list[Path]) -> list[dict]:
                             "lag_delay_fit": d.get("lag_delay_fit"),
                             "best_possible_ratio": d.get("best_possible_ratio"), "closed_loop": d.get("closed_loop"),
                             "gyro_noise_rms": d.get("gyro_noise_rms"), "mixer_check": d.get("mixer_check"),
-                            "hover": hover_check(r, f)})
+                            "hover": hover_check(r, f),
+                            "iv": _iv_summary(d.get("iv") or {})})
             row["groups"] = {g: {"value": r.groups[g].value, "std": r.groups[g].std,
                                  "rel_std": (r.groups[g].std / r.groups[g].value if r.groups[g].value else None),
                                  "status": str(r.groups[g].status), "note": r.groups[g].note} for g in GROUPS}
@@ -108,6 +118,20 @@ def markdown(rows: list[dict]) -> str:
                    + " | " + ", ".join(f"{x:.3g}" for x in r["gyro_noise_rms"] or [])
                    + f" | {hv['hover']:.3f} | " + (f"{ref} {hv['references'][ref]:.3f} | {100 * hv['rel_diff'][ref]:+.1f}"
                                                     if ref else "— | —") + " |")
+    out += ["", "Closed loop: 2SLS per axis (roll, pitch, yaw): value ± sigma, first-stage F, Durbin-Wu-Hausman t; "
+            "least squares beside it.", "", "| log | seg | instruments | used | 2SLS | F | t_DWH | OLS |",
+            "|" + "---|" * 8]
+    for r in rows:
+        iv = r.get("iv")
+        if not iv or not iv.get("axes"):
+            continue
+        ax = ("roll", "pitch", "yaw")
+        a, o = iv["axes"], iv.get("ols") or {}
+        out.append(f"| {r['log']} | {r['segment']} | {iv.get('instruments')} | {iv.get('used')} | "
+                   + "; ".join(f"{a[x]['value']:.3g} ± {a[x]['std']:.2g}" for x in ax) + " | "
+                   + ", ".join(f"{a[x]['first_stage_F']:.1f}" for x in ax) + " | "
+                   + ", ".join(f"{a[x]['dwh_t']:+.1f}" for x in ax) + " | "
+                   + "; ".join(f"{o[x]['value']:.3g} ± {o[x]['std']:.2g}" for x in ax if x in o) + " |")
     return "\n".join(out) + "\n"
 
 

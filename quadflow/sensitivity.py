@@ -326,7 +326,8 @@ matmul_into = _mm
 """Public name of :func:`_mm` (``C = A @ B`` into ``C``; compiled: loops skipping the zeros of ``A``)."""
 
 
-CORE_FUNCTIONS: tuple[Any, ...] = (_mm_loops, input_jacobian_into, _input_jacobian_into, _step_core, step_into, augmented_transition_into)
+CORE_FUNCTIONS: tuple[Any, ...] = (_mm_loops, input_jacobian_into, _input_jacobian_into, _step_core, step_into,
+                                   augmented_transition_into)
 """This module's plain functions that compiled callers compile in (part of :func:`core_code_key`)."""
 
 

@@ -25,10 +25,10 @@ import pytest
 
 from quadflow import Flight, FlightMeta, QuadModel, QuadParams
 from quadflow.errors import ConfigError, IdentificationError, QuadflowError
-from quadflow.model import STATE_NAMES
-from quadflow.params import GROUP_NAMES, PLUS_PAPER, PX4_QUAD_X, TABLE1, groups_jacobian
 from quadflow.identify import ekf
 from quadflow.identify.ekf import EKFConfig
+from quadflow.model import STATE_NAMES
+from quadflow.params import GROUP_NAMES, PLUS_PAPER, PX4_QUAD_X, TABLE1, groups_jacobian
 
 UNKNOWN = ("Jx", "Jy", "Jz", "b", "k")
 MD = {"m": TABLE1.m, "d": TABLE1.d}
@@ -659,8 +659,10 @@ def test_bad_inputs(flight):
 
 
 def test_config_is_frozen_and_validated():
+    import dataclasses
+
     cfg = EKFConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.q_vel = 1.0  # type: ignore[misc]
     assert replace(cfg, q_vel=0.1).q_vel == 0.1
     with pytest.raises(ConfigError, match="process_noise"):
@@ -673,6 +675,39 @@ def test_config_is_frozen_and_validated():
         EKFConfig(r_floor_pos=-0.1)
     with pytest.raises(ConfigError, match="input_noise"):
         EKFConfig(input_noise="pwm")
+
+
+def test_config_groups_and_flat_keywords():
+    """Sub-configs and flat keywords build the same config; flat keywords override a given sub-config; to_dict
+    is flat with every setting once; every sub-config validates its own fields."""
+    from quadflow.identify.ekf import ConvergenceConfig, MeasurementNoiseConfig, ProcessNoiseConfig
+
+    a = EKFConfig(q_vel=2e-3, r_floor_pos=0.02, conv_tail=0.3, smoother=False)
+    b = EKFConfig(process=ProcessNoiseConfig(q_vel=2e-3), noise=MeasurementNoiseConfig(r_floor_pos=0.02),
+                  convergence=ConvergenceConfig(conv_tail=0.3), smoother=False)
+    assert a.to_dict() == b.to_dict() and a.process.q_vel == a.q_vel == 2e-3
+    c = EKFConfig(process=ProcessNoiseConfig(q_vel=5.0, q_pos=3.0), q_vel=1.0)
+    assert (c.process.q_vel, c.process.q_pos) == (1.0, 3.0)
+    d = EKFConfig().to_dict()
+    assert len(d) == 48 and d["q_bounds"] == [-2.0, 3.0] and d["channels"] is None
+    with pytest.raises(ConfigError, match="conv_tail"):
+        ConvergenceConfig(conv_tail=1.0)
+    with pytest.raises(ConfigError, match="smoother"):
+        EKFConfig(smoother="yes")
+    with pytest.raises(ConfigError, match="process"):
+        EKFConfig(process=MeasurementNoiseConfig())  # type: ignore[arg-type]
+
+
+def test_diagnostics_are_typed_and_a_mapping(result):
+    """The diagnostics are an EKFDiagnostics: typed fields, and a read-only mapping of the items present (log-only
+    and failure items absent for a converged simulation fit)."""
+    d = result.diagnostics
+    assert isinstance(d, ekf.EKFDiagnostics)
+    assert d["nis_mean"] == d.nis_mean and d.get("hover_check") is None and "whiteness" not in d
+    assert "failed_step" not in d and set(d) == set(d.to_dict()) and len(d) == len(d.to_dict())
+    with pytest.raises(KeyError):
+        d["hover_check"]
+    assert result.to_dict()["diagnostics"]["nis_mean"] == pytest.approx(d.nis_mean)
 
 
 def test_defaults_by_flight_kind(flight):

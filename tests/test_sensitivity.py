@@ -28,26 +28,33 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300))
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("disc", ["rk4", "euler"])
 @pytest.mark.parametrize("known", [{}, {"m": 0.65, "d": 0.165}, {"m": 0.65, "d": 0.165, "Jz": 0.02}])
-def test_transition_equals_ekf_numpy_and_numba(rng, backend, disc, known):
-    """ekf.transition_numpy and ekf._k_transition (numba, or its Python fallback) on random augmented states."""
+def test_augmented_transition_jacobian_and_backends(rng, disc, known):
+    """The EKF's augmented transition (states + log-parameters): its Jacobian equals central differences of the
+    transition itself, and the compiled kernel the EKF calls (``ekf.k_transition``) equals the numpy path."""
     from quadflow.identify import ekf
 
     model = MODELS[0]
     spec = ekf.AugmentedSpec.build(known)
-    for _ in range(4):
+    for _ in range(3):
         S, U, th = _case(rng, 1)
         z = np.linalg.lstsq(spec.Lu, np.log(th) - spec.c, rcond=None)[0] + rng.normal(size=spec.n_par) * 0.05
         x = np.concatenate([S[0], z])
-        xn, Phi = sens.transition(model, x, U[0], spec.Lu, spec.c, 0.01, disc, backend=backend)
-        xa, Pa = ekf.transition_numpy(model, x, U[0], spec, 0.01, disc)
+        xn, Phi = sens.transition(model, x, U[0], spec.Lu, spec.c, 0.01, disc, backend="numpy")
+        fd = np.empty_like(Phi)
+        for c in range(x.size):
+            h = 1e-6 * max(1.0, abs(x[c]))
+            xp, xm = x.copy(), x.copy()
+            xp[c] += h
+            xm[c] -= h
+            fd[:, c] = (sens.transition(model, xp, U[0], spec.Lu, spec.c, 0.01, disc, backend="numpy")[0]
+                        - sens.transition(model, xm, U[0], spec.Lu, spec.c, 0.01, disc, backend="numpy")[0]) / (2 * h)
+        np.testing.assert_allclose(Phi, fd, rtol=1e-6, atol=1e-8)
         xb, Pb = np.empty_like(x), np.empty((x.size, x.size))
-        ekf._k_transition(x, U[0], spec.Lu, spec.c, model._mix_array, 0.01, model.gravity, model.small_angle,
-                          disc == "rk4", xb, Pb)
-        for ref_x, ref_P in ((xa, Pa), (xb, Pb)):
-            assert _rel(xn, ref_x) <= TOL and _rel(Phi, ref_P) <= TOL
+        ekf.k_transition(x, U[0], spec.Lu, spec.c, model._mix_array, 0.01, model.gravity, model.small_angle,
+                         disc == "rk4", xb, Pb)
+        assert _rel(xb, xn) <= TOL and _rel(Pb, Phi) <= TOL
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -189,8 +189,6 @@ class Controller:
         self._a3_max = cfg.yaw_accel_fraction * g["acc_max_yaw"]
         self._iz = 0.0
         self._iz_max = 0.5 * GRAVITY
-        self.attitude_setpoint: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        """Roll, pitch, yaw set-points [rad] of the last :meth:`command` (the position loop's output)."""
         self.rate_setpoint: tuple[float, float, float] = (0.0, 0.0, 0.0)
         """Body-rate set-points (FLU) [rad/s] of the last :meth:`command` (the attitude loop's output; what an
         autopilot logs as RATE.RDes/PDes/YDes or vehicle_rates_setpoint)."""
@@ -288,7 +286,6 @@ class Controller:
         wd2 = cph * dth + sph * cth * dps
         wd3 = -sph * dth + cph * cth * dps
         self.rate_setpoint = (wd1, wd2, wd3)
-        self.attitude_setpoint = (phd, thd, rpsi)
         # rate loop -> angular acceleration -> torque (nominal inertia, gyroscopic compensation)
         jx, jy, jz = p.Jx, p.Jy, p.Jz
         a1 = self._k_rate * (wd1 - w1)

@@ -45,6 +45,26 @@ white gyro noise, which no model predicts, no longer caps the ratio. A torque gr
 its axis ratio at the shortest horizon, against :attr:`RotationConfig.prediction_target` (default the smoothed
 gyro), is at least :attr:`RotationConfig.min_prediction_gain` (else it is labelled unreliable, with the numbers).
 The gyroscopic terms stay out of the prediction (the check is about the torque groups).
+
+Closed loop. The controller feeds disturbance torques (wind, turbulence) back into the commands, so the
+regressor correlates with the equation error and least squares is biased (low: the loop opposes the
+disturbance). Per axis the fit also runs two-stage least squares (2SLS) with excluded instruments
+(:attr:`RotationConfig.instruments`): the logged rate set-points of the axis (RATE.RDes/PDes/YDes,
+vehicle_rates_setpoint; stream ``rate_sp``) at lags 0/40/80 ms, else the axis's torque regressor lagged
+150/250/350 ms, or a named stream (``"stream:NAME"``, e.g. a logged injected excitation); the gyroscopic product is
+an included instrument; all band-passed by the fit's filter. Lag and delay for 2SLS come from the same grid search
+on the instrument-projected residual. Sigma: Newey-West sandwich ``(Xh'X)^-1 S (X'Xh)^-1`` at fixed lag/delay, plus
+the lag/delay share of the OLS joint sandwich (approximation). Diagnostics (``diagnostics["iv"]``): first-stage
+HAC-robust Wald F of the excluded instruments and their partial R^2; Durbin-Wu-Hausman t (control function: the
+first-stage residual added to the OLS regression, HAC sigma).
+Rule (``estimator="auto"``): 2SLS replaces least squares when on roll or pitch the DWH |t| >= :attr:`dwh_t`
+(1.96) with first-stage F >= :attr:`min_first_stage_F` (10); otherwise least squares stays (no feedback evidence).
+Gate: a 2SLS group with F < 10 is unreliable (weak instruments, with F); a group whose axis shows feedback (DWH)
+with loop-internal instruments (rate set-points, lagged commands) is unreliable too, because those are
+themselves fed back when the disturbance has memory: simulated (tests/test_rotation_iv.py, 0.3-5 Hz turbulence
+2 rad/s^2 RMS, 2 % multisine) least squares -15/-19 % (roll/pitch), 2SLS on rate set-points -15/-18 %, on lagged
+commands -20/-21 %; DWH t -5.3/-3.9 flags it. Only an exogenous instrument (``"stream:NAME"``) lifts that gate;
+the injected 2 % excitation gives -27 +- 13 % with F 4-7 (weak).
 """
 
 from __future__ import annotations
@@ -104,7 +124,9 @@ class RotationConfig:
     Durbin-Wu-Hausman test finds feedback (|t| >= :attr:`dwh_t`) with strong instruments (first-stage F >=
     :attr:`min_first_stage_F`) on roll or pitch, else least squares (module docstring, "Closed loop")."""
     instruments: str = "auto"
-    """``"rate_sp"`` (logged rate set-points), ``"lagged_commands"`` or ``"auto"``: the set-points when logged."""
+    """``"rate_sp"`` (logged rate set-points), ``"lagged_commands"``, ``"auto"`` (the set-points when logged) or
+    ``"stream:NAME"``: the first three columns (roll, pitch, yaw) of ``flight.streams[NAME]``, e.g. an injected
+    excitation as ArduPilot's system-identification mode logs it (SIDD) -- the one kind that is exogenous."""
     iv_sp_lags: tuple[float, ...] = (0.0, 0.04, 0.08)
     """Lags of the rate set-point instruments [s]."""
     iv_cmd_lags: tuple[float, ...] = (0.15, 0.25, 0.35)
@@ -132,7 +154,8 @@ class RotationConfig:
             raise ConfigError(f"RotationConfig.gyro must be 'auto', 'gyro' or 'rates', got {self.gyro!r}")
         if self.estimator not in ("auto", "ols", "iv"):
             raise ConfigError(f"RotationConfig.estimator must be 'auto', 'ols' or 'iv', got {self.estimator!r}")
-        if self.instruments not in ("auto", "rate_sp", "lagged_commands"):
+        if self.instruments not in ("auto", "rate_sp", "lagged_commands") and not (
+                self.instruments.startswith("stream:") and len(self.instruments) > 7):
             raise ConfigError(f"RotationConfig.instruments must be 'auto', 'rate_sp' or 'lagged_commands', got "
                               f"{self.instruments!r}")
         if self.commands not in ("auto", "motors", "mixer"):
@@ -215,10 +238,14 @@ def _signals(flight: Flight, cfg: RotationConfig | None = None) -> _Signals:
         raise ValueError(f"RotationConfig.commands='mixer': the flight has no four-rotor mixer stream "
                          f"(streams: {sorted(st)})")
     out = _Signals(t, fs, gyro, gsrc, acc_z, tu, Rc, csrc, _rate(tu), check)
-    sp = st.get("rate_sp")
+    key = cfg.instruments[7:] if cfg.instruments.startswith("stream:") else "rate_sp"
+    sp = st.get(key)
+    if key != "rate_sp" and (sp is None or sp.v.shape[1] < 3):
+        raise ValueError(f"RotationConfig.instruments={cfg.instruments!r}: the flight has no such stream with three "
+                         f"columns (streams: {sorted(st)})")
     if sp is not None and sp.n > 50 and np.any(np.abs(sp.v[:, :3]) > 0):
         out.rate_sp = _interp(sp.t, sp.v[:, :3], t)
-        out.rate_sp_source = f"stream rate_sp ({sp.source}, {sp.median_rate():.3g} Hz)"
+        out.rate_sp_source = f"stream {key} ({sp.source}, {sp.median_rate():.3g} Hz)"
     return out
 
 
@@ -478,7 +505,10 @@ def _instruments(sg: _Signals, sos: np.ndarray, tr: slice, Pb: np.ndarray | None
     if cfg.estimator == "ols":
         return None
     n = len(sg.t)
-    if sg.rate_sp is not None and cfg.instruments in ("auto", "rate_sp"):
+    if sg.rate_sp is not None and cfg.instruments.startswith("stream:"):
+        base, lags, src = sg.rate_sp, cfg.iv_sp_lags, sg.rate_sp_source
+        cols = (0, 1, 2)
+    elif sg.rate_sp is not None and cfg.instruments in ("auto", "rate_sp"):
         base, lags, src = sg.rate_sp, cfg.iv_sp_lags, f"rate set-points ({sg.rate_sp_source})"
         cols = (0, 1, 2)
     elif cfg.instruments in ("auto", "lagged_commands"):
@@ -840,9 +870,32 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
             r = r.relabel(g, EstimateStatus.UNRELIABLE, "no hold-out prediction possible")
             continue
         ratio = pred[hkey]["ratio"][i]
+        note = _iv_gate(res["iv"], name, cfg)
         if ratio < cfg.min_prediction_gain:
-            r = r.relabel(g, EstimateStatus.UNRELIABLE, _why(res, name, hkey, ratio, cfg))
+            note = "; ".join(x for x in (note, _why(res, name, hkey, ratio, cfg)) if x)
+        if note:
+            r = r.relabel(g, EstimateStatus.UNRELIABLE, note)
     return r
+
+
+def _iv_gate(iv: Mapping[str, Any], axis: str, cfg: RotationConfig) -> str:
+    """The closed-loop gate (module docstring, "Closed loop"): '' when the group may stand, else why not."""
+    a = (iv.get("axes") or {}).get(axis)
+    if a is None:
+        return ""
+    F, t = a["first_stage_F"], a["dwh_t"]
+    if iv.get("used") and not a["strong"]:
+        return (f"2SLS with weak instruments ({iv['instruments']}): first-stage F {F:.1f} < {cfg.min_first_stage_F:g}"
+                f" (partial R^2 {a['partial_r2']:.2f})")
+    exogenous = cfg.instruments.startswith("stream:")
+    if a["feedback"] and a["strong"] and not exogenous:
+        o = iv["ols"][axis]
+        return (f"closed-loop feedback: Durbin-Wu-Hausman t {t:+.1f} (|t| >= {cfg.dwh_t:g}; first-stage F {F:.0f}) "
+                f"-- least squares {o['value']:.4g} +- {o['std']:.2g} is biased, and the 2SLS instruments "
+                f"({iv['instruments']}) come from inside the loop, so they are fed back too when the disturbance "
+                f"has memory (2SLS {a['value']:.4g} +- {a['std']:.2g}); an exogenous instrument "
+                "(RotationConfig.instruments='stream:NAME', e.g. a logged injected excitation) is needed")
+    return ""
 
 
 def _why(res: Mapping[str, Any], axis: str, hkey: str, ratio: float, cfg: RotationConfig) -> str:

@@ -20,7 +20,8 @@ Transition and Jacobians
 ------------------------
 ``s_{k+1} = F(s_k, u_k, theta(z_k))`` with the command ``u_k`` held over ``[t_k, t_k + dt)``. ``F`` is one classical
 RK4 step of :meth:`quadflow.model.QuadModel.f` (default) or the paper's first-order (explicit Euler) step
-(``EKFConfig(discretization="euler")``; biased at 100 Hz), both from :mod:`quadflow.sensitivity`. The transition Jacobian ``Phi = dF/dx`` (n, n) is
+(``EKFConfig(discretization="euler")``; biased at 100 Hz), both from :mod:`quadflow.sensitivity`. The transition
+Jacobian ``Phi = dF/dx`` (n, n) is
 *exact*: the analytic ``A = df/ds`` and ``G = df/dtheta`` of :meth:`QuadModel.jacobians` chained through the four
 RK4 stages - no finite differences anywhere in the loop.
 
@@ -123,7 +124,6 @@ from .problem import AugmentedSpec, EKFProblem, build_problem
 from .reference import run_filterpy_reference
 from .tuning import adapt_noise, command_covariance, command_resolution
 
-_k_transition = k_transition  # the compiled augmented transition under its earlier name (tests/test_sensitivity.py)
 
 __all__ = ["FAILURE_REASONS", "HAVE_NUMBA", "KERNEL_KEY", "KERNEL_KEY_INT", "Q_BLOCKS", "AdaptationConfig",
            "AugmentedSpec", "ConvergenceConfig", "EKFConfig", "EKFDiagnostics", "EKFProblem", "FilterOutput",

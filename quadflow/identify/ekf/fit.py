@@ -22,7 +22,15 @@ from ...flight import Flight
 from ...model import STATE_NAMES
 from ...params import GROUP_NAMES, PARAM_NAMES
 from ..base import IdentificationResult, make_result
-from .checks import InnovationAssessment, assess_innovations, cross_check_lsq, hover_check, innovation_reasons, parameter_checks, whiteness
+from .checks import (
+    InnovationAssessment,
+    assess_innovations,
+    cross_check_lsq,
+    hover_check,
+    innovation_reasons,
+    parameter_checks,
+    whiteness,
+)
 from .config import EKFConfig
 from .diagnostics import EKFDiagnostics
 from .filter import FilterOutput, run_filter, smooth_states

@@ -30,10 +30,9 @@ from ...sensitivity import (
     matmul_into,
 )
 
+_numba: Any = None
 if HAVE_NUMBA:
     import numba as _numba
-else:  # pragma: no cover - depends on the environment
-    _numba = None
 
 
 def _jit(fn: Any) -> Any:

@@ -183,6 +183,7 @@ def build_problem(
     if kind == "log" and lsq_out is not None and lsq_out[1] is not None and not spec.physical:
         # a log: the least-squares spread can exceed the default prior width; never start narrower than it
         th_l, cov_l = lsq_out
+        assert cov_l is not None
         rel = np.sqrt(np.clip(np.diag(cov_l), 0.0, None)) / th_l
         rel = np.where(np.isfinite(rel), rel, 1.0)
         pstd = np.maximum(pstd, np.minimum(rel, 1.0))

@@ -34,7 +34,7 @@ def run_filterpy_reference(pb: EKFProblem) -> tuple[np.ndarray, np.ndarray, floa
 
     class _EKF(ExtendedKalmanFilter):
         def predict_x(self, u=0):
-            xn, self.F = pb.transition(self.x[:, 0], u)
+            xn, self.F = pb.transition(self.x[:, 0], u)  # type: ignore[has-type]
             self.x = xn[:, None]
 
     f = _EKF(dim_x=n, dim_z=m)
