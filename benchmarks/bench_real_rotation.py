@@ -10,8 +10,8 @@ from __future__ import annotations
 import json
 import platform
 import sys
-from datetime import datetime, timezone
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 from quadflow.identify import fit
@@ -52,7 +52,8 @@ def run(paths: list[Path]) -> list[dict]:
                             "lag_range_s": d.get("lag_range_s"), "delay_range_s": d.get("delay_range_s"),
                             "r2_in_band": {k: v["r2_in_band"] for k, v in d["axes"].items()},
                             "prediction": {h: {"ratio": v["ratio"], "ratio_roll_pitch": v["ratio_roll_pitch"]}
-                                           for h, v in d["prediction"].items() if h.endswith("s") and isinstance(v, dict)},
+                                           for h, v in d["prediction"].items()
+                                           if h.endswith("s") and isinstance(v, dict)},
                             "prediction_smoothed": {h: v["ratio"] for h, v in d["prediction"]["smoothed"].items()
                                                     if h.endswith("s") and isinstance(v, dict)},
                             "smoothed_cutoff_hz": d["prediction"]["smoothed"].get("cutoff_hz"),
@@ -97,7 +98,8 @@ def markdown(rows: list[dict]) -> str:
         out.append(f"| {r['log']} | {r['segment']} | {r['duration_s']} | {r.get('commands', '')} | "
                    f"{r['band_hz'][0]:.2g}–{r['band_hz'][1]:.3g} | {r['lag_s'] * 1e3:.0f} | {r['delay_s'] * 1e3:.0f} | "
                    f"{g(r, 'db_over_Jx')} | {g(r, 'db_over_Jy')} | {g(r, 'k_over_Jz')} | {g(r, 'b_over_m')} | "
-                   f"{rr[0]} | {rr[1]} | " + ", ".join(f"{x:.2f}" for x in r.get("prediction_smoothed", {}).get("0.1s", []))
+                   f"{rr[0]} | {rr[1]} | "
+                   + ", ".join(f"{x:.2f}" for x in r.get("prediction_smoothed", {}).get("0.1s", []))
                    + " |")
     out += ["", "Why the torque groups are withheld: best-possible 0.1 s ratio (gain and trim fitted on the hold-out "
             "itself), in-band correlation of the regressor with the rate (feedback), share of the in-band angular "
@@ -116,7 +118,8 @@ def markdown(rows: list[dict]) -> str:
                    + " | " + ", ".join(f"{c[a]['corr_regressor_rate']:+.2f}" for a in ax if a in c)
                    + " | " + ", ".join(f"{100 * (1 - c[a]['unexplained_share']):.0f}" for a in ax if a in c)
                    + " | " + ", ".join(f"{x:.3g}" for x in r["gyro_noise_rms"] or [])
-                   + f" | {hv['hover']:.3f} | " + (f"{ref} {hv['references'][ref]:.3f} | {100 * hv['rel_diff'][ref]:+.1f}"
+                   + f" | {hv['hover']:.3f} | "
+                   + (f"{ref} {hv['references'][ref]:.3f} | {100 * hv['rel_diff'][ref]:+.1f}"
                                                     if ref else "— | —") + " |")
     out += ["", "Closed loop: 2SLS per axis (roll, pitch, yaw): value ± sigma, first-stage F, Durbin-Wu-Hausman t; "
             "least squares beside it.", "", "| log | seg | instruments | used | 2SLS | F | t_DWH | OLS |",
@@ -160,7 +163,7 @@ def main() -> None:
     frows = run(fleet)
     cons = consistency([r for r in frows if "error" not in r])
     res = HERE / "results"
-    stamp = f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}, {platform.node()} (shared 2 cores)"
+    stamp = f"{datetime.now(UTC).isoformat(timespec='seconds')}, {platform.node()} (shared 2 cores)"
     (res / "real_rotation.json").write_text(json.dumps({"date": stamp, "logs": rows, "fleet": frows,
                                                          "fleet_consistency": cons}, indent=1, default=str))
     md = f"{stamp}\n\n" + markdown(rows) + "\n## fleet/\n\n" + markdown(frows).split("\n", 2)[2] + fleet_markdown(cons)

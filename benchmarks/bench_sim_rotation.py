@@ -18,7 +18,7 @@ import math
 import platform
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -92,7 +92,8 @@ def summary(rows: list[dict]) -> dict:
              "lag_within_20pct": sum(abs(r["lag_err"]) <= 0.2 for r in sel),
              "delay_within_20pct": sum(abs(r["delay_err"]) <= 0.2 for r in sel),
              "min_ratio_0.1s_roll_pitch": float(min(min(r["prediction"]["0.1s"][:2]) for r in sel)),
-             "min_ratio_0.1s_smoothed": [float(min(r["prediction_smoothed"]["0.1s"][i] for r in sel)) for i in range(3)],
+             "min_ratio_0.1s_smoothed": [float(min(r["prediction_smoothed"]["0.1s"][i] for r in sel))
+                                         for i in range(3)],
              "rms_z_lag": float(np.sqrt(np.mean([r["lag_z"] ** 2 for r in sel]))),
              "rms_z_delay": float(np.sqrt(np.mean([r["delay_z"] ** 2 for r in sel])))}
         for g in GROUPS:
@@ -110,14 +111,16 @@ def markdown(res: dict) -> str:
            f"{res['date']}, {res['machine']}; {res['note']}", "",
            "| seed | RCOU Hz | commands used | lag ms (true) | delay ms (true) | d·b/Jx err % (z) | d·b/Jy err % (z) "
            "| k/Jz err % (z) | b/m err % (z) | ratio 0.1 s raw (r, p, y) | ratio 0.1 s smoothed |", "|" + "---|" * 11]
+    def g(r: dict, k: str) -> str:
+        e = r["groups"][k]
+        return f"{100 * e['rel_err']:+.1f} ({e['z']:+.1f})"
+
     for r in res["rows"]:
-        def g(k: str) -> str:
-            e = r["groups"][k]
-            return f"{100 * e['rel_err']:+.1f} ({e['z']:+.1f})"
         out.append(f"| {r['seed']} | {r['rcou_hz']} | {r['commands'][:60]} | {1e3 * r['lag_s']:.1f}±"
                    f"{1e3 * (r['lag_std_s'] or math.nan):.1f} ({1e3 * r['lag']:.0f}) "
-                   f"| {1e3 * r['delay_s']:.1f}±{1e3 * (r['delay_std_s'] or math.nan):.1f} ({1e3 * r['true_delay_s']:.1f}) "
-                   f"| {g('db_over_Jx')} | {g('db_over_Jy')} | {g('k_over_Jz')} | {g('b_over_m')} | "
+                   f"| {1e3 * r['delay_s']:.1f}±{1e3 * (r['delay_std_s'] or math.nan):.1f} "
+                   f"({1e3 * r['true_delay_s']:.1f}) "
+                   f"| {g(r, 'db_over_Jx')} | {g(r, 'db_over_Jy')} | {g(r, 'k_over_Jz')} | {g(r, 'b_over_m')} | "
                    + ", ".join(f"{x:.1f}" for x in r["prediction"]["0.1s"]) + " | "
                    + ", ".join(f"{x:.1f}" for x in r["prediction_smoothed"]["0.1s"]) + " |")
     out += ["", "Summary (counts out of n; RMS z should lie in [0.5, 2]):", "", "```",
@@ -132,7 +135,7 @@ def main() -> None:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as td:
         rows = [one(c, Path(td)) for c in cases(a.quick)]
-    res = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    res = {"date": datetime.now(UTC).isoformat(timespec="seconds"),
            "machine": f"{platform.node()} ({platform.machine()}, {platform.processor() or 'cpu'}), shared 2 cores",
            "note": (f"paper mission 40 s, dt {DT} s, multisine excitation 2 % RMS 0.3-8 Hz, gyro noise "
                     f"{GYRO_NOISE} rad/s; wall {time.perf_counter() - t0:.0f} s under load"),

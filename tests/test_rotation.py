@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from quadflow.control import Excitation
+from quadflow.errors import FlightError
 from quadflow.flight import Flight, Stream
 from quadflow.identify import fit
 from quadflow.identify.base import EstimateStatus, FitStatus
@@ -43,7 +44,7 @@ def test_streams_native_rate_and_roundtrip(sim_log, tmp_path):
         assert g.streams[k].names == st[k].names and g.streams[k].unit == st[k].unit
     s = f.slice(5.0, 10.0)
     assert s.streams["gyro"].t[0] >= -1e-9 and s.streams["gyro"].t[-1] <= 5.0 + 1e-9
-    with pytest.raises(Exception):
+    with pytest.raises(FlightError):
         Stream(np.array([0.0, 0.0]), np.zeros((2, 1)), ("a",))
 
 

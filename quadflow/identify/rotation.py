@@ -355,8 +355,8 @@ def _choose_band(sg: _Signals, R: np.ndarray, cfg: RotationConfig) -> tuple[floa
     ok = (f >= max(lo, 0.5)) & (f <= cap)
     hi = cap
     above = f[ok][c[ok] >= cfg.coherence_min]
-    info = {"rule": f"coherence >= {cfg.coherence_min} (roll and pitch), capped at {cap:.3g} Hz",
-            "cap_hz": cap}
+    info: dict[str, Any] = {"rule": f"coherence >= {cfg.coherence_min} (roll and pitch), capped at {cap:.3g} Hz",
+                            "cap_hz": cap}
     if above.size:
         # highest frequency up to which the coherence stays above the threshold (first drop after 1 Hz)
         fo, co = f[ok], c[ok]
@@ -693,10 +693,10 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
             why = "estimator='iv'"
         else:
             use = any(p_["strong"] and p_["feedback"] for p_ in rp)
-            why = ("Durbin-Wu-Hausman |t| >= {:g} with first-stage F >= {:g} on roll or pitch".format(
-                cfg.dwh_t, cfg.min_first_stage_F) if use else
-                   "no feedback evidence with strong instruments on roll or pitch (|t_DWH| < {:g} or F < {:g})".format(
-                       cfg.dwh_t, cfg.min_first_stage_F))
+            why = (f"Durbin-Wu-Hausman |t| >= {cfg.dwh_t:g} with first-stage F >= {cfg.min_first_stage_F:g} on roll "
+                   "or pitch" if use else
+                   "no feedback evidence with strong instruments on roll or pitch "
+                   f"(|t_DWH| < {cfg.dwh_t:g} or F < {cfg.min_first_stage_F:g})")
         iv_info.update({"used": bool(use), "rule": why, "instruments": instr.source, "lag_s": lag_iv,
                         "delay_s": delay_iv, "lag_range_s": lr_iv, "delay_range_s": dr_iv, "search": info_iv,
                         "axes": per, "ols": {nm: {"value": axes[nm]["value"], "std": axes[nm]["std"]} for nm in AXES},
@@ -756,7 +756,8 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
             "command_rate_hz": sg.cmd_rate, "gyro_source": sg.gyro_source, "command_source": sg.cmd_source,
             "trim_torque": bias.tolist(), "prediction": pred, "train_s": float((n_train - 2 * edge) / sg.fs),
             "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin, "mixer_check": sg.mixer_check,
-            "closed_loop": closed, "iv": iv_info, "best_possible_ratio": best, "gyro_noise_rms": _noise_rms(sg.gyro).tolist()}
+            "closed_loop": closed, "iv": iv_info, "best_possible_ratio": best,
+            "gyro_noise_rms": _noise_rms(sg.gyro).tolist()}
 
 
 def _noise_rms(w: np.ndarray) -> np.ndarray:
@@ -968,20 +969,21 @@ def consistency(results: Sequence[Mapping[str, Any]], n_sigma: float = 2.0,
             if len(sel) < 2:
                 info[key] = {"n": len(sel)}
                 continue
-            v = np.array([x[1] for x in sel])
-            sd = np.array([x[2] for x in sel])
-            w = 1.0 / sd ** 2
-            mean = float(w @ v / w.sum())
-            chi2 = float(np.sum(((v - mean) / sd) ** 2))
+            vals = np.array([x[1] for x in sel])
+            sds = np.array([x[2] for x in sel])
+            w = 1.0 / sds ** 2
+            mean = float(w @ vals / w.sum())
+            chi2 = float(np.sum(((vals - mean) / sds) ** 2))
             pairs = []
             for i in range(len(sel)):
                 for j in range(i + 1, len(sel)):
-                    z = abs(v[i] - v[j]) / math.hypot(sd[i], sd[j])
+                    z = abs(vals[i] - vals[j]) / math.hypot(sds[i], sds[j])
                     if z > n_sigma:
                         pairs.append({"a": sel[i][0], "b": sel[j][0], "z": float(z)})
             info[key] = {"n": len(sel), "mean": mean, "mean_std": float(1.0 / math.sqrt(w.sum())),
-                         "spread_std": float(v.std(ddof=1)), "rel_spread": float(v.std(ddof=1) / abs(v.mean())),
-                         "median_rel_std": float(np.median(sd / np.abs(v))), "chi2_dof": chi2 / (len(sel) - 1),
+                         "spread_std": float(vals.std(ddof=1)),
+                         "rel_spread": float(vals.std(ddof=1) / abs(vals.mean())),
+                         "median_rel_std": float(np.median(sds / np.abs(vals))), "chi2_dof": chi2 / (len(sel) - 1),
                          "disagree": pairs, "consistent": not pairs}
         out["groups"][g] = info
     return out

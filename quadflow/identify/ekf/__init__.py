@@ -124,7 +124,6 @@ from .problem import AugmentedSpec, EKFProblem, build_problem
 from .reference import run_filterpy_reference
 from .tuning import adapt_noise, command_covariance, command_resolution
 
-
 __all__ = ["FAILURE_REASONS", "HAVE_NUMBA", "KERNEL_KEY", "KERNEL_KEY_INT", "Q_BLOCKS", "AdaptationConfig",
            "AugmentedSpec", "ConvergenceConfig", "EKFConfig", "EKFDiagnostics", "EKFProblem", "FilterOutput",
            "InitialisationConfig", "LogChecksConfig", "MeasurementNoiseConfig", "ProcessNoiseConfig", "adapt_noise",
