@@ -1,6 +1,7 @@
 """ArduPilot (ArduCopter) conventions: vehicle and frame from FRAME_CLASS/FRAME_TYPE and the log's texts, motor
 output channels (SERVOn_FUNCTION), the thrust curve (MOT_PWM_*, MOT_SPIN_*, MOT_THST_EXPO, battery compensation;
-ArduCopter <= 3.3 THR_MIN/MOT_THST_MAX), hover references, and the inverse used by the writers (PWM from ``u``).
+ArduCopter <= 3.3 THR_MIN/MOT_THST_MAX), hover references, the inverse used by the writers (PWM from ``u``), and
+the motor matrix (AP_MotorsMatrix roll/pitch/yaw factors; the mixer inputs that give a set of thrusts).
 """
 
 from __future__ import annotations
@@ -254,3 +255,26 @@ def check_ardupilot_params(p: Mapping[str, float | int], what: str) -> None:
     if float(p["MOT_BAT_VOLT_MAX"]) > 0.0:
         raise ConfigError(f"{what}: MOT_BAT_VOLT_MAX > 0 enables battery-voltage compensation, which the writer "
                           "does not model; leave it 0")
+
+
+# ------------------------------------------------------------------------------------------------ motor matrix
+def ardupilot_factors(layout: RotorLayout) -> np.ndarray:
+    """ArduPilot's roll, pitch, yaw factors (3, n_rotors) in its own (FRD) sense, each row normalised to 0.5.
+
+    Roll factor ~ the rotor's y to the left (a positive, right-side-down roll input raises the left rotors), pitch
+    factor ~ its x forward (nose up raises the front rotors), yaw factor = minus quadflow's reaction-torque sign
+    (a positive, clockwise yaw input raises the counter-clockwise rotors)."""
+    A = layout.mixer_matrix()
+    rows = [A[1], -A[2], -A[3]]
+    return np.vstack([0.5 * r / np.max(np.abs(r)) for r in rows])
+
+
+def ardupilot_mixer_inputs(layout: RotorLayout, thrust: np.ndarray) -> np.ndarray:
+    """Throttle and the roll, pitch, yaw mixer inputs (N, 4; FRD sense as RATE.ROut/POut/YOut) that give the thrust
+    fractions ``thrust`` (N, 4, motor order of ``layout``) through :func:`ardupilot_factors`: exact for a quad."""
+    thrust = np.asarray(thrust, dtype=float)
+    if thrust.ndim != 2 or thrust.shape[1] != 4 or len(layout.xy) != 4:
+        raise ValueError(f"ardupilot_mixer_inputs needs a four-rotor layout and thrust of shape (N, 4), got "
+                         f"{len(layout.xy)} rotors and {thrust.shape}")
+    M = np.column_stack([np.ones(4), ardupilot_factors(layout).T])
+    return np.linalg.solve(M, thrust.T).T

@@ -7,7 +7,8 @@ in thrust space::
     thrust_i = throttle + roll_i * R + pitch_i * P + yaw_i * Y          (then the thrust curve to PWM)
 
 with the frame's factors (roll ``cos(angle + 90 deg)``, pitch ``cos(angle)``, yaw +-1, each set normalised to a
-largest magnitude of 0.5, ``AP_MotorsMatrix::normalise_rpy_factors``). quadflow's thrust fraction is
+largest magnitude of 0.5, ``AP_MotorsMatrix::normalise_rpy_factors``; an autopilot convention, so they live in
+:func:`quadflow.autopilots.ardupilot.ardupilot_factors`, re-exported here). quadflow's thrust fraction is
 ``T_i = u_i**2`` (the reader inverts the thrust curve), so the torque regressors ``r = A @ T``
 (:meth:`quadflow.params.RotorLayout.mixer_matrix`) are linear in the mixer inputs: ``r_axis = G0 @ (R, P, Y)``
 with the nominal ``G0 = 0.5 A[1:] @ F.T``. In flight ArduPilot scales the inputs by its compensation gain
@@ -24,32 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from ..autopilots.ardupilot import ardupilot_factors, ardupilot_mixer_inputs
 from ..params import RotorLayout
 
 MIN_R2 = 0.8
 """Smallest R^2 (per roll and pitch axis, at the motor sample times) for the reconstruction to be used."""
-
-
-def ardupilot_factors(layout: RotorLayout) -> np.ndarray:
-    """ArduPilot's roll, pitch, yaw factors (3, n_rotors) in its own (FRD) sense, each row normalised to 0.5.
-
-    Roll factor ~ the rotor's y to the left (a positive, right-side-down roll input raises the left rotors), pitch
-    factor ~ its x forward (nose up raises the front rotors), yaw factor = minus quadflow's reaction-torque sign
-    (a positive, clockwise yaw input raises the counter-clockwise rotors)."""
-    A = layout.mixer_matrix()
-    rows = [A[1], -A[2], -A[3]]
-    return np.vstack([0.5 * r / np.max(np.abs(r)) for r in rows])
-
-
-def ardupilot_mixer_inputs(layout: RotorLayout, thrust: np.ndarray) -> np.ndarray:
-    """Throttle and the roll, pitch, yaw mixer inputs (N, 4; FRD sense as RATE.ROut/POut/YOut) that give the thrust
-    fractions ``thrust`` (N, 4, motor order of ``layout``) through :func:`ardupilot_factors`: exact for a quad."""
-    thrust = np.asarray(thrust, dtype=float)
-    if thrust.ndim != 2 or thrust.shape[1] != 4 or len(layout.xy) != 4:
-        raise ValueError(f"ardupilot_mixer_inputs needs a four-rotor layout and thrust of shape (N, 4), got "
-                         f"{len(layout.xy)} rotors and {thrust.shape}")
-    M = np.column_stack([np.ones(4), ardupilot_factors(layout).T])
-    return np.linalg.solve(M, thrust.T).T
 
 
 def nominal_gain(layout: RotorLayout) -> np.ndarray:

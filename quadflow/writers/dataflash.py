@@ -15,13 +15,13 @@ from ..autopilots.ardupilot import (
     ARDUCOPTER_MODE_GUIDED,
     ARDUPILOT_DEFAULTS,
     ARDUPILOT_FRAMES,
+    ardupilot_mixer_inputs,
     ardupilot_pwm_from_u,
     check_ardupilot_params,
 )
 from ..autopilots.common import match_airframe
 from ..errors import ConfigError
 from ..flight import Flight
-from ..identify.mixer import ardupilot_mixer_inputs
 from .common import DEFAULT_BOOT_TIME_S, check_path, i16, merge_params, prepare
 
 # name: (type id, format chars, columns) -- the definitions of ArduCopter 3.6 (dataflash-sample-1.bin's FMTs).
@@ -75,7 +75,7 @@ def write_dataflash(
     (GyrX..Z body rates [rad/s], AccX..Z specific force [m/s^2], FRD, float); BAT once a second. Fields
     quadflow has no value for (desired attitudes) are 0; RATE.RDes/PDes/YDes are the Flight's ``rate_sp`` stream
     (the simulated controller's rate set-points) where it has one, else 0; RATE.ROut/POut/YOut are the mixer inputs that
-    give the commands through ArduPilot's motor matrix (:func:`quadflow.identify.mixer.ardupilot_mixer_inputs`).
+    give the commands through ArduPilot's motor matrix (:func:`quadflow.autopilots.ardupilot.ardupilot_mixer_inputs`).
 
     Parameters are those of :func:`write_tlog` with ``autopilot="ardupilot"``; ``origin`` is
     (latitude [deg], longitude [deg], altitude AMSL [m]) of the NED origin. ``message_rates`` (optional) logs
