@@ -53,9 +53,11 @@ def _methods(text: str) -> list[str]:
     from .identify import METHODS
 
     ms = [m.strip() for m in text.split(",") if m.strip()]
+    if not ms:
+        raise argparse.ArgumentTypeError(f"no method given; choose one or more of {list(METHODS)}, comma-separated")
     bad = [m for m in ms if m not in METHODS]
-    if bad or not ms:
-        raise argparse.ArgumentTypeError(f"unknown method(s) {bad or text!r}; choose from {list(METHODS)}")
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {bad}; choose from {list(METHODS)}")
     return ms
 
 
@@ -64,15 +66,15 @@ def _known(text: str) -> dict[str, float]:
 
     try:
         return dict(Prior.build(_kv_floats(text, "--known"), None, None).known)
-    except ConfigError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+    except ConfigError as e:  # argparse names the option itself
+        raise argparse.ArgumentTypeError(str(e).removeprefix("--known: ")) from None
 
 
 def _noise(text: str) -> dict[str, float]:
     try:
         return _kv_floats(text, "--noise")
-    except ConfigError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+    except ConfigError as e:  # argparse names the option itself
+        raise argparse.ArgumentTypeError(str(e).removeprefix("--noise: ")) from None
 
 
 def _fraction(lo: float, hi: float) -> Any:
@@ -218,8 +220,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     stem = Path(args.source).name.replace(".", "_") if args.source else f"cosim_{args.mission}"
     out = _report_folder(args, Path("quadflow-reports") / stem)
+    read_options = {k: v for k, v in (("layout", args.layout), ("rate", args.rate)) if v is not None}
+    if read_options and args.source is None:
+        print("quadflow identify: error: --layout and --rate apply to a log SOURCE, not to --mission",
+              file=sys.stderr)
+        return EXIT_USAGE
     if args.source is not None:
-        flights = load_source(args.source)
+        flights = load_source(args.source, **read_options)
     else:
         flights = [_cosim_flight(args, args.mission, seed=args.seed)]
     return _identify_and_write(flights, args, out)
@@ -261,9 +268,11 @@ def cmd_batch(args: argparse.Namespace) -> int:
         configs["pinn"] = pc
     settings = BatchSettings(methods=tuple(args.methods), known=args.known or {}, configs=configs,
                              convention=args.convention, holdout=args.holdout, figures=not args.no_figures,
-                             read_options={"rate": args.rate} if args.rate is not None else {})
+                             read_options={k: v for k, v in (("rate", args.rate), ("layout", args.layout))
+                                           if v is not None})
     where = f"the Dask cluster at {args.scheduler}" if args.scheduler else (
-        "this process" if args.workers == 0 else f"{args.workers or 'one per core,'} local worker process(es)")
+        "this process" if args.workers == 0 else
+        f"{args.workers} local worker process(es)" if args.workers else "local worker processes, one per core")
     if not args.quiet:
         print(f"quadflow batch: {src} -> {args.output} on {where}", file=sys.stderr)
     res = run_batch(src, args.output, settings=settings, workers=args.workers, scheduler=args.scheduler,
@@ -294,7 +303,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- parser
 def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | None) -> None:
     p.add_argument("--methods", type=_methods, default="lsq,ekf,pinn",
-                   help="comma-separated methods (lsq, ekf, pinn)")
+                   help="comma-separated methods (lsq, ekf, pinn; rotation: the "
+                   "rotational estimator on a log's high-rate streams)")
     p.add_argument("--known", type=_known, default={},
                    help="known parameters (anchors), e.g. m=0.65,d=0.165 (default: none for identify; the demo passes "
                         "Table 1's m and d, as the paper's EKF is told)")
@@ -350,6 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", nargs="?", default=None, help="Flight file (.npz) or log (.tlog .bin .log .ulg)")
     p.add_argument("--mission", default=None, help="instead of SOURCE: fly this mission in co-simulation")
     p.add_argument("--plant", choices=("fmu", "python"), default="fmu", help="plant for --mission")
+    p.add_argument("--layout", default=None, help="rotor layout of a log's vehicle when its parameters do not say "
+                   "(plus, px4_quad_x, ardupilot_quad_x, ardupilot_quad_plus; default: from the log)")
+    p.add_argument("--rate", type=float, default=None, help="log resampling rate [Hz] (default: from the data)")
     _add_identify_options(p, default_output=None)
     _add_fmu_options(p)
     p.set_defaults(func=cmd_identify)
@@ -394,6 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
                    help="fraction of each mission held out for the free-run prediction (default 0.2)")
     p.add_argument("--rate", type=float, default=None, help="log resampling rate [Hz] (default: from the data)")
+    p.add_argument("--layout", default=None, help="rotor layout of every log's vehicle when its parameters do not say "
+                   "(a preset name, as for identify)")
     p.add_argument("--no-figures", action="store_true", help="do not draw figures: neither the per-mission figures "
                    "nor the fleet plots of the summary")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

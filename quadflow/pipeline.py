@@ -104,6 +104,9 @@ def load_source(source: str | os.PathLike[str], **read_options: Any) -> list[Fli
     # a missing file, a folder, a FIFO (which would block forever), a device, a symlink loop: refused before opening
     path = check_regular_file(source)
     if read_head(path, 4) == b"PK\x03\x04":
+        if read_options:
+            raise ConfigError(f"{path}: a Flight file is already resampled and carries its layout; the reader "
+                              f"options {sorted(read_options)} apply to logs only")
         return [Flight.load(path)]
     return read_log(path, **read_options)
 

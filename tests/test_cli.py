@@ -113,3 +113,29 @@ def test_demo_main_job_on_the_fmu(tmp_path, capsys):
     assert ekf["m"]["status"] == "known" and abs(ekf["Jx"]["rel_error"]) < 0.02  # paper default: m, d known
     names = {p.name for p in (out / "figures").iterdir()}
     assert {"fig3_x.png", "fig8_psi.png", "ekf_param_history.png"} <= names
+
+
+def test_reader_options_on_the_command_line(paper_flight, tmp_path, capsys):
+    """--layout / --rate reach the log reader; they are refused for a Flight file and for --mission."""
+    from pathlib import Path
+
+    from quadflow.errors import ConfigError
+
+    p = paper_flight.save(tmp_path / "f.npz")
+    with pytest.raises(ConfigError, match="layout"):
+        load_source(p, layout="plus")
+    assert main(["identify", "--mission", "paper", "--layout", "plus"]) == 2
+    assert "--layout" in capsys.readouterr().err
+    log = Path(__file__).resolve().parents[2] / "shared" / "logs" / "log171.bin"
+    if not log.is_file():
+        pytest.skip(f"{log} not present")
+    (f,) = load_source(log, layout="ardupilot_quad_plus", rate=25.0)
+    assert f.meta.layout.name == "ardupilot_quad_plus" and abs(f.meta.sample_rate - 25.0) < 1e-9
+    with pytest.raises(SystemExit) as e:
+        main(["identify", str(log), "--methods", ""])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "no method given" in err
+    with pytest.raises(SystemExit):
+        main(["identify", str(log), "--known", "m=abc"])
+    err = capsys.readouterr().err
+    assert "'abc'" in err and "--known: --known" not in err

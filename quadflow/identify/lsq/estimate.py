@@ -45,7 +45,8 @@ def _status_message(beta: np.ndarray, theta: np.ndarray, theta_cov: np.ndarray |
             hint = ("check the thrust curve that turned the motor outputs into commands (meta.thrust_curve) and the "
                     "frames (z up)" if g == "b_over_m" else
                     f"check that the rotor layout ({layout}) and the motor order match the vehicle: a '+' / 'X' "
-                    "or motor-numbering mismatch flips or mixes the torques (pass layout= to the reader)")
+                    "or motor-numbering mismatch flips or mixes the torques (pass layout= to the reader, --layout on "
+                    "the command line)")
             return "failed", (f"{g} came out {v:.4g}, not positive: the {axes[g]} equation does not fit the model "
                               f"F = b u^2 with these commands; {hint}")
     if theta_cov is None or not np.all(np.isfinite(theta[:4])) or not np.all(theta[:4] > 0):
@@ -352,7 +353,8 @@ def fit(
     if drag is not None and abs(drag["value"]) > 3.0 * drag["std"] and abs(drag["value"]) > cfg.drag_warn_per_s:
         warnings.append(f"the translational equations show linear drag c/m = {drag['value']:.3g} ± "
                         f"{drag['std']:.2g} 1/s, which the model lacks: least squares estimated it as a nuisance so "
-                        "that b_over_m is not biased by it; identifiers using the drag-free model (EKF, PINN) may be")
+                        "that b_over_m is not biased by it; identifiers using the drag-free model (EKF, PINN) may be "
+                        "biased by it")
     for name, info in inflation.items():
         r = info.get("hac_ratio_max") if info else None
         if r is not None and math.isfinite(r) and r > cfg.misfit_warn_ratio:
