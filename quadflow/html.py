@@ -18,6 +18,7 @@ Every piece of text is escaped (:func:`html.escape`); link targets are relative 
 from __future__ import annotations
 
 import base64
+import collections
 import dataclasses
 import html as _html
 from collections.abc import Iterable, Mapping, Sequence
@@ -51,6 +52,9 @@ img.broken { outline: 2px dashed #b00020; min-width: 120px; min-height: 40px; }
 .broken-note { color: #b00020; font-weight: bold; }
 dl.meta { display: grid; grid-template-columns: max-content auto; gap: 0.15em 1em; font-size: 0.9em; }
 dl.meta dt { color: #555; } dl.meta dd { margin: 0; }
+.status-consistent { color: #126b12; } .status-disagree { color: #b00020; font-weight: bold; }
+.status-too-few { color: #666; } tr.disagree td { background: #fff1e0; }
+td.pairs { white-space: normal; min-width: 16em; max-width: 30em; }
 """
 
 _IMAGE_CHECK = """
@@ -104,7 +108,8 @@ def _is_number_cell(s: str) -> bool:
 
 
 def render_html(table: Table, *, links: Mapping[tuple[int, int], str] | None = None,
-                row_classes: Sequence[str] | None = None, status_columns: Iterable[int] = ()) -> str:
+                row_classes: Sequence[str] | None = None, status_columns: Iterable[int] = (),
+                column_classes: Mapping[int, str] | None = None) -> str:
     """``table`` as an HTML ``<table>`` (title as a ``<p class="caption">`` above it, notes as a list after it).
 
     Parameters
@@ -115,9 +120,12 @@ def render_html(table: Table, *, links: Mapping[tuple[int, int], str] | None = N
         One CSS class per row ("" for none), e.g. "failed".
     status_columns
         Columns holding a status word: their cells get a ``status-<word>`` class (coloured by :data:`CSS`).
+    column_classes
+        ``column -> CSS class`` added to every cell of that column (e.g. "pairs": long text that wraps).
     """
     links = dict(links or {})
     status_cols = set(status_columns)
+    col_classes = dict(column_classes or {})
     out = []
     if table.title:
         out.append(f'<p class="caption">{esc(table.title)}</p>')
@@ -130,7 +138,7 @@ def render_html(table: Table, *, links: Mapping[tuple[int, int], str] | None = N
             text = esc(cell)
             if (i, j) in links:
                 text = f'<a href="{href(links[(i, j)])}">{text}</a>'
-            classes = []
+            classes = [col_classes[j]] if j in col_classes else []
             if j in status_cols:
                 classes.append(_status_class(cell))
             elif _is_number_cell(str(cell)):
@@ -281,12 +289,88 @@ def _fleet_stats(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], quan
                         "these figures; the others are counted in the second column",))
 
 
+def _short_list(items: Sequence[str], most: int) -> str:
+    shown = "; ".join(items[:most])
+    return shown + (f"; … {len(items) - most} more (consistency.json)" if len(items) > most else "")
+
+
+def _consistency_tables(cons: Mapping[str, Any]) -> list[str]:
+    """The per-vehicle consistency section of the summary page (``cons``:
+    :func:`quadflow.batch.consistency.vehicle_consistency`)."""
+    from .report import _fmt_num
+
+    ns = float(cons.get("n_sigma", 2.0))
+    nsig = f"{ns:g}σ"
+    vehicles = list(cons.get("vehicles") or [])
+    compared = [v for v in vehicles if v.get("methods")]
+    single = [v for v in vehicles if not v.get("methods")]
+    body = ["<h2>Consistency across flights, per vehicle</h2>",
+            "<p>For each vehicle with two missions or more: per method and quantity, the missions whose value is "
+            f"identified or weak from a converged fit (never unreliable or known values), their inverse-variance "
+            f"weighted mean ± σ, the spread, χ²/dof about the mean, and the pairs of missions that differ by more "
+            f"than {esc(nsig)} of their combined σ (√(σ<sub>a</sub>² + σ<sub>b</sub>²)). The vehicle is the "
+            "log's own label (autopilot, board, frame): different airframes with the same label are grouped "
+            'together. Machine-readable: <a href="consistency.json">consistency.json</a>.</p>']
+    if not compared:
+        body.append('<p class="notes">No vehicle has two missions or more: nothing to compare.</p>')
+    for v in compared:
+        trs, classes = [], []
+        for m, per_q in (v.get("methods") or {}).items():
+            for q, e in per_q.items():
+                n = int(e.get("n", 0))
+                counts = collections.Counter(str(x["status"]) for x in e.get("left_out", []))
+                left = (f"{sum(counts.values())}: " + ", ".join(f"{k} {c}" for k, c in counts.most_common())
+                        if counts else DASH)
+                if n >= 2:
+                    pairs = [f"{p['a']} vs {p['b']}: z = {p['z']:.3g}"
+                             for p in sorted(e.get("disagree", []), key=lambda p: -p["z"])]
+                    rel = e.get("rel_spread")
+                    p_val = e.get("chi2_p")
+                    cells = (m, q, f"{n} / {v['n_missions']}",
+                             f"{_fmt_num(e['mean'], 5)} ± {_fmt_num(e['mean_std'], 2)}",
+                             _fmt_num(e.get("spread_std"), 3),
+                             f"{100 * rel:.3g} %" if rel is not None else DASH,
+                             f"{100 * e['median_rel_std']:.3g} %" if e.get("median_rel_std") is not None else DASH,
+                             _fmt_num(e.get("chi2_dof"), 3),
+                             DASH if p_val is None else (f"{p_val:.2g}" if p_val >= 1e-16 else "< 1e-16"),
+                             str(e["verdict"]),
+                             f"{len(pairs)} / {e['n_pairs']} ({e['expected_false_pairs']:.2g})",
+                             _short_list(pairs, 4) or DASH, left)
+                else:
+                    cells = (m, q, f"{n} / {v['n_missions']}", DASH, DASH, DASH, DASH, DASH, DASH,
+                             str(e.get("verdict", "too few")), DASH, DASH, left)
+                trs.append(cells)
+                classes.append("disagree" if e.get("verdict") == "disagree" else "")
+        header = ("method", "quantity", "reliable / missions", "weighted mean ± σ", "spread (SD)", "rel. spread",
+                  "median rel. σ", "χ²/dof", "χ² p", "verdict", f"pairs beyond {nsig} / pairs (by chance)",
+                  f"pairs beyond {nsig}, largest first", "left out: status")
+        table = Table(title=f"Vehicle: {v['vehicle']} — {v['n_missions']} missions: "
+                            + _short_list(list(v.get("missions", [])), 12),
+                      header=header, rows=tuple(trs),
+                      notes=(f"verdict: disagree when some pair differs by more than {nsig} combined; if every "
+                             "mission agreed with Gaussian errors, the number in brackets is how many pairs would "
+                             "be flagged on average by chance alone; the weighted mean's σ holds only when the "
+                             "missions agree",
+                             "χ² p: the probability of a χ² this large if the missions agree (small: the spread "
+                             "exceeds what the σs allow); rel. spread against median rel. σ compares the scatter "
+                             "with a typical mission's σ"))
+        wrap = {header.index(f"pairs beyond {nsig}, largest first"): "pairs"}
+        body.append(render_html(table, row_classes=classes, status_columns=(header.index("verdict"),),
+                                column_classes=wrap))
+    if single:
+        body.append('<p class="notes">One mission only (not compared): '
+                    + esc("; ".join(f"{v['vehicle']} ({v['missions'][0]})" for v in single)) + "</p>")
+    return body
+
+
 def summary_page(rows: Sequence[Mapping[str, Any]], *, settings: Any, plots: Sequence[str] = (), source: str = "",
                  ignored: Sequence[str] = (), n_ignored: int = 0, elapsed_s: float | None = None,
-                 n_logs: int | None = None) -> str:
+                 n_logs: int | None = None, consistency: Mapping[str, Any] | None = None) -> str:
     """The batch summary page: counts and settings, the missions that are not ok with their reasons, the fleet
-    plots (``plots``: image paths relative to the page), the fleet statistics and one table row per mission
-    linking to its page (``report_html``) and report folder. ``rows`` are :func:`quadflow.batch.run_batch` rows."""
+    plots (``plots``: image paths relative to the page), the fleet statistics, the consistency across the flights
+    of each vehicle (``consistency``: :func:`quadflow.batch.consistency.vehicle_consistency`; None: no section)
+    and one table row per mission linking to its page (``report_html``) and report folder. ``rows`` are
+    :func:`quadflow.batch.run_batch` rows."""
     from .batch.task import Outcome
     from .report import _fmt_num
 
@@ -304,8 +388,9 @@ def summary_page(rows: Sequence[Mapping[str, Any]], *, settings: Any, plots: Seq
         ("held out for the free run", f"{settings.holdout:.0%}"), ("settings fingerprint", settings.fingerprint()),
         ("wall time", f"{elapsed_s:.1f} s" if elapsed_s is not None else ""),
     ]))
-    body.append('<p>Files: <a href="summary.csv">summary.csv</a> (one row per mission, every column). A value is '
-                "shown only when its status is reliable (identified, weak or known) and its fit converged; "
+    files = ' and <a href="consistency.json">consistency.json</a> (per vehicle)' if consistency is not None else ""
+    body.append(f'<p>Files: <a href="summary.csv">summary.csv</a> (one row per mission, every column){files}. '
+                "A value is shown only when its status is reliable (identified, weak or known) and its fit converged; "
                 "otherwise the cell holds the status.</p>")
     if bad:
         body.append(f"<h2>Not ok ({len(bad)})</h2><ul>")
@@ -322,6 +407,8 @@ def summary_page(rows: Sequence[Mapping[str, Any]], *, settings: Any, plots: Seq
     groups = ["b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz", "Jz_over_Jx"]
     body.append("<h2>Fleet statistics</h2>")
     body.append(render_html(_fleet_stats(rows, methods, groups + ["hover_thrust", "thrust_to_weight"])))
+    if consistency is not None:
+        body.extend(_consistency_tables(consistency))
 
     header = ["#", "source", "mission", "outcome", "vehicle", "firmware", "duration s", "reference"]
     for m in methods:

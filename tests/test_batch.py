@@ -246,7 +246,7 @@ def test_interrupted_batch_leaves_nothing_that_looks_complete(tmp_path):
     shutil.copy(SAMPLES / "sample_px4.ulg", src / "2.ulg")
     out = tmp_path / "out"
     run_batch(src, out, settings=LSQ, workers=0)
-    assert (out / "index.html").is_file()
+    assert (out / "index.html").is_file() and (out / "consistency.json").is_file()
     seen = []
 
     def stop(task, rows):
@@ -258,6 +258,7 @@ def test_interrupted_batch_leaves_nothing_that_looks_complete(tmp_path):
                   on_log=stop)
     assert seen == ["1.tlog"]
     assert not (out / "index.html").exists() and not (out / "summary.csv").exists()
+    assert not (out / "consistency.json").exists()
     assert json.loads((out / MARKER_NAME).read_text())["complete"] is False
     # the log done before the interrupt has its record; the other one's old record (other settings) is not reused
     resumed = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.25), workers=0)
@@ -541,3 +542,127 @@ def test_vehicle_and_firmware_name_the_autopilot_and_the_frame_once():
     px4 = SimpleNamespace(extra={"autopilot": "PX4"}, source_kind="ulog",
                           vehicle="PX4 PX4 quadflow; board QUADFLOW_SIM")
     assert split_vehicle(px4) == ("PX4", "quadflow", "PX4; board QUADFLOW_SIM")
+
+
+# ---------------------------------------------------------------------------------------------- consistency
+@pytest.fixture(scope="module")
+def one_vehicle(tmp_path_factory):
+    """Simulated logs (measured values: sensor noise in the log) of one vehicle label, ArduCopter QUAD/X: two
+    flights of the paper's airframe (different excitation and noise seeds), a third 25 % heavier (b/m and the
+    hover thrust change, the torque groups do not), and a PX4 log of the first flight (another vehicle label,
+    one mission). Batch with least squares, in this process."""
+    from quadflow.control import Excitation
+    from quadflow.params import ARDUPILOT_QUAD_X, TABLE1
+    from quadflow.sources.cosim import fly
+    from quadflow.writers import write_dataflash, write_ulog
+
+    src = tmp_path_factory.mktemp("vehicle") / "logs"
+    src.mkdir()
+    for name, seed, params in (("a", 1, None), ("b", 2, None), ("heavy", 3, {"m": TABLE1.m * 1.25})):
+        fl = fly("paper", layout=ARDUPILOT_QUAD_X, dt=0.01, duration=20.0, seed=seed, params=params,
+                 excitation=Excitation(amplitude=0.02, f_min=0.3, f_max=5.0, t_start=1.0, seed=seed))
+        write_dataflash(fl, src / f"{name}.bin", values="measured")
+        if name == "a":
+            write_ulog(fl, src / "px4.ulg", values="measured")
+    res = run_batch(src, src.parent / "out", settings=LSQ, workers=0)
+    return res, json.loads((res.out_dir / "consistency.json").read_text())
+
+
+def test_consistency_per_vehicle_flags_the_heavier_airframe(one_vehicle):
+    import itertools
+    import math
+
+    from quadflow.batch.consistency import CONSISTENCY_QUANTITIES
+
+    res, doc = one_vehicle
+    assert res.ok and doc["format"] == "quadflow.batch-consistency" and doc["n_sigma"] == 2.0
+    by = {v["vehicle"]: v for v in doc["vehicles"]}
+    (ardu,) = [v for k, v in by.items() if k.startswith("ArduPilot")]
+    (px4,) = [v for k, v in by.items() if k.startswith("PX4")]
+    assert px4["missions"] == ["px4.ulg #1"] and "methods" not in px4  # one mission: nothing compared
+    assert ardu["missions"] == ["a.bin #1", "b.bin #1", "heavy.bin #1"]
+    per_q = ardu["methods"]["lsq"]
+    assert set(per_q) == set(CONSISTENCY_QUANTITIES)
+    rows = {r["source"]: r for r in res.rows}
+    for q, e in per_q.items():
+        assert e["n"] == 3 and not e["left_out"], (q, e)  # every value identified from a converged fit here
+        vals = {x["label"]: x for x in e["values"]}
+        for src in ("a.bin", "b.bin", "heavy.bin"):  # the summary's numbers, not others
+            assert vals[f"{src} #1"]["value"] == rows[src][f"lsq.{q}"]
+            assert vals[f"{src} #1"]["std"] == rows[src][f"lsq.{q}.std"]
+        # the two flights of one airframe agree (3 combined sigma: a calibrated sigma fails this 0.3 % of the time)
+        za, zb = vals["a.bin #1"], vals["b.bin #1"]
+        assert abs(za["value"] - zb["value"]) < 3 * math.hypot(za["std"], zb["std"]), (q, za, zb)
+        # the flagged pairs are exactly those beyond 2 combined sigma
+        for x, y in itertools.combinations(e["values"], 2):
+            z = abs(x["value"] - y["value"]) / math.hypot(x["std"], y["std"])
+            flagged = {(p["a"], p["b"]) for p in e["disagree"]}
+            assert ((x["label"], y["label"]) in flagged) == (z > 2.0), (q, x, y, z)
+        assert e["verdict"] == ("consistent" if not e["disagree"] else "disagree")
+        assert e["expected_false_pairs"] == pytest.approx(3 * 0.0455, rel=1e-2)
+    for q in ("b_over_m", "hover_thrust"):  # the heavier airframe: 25 % in b/m, thousands of sigma
+        e = per_q[q]
+        assert e["verdict"] == "disagree" and e["chi2_p"] < 1e-6, e
+        assert {(p["a"], p["b"]) for p in e["disagree"] if p["z"] > 50} == {("a.bin #1", "heavy.bin #1"),
+                                                                              ("b.bin #1", "heavy.bin #1")}
+        assert 0.10 < e["rel_spread"] < 0.15  # sd of (1, 1, 1/1.25) relative to its mean
+    for q in ("db_over_Jx", "db_over_Jy", "k_over_Jz", "Jz_over_Jx"):  # the same in all three
+        assert all(p["z"] < 4 for p in per_q[q]["disagree"]), per_q[q]["disagree"]
+
+
+def test_consistency_table_in_a_headless_browser(one_vehicle):
+    res, doc = one_vehicle
+    parsed = _Links()
+    parsed.feed(_dom(res.summary_html))
+    tables = [t for t in parsed.tables if t and "verdict" in t[0]]
+    assert len(tables) == 1  # one vehicle with two missions or more
+    header, *body = tables[0]
+    assert len(body) == len(doc["quantities"])
+    col = {h: header.index(h) for h in ("quantity", "verdict", "reliable / missions", "weighted mean ± σ")}
+    col["pairs beyond 2σ"] = header.index("pairs beyond 2σ, largest first")
+    per_q = next(v for v in doc["vehicles"] if "methods" in v)["methods"]["lsq"]
+    for cells in body:
+        e = per_q[cells[col["quantity"]]]
+        assert cells[col["verdict"]] == e["verdict"] and cells[col["reliable / missions"]] == "3 / 3"
+        assert "±" in cells[col["weighted mean ± σ"]]
+        if e["verdict"] == "disagree":
+            for p in e["disagree"]:
+                assert f"{p['a']} vs {p['b']}" in cells[col["pairs beyond 2σ"]]
+    b = next(c for c in body if c[col["quantity"]] == "b_over_m")
+    assert "heavy.bin #1" in b[col["pairs beyond 2σ"]] and "a.bin #1 vs b.bin #1" not in b[col["pairs beyond 2σ"]]
+    assert "consistency.json" in parsed.hrefs
+    _check_links(res.summary_html, parsed)
+
+
+def test_consistency_uses_identified_and_weak_values_only():
+    import math
+
+    from quadflow.batch.consistency import vehicle_consistency
+    from quadflow.consistency import agreement
+
+    def row(i, v, sd, status, vehicle="V"):
+        return {"source": f"l{i}.bin", "segment": 1, "vehicle": vehicle, "outcome": "ok", "lsq.b_over_m": v,
+                "lsq.b_over_m.std": sd, "lsq.b_over_m.status": status}
+
+    rows = [row(1, 5.0, 0.1, "identified"), row(2, 5.1, 0.1, "weak"), row(3, 9.0, 0.1, "known"),
+            row(4, 9.0, 0.1, "unreliable"), row(5, None, None, "unidentifiable"), row(6, float("nan"), 0.1, "weak"),
+            row(7, 1.0, 0.1, "identified", vehicle="W"), {"source": "bad.bin", "segment": 0, "outcome": "error"}]
+    doc = vehicle_consistency(rows, ["lsq"], quantities=("b_over_m",))
+    v, w = doc["vehicles"]
+    assert v["vehicle"] == "V" and v["n_missions"] == 6 and w["n_missions"] == 1 and "methods" not in w
+    e = v["methods"]["lsq"]["b_over_m"]
+    assert [x["label"] for x in e["values"]] == ["l1.bin #1", "l2.bin #1"] and e["verdict"] == "consistent"
+    assert {x["label"]: x["status"] for x in e["left_out"]} == {"l3.bin #1": "known", "l4.bin #1": "unreliable",
+                                                               "l5.bin #1": "unidentifiable",
+                                                               "l6.bin #1": "weak"}
+    assert e["mean"] == pytest.approx(5.05) and e["mean_std"] == pytest.approx(0.1 / 2 ** 0.5)
+    assert e["chi2_dof"] == pytest.approx(0.5) and e["chi2_p"] == pytest.approx(0.4795, abs=1e-4)
+    # three values, one off by 5 sigma: flagged against both, chi^2 with 2 dof
+    a = agreement(["x", "y", "z"], [1.0, 1.0, 1.5], [0.1, 0.1, 0.1])
+    assert [(p["a"], p["b"]) for p in a["disagree"]] == [("x", "z"), ("y", "z")] and not a["consistent"]
+    # chi^2 = (5/3)^2 + (5/3)^2 + (10/3)^2 = 50/3; with 2 dof its tail is exp(-chi^2 / 2)
+    assert a["n_pairs"] == 3 and a["chi2_dof"] == pytest.approx(25 / 3)
+    assert a["chi2_p"] == pytest.approx(math.exp(-25 / 3), rel=1e-9)
+    for bad in (([1.0, 2.0], [0.1, 0.0]), ([1.0, float("inf")], [0.1, 0.1]), ([1.0], [0.1, 0.1])):
+        with pytest.raises(ValueError):
+            agreement(["x", "y"], *bad)

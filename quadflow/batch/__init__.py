@@ -3,8 +3,8 @@
 One module per job, re-exported here (``from quadflow.batch import run_batch`` etc.): :mod:`.settings`
 (BatchSettings), :mod:`.discovery` (which files are logs, output names), :mod:`.task` (one log: the worker's
 unit), :mod:`.executors` (in-process, process pool, Dask), :mod:`.state` (output folder checks, lock, marker,
-records, resuming), :mod:`.summary` (columns, summary.csv, index.html), :mod:`.fleet` (fleet plots) and
-:mod:`.run` (run_batch).
+records, resuming), :mod:`.summary` (columns, summary.csv, index.html), :mod:`.fleet` (fleet plots),
+:mod:`.consistency` (agreement across the flights of each vehicle, consistency.json) and :mod:`.run` (run_batch).
 
 :func:`run_batch` finds every log under a folder (:func:`find_logs`), splits each into its airborne missions
 (:func:`quadflow.pipeline.load_source`), identifies and reports each mission
@@ -26,6 +26,8 @@ Output folder ``out_dir``::
     .quadflow-batch.lock        held (an OS file lock) by the process running the batch: one batch at a time
     index.html                  the summary page (fleet plots, fleet statistics, one row per mission, links)
     summary.csv                 one row per mission (columns: :func:`summary_columns`)
+    consistency.json            per vehicle with >= 2 missions, per method and quantity: do the missions agree
+                                within their sigmas (:func:`vehicle_consistency`; a table per vehicle on index.html)
     fleet/*.png                 fleet plots (not with figures=False)
     <log id>/seg<N>/            the report folder of mission N of that log (write_mission; its own manifest),
                                 with its self-contained HTML page report.html (quadflow.html.mission_html)
@@ -51,6 +53,7 @@ labels every estimate "unreliable". Other estimates appear with their status onl
 
 from __future__ import annotations
 
+from .consistency import CONSISTENCY_QUANTITIES, vehicle_consistency
 from .discovery import (
     FLIGHT_EXTENSION,
     LOG_EXTENSIONS,
@@ -63,6 +66,7 @@ from .fleet import PLOTTED, fleet_plots
 from .run import run_batch
 from .settings import BatchSettings
 from .state import (
+    CONSISTENCY_JSON,
     LOCK_NAME,
     MARKER_NAME,
     RECORD_NAME,
@@ -81,8 +85,9 @@ from .summary import (
 from .task import REFERENCE_PRIORITY, LogTask, Outcome, file_sha256, process_log
 
 __all__ = [
-    "DERIVED_NAMES", "FLIGHT_EXTENSION", "LOCK_NAME", "LOG_EXTENSIONS", "MARKER_NAME", "PLOTTED", "RECORD_NAME",
-    "REFERENCE_PRIORITY", "RUN_COLUMNS", "SUMMARY_CSV", "SUMMARY_HTML", "THREAD_ENV_VARS", "BatchResult",
-    "BatchSettings", "LogTask", "Outcome", "batch_lock", "file_sha256", "find_logs", "fleet_plots", "limit_threads",
-    "log_ids", "process_log", "read_summary", "run_batch", "safe_component", "summary_columns", "write_summary",
+    "CONSISTENCY_JSON", "CONSISTENCY_QUANTITIES", "DERIVED_NAMES", "FLIGHT_EXTENSION", "LOCK_NAME", "LOG_EXTENSIONS",
+    "MARKER_NAME", "PLOTTED", "RECORD_NAME", "REFERENCE_PRIORITY", "RUN_COLUMNS", "SUMMARY_CSV", "SUMMARY_HTML",
+    "THREAD_ENV_VARS", "BatchResult", "BatchSettings", "LogTask", "Outcome", "batch_lock", "file_sha256", "find_logs",
+    "fleet_plots", "limit_threads", "log_ids", "process_log", "read_summary", "run_batch", "safe_component",
+    "summary_columns", "vehicle_consistency", "write_summary",
 ]

@@ -19,10 +19,16 @@ from .._atomic import atomic_write_bytes, atomic_write_text
 from .._validate import json_safe
 from .discovery import safe_component
 
-__all__ = ["PLOTTED", "fleet_plots", "remove_fleet_plots"]
+__all__ = ["PLOTTED", "fleet_plots", "remove_fleet_plots", "vehicle_key"]
 
 PLOTTED = ("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz", "Jz_over_Jx", "hover_thrust")
 """Quantities drawn across the missions (the five identifiable groups and the hover thrust fraction)."""
+
+
+def vehicle_key(r: Mapping[str, Any]) -> str:
+    """The vehicle a mission row belongs to (its ``vehicle`` column, "unknown vehicle" when empty): the key the
+    per-vehicle plot and the consistency figures (:mod:`quadflow.batch.consistency`) group by."""
+    return str(r.get("vehicle") or "unknown vehicle")
 
 
 def _mission_label(r: Mapping[str, Any]) -> str:
@@ -131,7 +137,7 @@ def _draw_fleet_plots(missions: Sequence[Mapping[str, Any]], methods: Sequence[s
     # per vehicle, in log order
     vehicles: dict[str, list[Mapping[str, Any]]] = {}
     for r in missions:
-        vehicles.setdefault(str(r.get("vehicle") or "unknown vehicle"), []).append(r)
+        vehicles.setdefault(vehicle_key(r), []).append(r)
     fig, axes = _figure((8, 6.5), nrows=2)
     cmap = matplotlib.colormaps["tab10"]
     for vi, (veh, rs) in enumerate(sorted(vehicles.items())):

@@ -26,7 +26,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from .settings import BatchSettings
 
-__all__ = ["LOCK_NAME", "MARKER_NAME", "RECORD_NAME", "batch_lock", "cached_rows", "clear_summary",
+__all__ = ["CONSISTENCY_JSON", "LOCK_NAME", "MARKER_NAME", "RECORD_NAME", "batch_lock", "cached_rows", "clear_summary",
            "prepare_out_dir", "read_marker", "remove_stale", "write_marker", "write_record"]
 
 MARKER_NAME = "quadflow-batch.json"
@@ -34,6 +34,7 @@ RECORD_NAME = "batch-record.json"
 LOCK_NAME = ".quadflow-batch.lock"
 SUMMARY_CSV = "summary.csv"
 SUMMARY_HTML = "index.html"
+CONSISTENCY_JSON = "consistency.json"
 FLEET_DIR = "fleet"
 MARKER_SCHEMA = 1
 RECORD_FORMAT = "quadflow.batch-record"
@@ -155,7 +156,7 @@ def clear_summary(out: Path, settings: BatchSettings) -> None:
     """Mark the batch incomplete and remove its summary (the fleet plots stay: they are redrawn only when what
     they show has changed, see :func:`fleet_plots`)."""
     write_marker(out, settings, complete=False)
-    for name in (SUMMARY_HTML, SUMMARY_CSV):
+    for name in (SUMMARY_HTML, SUMMARY_CSV, CONSISTENCY_JSON):
         with contextlib.suppress(FileNotFoundError):
             (out / name).unlink()
 

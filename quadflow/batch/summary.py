@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -9,10 +10,12 @@ from pathlib import Path
 from typing import Any
 
 from .._atomic import atomic_write_text
+from .._validate import json_safe
 from ..errors import QuadflowError
+from .consistency import vehicle_consistency
 from .fleet import fleet_plots, remove_fleet_plots
 from .settings import BatchSettings
-from .state import FLEET_DIR, SUMMARY_CSV, SUMMARY_HTML, read_marker, write_marker
+from .state import CONSISTENCY_JSON, FLEET_DIR, SUMMARY_CSV, SUMMARY_HTML, read_marker, write_marker
 from .task import Outcome
 
 __all__ = ["DERIVED_NAMES", "RUN_COLUMNS", "BatchResult", "read_summary", "summary_columns", "write_summary"]
@@ -96,8 +99,9 @@ def _sort_key(r: Mapping[str, Any]) -> tuple[str, int]:
 def write_summary(rows: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike[str], *, settings: BatchSettings,
                   source: str = "", ignored: Sequence[str] = (), n_ignored: int = 0, elapsed_s: float | None = None,
                   n_logs: int | None = None) -> tuple[Path, Path]:
-    """Write the fleet plots, ``index.html`` and ``summary.csv`` for ``rows`` into ``out_dir``, then mark the
-    folder complete. Returns the CSV and HTML paths."""
+    """Write the fleet plots, ``consistency.json`` (:func:`quadflow.batch.consistency.vehicle_consistency`),
+    ``index.html`` and ``summary.csv`` for ``rows`` into ``out_dir``, then mark the folder complete. Returns the
+    CSV and HTML paths."""
     import pandas as pd
 
     from ..html import summary_page
@@ -109,8 +113,11 @@ def write_summary(rows: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike[
     else:  # --no-figures: no fleet plots either, and none left from an earlier run that would not match
         remove_fleet_plots(out / FLEET_DIR)
         plots = []
+    cons = vehicle_consistency(rows, settings.methods)
+    atomic_write_text(out / CONSISTENCY_JSON, json.dumps(json_safe(cons), indent=1, allow_nan=False) + "\n")
     html = summary_page(rows, settings=settings, plots=[p.relative_to(out).as_posix() for p in plots],
-                        source=source, ignored=ignored, n_ignored=n_ignored, elapsed_s=elapsed_s, n_logs=n_logs)
+                        consistency=cons, source=source, ignored=ignored, n_ignored=n_ignored, elapsed_s=elapsed_s,
+                        n_logs=n_logs)
     html_path = atomic_write_text(out / SUMMARY_HTML, html)
     df = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
     csv_path = atomic_write_text(out / SUMMARY_CSV, df.to_csv(index=False, float_format="%.10g"))

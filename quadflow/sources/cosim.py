@@ -1,14 +1,9 @@
 """Fixed-step co-simulation master: fly a mission in closed loop on a plant and record a :class:`~quadflow.Flight`.
 
-Plant protocol (shared with :class:`quadflow.sources.fmu.FmuPlant`)::
-
-    plant.reset(s0, params, layout) -> None | list[float]   # s0: 12 floats (model convention), params: QuadParams;
-                                                 # may return the state it actually starts in
-    plant.step(u, dt) -> list[float]             # hold the 4 commands u over dt [s]; the 12 states after
-    plant.close() -> None                        # also usable as a context manager
-
-A plant with a ``true_params`` attribute (:class:`quadflow.sources.fmu.FmuPlant`) knows its own parameters: it
-gets ``params`` / ``layout`` None unless the caller sets them, and tells the truth after ``reset``.
+One job: the master loop (:func:`fly`, :func:`fly_fmu`, :func:`simulate_to_file`) and the measurement noise. The
+plant protocol and the Python model as a plant are in :mod:`quadflow.sources.python_plant` (:class:`PythonPlant`
+is re-exported here); what the master needs for FMUs that place themselves or fly their own attitude loop (start
+reconciliation, hover trim, set-point response) in :mod:`quadflow.sources.setpoint`.
 
 Master loop at the fixed step ``dt`` (default 0.01 s = 100 Hz): at ``t_k = k dt`` read the state ``s_k``, the
 controller computes ``u_k`` (held over ``[t_k, t_k + dt)``, zero-order hold), ``plant.step(u_k, dt)`` returns
@@ -40,124 +35,25 @@ from ..control import (
 )
 from ..errors import ConfigError, FMUError, MappingError, QuadflowError
 from ..flight import Flight, FlightMeta
-from ..model import GRAVITY, INPUT_NAMES, STATE_NAMES, QuadModel
+from ..model import GRAVITY, INPUT_NAMES, STATE_NAMES
 from ..params import PARAM_NAMES, PLUS_PAPER, TABLE1, QuadParams, RotorLayout
+from .python_plant import PythonPlant
+from .setpoint import (
+    NO_ROTOR_LAYOUT,
+    START_TOLERANCE,
+    TRIM_SECONDS,
+    plant_name,
+    reconcile_start,
+    setpoint_response,
+    setpoint_text,
+    trim_hover,
+)
 
 __all__ = ["DEFAULT_NOISE", "NO_ROTOR_LAYOUT", "START_TOLERANCE", "PythonPlant", "fly", "fly_fmu", "setpoint_response",
            "simulate_to_file"]
 
 DEFAULT_NOISE: dict[str, float] = {"x": 0.05, "y": 0.05, "z": 0.05, "phi": 0.01, "theta": 0.01, "psi": 0.01}
 """Measurement noise standard deviations of the identifier scenario: 0.05 m on positions, 0.01 rad on angles."""
-
-
-class PythonPlant:
-    """The quadrotor model as a plant: :meth:`quadflow.model.QuadModel.rk4_step` (classical RK4, ``substeps``
-    steps per ``dt``) on the one dynamics definition, commands held over each step.
-
-    Parameters
-    ----------
-    substeps
-        RK4 steps per master step (>= 1), used when ``max_step`` is None.
-    max_step
-        Largest RK4 substep [s]: each ``step(u, dt)`` then takes ``ceil(dt / max_step)`` equal substeps, the rule
-        of quadflow's FMU (whose ``step_size`` defaults to 0.001 s: ``PythonPlant(max_step=0.001)`` reproduces
-        ``FmuPlant()`` to rounding; ``PythonPlant()`` reproduces ``FmuPlant(start_values={"step_size": dt})``).
-    small_angle
-        Passed to :class:`~quadflow.model.QuadModel` (default False: full Euler-rate matrix).
-    motor_lag
-        Optional first-order motor time constant [s] (default 0: none): the rotors' thrust fractions ``u_i^2``
-        follow the commanded ones through ``tau T' = T_cmd - T`` (exact per substep for the held command), i.e. the
-        model's ``u`` becomes ``sqrt(T)``. For identifiers that model the lag (issue 10); the Flight still
-        records the *commanded* u.
-    delay_steps
-        Optional transport delay of the commands, in master steps (default 0).
-
-    The default, one RK4 step per 0.01 s master step, has a local error ~1e-9 on this vehicle; it is the
-    fastest (one dynamics evaluation costs ~20 us in numpy).
-    """
-
-    source_kind = "python_model"
-
-    def __init__(self, substeps: int = 1, max_step: float | None = None, small_angle: bool = False,
-                 motor_lag: float = 0.0, delay_steps: int = 0) -> None:
-        if not (isinstance(motor_lag, (int, float)) and math.isfinite(motor_lag) and motor_lag >= 0):
-            raise ConfigError(f"PythonPlant motor_lag must be a finite number >= 0 [s], got {motor_lag!r}")
-        if not (isinstance(delay_steps, (int, np.integer)) and delay_steps >= 0):
-            raise ConfigError(f"PythonPlant delay_steps must be an integer >= 0, got {delay_steps!r}")
-        self.motor_lag = float(motor_lag)
-        self.delay_steps = int(delay_steps)
-        self._queue: list[np.ndarray] = []
-        self._T: np.ndarray | None = None
-        if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
-            raise ConfigError(f"PythonPlant substeps must be an integer >= 1, got {substeps!r}")
-        if max_step is not None and not (isinstance(max_step, (int, float)) and math.isfinite(max_step)
-                                         and max_step > 0):
-            raise ConfigError(f"PythonPlant max_step must be None or a finite number > 0 [s], got {max_step!r}")
-        self.substeps = int(substeps)
-        self.max_step = None if max_step is None else float(max_step)
-        self.small_angle = bool(small_angle)
-        self._model: QuadModel | None = None
-        self._theta: np.ndarray | None = None
-        self._s: np.ndarray | None = None
-
-    @property
-    def description(self) -> str:
-        steps = f"{self.substeps} substep(s)" if self.max_step is None else f"substeps <= {self.max_step:g} s"
-        extra = (f", motor lag {self.motor_lag:g} s, delay {self.delay_steps} step(s)"
-                 if self.motor_lag or self.delay_steps else "")
-        return f"quadflow Python model (RK4, {steps}, small_angle={self.small_angle}{extra})"
-
-    def reset(self, s0: Sequence[float], params: QuadParams, layout: RotorLayout) -> None:
-        """Set the initial state ``s0`` (12,), the parameters and the layout."""
-        s = np.asarray(s0, dtype=np.float64).reshape(-1)
-        if s.shape != (12,) or not np.all(np.isfinite(s)):
-            raise ConfigError(f"initial state s0 must be 12 finite numbers {STATE_NAMES}, got {list(s)}")
-        if not isinstance(params, QuadParams):
-            raise ConfigError(f"params must be a QuadParams, got {type(params).__name__}")
-        if not isinstance(layout, RotorLayout):
-            raise ConfigError(f"layout must be a RotorLayout, got {type(layout).__name__}")
-        self._model = QuadModel(layout=layout, small_angle=self.small_angle)
-        self._theta = params.groups()
-        self._s = s.copy()
-        self._queue = []
-        self._T = None
-
-    def step(self, u: Sequence[float], dt: float) -> list[float]:
-        """Hold commands ``u`` (4,) over ``dt`` [s]; return the 12 states after."""
-        if self._model is None or self._s is None:
-            raise QuadflowError("PythonPlant.step called before reset()")
-        n = self.substeps
-        if self.max_step is not None:
-            # same rule as the FMU's doStep (1e-12 relative slack against rounding of dt / max_step)
-            n = max(1, math.ceil(dt / self.max_step * (1.0 - 1e-12)))
-        uu = np.asarray(u, dtype=np.float64)
-        if not (self.motor_lag or self.delay_steps):
-            self._s = self._model.rk4_step(self._s, uu, self._theta, dt, n)
-            return self._s.tolist()
-        self._queue.append(uu.copy())
-        cmd = self._queue[0]  # the command of delay_steps steps ago (the first one until the queue fills)
-        if len(self._queue) > self.delay_steps:
-            self._queue.pop(0)
-        tc = np.clip(cmd, 0.0, None) ** 2
-        if self._T is None:
-            self._T = tc.copy()
-        h = dt / n
-        a = math.exp(-h / self.motor_lag) if self.motor_lag > 0 else 0.0
-        for _ in range(n):  # thrust fraction at the substep's midpoint, held over the substep
-            t_mid = tc + (self._T - tc) * math.sqrt(a)
-            self._s = self._model.rk4_step(self._s, np.sqrt(np.clip(t_mid, 0.0, None)), self._theta, h, 1)
-            self._T = tc + (self._T - tc) * a
-        return self._s.tolist()
-
-    def close(self) -> None:
-        self._model = None
-        self._s = None
-
-    def __enter__(self) -> PythonPlant:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 def _check_noise(noise: Mapping[str, float] | None) -> dict[str, float]:
@@ -189,155 +85,6 @@ def _rng(seed: int | np.random.Generator) -> np.random.Generator:
     raise ConfigError(f"seed must be a non-negative integer or a numpy.random.Generator, got {seed!r}")
 
 
-START_TOLERANCE: dict[str, float] = {"v": 0.05, "angle": 0.05, "rate": 0.05}
-"""How far the FMU's own start may differ from the mission's start in velocity [m/s], roll/pitch [rad] and body
-rates [rad/s] for :func:`fly` to still fly the mission from there (position and yaw are absorbed by offsetting
-the mission)."""
-
-TRIM_SECONDS = 0.1
-"""Length of the full-thrust trial with which :func:`fly` finds the hover thrust of a set-point FMU."""
-
-NO_ROTOR_LAYOUT = RotorLayout(
-    name="none (set-point inputs)", xy=PLUS_PAPER.xy, yaw_sign=PLUS_PAPER.yaw_sign,
-    description="the FMU takes thrust and attitude set-points and closes its own attitude loop: its rotors are not "
-    "visible to quadflow (placeholder geometry, not used)")
-"""The layout a Flight of a set-point FMU carries (it has no rotor-level commands)."""
-
-_ROTOR_GROUPS_TEXT = "b/m, d*b/Jx, d*b/Jy, k/Jz and Jz/Jx (and so m, d, Jx, Jy, Jz, b, k)"
-
-
-def _plant_name(plant: Any) -> str:
-    p = getattr(plant, "fmu_path", None)
-    return Path(p).name if p else type(plant).__name__
-
-
-def _reconcile_start(plant: Any, want: Sequence[float], got: Sequence[float]) -> dict[str, float]:
-    """The mission offset that makes a plant's own start state the mission's start, or ConfigError with the
-    numbers when the two cannot be reconciled (a different velocity, tilt or rotation)."""
-    d = [g - w for g, w in zip(got, want)]
-    tol = START_TOLERANCE
-    limits = [None, None, None] + [tol["v"]] * 3 + [tol["angle"]] * 2 + [None] + [tol["rate"]] * 3
-    bad = [(STATE_NAMES[i], got[i], want[i]) for i, lim in enumerate(limits)
-           if lim is not None and not abs(d[i]) <= lim]
-    if bad:
-        units = {"vx": "m/s", "vy": "m/s", "vz": "m/s", "phi": "rad", "theta": "rad", "w1": "rad/s", "w2": "rad/s",
-                 "w3": "rad/s"}
-        raise ConfigError(
-            f"{_plant_name(plant)} starts in a state the mission cannot be moved to: "
-            + ", ".join(f"{n} = {g:.6g} {units[n]} (mission start {w:.6g})" for n, g, w in bad)
-            + f"; a different position and yaw are absorbed by offsetting the mission, a velocity, tilt or rotation "
-            f"beyond {tol['v']:g} m/s / {tol['angle']:g} rad / {tol['rate']:g} rad/s is not (map the FMU's initial "
-            "state in the mapping's initial_state, or pass s0= with the FMU's start)")
-    off = {"x": d[0], "y": d[1], "z": d[2], "psi": d[8]}
-    return {k: float(v) for k, v in off.items() if abs(v) > 1e-12}
-
-
-def _trim_hover(plant: Any, s_start: Sequence[float], dt: float, keys: Sequence[str], bounds: Sequence[Any],
-                curve: str) -> tuple[float, str]:
-    """The hover thrust command of a set-point plant from a full-thrust trial of :data:`TRIM_SECONDS` from its
-    start state (attitude held level, no yaw rate): a_z + g = c * command (linear) or c * command^2."""
-    hi = bounds[0][1]
-    full = hi if math.isfinite(hi) else 1.0
-    n = max(1, int(round(TRIM_SECONDS / dt)))
-    yaw = s_start[8] if keys[3] == "psi" else 0.0
-    s = list(s_start)
-    for _ in range(n):
-        s = plant.step((full, 0.0, 0.0, yaw), dt)
-    a = (s[5] - s_start[5]) / (n * dt)
-    lift = a + GRAVITY
-    if not (math.isfinite(lift) and lift > GRAVITY):
-        raise ConfigError(f"{_plant_name(plant)}: a full-thrust trial (command {full:g} for {n * dt:g} s) gave a "
-                          f"vertical acceleration of {a:.4g} m/s^2: the vehicle cannot lift off, so no hover thrust "
-                          "can be trimmed (give \"hover_thrust\" in the mapping's inputs, or check the thrust "
-                          "input's scale)")
-    hover = full * GRAVITY / lift if curve == "linear" else full * math.sqrt(GRAVITY / lift)
-    note = (f"hover thrust command {hover:.4g} found by trimming: a full-thrust trial (command {full:g} for "
-            f"{n * dt:g} s from the start state) accelerated the vehicle upward at {a:.4g} m/s^2, thrust taken "
-            f"{curve} in the command; the z integrator absorbs what the trial misses")
-    return hover, note
-
-
-def _first_order_fit(y: np.ndarray, u: np.ndarray, dt: float, integrate: bool = False) -> tuple[float, float, float]:
-    """Output-error fit of a first-order response ``x' = (K u - x) / tau`` (``y = x``, or ``y = integral of x``
-    when ``integrate``) to measurements ``y``: returns (tau [s], K, RMS residual)."""
-    from scipy.optimize import minimize
-
-    def sim(p: np.ndarray) -> np.ndarray:
-        tau, gain = math.exp(p[0]), p[1]
-        a = math.exp(-dt / tau)
-        from scipy.signal import lfilter
-
-        if integrate:
-            x = lfilter([0.0, 1.0 - a], [1.0, -a], gain * u)
-            return y[0] + np.concatenate([[0.0], np.cumsum(x[:-1]) * dt])
-        x = lfilter([0.0, 1.0 - a], [1.0, -a], gain * u, zi=[a * y[0]])[0]
-        x[0] = y[0]
-        return x
-
-    def cost(p: np.ndarray) -> float:
-        r = y - sim(p)
-        return float(np.dot(r, r))
-
-    best = min((minimize(cost, np.array([math.log(t0), 1.0]), method="Nelder-Mead",
-                         options={"xatol": 1e-6, "fatol": 1e-12, "maxiter": 800}) for t0 in (0.05, 0.3)),
-               key=lambda r: r.fun)
-    return math.exp(best.x[0]), float(best.x[1]), math.sqrt(best.fun / len(y))
-
-
-def setpoint_response(flight_t: np.ndarray, U: np.ndarray, meas: Mapping[str, np.ndarray], keys: Sequence[str],
-                      curve: str, thrust_unit: str) -> dict[str, Any]:
-    """What the measurements of a set-point flight determine, estimated from them alone (never from the truth):
-    first-order time constants (and gains) from each attitude set-point to the measured angle, the yaw response,
-    and the hover thrust command from the measured heave (a regression of the vertical acceleration, smoothed from
-    the measured height, on the thrust command along the measured tilt). Channels that were not measured are
-    left out."""
-    from scipy.signal import savgol_filter
-
-    dt = float(flight_t[1] - flight_t[0])
-    out: dict[str, Any] = {"method": "output-error fits on the measured channels (first-order responses); hover "
-                                     "from the measured heave"}
-    for j, ch in ((1, "phi"), (2, "theta")):
-        if ch in meas:
-            tau, gain, rms = _first_order_fit(np.asarray(meas[ch]), U[:, j], dt)
-            out[ch] = {"tau_s": tau, "gain": gain, "rms_residual_rad": rms}
-    if "psi" in meas:
-        tau, gain, rms = _first_order_fit(np.asarray(meas["psi"]), U[:, 3], dt, integrate=keys[3] == "yaw_rate")
-        out["psi"] = {"tau_s": tau, "gain": gain, "rms_residual_rad": rms,
-                      "input": "yaw-rate set-point" if keys[3] == "yaw_rate" else "yaw set-point"}
-    if "z" in meas and thrust_unit != "N":
-        win = int(round(0.5 / dt)) | 1
-        if len(flight_t) > 3 * win:
-            az = savgol_filter(np.asarray(meas["z"]), win, 3, deriv=2, delta=dt)
-            tilt = np.ones_like(az)
-            if "phi" in meas and "theta" in meas:
-                tilt = np.cos(meas["phi"]) * np.cos(meas["theta"])
-            x = U[:, 0] if curve == "linear" else U[:, 0] ** 2
-            x = x * tilt
-            sl = slice(win, len(az) - win)
-            c = float(np.dot(x[sl], az[sl] + GRAVITY) / np.dot(x[sl], x[sl]))
-            if c > 0:
-                hover = GRAVITY / c if curve == "linear" else math.sqrt(GRAVITY / c)
-                out["hover_thrust"] = {"value": hover, "thrust_curve": curve,
-                                       "note": "flight mean, battery and drag included"}
-    return out
-
-
-def _setpoint_text(resp: Mapping[str, Any], keys: Sequence[str]) -> str:
-    can = []
-    if "hover_thrust" in resp:
-        can.append(f"the hover thrust command ({resp['hover_thrust']['value']:.4g}, {resp['hover_thrust']['note']})")
-    ang = [f"{ch} {resp[ch]['tau_s']:.3g} s (gain {resp[ch]['gain']:.3g})" for ch in ("phi", "theta") if ch in resp]
-    if ang:
-        can.append("first-order attitude responses from the set-points, time constants " + ", ".join(ang))
-    if "psi" in resp:
-        p = resp["psi"]
-        can.append(f"the yaw response to the {p['input']} (time constant {p['tau_s']:.3g} s, gain {p['gain']:.3g})")
-    what = "; ".join(can) if can else "the response of the FMU's own attitude loop to its set-points"
-    return (f"set-point inputs ({', '.join(keys)}) pass through the FMU's own attitude loop, so the rotor-level "
-            f"groups {_ROTOR_GROUPS_TEXT} cannot be determined from them; what these data determine, estimated "
-            f"from the measurements: {what}")
-
-
 def fly(
     mission: str | os.PathLike[str] | Mission = "paper",
     *,
@@ -359,8 +106,8 @@ def fly(
     mission
         A mission name (``"paper"``, ``"hover_steps"``), a trajectory CSV path, or a :class:`Mission`.
     plant
-        Object following the plant protocol (module docstring); None: a fresh :class:`PythonPlant`, closed at
-        the end. A plant passed in is reset here and left open (its owner closes it).
+        Object following the plant protocol (:mod:`quadflow.sources.python_plant`); None: a fresh
+        :class:`PythonPlant`, closed at the end. A plant passed in is reset here and left open (its owner closes it).
     params
         The flown vehicle's parameters. For the Python model: a :class:`QuadParams` (default Table 1) or a
         mapping of some of them replacing Table 1's. For an FMU plant (:class:`~quadflow.sources.fmu.FmuPlant`)
@@ -464,7 +211,7 @@ def fly(
     input_kind = str(getattr(plant, "input_kind", "rotor_command"))
     setpoint = input_kind in SETPOINT_INPUT_KINDS
     if setpoint and excitation is not None:
-        raise ConfigError(f"excitation is added to rotor commands; {_plant_name(plant)} takes set-points "
+        raise ConfigError(f"excitation is added to rotor commands; {plant_name(plant)} takes set-points "
                           f"({input_kind}): fly it without excitation")
     if own_values:
         reset_args: tuple[Any, Any] = (params, layout)
@@ -488,7 +235,7 @@ def fly(
             flown_layout = layout if layout is not None else plant.layout
         else:
             truth, flown_layout = reset_args
-        offset = _reconcile_start(plant, s_init, s_start)
+        offset = reconcile_start(plant, s_init, s_start)
         if setpoint:
             mp = plant.mapping
             curve = str(mp.input_options.get("thrust_curve", "linear"))
@@ -498,12 +245,12 @@ def fly(
             trim_note = ""
             if hover is None and plant.thrust_unit == "N":
                 if truth is None and "m" not in plant.param_values:
-                    raise ConfigError(f"{_plant_name(plant)}: its thrust input is in newtons, so the controller "
+                    raise ConfigError(f"{plant_name(plant)}: its thrust input is in newtons, so the controller "
                                       "needs the mass: map m in the mapping's parameters (or give hover_thrust)")
                 hover = plant.param_values["m"] * GRAVITY
                 trim_note = f"hover thrust m g = {hover:.4g} N from the FMU's mass"
             elif hover is None:
-                hover, trim_note = _trim_hover(plant, s_start, dt, keys, bounds, curve)
+                hover, trim_note = trim_hover(plant, s_start, dt, keys, bounds, curve)
                 got = plant.reset(s_init, *reset_args)
                 s_start = list(s_init) if got is None else [float(v) for v in got]
             else:
@@ -513,7 +260,7 @@ def fly(
                                            yaw_mode="rate" if keys[3] == "yaw_rate" else "angle", bounds=bounds)
         else:
             if flown_layout is None:
-                raise ConfigError(f"{_plant_name(plant)}: the rotor layout the commands refer to is unknown: map "
+                raise ConfigError(f"{plant_name(plant)}: the rotor layout the commands refer to is unknown: map "
                                   "xhat1..4, yhat1..4, yaw_sign1..4 or give \"layout\": a preset in the mapping, or "
                                   "pass layout= (--layout)")
             nominal = cfg.nominal if cfg.nominal is not None else truth
@@ -521,7 +268,7 @@ def fly(
                 known = dict(getattr(plant, "param_values", {}))
                 missing = [p for p in PARAM_NAMES if p not in known]
                 raise ConfigError(
-                    f"{_plant_name(plant)}: the controller needs a nominal guess of the vehicle, and {missing} are "
+                    f"{plant_name(plant)}: the controller needs a nominal guess of the vehicle, and {missing} are "
                     "not known (the mapping names neither an FMU parameter nor a value for them): add them to the "
                     "mapping's \"parameters\" (an FMU parameter or a number), or pass controller_params="
                     "{'nominal': QuadParams(...)}")
@@ -533,7 +280,7 @@ def fly(
                                                              offset.get("z", 0.0)]),
                             vel=ref.vel, acc=ref.acc, psi=ref.psi + offset.get("psi", 0.0), dpsi=ref.dpsi,
                             ddpsi=ref.ddpsi)
-            notes.append(f"{_plant_name(plant)} starts where it places itself; the mission is offset by "
+            notes.append(f"{plant_name(plant)} starts where it places itself; the mission is offset by "
                          + ", ".join(f"{k} {v:+.6g} {'rad' if k == 'psi' else 'm'}" for k, v in offset.items()))
         ref_rows = ref.rows()
         s = s_start
@@ -584,7 +331,7 @@ def fly(
     if kind not in ("python_model", "fmu"):
         kind = "fmu"
     plant_desc = str(getattr(plant, "description", type(plant).__name__))
-    name = _plant_name(plant)
+    name = plant_name(plant)
     units: dict[str, str] = {}
     if truth is not None:
         vehicle = f"quadrotor m={truth.m:g} kg, d={truth.d:g} m, layout " \
@@ -606,7 +353,7 @@ def fly(
                                 for u_, k_, un in zip(INPUT_NAMES, keys, plant.input_units)}
         resp = setpoint_response(t, U, meas, keys, curve, plant.thrust_unit)
         extra_more["setpoint_response"] = resp
-        extra_more["identifiability"] = _setpoint_text(resp, keys)
+        extra_more["identifiability"] = setpoint_text(resp, keys)
         notes.append(extra_more["identifiability"])
     elif own_values and input_kind != "rotor_command":
         from .fmu import INPUT_ADAPTERS

@@ -14,20 +14,19 @@ Every field name is unique across the sub-configs, so the flat keyword form of t
 working: ``EKFConfig(q_vel=1e-3, smoother=False)`` routes ``q_vel`` to ``process``; reading ``cfg.q_vel`` reads
 ``cfg.process.q_vel``; ``dataclasses.replace(cfg, q_vel=...)`` works; :meth:`EKFConfig.to_dict` is flat (the keys
 of the earlier class: results and reports are unchanged). Each sub-config validates its fields in one place
-(:func:`_check_fields`, on :func:`quadflow._validate.check_number`); errors name the flat field
+(the configs' one validator, :func:`quadflow._validate.check_fields`); errors name the flat field
 (``EKFConfig.q_vel must be a finite number >= 0, got -1.0``).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar
 
 import numpy as np
 
-from ..._validate import check_number, is_number
+from ..._validate import Validated, check_fields
 from ...errors import ConfigError
 from ...model import STATE_NAMES
 from ...params import GROUP_NAMES, PARAM_NAMES, check_names
@@ -37,59 +36,13 @@ Q_BLOCKS: tuple[str, ...] = ("pos", "vel", "att", "rate")
 """The state blocks with one process-noise density each (3 states each, in STATE_NAMES order)."""
 
 
-def _check_fields(obj: Any, rules: Mapping[str, tuple[Any, ...]] | None = None) -> None:
-    """The one validator: each field of ``obj`` against its rule in ``rules`` (default ``obj.RULES``).
-
-    Rules: ``("num", {check_number keywords})`` a real number; ``("int", lo)`` an integer >= lo; ``("bool",)``;
-    ``("choice", options)`` one of the strings; ``("decades",)`` a pair ``(lo, hi)`` of finite numbers with
-    ``lo <= hi`` (stored as floats); ``("sigmas", allowed names, what)`` a mapping name -> finite number > 0
-    (stored as a dict), or None where the rule says ``optional``.
-    """
-    for name, rule in (obj.RULES if rules is None else rules).items():
-        v = getattr(obj, name)
-        label = f"EKFConfig.{name}"
-        kind = rule[0]
-        if kind == "num":
-            check_number(v, label, **rule[1])
-        elif kind == "int":
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= rule[1]):
-                raise ConfigError(f"{label} must be an integer >= {rule[1]}, got {v!r}")
-        elif kind == "bool":
-            if not isinstance(v, (bool, np.bool_)):
-                raise ConfigError(f"{label} must be True or False, got {v!r}")
-        elif kind == "choice":
-            if v not in rule[1]:
-                raise ConfigError(f"{label} must be " + ", ".join(repr(o) for o in rule[1][:-1])
-                                  + f" or {rule[1][-1]!r}, got {v!r}")
-        elif kind == "decades":
-            b = tuple(v) if isinstance(v, (tuple, list, np.ndarray)) else (v,)
-            if len(b) != 2 or not all(is_number(x) and math.isfinite(float(x)) for x in b) or b[0] > b[1]:
-                raise ConfigError(f"{label} must be (lo, hi) decades with lo <= hi, got {v!r}")
-            object.__setattr__(obj, name, (float(b[0]), float(b[1])))
-        elif kind == "sigmas":
-            if v is None and rule[3]:
-                continue
-            if not isinstance(v, Mapping):
-                raise ConfigError(f"{label} must be a mapping {{name: value}}, got {type(v).__name__}")
-            check_names(v.keys(), rule[1], what=rule[2])
-            for k, x in v.items():
-                if not (is_number(x) and math.isfinite(float(x)) and float(x) > 0):
-                    raise ConfigError(f"{label}[{k!r}] must be a finite number > 0, got {x!r}")
-            object.__setattr__(obj, name, dict(v))
-        else:  # pragma: no cover - a rule table error
-            raise AssertionError(f"unknown rule {rule!r} for {name}")
-
-
 _GE0: dict[str, Any] = {"lo": 0.0}
 _GT0: dict[str, Any] = {"lo": 0.0, "lo_open": True}
 _UNIT: dict[str, Any] = {"lo": 0.0, "hi": 1.0, "lo_open": True, "hi_open": True}
 
 
-class _Validated:
-    RULES: ClassVar[dict[str, tuple[Any, ...]]] = {}
-
-    def __post_init__(self) -> None:
-        _check_fields(self)
+class _Validated(Validated):
+    OWNER: ClassVar[str] = "EKFConfig"  # errors name the flat field: EKFConfig.q_vel
 
 
 @dataclass(frozen=True)
@@ -108,7 +61,7 @@ class MeasurementNoiseConfig(_Validated):
     r_min_rate: float = 1e-6
 
     RULES: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "meas_noise": ("sigmas", STATE_NAMES, "EKFConfig.meas_noise channel", False),
+        "meas_noise": ("mapping", STATE_NAMES, "EKFConfig.meas_noise channel"),
         "adapt_meas_noise": ("choice", ("auto", "on", "off")),
         **{f"r_{w}_{b}": ("num", _GE0) for w in ("floor", "min") for b in Q_BLOCKS},
     }
@@ -141,9 +94,9 @@ class ProcessNoiseConfig(_Validated):
     RULES: ClassVar[dict[str, tuple[Any, ...]]] = {
         **{f"q_{b}": ("num", _GE0) for b in (*Q_BLOCKS, "param")},
         "process_noise": ("choice", ("auto", "adaptive", "fixed")),
-        "q_bounds": ("decades",),
+        "q_bounds": ("pair", "decades"),
         "input_noise": ("choice", ("auto", "off")),
-        "input_bounds": ("decades",),
+        "input_bounds": ("pair", "decades"),
     }
 
     @property
@@ -181,7 +134,7 @@ class InitialisationConfig(_Validated):
     RULES: ClassVar[dict[str, tuple[Any, ...]]] = {
         **{k: ("num", _GT0) for k in ("initial_rel_std", "vel_std0", "rate_std0", "init_window")},
         "use_lsq": ("bool",),
-        "nominal": ("sigmas", PARAM_NAMES + GROUP_NAMES, "EKFConfig.nominal parameter", True),
+        "nominal": ("mapping?", PARAM_NAMES + GROUP_NAMES, "EKFConfig.nominal parameter"),
     }
 
 
@@ -376,7 +329,7 @@ class EKFConfig:
         self._validate_top()
 
     def _validate_top(self) -> None:
-        _check_fields(self, _TOP_RULES)
+        check_fields(self, _TOP_RULES, "EKFConfig")
         if self.backend == "numba" and not HAVE_NUMBA:
             raise ConfigError("EKFConfig.backend='numba' but numba is not installed (pip install numba), "
                               "or use backend='auto'/'numpy'")

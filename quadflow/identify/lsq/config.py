@@ -1,17 +1,16 @@
 """Settings of the least-squares identifier and the window rule (one job: what can be configured, validated).
 
-:class:`LSQConfig` (immutable, validated) and :func:`choose_windows` (kernel half-widths and smoothing windows
-from the noise level); the names and constants shared by the other ``lsq`` modules.
+:class:`LSQConfig` (immutable, validated by the configs' one validator :func:`quadflow._validate.check_fields`)
+and :func:`choose_windows` (kernel half-widths and smoothing windows from the noise level); the names and
+constants shared by the other ``lsq`` modules.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, replace
-from typing import Any
+from typing import Any, ClassVar
 
-import numpy as np
-
+from ..._validate import check_fields
 from ...errors import ConfigError
 from ...numerics import H_MAX_S, H_MIN_S, SMOOTH_COEF, smoothing_window
 from ...numerics import window_rule as _rule
@@ -106,42 +105,25 @@ class LSQConfig:
     hac_factor: int = 2
     misfit_warn_ratio: float = 10.0
 
+    RULES: ClassVar[dict[str, tuple[Any, ...]]] = {
+        **{nm: ("num?", {"lo": 0.0, "lo_open": True, "unit": "s"})
+           for nm in ("kernel_halfwidth_trans_s", "kernel_halfwidth_rot_s", "smooth_window_s",
+                      "smooth_window_trans_s")},
+        **{nm: ("num", {"lo": 0.0, "lo_open": True})
+           for nm in ("window_coef", "smooth_coef", "smooth_coef_trans", "h_min_s", "h_max_s", "max_condition",
+                      "warn_condition", "divergence_pos_m", "divergence_ang_rad", "drag_warn_per_s",
+                      "misfit_warn_ratio")},
+        "smooth_polyorder": ("int", 2, 6), "min_rows": ("int", 10), "hac_factor": ("int", 1, 8),
+        "free_run": ("bool",), "small_angle": ("bool",), "drag": ("bool",),
+    }
+
     def __post_init__(self) -> None:
-        for nm in ("kernel_halfwidth_trans_s", "kernel_halfwidth_rot_s", "smooth_window_s", "smooth_window_trans_s"):
-            v = getattr(self, nm)
-            if v is not None and not (_is_num(v) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"LSQConfig.{nm} must be None or a finite number > 0 [s], got {v!r}")
-        for nm in ("window_coef", "smooth_coef", "smooth_coef_trans", "h_min_s", "h_max_s", "max_condition",
-                   "warn_condition", "divergence_pos_m", "divergence_ang_rad"):
-            v = getattr(self, nm)
-            if not (_is_num(v) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"LSQConfig.{nm} must be a finite number > 0, got {v!r}")
+        check_fields(self, self.RULES, "LSQConfig")
         if not self.h_min_s < self.h_max_s:
             raise ConfigError(f"LSQConfig needs h_min_s < h_max_s, got {self.h_min_s} and {self.h_max_s}")
-        if not (isinstance(self.smooth_polyorder, int) and 2 <= self.smooth_polyorder <= 6):
-            raise ConfigError(f"LSQConfig.smooth_polyorder must be an integer in [2, 6], got {self.smooth_polyorder!r}")
-        if not (isinstance(self.min_rows, int) and self.min_rows >= 10):
-            raise ConfigError(f"LSQConfig.min_rows must be an integer >= 10, got {self.min_rows!r}")
-        if not isinstance(self.free_run, bool):
-            raise ConfigError(f"LSQConfig.free_run must be a bool, got {self.free_run!r}")
-        if not isinstance(self.small_angle, bool):
-            raise ConfigError(f"LSQConfig.small_angle must be a bool, got {self.small_angle!r}")
-        if not isinstance(self.drag, bool):
-            raise ConfigError(f"LSQConfig.drag must be a bool, got {self.drag!r}")
-        hf = self.hac_factor
-        if not (isinstance(hf, int) and not isinstance(hf, bool) and 1 <= hf <= 8):
-            raise ConfigError(f"LSQConfig.hac_factor must be an integer in [1, 8], got {self.hac_factor!r}")
-        for nm in ("drag_warn_per_s", "misfit_warn_ratio"):
-            v = getattr(self, nm)
-            if not (_is_num(v) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"LSQConfig.{nm} must be a finite number > 0, got {v!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
 
 
 def choose_windows(sigma_pos: float, sigma_ang: float, dt: float, config: LSQConfig | None = None,

@@ -14,9 +14,8 @@ Every field name is unique across the sub-configs, so the flat keyword form of t
 working: ``PINNConfig(window=0.5, lbfgs_iters=100)`` routes each keyword to its sub-config; reading ``cfg.window``
 reads ``cfg.network.window``; :meth:`PINNConfig.with_` and ``dataclasses.replace`` take flat keywords;
 :meth:`PINNConfig.to_dict` is flat (the keys and order of the earlier class: results and reports are unchanged).
-Each sub-config validates its fields in one place (:func:`check_fields`, on
-:func:`quadflow._validate.check_number`); errors name the flat field (``PINNConfig.gamma must be a finite number
-within [0, 1], got 1.5 (eq. 17; ...)``).
+Each sub-config validates its fields with the configs' one validator (:func:`quadflow._validate.check_fields`);
+errors name the flat field (``PINNConfig.gamma must be a finite number within [0, 1], got 1.5 (eq. 17; ...)``).
 
 The meaning of each field is documented on :class:`PINNConfig`.
 """
@@ -27,9 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
-import numpy as np
-
-from ..._validate import check_number
+from ..._validate import Validated, check_fields
 from ...errors import ConfigError
 from ...params import check_names
 
@@ -40,48 +37,12 @@ DEVICES = ("auto", "cpu", "cuda")
 DTYPES = ("float64", "float32")
 
 
-def check_fields(obj: Any, rules: Mapping[str, tuple[Any, ...]], owner: str = "PINNConfig") -> None:
-    """The one validator: each field of ``obj`` against its rule in ``rules``; a ConfigError names
-    ``owner.field``.
-
-    Rules: ``("num", {check_number keywords}, hint)`` a real number (``"num?"``: or None); ``("int", lo)`` an
-    integer >= lo (``"int?"``: or None); ``("bool",)`` True or False; ``("choice", options)`` one of the strings.
-    """
-    for name, rule in rules.items():
-        v = getattr(obj, name)
-        label = f"{owner}.{name}"
-        kind = rule[0]
-        if kind.endswith("?"):
-            if v is None:
-                continue
-            kind = kind[:-1]
-        if kind == "num":
-            try:
-                check_number(v, label, **rule[1])
-            except ConfigError as e:
-                hint = rule[2] if len(rule) > 2 else ""
-                raise ConfigError(f"{e}{f' ({hint})' if hint else ''}") from None
-        elif kind == "int":
-            check_number(v, label, lo=rule[1], integer=True)
-        elif kind == "bool":
-            if not isinstance(v, (bool, np.bool_)):
-                raise ConfigError(f"{label} must be True or False, got {v!r}")
-        elif kind == "choice":
-            if v not in rule[1]:
-                raise ConfigError(f"{label} must be one of {list(rule[1])}, got {v!r}")
-        else:  # pragma: no cover - a rule table error
-            raise AssertionError(f"unknown rule {rule!r} for {name}")
-
-
 _GT0: dict[str, Any] = {"lo": 0.0, "lo_open": True}
 _GE0: dict[str, Any] = {"lo": 0.0}
 
 
-class _Validated:
-    RULES: ClassVar[dict[str, tuple[Any, ...]]] = {}
-
-    def __post_init__(self) -> None:
-        check_fields(self, self.RULES)
+class _Validated(Validated):
+    OWNER: ClassVar[str] = "PINNConfig"  # errors name the flat field: PINNConfig.gamma
 
 
 @dataclass(frozen=True)

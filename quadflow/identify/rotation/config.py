@@ -1,13 +1,21 @@
-"""Settings of the rotational estimator (one job: :class:`RotationConfig`, its defaults and validation)."""
+"""Settings of the rotational estimator (one job: :class:`RotationConfig`, its defaults and validation).
+
+Validated by the configs' one validator, :func:`quadflow._validate.check_fields`; errors name
+``RotationConfig.field``, the allowed values and the value given.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
+from ..._validate import check_fields
 from ...errors import ConfigError
 
 AXES = ("roll", "pitch", "yaw")
 AXIS_GROUP = {"roll": "db_over_Jx", "pitch": "db_over_Jy", "yaw": "k_over_Jz"}
+_GE0: dict[str, Any] = {"lo": 0.0}
+_GT0: dict[str, Any] = {"lo": 0.0, "lo_open": True}
 
 
 @dataclass(frozen=True)
@@ -61,24 +69,27 @@ class RotationConfig:
     :mod:`quadflow.identify.mixer`) or ``"auto"``: the mixer when it is logged faster than the motors and reproduces
     them (R^2 >= :data:`quadflow.identify.mixer.MIN_R2`)."""
 
-    def __post_init__(self) -> None:
-        if not (0.0 < self.holdout < 0.9):
-            raise ConfigError(f"RotationConfig.holdout must be in (0, 0.9), got {self.holdout!r}")
-        if not self.lags or not self.delays or min(self.lags) < 0 or min(self.delays) < 0:
-            raise ConfigError("RotationConfig.lags and delays must be non-empty and >= 0")
-        if not (self.f_low > 0):
-            raise ConfigError(f"RotationConfig.f_low must be > 0 Hz, got {self.f_low!r}")
-        if self.prediction_target not in ("smoothed", "raw"):
-            raise ConfigError(f"RotationConfig.prediction_target must be 'smoothed' or 'raw', got "
-                              f"{self.prediction_target!r}")
-        if self.gyro not in ("auto", "gyro", "rates"):
-            raise ConfigError(f"RotationConfig.gyro must be 'auto', 'gyro' or 'rates', got {self.gyro!r}")
-        if self.estimator not in ("auto", "ols", "iv"):
-            raise ConfigError(f"RotationConfig.estimator must be 'auto', 'ols' or 'iv', got {self.estimator!r}")
-        if self.instruments not in ("auto", "rate_sp", "lagged_commands") and not (
-                self.instruments.startswith("stream:") and len(self.instruments) > 7):
-            raise ConfigError(f"RotationConfig.instruments must be 'auto', 'rate_sp' or 'lagged_commands', got "
-                              f"{self.instruments!r}")
-        if self.commands not in ("auto", "motors", "mixer"):
-            raise ConfigError(f"RotationConfig.commands must be 'auto', 'motors' or 'mixer', got {self.commands!r}")
+    RULES: ClassVar[dict[str, tuple[Any, ...]]] = {
+        "lags": ("numbers", _GE0), "delays": ("numbers", _GE0),
+        "f_low": ("num", {**_GT0, "unit": "Hz"}), "f_high": ("num?", {**_GT0, "unit": "Hz"}),
+        "f_high_cap": ("num", {**_GT0, "unit": "Hz"}), "coherence_min": ("num", {"lo": 0.0, "hi": 1.0}),
+        "holdout": ("num", {"lo": 0.0, "hi": 0.9, "lo_open": True, "hi_open": True}),
+        "horizons": ("numbers", {**_GT0, "unit": "s"}), "min_prediction_gain": ("num", _GE0),
+        "prediction_target": ("choice", ("smoothed", "raw")), "edge_s": ("num", {**_GE0, "unit": "s"}),
+        "use_yaw_in_search": ("bool",), "refine": ("bool",), "gyroscopic": ("bool",),
+        "estimator": ("choice", ("auto", "ols", "iv")),
+        "iv_sp_lags": ("numbers", {**_GE0, "unit": "s"}), "iv_cmd_lags": ("numbers", {**_GE0, "unit": "s"}),
+        "min_first_stage_F": ("num", _GE0), "dwh_t": ("num", _GE0),
+        "gyro": ("choice", ("auto", "gyro", "rates")), "commands": ("choice", ("auto", "motors", "mixer")),
+    }
 
+    def __post_init__(self) -> None:
+        check_fields(self, self.RULES, "RotationConfig")
+        if self.f_high is not None and not self.f_high > self.f_low:
+            raise ConfigError(f"RotationConfig.f_high must be None or above f_low ({self.f_low:g} Hz), got "
+                              f"{self.f_high!r}")
+        ins = self.instruments
+        if not isinstance(ins, str) or (ins not in ("auto", "rate_sp", "lagged_commands") and not (
+                ins.startswith("stream:") and len(ins) > 7)):
+            raise ConfigError(f"RotationConfig.instruments must be 'auto', 'rate_sp', 'lagged_commands' or "
+                              f"'stream:NAME', got {ins!r}")

@@ -5,10 +5,6 @@ from __future__ import annotations
 import ctypes
 import math
 import os
-import shutil
-import tempfile
-import weakref
-import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,7 +14,7 @@ import numpy as np
 from ...errors import ConfigError, FMUError, MappingError
 from ...model import STATE_NAMES
 from ...params import PARAM_NAMES, QuadParams, RotorLayout
-from .build import build_fmu, compile_source_fmu, open_fmu
+from .build import build_fmu, open_fmu
 from .conventions import (
     DIM_FORCE,
     INPUT_NED_SIGN,
@@ -37,6 +33,7 @@ from .conventions import (
     zyx_of,
 )
 from .mapping import Const, FmuMapping, VarMap, finite_number, resolve
+from .unpack import unpack_fmu
 
 # ====================================================================== the plant
 _Real = ctypes.c_double
@@ -86,7 +83,7 @@ class FmuPlant:
         start_values: Mapping[str, float | bool | int] | None = None,
         instance_name: str = "quadflow",
     ) -> None:
-        from fmpy import calloc, extract, free
+        from fmpy import calloc, free
         from fmpy.fmi2 import (
             FMU2Slave,
             fmi2CallbackAllocateMemoryTYPE,
@@ -179,26 +176,7 @@ class FmuPlant:
         """Stop time passed to ``fmi2SetupExperiment`` at the next reset (None: undefined); :func:`fly` sets it to
         the flight's length, so FMUs with a default finish time (20-sim: 60 s) fly longer missions."""
 
-        self._unzip: Path
-        if self.fmu_path.is_file():
-            import fmpy
-
-            with zipfile.ZipFile(self.fmu_path) as zf:
-                names = zf.namelist()
-            lib = f"binaries/{fmpy.platform}/{md.coSimulation.modelIdentifier}{fmpy.sharedLibraryExtension}"
-            self._unzip = Path(extract(str(self.fmu_path), unzipdir=tempfile.mkdtemp(prefix="quadflow_fmu_")))
-            self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._unzip), True)
-            self.compiled_from_sources = lib not in names
-            if self.compiled_from_sources:
-                have = sorted({n.split("/")[1] for n in names if n.startswith("binaries/") and n.count("/") >= 2})
-                try:
-                    compile_source_fmu(self._unzip, md, self.fmu_path, lib)
-                except FMUError as e:
-                    self._cleanup()
-                    raise FMUError(f"{e} (binaries inside: {', '.join(have) or 'none'})") from None
-        else:
-            self._unzip = self.fmu_path  # an extracted FMU folder is used in place
-            self.compiled_from_sources = False
+        self._unzip, self._cleanup, self.compiled_from_sources = unpack_fmu(self.fmu_path, md, self)
 
         # callbacks: a logger that keeps the last 50 messages of this instance
         self.log: list[str] = []
