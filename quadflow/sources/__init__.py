@@ -5,7 +5,9 @@
     :mod:`~quadflow.sources.ulog` (autopilot conventions: :mod:`quadflow.autopilots`)
   - :mod:`~quadflow.sources.rawlog` (RawLog, Series, ThrustCurve), :mod:`~quadflow.sources.bytescan` (damaged
     input), :mod:`~quadflow.sources.airborne` (segments), :mod:`~quadflow.sources.convert` (RawLog -> Flights)
-- :mod:`quadflow.sources.cosim`: ``fly`` (closed-loop co-simulation), ``PythonPlant``
+- :mod:`quadflow.sources.cosim`: ``fly`` (closed-loop co-simulation); :mod:`~quadflow.sources.python_plant`
+  (the plant protocol, ``PythonPlant``), :mod:`~quadflow.sources.setpoint` (start and trim of FMUs that fly
+  themselves)
 - :mod:`quadflow.sources.fmu`: ``build_fmu``, ``FmuPlant``, ``FmuMapping``
 
 The log writers (sinks) are :mod:`quadflow.writers`.
