@@ -59,6 +59,9 @@ SKIPPED_IN_QUICK = [
     "scaling: the PINN on the 60 s and 240 s records at 100 Hz (it runs on 15 s and on the 10 Hz / 1 Hz logs)",
     "paper configuration: 1 seed, without the default configuration beside it (full: 3 seeds, both)",
 ]
+LABELS = {"log_path": "log path", "output_error": "output error", "deepxde": "DeepXDE", "scaling": "scaling",
+          "paper_config": "paper configuration"}
+"""How each benchmark's line in :data:`SKIPPED_IN_QUICK` begins."""
 VERSIONS = ("quadflow", "numpy", "scipy", "torch", "numba", "filterpy", "deepxde", "pandas", "pymavlink")
 
 
@@ -163,6 +166,14 @@ def headline(res: dict[str, Any]) -> dict[str, Any]:
                     "worst_pct": _r(100 * r["worst_abs_rel"]) if r.get("worst_abs_rel") is not None else None,
                     "wall_s": _r(r["wall_s"])}
         h["scaling"] = tab
+    # the settings the section names in words (the paper's table numbers, its network, the tables run's noise):
+    # recorded here so that every figure in the README section is in RESULTS.json
+    from quadflow.identify.pinn import PINNConfig
+    from quadflow.sources.cosim import DEFAULT_NOISE
+
+    paper_cfg = PINNConfig.paper()
+    h["setup"] = {"paper_tables": [2, 7], "paper_network": {"layers": paper_cfg.layers, "hidden": paper_cfg.hidden},
+                  "tables_noise": {"position_m": DEFAULT_NOISE["x"], "angle_rad": DEFAULT_NOISE["phi"]}}
     lpr = res.get("log_path")
     if lpr:
         h["log_path"] = {}
@@ -217,7 +228,9 @@ def render_readme_section(R: dict[str, Any]) -> str:
                          f"{_f(q['x_crb_3s_min'])}–{_f(q['x_crb_3s_max'])} × | bound | — |")
     pn = h.get("paper_network")
     if pn:
-        L.append(f"| the paper's network (4×80 tanh), current code: worst group error, networks alone / after our "
+        net = h.get("setup", {}).get("paper_network", {})
+        L.append(f"| the paper's network ({net.get('layers', '?')}×{net.get('hidden', '?')} tanh), current code: worst "
+                 "group error, networks alone / after our "
                  f"refinement | {_f(pn['networks_alone_worst_pct'])} % / {_f(pn['worst_pct'])} % | — | — |")
     sc = h.get("scaling")
     if sc:
@@ -235,9 +248,12 @@ def render_readme_section(R: dict[str, Any]) -> str:
             L.append(f"| {key} | " + " | ".join(cells) + f" | {'—' if crb is None else _f(crb) + ' %'} |")
     tm = h.get("tables_mae")
     if tm:
-        L += ["", "The paper's Tables 2–7 (MAE, paper convention) beside ours on the same mission (FMU, seed 0). The "
-              "paper does not state its noise levels; ours are 0.05 m and 0.01 rad, so this compares magnitudes, "
-              "not like for like.", "",
+        st = h.get("setup", {})
+        ta, tb = st.get("paper_tables", ["?", "?"])
+        nz = st.get("tables_noise", {})
+        L += ["", f"The paper's Tables {ta}–{tb} (MAE, paper convention) beside ours on the same mission (FMU, seed 0). "
+              f"The paper does not state its noise levels; ours are {_f(nz.get('position_m'))} m and "
+              f"{_f(nz.get('angle_rad'))} rad, so this compares magnitudes, not like for like.", "",
               "| state | ours EKF | ours PINN | paper EKF | paper PINN |", "|---|---|---|---|---|"]
         pk = list(tm["paper"])
         for v in ("x", "y", "z", "phi", "theta", "psi"):
@@ -254,7 +270,10 @@ def render_results_md(R: dict[str, Any]) -> str:
          f"- machine: {R['machine']['platform']}, {R['machine']['cpus']} CPUs; {R['machine']['note']}",
          "- versions: " + ", ".join(f"{k} {v}" for k, v in R["versions"].items() if v), ""]
     if R["budget"] == "quick":
-        L += ["Left out by the quick budget:", ""] + [f"- {s}" for s in R["skipped_in_quick"]] + [""]
+        # a benchmark whose recorded result comes from a full-budget run left out nothing
+        full = {n for n, b in R["benchmarks"].items() if b.get("result_budget") == "full"}
+        left = [s for s in R["skipped_in_quick"] if not any(s.startswith(LABELS.get(n, n)) for n in full)]
+        L += ["Left out by the quick budget:", ""] + [f"- {s}" for s in left] + [""]
     L += ["| benchmark | command | exit | time [s] | details |", "|---|---|---|---|---|"]
     for name, b in R["benchmarks"].items():
         md = Path(BENCHES[name][2]).with_suffix(".md")
@@ -278,6 +297,11 @@ def collect(budget: str, runs: dict[str, Any], previous: dict[str, Any] | None) 
         benches.setdefault(name, {})
         r = res[name]
         benches[name]["result_date"] = None if r is None else (r.get("date") or r.get("date_utc"))
+        benches[name]["result_budget"] = None if r is None else r.get("budget")
+        if name not in runs and r is not None and not benches[name].get("command"):
+            # not run by this call (--skip / --only): its recorded result is used; say so, with its own budget
+            benches[name]["command"] = f"not rerun: recorded result of {r.get('date', '?')}" + (
+                f", budget {r['budget']}" if r.get("budget") else "")
     R = {"date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "budget": budget,
          "git_commit": git_commit(), "machine": machine(), "versions": versions(), "benchmarks": benches,
          "skipped_in_quick": SKIPPED_IN_QUICK, "headline": headline({k: v for k, v in res.items() if v})}
