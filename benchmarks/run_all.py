@@ -251,8 +251,8 @@ def render_readme_section(R: dict[str, Any]) -> str:
         st = h.get("setup", {})
         ta, tb = st.get("paper_tables", ["?", "?"])
         nz = st.get("tables_noise", {})
-        L += ["", f"The paper's Tables {ta}–{tb} (MAE, paper convention) beside ours on the same mission (FMU, seed 0). "
-              f"The paper does not state its noise levels; ours are {_f(nz.get('position_m'))} m and "
+        L += ["", f"The paper's Tables {ta}–{tb} (MAE, paper convention) beside ours on the same mission (FMU, seed "
+              f"0). The paper does not state its noise levels; ours are {_f(nz.get('position_m'))} m and "
               f"{_f(nz.get('angle_rad'))} rad, so this compares magnitudes, not like for like.", "",
               "| state | ours EKF | ours PINN | paper EKF | paper PINN |", "|---|---|---|---|---|"]
         pk = list(tm["paper"])
