@@ -27,7 +27,7 @@ import pytest
 from test_lsq_equivalence import compare, fingerprint, group_record, numbers
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "rotation_equivalence.json"
-CASES = {"auto": {}, "iv": {"estimator": "iv"}}
+CASES = {"auto": {"estimator": "auto"}, "iv": {"estimator": "iv"}}
 TEXT_KEYS = ("gyro_source", "command_source")
 
 

@@ -85,7 +85,7 @@ def test_rate_setpoints_written_and_read(disturbed):
 def test_feedback_detected_and_groups_withheld(disturbed):
     fl, f, _ = disturbed
     truth = fl.meta.true_params.groups()
-    r = fit(f, "rotation", config={"gyro": "rates"})
+    r = fit(f, "rotation", config={"gyro": "rates", "estimator": "auto"})
     iv = r.diagnostics["iv"]
     assert iv["used"] and "rate set-points" in iv["instruments"]
     for i, (ax, g) in enumerate((("roll", "db_over_Jx"), ("pitch", "db_over_Jy")), start=1):

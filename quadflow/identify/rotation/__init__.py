@@ -57,7 +57,9 @@ on the instrument-projected residual. Sigma: Newey-West sandwich ``(Xh'X)^-1 S (
 the lag/delay share of the OLS joint sandwich (approximation). Diagnostics (``diagnostics["iv"]``): first-stage
 HAC-robust Wald F of the excluded instruments and their partial R^2; Durbin-Wu-Hausman t (control function: the
 first-stage residual added to the OLS regression, HAC sigma).
-Rule (``estimator="auto"``): 2SLS replaces least squares when on roll or pitch the DWH |t| >= :attr:`dwh_t`
+Default (``estimator="ols"``): least squares, no instrument test (the DWH test also reacts to a slightly wrong
+lag/delay model on clean simulated flights, and 2SLS on in-loop instruments did not remove the closed-loop bias).
+Rule (``estimator="auto"``, on request): 2SLS replaces least squares when on roll or pitch the DWH |t| >= :attr:`dwh_t`
 (1.96) with first-stage F >= :attr:`min_first_stage_F` (10); otherwise least squares stays (no feedback evidence).
 Gate: a 2SLS group with F < 10 is unreliable (weak instruments, with F); a group whose axis shows feedback (DWH)
 with loop-internal instruments (rate set-points, lagged commands) is unreliable too, because those are

@@ -48,10 +48,13 @@ class RotationConfig:
     """Fit the gyroscopic coupling ``c_i (w_j w_k)`` of each axis as a nuisance regressor (its coefficient, e.g.
     ``(Jy - Jz) / Jx`` for roll, is reported but not a group). Neglecting it biases the gains 1-2 % low in a
     manoeuvring flight, because in closed loop the products correlate with the commands."""
-    estimator: str = "auto"
-    """``"ols"`` (least squares), ``"iv"`` (two-stage least squares on the instruments) or ``"auto"``: 2SLS when the
-    Durbin-Wu-Hausman test finds feedback (|t| >= :attr:`dwh_t`) with strong instruments (first-stage F >=
-    :attr:`min_first_stage_F`) on roll or pitch, else least squares (package docstring, "Closed loop")."""
+    estimator: str = "ols"
+    """``"ols"`` (least squares, the default), ``"iv"`` (two-stage least squares on the instruments) or ``"auto"``:
+    2SLS when the Durbin-Wu-Hausman test finds feedback (|t| >= :attr:`dwh_t`) with strong instruments (first-stage
+    F >= :attr:`min_first_stage_F`) on roll or pitch, else least squares (package docstring, "Closed loop").
+    Least squares is the default because the test also fires on a clean simulated flight when the lag/delay
+    model is slightly off (bench_sim_rotation, seed 3: ``auto`` switched to 2SLS and went from -5.1 % to
+    -10.5 % on d·b/Jx), and the in-loop instruments the logs offer did not remove the bias they are for."""
     instruments: str = "auto"
     """``"rate_sp"`` (logged rate set-points), ``"lagged_commands"``, ``"auto"`` (the set-points when logged) or
     ``"stream:NAME"``: the first three columns (roll, pitch, yaw) of ``flight.streams[NAME]``, e.g. an injected
