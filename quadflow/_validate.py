@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import os
@@ -22,7 +23,8 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["Validated", "check_fields", "check_number", "is_number", "json_safe"]
+__all__ = ["Validated", "assemble_groups", "check_fields", "check_number", "flat_setting", "is_number",
+           "json_safe"]
 
 
 def is_number(v: Any) -> bool:
@@ -191,3 +193,35 @@ def json_safe(v: Any, *, max_items: int | None = None) -> Any:
     if shape is not None and hasattr(v, "columns"):  # a pandas DataFrame, without importing pandas here
         return f"table{tuple(shape)}"
     return str(v)
+
+
+def assemble_groups(obj: Any, owner: str, groups: Mapping[str, type], route: Mapping[str, str],
+                    given: Mapping[str, Any], flat: Mapping[str, Any], top: Sequence[str] = ()) -> None:
+    """Set the sub-configs of a grouped config ``obj`` (a frozen dataclass): each group ``g`` of ``groups``
+    (name -> sub-config class) is ``given[g]`` (an instance, or None for the defaults) with the flat settings of
+    ``flat`` that ``route`` sends to it (setting name -> group name) applied on top. A flat name that no group
+    holds is a TypeError naming every setting (``top`` lists the config's own, ungrouped ones); a sub-config of
+    the wrong class is a ConfigError."""
+    unknown = [k for k in flat if k not in route]
+    if unknown:
+        raise TypeError(f"{owner} got unexpected keyword argument(s) {unknown}; settings: "
+                        f"{sorted(list(top) + list(groups) + list(route))}")
+    for g, cls in groups.items():
+        sub = given.get(g)
+        if sub is not None and not isinstance(sub, cls):
+            raise ConfigError(f"{owner}.{g} must be a {cls.__name__}, got {type(sub).__name__}")
+        mine = {k: v for k, v in flat.items() if route[k] == g}
+        if sub is None:
+            sub = cls(**mine)
+        elif mine:
+            sub = cls(**{**{f.name: getattr(sub, f.name) for f in dataclasses.fields(cls)}, **mine})
+        object.__setattr__(obj, g, sub)
+
+
+def flat_setting(obj: Any, name: str, route: Mapping[str, str], owner: str) -> Any:
+    """Flat read access to a grouped config: ``name`` from the sub-config ``route`` sends it to (for
+    ``__getattr__``; an unknown name is an AttributeError naming ``owner``)."""
+    g = route.get(name)
+    if g is None:
+        raise AttributeError(f"{owner} has no setting {name!r}")
+    return getattr(object.__getattribute__(obj, g), name)

@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..._validate import Validated, check_fields
+from ..._validate import Validated, assemble_groups, check_fields, flat_setting
 from ...errors import ConfigError
 from ...model import STATE_NAMES
 from ...params import GROUP_NAMES, PARAM_NAMES, check_names
@@ -307,22 +307,9 @@ class EKFConfig:
                  adaptation: AdaptationConfig | None = None, init: InitialisationConfig | None = None,
                  convergence: ConvergenceConfig | None = None, log_checks: LogChecksConfig | None = None,
                  **flat: Any) -> None:
-        unknown = [k for k in flat if k not in _ROUTE]
-        if unknown:
-            raise TypeError(f"EKFConfig got unexpected keyword argument(s) {unknown}; settings: "
-                            f"{sorted(list(_TOP) + list(_GROUPS) + list(_ROUTE))}")
         given = {"noise": noise, "process": process, "adaptation": adaptation, "init": init,
                  "convergence": convergence, "log_checks": log_checks}
-        for g, cls in _GROUPS.items():
-            sub = given[g]
-            if sub is not None and not isinstance(sub, cls):
-                raise ConfigError(f"EKFConfig.{g} must be a {cls.__name__}, got {type(sub).__name__}")
-            mine = {k: v for k, v in flat.items() if _ROUTE[k] == g}
-            if sub is None:
-                sub = cls(**mine)
-            elif mine:
-                sub = cls(**{**{f.name: getattr(sub, f.name) for f in fields(cls)}, **mine})
-            object.__setattr__(self, g, sub)
+        assemble_groups(self, "EKFConfig", _GROUPS, _ROUTE, given, flat, _TOP)
         for k, v in (("discretization", discretization), ("channels", channels), ("smoother", smoother),
                      ("backend", backend), ("small_angle", small_angle)):
             object.__setattr__(self, k, v)
@@ -342,10 +329,7 @@ class EKFConfig:
 
     def __getattr__(self, name: str) -> Any:
         """Flat read access (``cfg.q_vel`` is ``cfg.process.q_vel``), for callers of the earlier flat class."""
-        g = _ROUTE.get(name)
-        if g is None:
-            raise AttributeError(f"EKFConfig has no setting {name!r}")
-        return getattr(object.__getattribute__(self, g), name)
+        return flat_setting(self, name, _ROUTE, "EKFConfig")
 
     def to_dict(self) -> dict[str, Any]:
         """Flat ``{setting: value}`` (JSON-able lists for tuples), the keys of the earlier flat class."""

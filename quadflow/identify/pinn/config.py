@@ -26,8 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
-from ..._validate import Validated, check_fields
-from ...errors import ConfigError
+from ..._validate import Validated, assemble_groups, check_fields, flat_setting
 from ...params import check_names
 
 RESIDUALS = ("integrated", "pointwise", "second_order")
@@ -261,29 +260,13 @@ class PINNConfig:
                  physics: PhysicsConfig | None = None, stages: StagesConfig | None = None,
                  runtime: RuntimeConfig | None = None, polish: PolishConfig | None = None,
                  uncertainty: UncertaintyConfig | None = None, **flat: Any) -> None:
-        unknown = [k for k in flat if k not in _ROUTE]
-        if unknown:
-            raise TypeError(f"PINNConfig got unexpected keyword argument(s) {unknown}; settings: "
-                            f"{sorted(list(_GROUPS) + list(_ROUTE))}")
         given = {"network": network, "weights": weights, "physics": physics, "stages": stages,
                  "runtime": runtime, "polish": polish, "uncertainty": uncertainty}
-        for g, cls in _GROUPS.items():
-            sub = given[g]
-            if sub is not None and not isinstance(sub, cls):
-                raise ConfigError(f"PINNConfig.{g} must be a {cls.__name__}, got {type(sub).__name__}")
-            mine = {k: v for k, v in flat.items() if _ROUTE[k] == g}
-            if sub is None:
-                sub = cls(**mine)
-            elif mine:
-                sub = cls(**{**{f.name: getattr(sub, f.name) for f in fields(cls)}, **mine})
-            object.__setattr__(self, g, sub)
+        assemble_groups(self, "PINNConfig", _GROUPS, _ROUTE, given, flat)
 
     def __getattr__(self, name: str) -> Any:
         """Flat read access (``cfg.window`` is ``cfg.network.window``), for callers of the earlier flat class."""
-        g = _ROUTE.get(name)
-        if g is None:
-            raise AttributeError(f"PINNConfig has no setting {name!r}")
-        return getattr(object.__getattribute__(self, g), name)
+        return flat_setting(self, name, _ROUTE, "PINNConfig")
 
     @classmethod
     def setting_names(cls) -> tuple[str, ...]:
