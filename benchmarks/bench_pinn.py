@@ -66,6 +66,7 @@ sys.path.insert(0, str(REPO))
 import logpath as lp  # noqa: E402
 import torch  # noqa: E402
 
+from quadflow._atomic import atomic_write_text  # noqa: E402
 from quadflow.identify import pinn  # noqa: E402
 from quadflow.identify.pinn import PINNConfig  # noqa: E402
 from quadflow.model import STATE_NAMES  # noqa: E402
@@ -410,18 +411,6 @@ def _miss(v: dict[str, Any]) -> str:
     return f"{v.get('max'):.1f} > {v.get('target')}"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def finish(runs: dict[str, list[dict[str, Any]]], meta: dict[str, Any], out: Path,
            calibration: dict[str, Any] | None = None) -> dict[str, Any]:
     """Aggregate ``runs``, judge them against the targets, write ``out`` (JSON) and its Markdown twin."""
@@ -429,8 +418,8 @@ def finish(runs: dict[str, list[dict[str, Any]]], meta: dict[str, Any], out: Pat
     verdict = {k: _verdict(agg[k], 2.0 if k == "random_vehicles" else 1.0, k == "paper_known_m_d")
                for k in agg if agg[k]}
     rep = {**meta, "aggregate": agg, "verdict": verdict, "runs": runs, "calibration": calibration}
-    _write_atomic(out, json.dumps(rep, indent=1, default=float) + "\n")
-    _write_atomic(out.with_suffix(".md"), markdown(rep))
+    atomic_write_text(out, json.dumps(rep, indent=1, default=float) + "\n")
+    atomic_write_text(out.with_suffix(".md"), markdown(rep))
     return rep
 
 

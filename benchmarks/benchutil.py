@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import subprocess
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from quadflow._atomic import atomic_write_text
+from quadflow._validate import json_safe
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -33,32 +34,13 @@ def machine() -> dict[str, Any]:
                     "inflated on a shared machine; ratios measured in the same run are the headline"}
 
 
-def _clean(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if hasattr(x, "tolist"):
-        return _clean(x.tolist())
-    return x
-
-
 def write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """``text`` to ``path`` atomically (quadflow's own writer: a temporary file renamed into place)."""
+    atomic_write_text(path, text)
 
 
 def write_result(path: Path, obj: dict[str, Any], md: str | None = None) -> None:
     """``obj`` as JSON at ``path`` (non-finite floats as null, arrays as lists) and ``md`` beside it (.md)."""
-    write_atomic(path, json.dumps(_clean(obj), indent=1, default=str) + "\n")
+    write_atomic(path, json.dumps(json_safe(obj), indent=1) + "\n")
     if md is not None:
         write_atomic(path.with_suffix(".md"), md)
