@@ -20,7 +20,13 @@ squares assumes), 8 flights each, paper and random vehicles alternating:
 - ``coloured``: the measurement noise is AR(1) with coefficient 0.8 per sample (same marginal sigma): correlated
   errors, as a filtered estimate has.
 
-Run: ``python benchmarks/bench_lsq.py [--paper 10] [--random 10] [--stress 8] [--out benchmarks/results/lsq.json]``;
+Noise-free logs (``--states N``, default 15): the flights written with ``values="states"`` (no sensor noise: the
+channels are exact up to the log's float32 / centidegree encoding, the commands rounded to whole PWM microseconds,
+or float32 thrust in ULog), formats tlog / DataFlash / ULog rotating, paper and random vehicles alternating. Here
+sigma can only come from the log's own resolution and least squares' numerical floor (issue 7: sigma must not be
+below what the quantisation and the command rounding allow).
+
+Run: ``python benchmarks/bench_lsq.py [--paper 10] [--random 10] [--stress 8] [--states 15] [--out ...]``;
 ``--lsq-file F`` scores another (single-file) implementation of least squares on the same cases (e.g. ``git show
 46912d3:quadflow/identify/lsq.py > /tmp/lsq_old.py`` for the numbers before issue 7); ``--before R.json`` adds a
 before/after table to the .md (``--report-only`` rewrites the .md from the JSON without running).
@@ -120,6 +126,32 @@ def stress_case(seed: int, fmt: str, folder: Path, variant: str, vehicle: str) -
     return lp.write_case(f, params, fmt, folder, f"{variant}-{vehicle}-s{seed}-{fmt.replace('-', '_')}", "noisy")
 
 
+STATES_FORMATS = ("tlog", "bin", "ulg")
+
+
+def states_case(i: int, folder: Path) -> lp.Case:
+    """Noise-free log ``i``: flight i (paper vehicle seed i for even i, random vehicle 10 + i for odd i) written
+    with ``values="states"`` as format ``STATES_FORMATS[i % 3]``."""
+    from quadflow import writers
+
+    vehicle = "paper" if i % 2 == 0 else "random"
+    seed = i if vehicle == "paper" else 10 + i
+    fmt = STATES_FORMATS[i % len(STATES_FORMATS)]
+    f, params = lp.fly_case(seed, vehicle=vehicle, layout=PX4_QUAD_X if fmt == "ulg" else None)
+    remap = f.meta.layout.name == PLUS_PAPER.name
+    name = folder / f"states-{vehicle}-s{seed}"
+    if fmt == "tlog":
+        path = writers.write_tlog(f, name.with_suffix(".tlog"), values="states", remap_motors=remap,
+                                  boot_time_s=lp.BOOT_S)
+    elif fmt == "bin":
+        path = writers.write_dataflash(f, name.with_suffix(".bin"), values="states", remap_motors=remap,
+                                       boot_time_s=lp.BOOT_S)
+    else:
+        path = writers.write_ulog(f, name.with_suffix(".ulg"), values="states", boot_time_s=lp.BOOT_S)
+    return lp.Case(name=name.name + f"-{fmt}", path=Path(path), truth=params, truth_flight=f, fmt=fmt,
+                   velocities="states", saturation=0.0)
+
+
 def _load_lsq(path: Path | None) -> Any:
     if path is None:
         from quadflow.identify import lsq
@@ -187,8 +219,8 @@ def _md(doc: dict[str, Any], before: dict[str, Any] | None = None) -> str:
     for name, s in list(doc["summary"].items()) + list(doc["summary_stress"].items()):
         for g in GROUP_NAMES:
             e = s[g]
-            lines.append(f"| {name} | {e['n']} | {g} | {e['rms_rel_error_pct']:.3f} | "
-                         f"{(e['mean_rel_std_pct'] or float('nan')):.3f} | {e['rms_z']:.2f} | "
+            lines.append(f"| {name} | {e['n']} | {g} | {e['rms_rel_error_pct']:.3g} | "
+                         f"{(e['mean_rel_std_pct'] or float('nan')):.3g} | {e['rms_z']:.2f} | "
                          f"{(e['max_abs_z'] or float('nan')):.2f} | {100 * (e['coverage_95'] or 0):.0f} % |")
     lines += ["", f"Pooled over the brief's groups: RMS z {doc['pooled']['rms_z']:.2f}, coverage "
               f"{100 * doc['pooled']['coverage_95']:.0f} % ({doc['pooled']['n']} group estimates). Targets per "
@@ -209,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--random-seed0", type=int, default=10,
                     help="first random-vehicle seed (default 10: noise draws independent of the paper seeds 0-9)")
     ap.add_argument("--stress", type=int, default=8, help="flights per stress variant (0: none)")
+    ap.add_argument("--states", type=int, default=15, help="noise-free logs (values='states'; 0: none)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "lsq.json")
     ap.add_argument("--lsq-file", type=Path, default=None,
                     help="score this single-file lsq.py (e.g. from git history) instead of quadflow's package")
@@ -249,8 +282,18 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{variant:13s} s{seed} {fmt:15s} {row['status']:13s} " + " ".join(
                     f"{100 * d['rel']:+.3f}%/{d['z']:+.1f}" if d["z"] is not None else "--"
                     for d in row["groups"].values()), flush=True)
+        for i in range(args.states):
+            case = states_case(i, folder)
+            row = run_one(case, lsq)
+            stress.setdefault(f"states/{case.fmt}", []).append(row)
+            print(f"states        {case.name:28s} {row['status']:13s} " + " ".join(
+                f"{100 * d['rel']:+.5f}%/{d['z']:+.1f}" if d["z"] is not None else "--"
+                for d in row["groups"].values()), flush=True)
     summary = {k: summarise(v) for k, v in rows.items()}
     summary_stress = {k: summarise(v) for k, v in stress.items()}
+    states_rows = [r for k, v in stress.items() if k.startswith("states/") for r in v]
+    if states_rows:
+        summary_stress["states (all)"] = summarise(states_rows)
     allz = [r["groups"][g]["z"] for v in rows.values() for r in v for g in GROUP_NAMES
             if r["groups"][g]["z"] is not None]
     pooled = {"rms_z": lp.rms(allz), "coverage_95": float(np.mean([abs(z) <= Z95 for z in allz])), "n": len(allz)}

@@ -342,3 +342,92 @@ def test_sigma_accounts_for_correlated_errors():
     assert any("vary" in w and "than the measurement noise explains" in w for w in r.warnings)
     z = (r.theta - TRUTH) / np.sqrt(np.diag(r.theta_cov))
     assert np.all(np.abs(z) < 3.0), dict(zip(GROUP_NAMES, z))
+
+
+# ---------------------------------------------------------------- noise-free logs: quadrature and command rounding
+
+
+def test_kernel_integral_is_exact_for_quadratic_factors():
+    """Simpson per interval: int g f for g the piecewise-linear kernel and f quadratic over each interval is exact;
+    a factor held over each interval gives the interval weights w of _kernel."""
+    J, dt = 7, 0.01
+    n = 2 * J + 1
+    _, _, w = equations._kernel(J, dt)
+    t = np.arange(n) * dt
+    f = lambda x: 0.3 + 2.0 * x - 5.0 * x**2  # noqa: E731
+    got = equations._kernel_integral(f(t[:-1]), f(t[:-1] + 0.5 * dt), f(t[1:]), J, dt)
+    s = np.arange(-J, J + 1) / J
+    G = (1.0 - s * s) ** 4
+    fine = np.linspace(0.0, t[-1], 200 * (n - 1) + 1)
+    exact = np.trapezoid(np.interp(fine, t, G) * f(fine), fine)
+    assert got.shape == (1,) and got[0] == pytest.approx(exact, rel=1e-7)
+    c = np.linspace(1.0, 2.0, n - 1)
+    assert equations._kernel_integral(c, c, c, J, dt)[0] == pytest.approx(float(c @ w), rel=1e-12)
+
+
+def test_command_resolution_follows_the_readers_thrust_curve():
+    """Whole PWM microseconds: sigma = |du/dPWM| / sqrt(12) from meta.thrust_curve (expo 1: u = a, 1/800 per us;
+    expo 0.5: the curve's derivative, checked by finite differences); saturated samples 0; no curve: the grid."""
+    pwm = np.arange(1200, 1900, 1, dtype=float)
+    tc = {"kind": "ardupilot", "out_min": 1000.0, "out_max": 2000.0, "spin_min": 0.15, "spin_max": 0.95,
+          "expo": 1.0, "u_mode": "sqrt_thrust"}
+    a = ((pwm - 1000.0) / 1000.0 - 0.15) / 0.8
+    U = np.column_stack([a] * 4)
+    sig, how = equations.command_resolution(U, tc)
+    assert np.allclose(sig, 1.0 / 800.0 / math.sqrt(12.0), rtol=1e-9) and "thrust curve" in how
+    e = 0.5
+    u_of = lambda p: np.sqrt((1 - e) * (((p - 1000.0) / 1000.0 - 0.15) / 0.8)  # noqa: E731
+                             + e * (((p - 1000.0) / 1000.0 - 0.15) / 0.8) ** 2)
+    U2 = np.column_stack([u_of(pwm)] * 4)
+    sig2, _ = equations.command_resolution(U2, {**tc, "expo": e})
+    fd = (u_of(pwm + 0.5) - u_of(pwm - 0.5)) / math.sqrt(12.0)
+    assert np.allclose(sig2[:, 0], fd, rtol=1e-4)
+    U3 = U.copy()
+    U3[:3, 0] = 1.0
+    assert np.all(equations.command_resolution(U3, tc)[0][:3, 0] == 0.0)
+    sig4, how4 = equations.command_resolution(U[::7], {})  # no curve: the grid step of the data (7 us here)
+    assert np.allclose(sig4, 7.0 / 800.0 / math.sqrt(12.0), rtol=1e-6) and "grid" in how4
+
+
+def _exact_flight(seed: int, round_pwm: bool) -> Flight:
+    """The paper mission's true states as noise-free measurements (noise from the data), commands optionally rounded
+    to whole PWM microseconds with ArduPilot's mapping (as a tlog / DataFlash log holds them)."""
+    from dataclasses import replace as _replace
+
+    import pandas as pd
+
+    from quadflow.control import Excitation
+
+    exc = Excitation(kind="multisine", amplitude=0.003, f_min=0.5, f_max=8.0, n_freqs=12, t_start=2.0,
+                     seed=10_000 + seed)
+    f = cosim.fly("paper", seed=seed, excitation=exc)
+    meas = {c: f.S[:, STATE_NAMES.index(c)] for c in OUTPUT_NAMES}
+    U = f.U
+    tc: dict = {}
+    if round_pwm:
+        U = (np.rint(1000.0 + 1000.0 * (0.15 + 0.8 * U)) / 1000.0 - 1.15) / 0.8
+        tc = {"kind": "ardupilot", "out_min": 1000.0, "out_max": 2000.0, "spin_min": 0.15, "spin_max": 0.95,
+              "expo": 1.0, "u_mode": "sqrt_thrust"}
+    inputs = pd.DataFrame(U, columns=f.inputs.columns)
+    return Flight(f.t, inputs, f.states, meas, _replace(f.meta, noise={}, noise_estimated=True, thrust_curve=tc))
+
+
+def test_exact_data_has_no_quadrature_bias():
+    """Exact float64 states and commands: the Simpson/Hermite interval quadrature leaves b/m within 2e-6 (the plain
+    midpoint rule was off by 2.2e-5 here) and every group within 2e-5."""
+    r = lsq.fit(_exact_flight(1001, round_pwm=False), config=lsq.LSQConfig(free_run=False))
+    err = np.abs(r.theta - TRUTH) / TRUTH
+    assert err[0] < 2e-6 and np.all(err < 2e-5), dict(zip(GROUP_NAMES, err))
+
+
+def test_sigma_covers_pwm_rounding_of_noise_free_commands():
+    """Noise-free channels, commands in whole PWM microseconds: sigma comes from the commands' rounding (errors in
+    variables), not from the (float) resolution of the channels: |z| < 4 on every group of two flights (before
+    the command term, z reached 10-40 and sigma ~2e-6 relative on b/m)."""
+    for seed in (1001, 1003):
+        r = lsq.fit(_exact_flight(seed, round_pwm=True), config=lsq.LSQConfig(free_run=False))
+        assert r.status == "converged", r.message
+        z = (r.theta - TRUTH) / np.sqrt(np.diag(r.theta_cov))
+        assert np.all(np.abs(z) < 4.0), (seed, dict(zip(GROUP_NAMES, z)))
+        assert r.diagnostics["eiv_var_commands"]["b_over_m"] > 0
+        assert "thrust curve" in r.diagnostics["command_resolution"]["method"]

@@ -24,8 +24,12 @@ gives the *exact* identity::
 
 The left side uses the *raw* measurements (no differentiation, no smoothing bias; constants and linear trends
 cancel exactly); on the right the commands are held over each sample interval (zero-order hold), so the
-interval weights ``int g = dt (G_i + G_{i+1}) / 2`` are exact and only the state-dependent factors (taken at
-the interval midpoints) are approximate, to O(dt^2). The rotational equations are handled the same way with
+interval weights ``int g = dt (G_i + G_{i+1}) / 2`` are exact for them, and the state-dependent factors (thrust
+direction, rate products, drag velocity, the Euler-rate correction) are integrated against the linear ``g`` by
+Simpson's rule on each interval, at its two ends and its midpoint from cubic Hermite interpolation of the smoothed
+series (:func:`.equations._kernel_integral`, :func:`.equations._midpoints`). With true states this makes the
+equations exact to < 1e-8; the midpoint rule it replaces was off by O(dt^2) -- b/m +2.2e-5, 30 sigma on exact data.
+The rotational equations are handled the same way with
 one integration by parts, ``int g w' = -int g' w``, where ``w = M(alpha)^-1 alpha'``: the dominant part
 ``alpha'`` again goes onto the kernel (``sum (Delta^2 G) alpha``, raw data) and only the small correction
 ``(M^-1 - I) alpha'`` uses smoothed derivatives.
@@ -50,6 +54,11 @@ small. Each block's covariance (:func:`_block_cov`) has two parts, and each para
   overlapping windows is accounted for exactly), inflated by the ratio of the observed residual variance to the
   variance the noise alone predicts when that ratio exceeds 1; for b/m the angle noise that reaches the thrust
   direction through the smoothing is propagated to first order as well (errors in variables, :func:`_eiv_thrust`);
+  and for every block the rounding of the commands (a log holds whole PWM microseconds or ESC counts: ``sigma_u =
+  |du/d raw| / sqrt(12)`` from the reader's ``meta.thrust_curve``, at least the grid step of the commands / sqrt(12))
+  is propagated through the thrust and torque regressors (:func:`.equations.eiv_commands`), its expected residual
+  variance being part of the prediction. On noise-free logs (``values="states"``) this, not the channels' float
+  resolution, is what limits the torque groups (PWM rounding gives errors of ~0.05-0.2 %);
 - *residual part*: the residuals' own autocovariance up to a bandwidth of ``hac_factor`` x (kernel length +
   smoothing window) gives the score covariance (Newey-West/Bartlett taper); its ratio ``R`` to what the same
   estimator gives for white noise alone is the excess variance the data show at the time scales the kernel
@@ -60,7 +69,10 @@ small. Each block's covariance (:func:`_block_cov`) has two parts, and each para
 On the log path (``benchmarks/bench_lsq.py``, distinct flights per seed: 20 paper seeds and 20 random vehicles,
 noisy and smooth velocity channels, four log formats, 80 flights) RMS z per group is 0.85-0.98 with 95 % coverage
 98-99 % (0.73-1.17 and >= 90 % in each set of 20); with unmodelled linear drag the drag nuisance (below) keeps b/m
-unbiased. Not covered: a 30 ms rotor lag biases b/m by ~0.05 % (~5 sigma) and leaves the torque groups' sigma
+unbiased. On noise-free logs (``--states``: tlog / DataFlash / ULog written with ``values="states"``) RMS z went
+from 4-32 to ~1 on tlog and DataFlash (``benchmarks/results/lsq.md``); ULog (float32 thrust, no rounding) keeps
+a smoothing bias of the exact samples (b/m ~4e-7, db/Jy ~6e-6 relative) that no noise term covers.
+Not covered: a 30 ms rotor lag biases b/m by ~0.05 % (~5 sigma) and leaves the torque groups' sigma
 ~3x conservative; quadratic drag 0.1 |v| v leaves b/m's sigma ~1.7x small.
 
 The linear estimates are mapped to the five groups by a minimum-distance (weighted Gauss-Newton) fit of

@@ -24,7 +24,9 @@ _VEL: tuple[str, ...] = ("vx", "vy", "vz")
 _ANG: tuple[str, ...] = ("phi", "theta", "psi")
 COVARIANCE_METHOD = (
     "per block: exact sandwich for kernel-filtered white measurement noise (overlapping windows), x max(1, "
-    "observed/predicted residual variance), + first-order errors-in-variables term for b_over_m; each variance "
+    "observed/predicted residual variance), + first-order errors-in-variables terms: angle noise in the thrust "
+    "direction (b_over_m) and the commands' rounding (whole PWM us, from meta.thrust_curve or the command grid) in "
+    "the thrust and torque regressors (every block); each variance "
     "raised to the white-noise variance x R where R, the ratio of the score variance implied by the residuals' own "
     "autocovariance (Bartlett, bandwidth hac_factor x (kernel + smoothing window)) to that implied by white noise, "
     "is larger (correlated noise, errors in the smoothed regressors, model error)")

@@ -103,7 +103,7 @@ def _ratio(Ainv: np.ndarray, M_res: np.ndarray, M_null: np.ndarray) -> np.ndarra
 
 
 def _block_cov(Xs: list[np.ndarray], es: list[np.ndarray], sigs: list[float], kern: np.ndarray, bandwidth: int,
-               eiv: np.ndarray | None) -> tuple[np.ndarray, dict[str, Any]]:
+               eiv: np.ndarray | None, eiv_rss: float = 0.0) -> tuple[np.ndarray, dict[str, Any]]:
     """Covariance (p, p) of one block's least-squares estimate and how it was obtained.
 
     ``Xs[a]`` (rows, p), ``es[a]`` (rows,), ``sigs[a]``: the (weighted) regressors, residuals and white-noise sigma
@@ -111,7 +111,9 @@ def _block_cov(Xs: list[np.ndarray], es: list[np.ndarray], sigs: list[float], ke
 
     1. *Model part*: the exact sandwich for white measurement noise through the kernel, ``A^-1 (sum sigma^2 Z'Z)
        A^-1`` with ``Z = K'X`` (the overlap of neighbouring windows exactly accounted for), times the lag-0 ratio
-       ``max(1, observed / predicted residual variance)``, plus the errors-in-variables term ``eiv``.
+       ``max(1, observed / predicted residual variance)``, plus the errors-in-variables term ``eiv`` (errors of the
+       smoothed angles and of the commands; ``eiv_rss`` is the residual sum of squares those errors add in
+       expectation, part of the prediction).
     2. *Residual part* (correlated errors, errors in the smoothed regressors, model error): the residuals' own
        autocovariance up to ``bandwidth`` lags (Bartlett taper) gives the score covariance; its ratio ``R_j`` to
        what the same estimator gives for the white-noise residuals alone is the variance inflation the data
@@ -132,6 +134,7 @@ def _block_cov(Xs: list[np.ndarray], es: list[np.ndarray], sigs: list[float], ke
         pred += sg * sg * float(kern @ kern) * len(e)
         rss += float(e @ e)
     _, M_res, M_null = _residual_meats(Xs, es, sigs, kern, bandwidth)
+    pred += eiv_rss
     info: dict[str, Any] = {"bandwidth_samples": int(bandwidth)}
     if pred > 0:
         infl0 = max(1.0, rss / pred)

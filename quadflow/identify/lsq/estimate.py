@@ -25,21 +25,43 @@ from ...numerics import samples as _samples
 from ...numerics import sg_len as _sg_len
 from ...params import GROUP_NAMES
 from ..base import IdentificationResult, Prior, check_flight, make_result, model_for, theta_from_prior
+from ..status import EstimateStatus
 from .config import _ANG, _NO_INFO, _POS, _VEL, COVARIANCE_METHOD, LINEAR_NAMES, LSQConfig, choose_windows
 from .covariance import _block_cov, _cond_scaled, _inv_scaled, _solve_block
-from .equations import _eiv_thrust, _kernel, _regressors
-from .groups import _to_groups
+from .equations import (
+    _eiv_thrust,
+    _kernel,
+    _kernel_integral,
+    _midpoints,
+    _regressors,
+    command_directions,
+    command_resolution,
+    eiv_commands,
+)
+from .groups import _to_groups, nonpositive_groups
 
 
 def _status_message(beta: np.ndarray, theta: np.ndarray, theta_cov: np.ndarray | None, conds: dict[str, float],
                     unexcited: list[str], trans_src: str | None, rz_failed: bool, md_info: dict[str, Any],
-                    inflation: dict[str, Any], n_rows: dict[str, int], cfg: LSQConfig, layout: str
-                    ) -> tuple[str, str]:
+                    inflation: dict[str, Any], n_rows: dict[str, int], cfg: LSQConfig, layout: str,
+                    withheld: Mapping[str, Mapping[str, Any]] | None = None) -> tuple[str, str]:
     """Status and a message that says what happened and what to do (``failed`` / ``not_converged`` /
-    ``converged``)."""
+    ``converged``). ``withheld``: the non-positive groups (:func:`.groups.nonpositive_groups`), withheld one by
+    one while the other groups stand; the message names them."""
+    status, message = _status_core(beta, theta, theta_cov, conds, unexcited, trans_src, rz_failed, md_info,
+                                   inflation, n_rows, cfg, layout, set(withheld or {}))
+    if withheld:
+        message += "; withheld: " + "; ".join(f"{g} {w['note']}" for g, w in withheld.items())
+    return status, message
+
+
+def _status_core(beta: np.ndarray, theta: np.ndarray, theta_cov: np.ndarray | None, conds: dict[str, float],
+                 unexcited: list[str], trans_src: str | None, rz_failed: bool, md_info: dict[str, Any],
+                 inflation: dict[str, Any], n_rows: dict[str, int], cfg: LSQConfig, layout: str,
+                 withheld: set[str]) -> tuple[str, str]:
     axes = {"b_over_m": "translational (thrust)", "db_over_Jx": "roll", "db_over_Jy": "pitch", "k_over_Jz": "yaw"}
     for g, v in zip(("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz"), beta[:4]):
-        if g in unexcited or (g == "b_over_m" and trans_src is None):
+        if g in unexcited or g in withheld or (g == "b_over_m" and trans_src is None):
             continue
         if not (np.isfinite(v) and v > 0):
             hint = ("check the thrust curve that turned the motor outputs into commands (meta.thrust_curve) and the "
@@ -197,16 +219,23 @@ def fit(
 
     # ---------------------------------------------------------------- smoothed states and regressors
     S_s = smooth_states(t, Y, win["smooth_window"], cfg.smooth_polyorder, model)
-    S_mid = 0.5 * (S_s[:-1] + S_s[1:])  # interval midpoints (commands U[:-1] held over each)
-    reg = _regressors(model, S_mid, U[:-1])
-    S_t_mid = S_mid
+    # state-dependent factors over each sample interval (commands U[:-1] held over each): at its start, its
+    # Hermite midpoint and its end, integrated against the kernel by Simpson's rule (_kernel_integral)
+    S_m = _midpoints(t, Y, win["smooth_window"], cfg.smooth_polyorder, model)
+    S_t, S_tm = S_s, S_m
     if win["smooth_window_trans"] != win["smooth_window"]:  # thrust direction R(alpha) e3: its own window
         S_t = smooth_states(t, Y, win["smooth_window_trans"], cfg.smooth_polyorder, model)
-        S_t_mid = 0.5 * (S_t[:-1] + S_t[1:])
-        reg["thrust"] = _regressors(model, S_t_mid, U[:-1])["thrust"]
-    # rate products at the midpoints: average of the products at both ends (O(dt^2))
-    reg_c_ends = _regressors(model, S_s, np.zeros_like(U))["coupling"]
-    reg["coupling"] = 0.5 * (reg_c_ends[:-1] + reg_c_ends[1:])
+        S_tm = _midpoints(t, Y, win["smooth_window_trans"], cfg.smooth_polyorder, model)
+    Uh = U[:-1]
+    U0 = np.zeros_like(Uh)
+    thr3 = [_regressors(model, X, Uh)["thrust"] for X in (S_t[:-1], S_tm, S_t[1:])]
+    cpl3 = [_regressors(model, X, U0)["coupling"] for X in (S_s[:-1], S_m, S_s[1:])]
+    torque = _regressors(model, S_m, Uh)["torque"]  # the torques depend on the held commands only
+    # the commands' own errors (a log's whole PWM microseconds): errors in variables of the thrust and torques
+    sig_u, cmd_how = command_resolution(U, flight.meta.thrust_curve)
+    sig_u = sig_u[:-1]
+    cdir = command_directions(model, S_tm, Uh)
+    eiv_cmd: dict[str, float] = {}
 
     n_rows: dict[str, int] = {}
     conds: dict[str, float] = {}
@@ -233,15 +262,14 @@ def fit(
         else:  # -sum c1 vbar = int g v', vbar the interval means: one kernel on the samples
             kern_t = -0.5 * (np.concatenate([c1t, [0.0]]) + np.concatenate([[0.0], c1t]))
         wts = np.array([1.0 / s if s > 0 else 1.0 for s in sig[:3]])
-        vel_mid = 0.5 * (S_s[:-1, 3:6] + S_s[1:, 3:6])
         Xw, Lw, sw = [], [], []
         for a in range(3):
             L = np.correlate(T3[:, a], kern_t, mode="valid")
             if a == 2:
                 L = L + model.gravity * wt.sum()
-            cols = [np.correlate(reg["thrust"][:, a], wt, mode="valid")]
-            if cfg.drag:
-                cols.append(-np.correlate(vel_mid[:, a], wt, mode="valid"))  # linear drag: v' = ... - c v
+            cols = [_kernel_integral(thr3[0][:, a], thr3[1][:, a], thr3[2][:, a], Jt, dt)]
+            if cfg.drag:  # linear drag: v' = ... - c v
+                cols.append(-_kernel_integral(S_s[:-1, 3 + a], S_m[:, 3 + a], S_s[1:, 3 + a], Jt, dt))
             Xw.append(wts[a] * np.column_stack(cols))
             Lw.append(wts[a] * L)
             sw.append(float(wts[a] * sig[a]))
@@ -258,12 +286,16 @@ def fit(
         # errors in the thrust regressor: angle noise, smoothed, enters R(alpha) e3 (first order), seen through
         # the influence of each equation on b/m (row 0 of A^-1 X')
         infl_rows = [wts[a] * (Xw[a] @ Ai_t[:, 0]) for a in range(3)]
-        eiv_t = _eiv_thrust(model, S_t_mid, U[:-1], infl_rows, wt, float(beta_t[0]), sig[3:6], sgt,
+        eiv_t = _eiv_thrust(model, S_tm, Uh, infl_rows, wt, float(beta_t[0]), sig[3:6], sgt,
                             cfg.smooth_polyorder)
         eiv = np.zeros((p_t, p_t))
         eiv[0, 0] = eiv_t
+        C_u, rss_u = eiv_commands([Xw[a] @ Ai_t for a in range(3)],
+                                  [wts[a] * beta_t[0] * cdir["thrust"][:, :, a].T for a in range(3)], wt, sig_u)
+        eiv = eiv + C_u
+        eiv_cmd["b_over_m"] = float(C_u[0, 0])
         bw_t = cfg.hac_factor * (2 * Jt + sgt)
-        cov_t, info_t = _block_cov(Xw, es, sw, kern_t, bw_t, eiv)
+        cov_t, info_t = _block_cov(Xw, es, sw, kern_t, bw_t, eiv, rss_u)
         beta[0], cov[0, 0] = beta_t[0], cov_t[0, 0]
         n_rows["b_over_m"] = int(XA.shape[0])
         conds["b_over_m"] = _cond_scaled(XA.T @ XA) if p_t > 1 else 1.0
@@ -280,14 +312,20 @@ def fit(
     # w = alpha' + delta, delta = (M^-1 - I) alpha' from the smoothed series (zero for a small-angle model)
     win_n = _sg_len(win["smooth_window"], dt, cfg.smooth_polyorder, n)
     angd_s = savgol_filter(ang, win_n, cfg.smooth_polyorder, deriv=1, delta=dt, axis=0, mode="interp")
-    delta = S_s[:, 9:12] - angd_s if not model.small_angle else np.zeros_like(angd_s)
-    delta_mid = 0.5 * (delta[:-1] + delta[1:])
+    # interval means of delta by Simpson's rule (ends and Hermite midpoint; the model's Euler kinematics give alpha')
+    if model.small_angle:
+        delta_bar = np.zeros((n - 1, 3))
+    else:
+        delta = S_s[:, 9:12] - angd_s
+        th_any = np.broadcast_to(np.array([1.0, 1.0, 1.0, 1.0, 2.0]), (n - 1, 5)).copy()
+        delta_m = S_m[:, 9:12] - model.f(0.0, S_m, U0, th_any)[:, 6:9]
+        delta_bar = (delta[:-1] + 4.0 * delta_m + delta[1:]) / 6.0
     gnames = ("db_over_Jx", "db_over_Jy", "k_over_Jz")
     Ls, Xs = [], []
     for i in range(3):
-        Ls.append(np.correlate(ang[:, i], c2r, mode="valid") - np.correlate(delta_mid[:, i], c1r, mode="valid"))
-        Xs.append(np.column_stack([np.correlate(reg["torque"][:, i], wr, mode="valid"),
-                                   np.correlate(reg["coupling"][:, i], wr, mode="valid")]))
+        Ls.append(np.correlate(ang[:, i], c2r, mode="valid") - np.correlate(delta_bar[:, i], c1r, mode="valid"))
+        Xs.append(np.column_stack([np.correlate(torque[:, i], wr, mode="valid"),
+                                   _kernel_integral(cpl3[0][:, i], cpl3[1][:, i], cpl3[2][:, i], Jr, dt)]))
     # a regressor column with (numerically) no energy carries no information: it is dropped and its parameter
     # reported with an uninformative variance (make_result then withholds it as "not determined")
     col_scale = np.max([np.linalg.norm(X, axis=0) for X in Xs], axis=0)
@@ -314,7 +352,10 @@ def fit(
                 bound_active.append(gnames[i])
             cond = _cond_scaled(Xk.T @ Xk) if keep.all() else 1.0
             res = L - Xk @ bk
-            Ck, info = _block_cov([Xk], [res], [float(sig[3 + i])], c2r, bw_r, None)
+            Dk = (bk[0] * cdir["torque"][:, :, i].T if keep[0] else np.zeros_like(sig_u))
+            C_u, rss_u = eiv_commands([Xk @ _inv_scaled(Xk.T @ Xk)], [Dk], wr, sig_u)
+            eiv_cmd[gnames[i]] = float(C_u[0, 0])
+            Ck, info = _block_cov([Xk], [res], [float(sig[3 + i])], c2r, bw_r, C_u, rss_u)
             b_i[keep] = bk
             C[np.ix_(keep, keep)] = Ck
         idx = tuple(idx_all.tolist())
@@ -327,7 +368,32 @@ def fit(
 
     # ---------------------------------------------------------------- map to the five groups
     rz0 = theta_from_prior(prior, np.array([np.nan] * 5))[4]
-    theta, theta_cov, md_info = _to_groups(beta, cov, rz0, bnd.get("Jz_over_Jx"))
+    # a group that comes out non-positive (a real log the model does not describe, or a group the data do not
+    # determine) is withheld on its own, with the reason; the other groups stand (the blocks are separate
+    # regressions). Never on a flight whose groups all come out positive: nothing below changes there.
+    skip = set(unexcited) | ({"b_over_m"} if trans_src is None else set())
+    withheld = nonpositive_groups(beta, cov, skip, flight.meta.layout.name)
+    torque_withheld = [g for g in withheld if g != "b_over_m"]
+    if torque_withheld:
+        # the coupling coefficients map to Jz/Jx only through positive d b/Jx, d b/Jy: no minimum-distance step;
+        # the torque groups are their linear estimates (the rotational blocks are separate), Jz/Jx withheld
+        theta = np.append(beta[:4].copy(), 1.0)
+        theta_cov = np.zeros((5, 5))
+        theta_cov[:4, :4] = cov[:4, :4]
+        theta_cov[4, 4] = _NO_INFO**2
+        md_info = {"iterations": 0, "chi2": math.nan, "dof": 2, "rz_start": float(rz0), "rz_at_bound": False,
+                   "skipped": f"{', '.join(torque_withheld)} not positive: Jz_over_Jx not mapped"}
+    else:
+        theta, theta_cov, md_info = _to_groups(beta, cov, rz0, bnd.get("Jz_over_Jx"))
+    if withheld and theta_cov is not None:
+        theta = theta.copy()
+        theta_cov = theta_cov.copy()
+        for g in withheld:
+            i = GROUP_NAMES.index(g)
+            theta[i] = 1.0  # placeholder with an uninformative variance (NaN in the returned theta, see below)
+            theta_cov[i, :] = 0.0
+            theta_cov[:, i] = 0.0
+            theta_cov[i, i] = _NO_INFO**2
     rz_failed = False
     if theta_cov is not None and np.all(np.isfinite(theta[:4])) and not (np.isfinite(theta[4]) and theta[4] > 0):
         rz_failed = True  # the coupling gave no usable Jz/Jx: withheld, the other groups stand
@@ -340,7 +406,9 @@ def fit(
 
     # ---------------------------------------------------------------- status and warnings
     status, message = _status_message(beta, theta, theta_cov, conds, unexcited, trans_src, rz_failed, md_info,
-                                      inflation, n_rows, cfg, flight.meta.layout.name)
+                                      inflation, n_rows, cfg, flight.meta.layout.name, withheld)
+    for g, w in withheld.items():
+        warnings.append(f"{g} {w['note']}")
     for g, cn in conds.items():
         if cfg.warn_condition < cn <= cfg.max_condition:
             warnings.append(f"weak excitation of {g}: condition number {cn:.3g} of its normal equations (torque and "
@@ -367,7 +435,8 @@ def fit(
     s0 = S_s[0].copy()
     if not cfg.free_run:
         Sf = S_s
-    elif np.all(np.isfinite(theta)) and np.all(theta > 0) and not unexcited and not dropped[0] and not rz_failed:
+    elif (np.all(np.isfinite(theta)) and np.all(theta > 0) and not unexcited and not dropped[0] and not rz_failed
+          and not withheld):
         Sf = sensitivity.simulate(model, s0, U[:-1], dt, theta)
     else:
         Sf = np.full((n, 12), np.nan)
@@ -388,6 +457,8 @@ def fit(
         "linear_estimate": np.where(dropped, np.nan, beta).tolist(),  # NaN: not determined (dropped column)
         "linear_cov": cov.tolist(),
         "eiv_var_b_over_m": float(eiv_t),
+        "eiv_var_commands": eiv_cmd,
+        "command_resolution": {"method": cmd_how, "median_sigma": float(np.median(sig_u)) if sig_u.size else 0.0},
         "drag": drag,
         "condition": conds,
         "n_equations": n_rows,
@@ -402,6 +473,7 @@ def fit(
         "free_run_rms": _rms_err(Sf, Y) if cfg.free_run else None,
         "timing_s": {"fit": elapsed},
         "initial_use": "only as the Jz_over_Jx start of the minimum-distance step (linear LS needs no guess)",
+        "withheld_groups": {g: {k: v for k, v in w.items()} for g, w in withheld.items()},
     }
     result = make_result("lsq", flight, theta, theta_cov, Sf, known=prior.known, status=status, message=message,
                          diagnostics=diagnostics, warnings=warnings, elapsed_s=elapsed, config=cfg.to_dict(),
@@ -421,7 +493,26 @@ def fit(
             cov_out[noinfo, :] = np.nan
             cov_out[:, noinfo] = np.nan
             result = replace(result, theta=th_out, theta_cov=cov_out)
+    if withheld:
+        result = _label_withheld(result, withheld)
     return result
+
+
+def _label_withheld(result: IdentificationResult, withheld: Mapping[str, Mapping[str, Any]]) -> IdentificationResult:
+    """The non-positive groups with their own status (``physically impossible`` or ``not determined``, no number)
+    and the reason; Jz/Jx, when the torque groups could not be mapped, says why it is withheld."""
+    groups = dict(result.groups)
+    for g, w in withheld.items():
+        e = groups[g]
+        st = EstimateStatus.IMPOSSIBLE if w["impossible"] else EstimateStatus.UNDETERMINED
+        groups[g] = replace(e, value=None, std=None, status=st, note=str(w["note"]))
+    torque = [g for g in withheld if g != "b_over_m"]
+    rz = groups.get("Jz_over_Jx")
+    if torque and rz is not None and rz.value is None:
+        groups["Jz_over_Jx"] = replace(rz, status=EstimateStatus.UNDETERMINED,
+                                       note=f"not mapped: it enters through d b/Jx and d b/Jy, and {', '.join(torque)} "
+                                            "is withheld")
+    return replace(result, groups=groups)
 
 
 def _observed(flight: Flight) -> tuple[str, ...]:

@@ -108,3 +108,43 @@ def _to_groups(beta: np.ndarray, cov: np.ndarray, rz_init: float, rz_bounds: tup
     info = {"iterations": it + 1, "chi2": chi2, "dof": 2, "rz_start": float(rz_init), "rz_at_bound": at_bound}
     return theta, theta_cov, info
 
+
+
+NEGATIVE_N_SIGMA = 2.0
+"""A non-positive linear estimate more than this many of its sigmas below zero is physically impossible (the data
+contradict the model); one within it is merely not determined (consistent with a small positive value)."""
+
+_AXES = {"b_over_m": "translational (thrust)", "db_over_Jx": "roll", "db_over_Jy": "pitch", "k_over_Jz": "yaw"}
+
+
+def nonpositive_groups(beta: np.ndarray, cov: np.ndarray, skip: set[str], layout: str
+                       ) -> dict[str, dict[str, Any]]:
+    """The groups among ``(b/m, d b/Jx, d b/Jy, k/Jz)`` whose linear estimate is not positive (or not finite).
+
+    Each entry: ``value``, ``std``, ``n_sigma`` (how far below zero), ``impossible`` (more than
+    :data:`NEGATIVE_N_SIGMA` below zero: the equation contradicts the model, not just a group the data do not
+    determine) and ``note``, the reason a report shows. ``skip``: groups already handled (not excited, no data).
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for i, g in enumerate(("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz")):
+        v = float(beta[i])
+        if g in skip or (math.isfinite(v) and v > 0):
+            continue
+        var = float(cov[i, i]) if np.isfinite(cov[i, i]) else math.nan
+        sd = math.sqrt(var) if var >= 0 else math.nan
+        ns = (-v / sd) if (math.isfinite(v) and math.isfinite(sd) and sd > 0) else math.inf
+        impossible = not (ns <= NEGATIVE_N_SIGMA)
+        hint = ("check the thrust curve that turned the motor outputs into commands (meta.thrust_curve), the frames "
+                "(z up) and the position/velocity source (an estimate that drifts or jumps)" if g == "b_over_m" else
+                f"check that the rotor layout ({layout}) and the motor order match the vehicle (a '+' / 'X' or "
+                "motor-numbering mismatch flips or mixes the torques: --layout), and that the log's attitude and "
+                "motor outputs are fast enough for the rotational dynamics")
+        got = f"came out {v:.4g} ± {sd:.2g}" if math.isfinite(sd) else f"came out {v:.4g}"
+        if impossible:
+            note = (f"{got} ({ns:.1f} sigma below zero): physically impossible, the {_AXES[g]} equation does not "
+                    f"fit the model F = b u^2 with these commands; withheld ({hint})")
+        else:
+            note = (f"{got}, within {NEGATIVE_N_SIGMA:g} sigma of zero: not positive, so not a physical value; the "
+                    f"data do not determine it")
+        out[g] = {"value": v, "std": sd, "n_sigma": ns, "impossible": impossible, "note": note}
+    return out
