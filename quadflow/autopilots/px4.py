@@ -147,3 +147,116 @@ def check_px4_params(p: Mapping[str, float | int], what: str) -> None:
     f = float(p["THR_MDL_FAC"])
     if not (0.0 <= f <= 1.0):
         raise ConfigError(f"{what}: THR_MDL_FAC must be in [0, 1] (PX4's range), got {f}")
+
+
+# ------------------------------------------------------------------------------------------- control allocation
+PX4_CA_ROTOR_DEFAULTS: dict[str, float] = {"PX": 0.0, "PY": 0.0, "PZ": 0.0, "AX": 0.0, "AY": 0.0, "AZ": -1.0,
+                                           "CT": 6.5, "KM": 0.05}
+"""PX4's defaults of CA_ROTOR{i}_* (control_allocator/module.yaml): positions 0 m, axis (0, 0, -1) FRD (up), thrust
+coefficient 6.5, moment ratio 0.05 (> 0: counter-clockwise)."""
+
+PX4_ALLOC_AXES = ("roll", "pitch", "yaw", "thrust_x", "thrust_y", "thrust_z")
+"""Columns of PX4's allocation matrix: the torque set-point (FRD, normalised) then the thrust set-point (FRD)."""
+
+
+def px4_rotor_geometry(params: Mapping[str, float], layout: RotorLayout | None,
+                       n_rotors: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str]:
+    """Rotor positions (n, 3) [m, FRD], axes (n, 3), thrust coefficients CT (n,) and moment ratios KM (n,).
+
+    From CA_ROTOR{i}_PX/PY/PZ, _AX/AY/AZ, _CT, _KM (PX4's defaults for the missing ones) when every PX and PY is in
+    ``params``; otherwise (PX4 < 1.13 logs have no CA_ROTOR*) from ``layout`` (FLU unit positions -> FRD, KM =
+    0.05 with the sign of the spin: quadflow's reaction-torque sign -1 is PX4's counter-clockwise, KM > 0), axes up
+    and CT 6.5. The source is returned as text."""
+    have = all(f"CA_ROTOR{i}_PX" in params and f"CA_ROTOR{i}_PY" in params for i in range(n_rotors))
+    if have:
+        def get(i: int, k: str) -> float:
+            return float(params.get(f"CA_ROTOR{i}_{k}", PX4_CA_ROTOR_DEFAULTS[k]))
+
+        pos = np.array([[get(i, "PX"), get(i, "PY"), get(i, "PZ")] for i in range(n_rotors)])
+        axis = np.array([[get(i, "AX"), get(i, "AY"), get(i, "AZ")] for i in range(n_rotors)])
+        ct = np.array([get(i, "CT") for i in range(n_rotors)])
+        km = np.array([get(i, "KM") for i in range(n_rotors)])
+        return pos, axis, ct, km, "CA_ROTOR* parameters (PX4 defaults for those not in the log)"
+    if layout is None or len(layout.xy) != n_rotors:
+        raise ValueError(f"no CA_ROTOR0..{n_rotors - 1}_PX/PY parameters and no {n_rotors}-rotor layout: "
+                         "the control allocation is unknown")
+    pos = np.array([[x, -y, 0.0] for x, y in layout.xy])
+    axis = np.tile([0.0, 0.0, -1.0], (n_rotors, 1))
+    ct = np.full(n_rotors, PX4_CA_ROTOR_DEFAULTS["CT"])
+    km = np.array([-PX4_CA_ROTOR_DEFAULTS["KM"] * s for s in layout.yaw_sign])
+    return pos, axis, ct, km, f"layout {layout.name} (no CA_ROTOR* parameters; PX4 defaults CT 6.5, |KM| 0.05)"
+
+
+def px4_effectiveness(pos: np.ndarray, axis: np.ndarray, ct: np.ndarray, km: np.ndarray) -> np.ndarray:
+    """PX4's effectiveness matrix (6, n) of rotors (ActuatorEffectivenessRotors::computeEffectivenessMatrix): per
+    rotor with unit axis ``a``, thrust ``CT a`` (rows 3..5) and moment ``CT (p x a) - CT KM a`` (rows 0..2), FRD.
+    A rotor with a zero axis or CT = 0 has a zero column."""
+    n = pos.shape[0]
+    B = np.zeros((6, n))
+    for i in range(n):
+        nrm = float(np.linalg.norm(axis[i]))
+        if nrm <= np.finfo(np.float32).eps or abs(ct[i]) < np.finfo(np.float32).eps:
+            continue
+        a = axis[i] / nrm
+        B[3:6, i] = ct[i] * a
+        B[0:3, i] = ct[i] * np.cross(pos[i], a) - ct[i] * km[i] * a
+    return B
+
+
+def px4_allocation_matrix(B: np.ndarray) -> np.ndarray:
+    """PX4's normalised pseudo-inverse (n, 6) of the effectiveness ``B`` (6, n) for a multirotor
+    (ControlAllocationPseudoInverse with normalize_rpy, PX4 >= 1.14 form):
+
+    - roll and pitch columns divided by one scale, the larger of ``sqrt(|col|^2 / (m / 2))`` over the two, ``m``
+      the number of entries above 1e-3 in that column;
+    - the yaw column divided by its largest entry;
+    - each thrust column divided by the mean magnitude of its non-zero entries (an axis without any takes the z
+      scale; PX4 1.13 used the mean norm of the per-rotor thrust vectors, the same for parallel rotors);
+    - entries below 1e-3 in magnitude set to 0.
+
+    The motor set-points are then ``mix @ (torque_sp, thrust_sp)`` (trim 0 for multirotor motors)."""
+    mix = np.linalg.pinv(B)
+    n = mix.shape[0]
+    scale = np.ones(6)
+    nnz = [int(np.sum(np.abs(mix[:, j]) > 1e-3)) for j in (0, 1)]
+    rp = [math.sqrt(float(mix[:, j] @ mix[:, j]) / (nnz[j] / 2.0)) if nnz[j] else 1.0 for j in (0, 1)]
+    scale[0] = scale[1] = max(rp)
+    scale[2] = float(np.max(mix[:, 2])) if n else 1.0
+    eps = float(np.finfo(np.float32).eps)
+    scale[5] = 1.0
+    for ax in (2, 1, 0):
+        col = np.abs(mix[:, 3 + ax])
+        k = int(np.sum(col > eps))
+        scale[3 + ax] = float(col.sum()) / k if k else scale[5]
+    if scale[0] > eps:
+        mix[:, 0:2] /= scale[0]
+    if scale[2] > eps:
+        mix[:, 2] /= scale[2]
+    if scale[3] > eps:
+        mix[:, 3:6] /= scale[3:6]
+    mix[np.abs(mix) < 1e-3] = 0.0
+    return mix
+
+
+def px4_allocation(params: Mapping[str, float], layout: RotorLayout | None,
+                   n_rotors: int = 4) -> tuple[np.ndarray, str]:
+    """The multirotor allocation ``mix`` (n, 6; columns :data:`PX4_ALLOC_AXES`) from the parameters (or the layout,
+    :func:`px4_rotor_geometry`) and where the geometry came from."""
+    pos, axis, ct, km, src = px4_rotor_geometry(params, layout, n_rotors)
+    return px4_allocation_matrix(px4_effectiveness(pos, axis, ct, km)), src
+
+
+def px4_quad_mix(mix: np.ndarray) -> np.ndarray:
+    """The (n, 4) part of ``mix`` that a multirotor uses: roll, pitch, yaw torque and the upward thrust
+    ``-thrust_sp.z`` (columns 0, 1, 2 and minus column 5)."""
+    return np.column_stack([mix[:, 0], mix[:, 1], mix[:, 2], -mix[:, 5]])
+
+
+def px4_setpoints_from_thrust(mix: np.ndarray, thrust: np.ndarray) -> np.ndarray:
+    """The torque set-point (FRD roll, pitch, yaw) and upward thrust (N, 4) that the allocation ``mix`` (4, 6)
+    turns into the motor thrusts ``thrust`` (N, 4, actuator order): exact for an invertible quad allocation (the
+    inverse the writers use for ``vehicle_torque_setpoint`` / ``vehicle_thrust_setpoint``)."""
+    M = px4_quad_mix(mix)
+    if M.shape != (4, 4) or np.linalg.matrix_rank(M) < 4:
+        raise ValueError(f"PX4 allocation of shape {mix.shape} is not an invertible four-rotor allocation")
+    return np.linalg.solve(M, np.asarray(thrust, dtype=float).T).T

@@ -10,7 +10,10 @@ or a UAVCAN ESC command on the 0..8191 scale when values exceed 2500); attitude 
 rollspeed/pitchspeed/yawspeed (PX4 <= 1.9) else ``vehicle_rates``; ``vehicle_local_position`` x..vz; raw IMU
 ``sensor_combined`` gyro_rad / accelerometer_m_s2; ``battery_status.voltage_v``; ``esc_status`` esc[i].esc_rpm
 (ESC i taken as motor i+1) -> rotor speed [rad/s]; ``vehicle_status.arming_state`` (2 = armed);
-``vehicle_land_detected.landed``; ``hover_thrust_estimate.hover_thrust``; parameters (initial values).
+``vehicle_land_detected.landed``; ``hover_thrust_estimate.hover_thrust``; parameters (initial values); the
+control allocator's inputs ``vehicle_torque_setpoint.xyz`` and ``-vehicle_thrust_setpoint.xyz[2]`` (PX4 <= 1.13:
+``actuator_controls_0.control[0..3]``) at their native rate, also as the ``mixer`` series with the allocation
+matrix from CA_ROTOR* in ``extra["px4_allocation"]`` (issue 10).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ..autopilots.px4 import px4_thrust_curve, px4_vehicle
+from ..autopilots.px4 import px4_allocation, px4_quad_mix, px4_thrust_curve, px4_vehicle
 from ..errors import LogReadError
 from .bytescan import ByteScan, RecordScanner, mapped, scan_records, valid_copy
 from .rawlog import (
@@ -219,6 +222,30 @@ def _series(d: Any, fields: list[str], names: tuple[str, ...], source: str, scal
     return Series.make(t, v, names, source, ordered=True)
 
 
+def _mixer_stream(raw: RawLog, ts: Series | None, th: Series | None) -> None:
+    """The control allocator's inputs as the ``mixer`` series (issue 10): the torque set-point (FRD roll, pitch,
+    yaw, normalised) and the upward thrust at the torque set-point's own times (the thrust set-point interpolated
+    there when logged apart), and in ``raw.extra["px4_allocation"]`` the allocation that turns them into motor
+    thrusts (:func:`quadflow.autopilots.px4.px4_allocation` from CA_ROTOR*, or from the layout for PX4 < 1.13,
+    whose multirotor mixer has the same matrix for a symmetric frame)."""
+    if ts is None or th is None or ts.n < 2 or th.n < 2 or not raw.is_quad:
+        return
+    try:
+        mix, src = px4_allocation(raw.params, raw.layout, 4)
+    except ValueError as e:
+        raw.notes.append(f"torque set-points not used for the motor reconstruction: {e}")
+        return
+    thrust = th.v[:, 0] if np.array_equal(th.t, ts.t) else np.interp(ts.t, th.t, th.v[:, 0])
+    raw.add("mixer", Series(ts.t, np.column_stack([ts.v[:, :3], thrust]), ("roll", "pitch", "yaw", "thrust"),
+                            f"{ts.source} + {th.source}"))
+    tilted = bool(np.any(mix[:, 3:5] != 0.0))
+    raw.extra["px4_allocation"] = {
+        "mix": px4_quad_mix(mix).tolist(), "columns": ["roll", "pitch", "yaw", "thrust_up"], "geometry": src,
+        "rule": "motor thrust fractions = mix @ (torque set-point FRD, -thrust set-point z) (PX4 "
+                "ControlAllocationPseudoInverse, normalised; desaturation not modelled)"
+                + ("; tilted rotors: thrust set-point x/y taken 0" if tilted else "")}
+
+
 def read_ulog(path: str | Path) -> RawLog:
     """Extract a RawLog from a PX4 ULog file."""
     from pyulog import ULog
@@ -333,6 +360,7 @@ def read_ulog(path: str | Path) -> RawLog:
     elif th is not None:
         th = Series(th.t, -th.v, th.names, th.source)
     raw.add("torque_sp", ts)
+    _mixer_stream(raw, ts, th)
     raw.add("rate_sp", _series(_topic(ulog, "vehicle_rates_setpoint"), ["roll", "pitch", "yaw"], ("p", "q", "r"),
                                "vehicle_rates_setpoint.roll/pitch/yaw"))
     raw.add("thrust_sp", th)

@@ -17,8 +17,10 @@ from ..autopilots.px4 import (
     PX4_FRAMES,
     PX4_NAV_STATE_OFFBOARD,
     check_px4_params,
+    px4_allocation,
     px4_int_params,
     px4_pwm_from_u,
+    px4_setpoints_from_thrust,
     px4_thrust_from_u,
 )
 from ..errors import ConfigError
@@ -61,7 +63,12 @@ _ULOG_TOPICS: dict[str, tuple[tuple[str, str], ...]] = {
                         ("uint32_t", "accelerometer_integral_dt"), ("uint8_t", "accelerometer_clipping")),
     "battery_status": (("uint64_t", "timestamp"), ("bool", "connected"), ("float", "voltage_v"),
                        ("float", "current_a"), ("float", "remaining")),
+    "vehicle_torque_setpoint": (("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[3]", "xyz")),
+    "vehicle_thrust_setpoint": (("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[3]", "xyz")),
 }
+_RATE_TOPICS = ("vehicle_attitude", "vehicle_angular_velocity", "vehicle_local_position", "actuator_motors",
+                "actuator_outputs", "sensor_combined", "vehicle_torque_setpoint", "vehicle_thrust_setpoint")
+"""Topics ``message_rates`` can log slower than the Flight's rate (the status topics are once a second)."""
 _ARMING_STATE_ARMED = 2  # vehicle_status.msg: ARMING_STATE_ARMED = 2 (v1.14; also 2 in older releases)
 _VEHICLE_TYPE_ROTARY_WING = 1
 
@@ -93,6 +100,7 @@ def write_ulog(
     params: Mapping[str, float | int] | None = None,
     values: str = "states",
     boot_time_s: float = DEFAULT_BOOT_TIME_S,
+    message_rates: Mapping[str, float] | None = None,
 ) -> Path:
     """Write ``flight`` as a PX4 ULog file (``.ulg``, file format version 1) and return its path.
 
@@ -111,6 +119,10 @@ def write_ulog(
       PWM_MAIN_MIN/MAX; every sample;
     - sensor_combined: ``gyro_rad[0..2]`` [rad/s] and ``accelerometer_m_s2[0..2]`` (specific force) FRD,
       integral dt = the sample interval; every sample;
+    - vehicle_torque_setpoint ``xyz`` (normalised FRD roll, pitch, yaw) and vehicle_thrust_setpoint ``xyz``
+      (0, 0, -thrust): the control allocator's inputs that give ``actuator_motors`` through PX4's allocation from
+      the CA_ROTOR* parameters (or the quad X layout when they are not given;
+      :func:`quadflow.autopilots.px4.px4_setpoints_from_thrust`); every sample;
     - vehicle_land_detected (landed false), vehicle_status (arming_state ARMED, nav_state OFFBOARD),
       hover_thrust_estimate (hover thrust, valid), battery_status: once a second and at the last sample.
 
@@ -118,7 +130,9 @@ def write_ulog(
     known, else the mean thrust fraction), overridable with ``params`` (ints are int32 parameters). Info:
     sys_name "PX4", ver_hw "QUADFLOW_SIM", and ``quadflow_note`` saying it is a simulated flight. Only quad X
     layouts (PX4 SYS_AUTOSTART 4001) are accepted. ``values`` and ``boot_time_s`` are those of
-    :func:`write_tlog`.
+    :func:`write_tlog`. ``message_rates`` (optional) logs the named topics (:data:`_RATE_TOPICS`) at a lower rate
+    [Hz] than the Flight's, every ``round(rate / hz)``-th sample, as a real logger does (e.g. actuator_motors
+    10 Hz, set-points 50 Hz, sensor_combined 200 Hz).
 
     Raises
     ------
@@ -137,6 +151,21 @@ def write_ulog(
     check_px4_params(prm, what)
     u = tr.u[:, perm]
     thrust = px4_thrust_from_u(u)
+    try:
+        mix, _ = px4_allocation({k: float(v) for k, v in prm.items()}, frame.layout, 4)
+        sp = px4_setpoints_from_thrust(mix, thrust)  # torque FRD (roll, pitch, yaw), upward thrust
+    except ValueError as e:
+        raise ConfigError(f"{what}: {e}") from None
+    fs = float(flight.meta.sample_rate)
+    every = {}
+    for name, hz in (message_rates or {}).items():
+        if name not in _RATE_TOPICS or not (isinstance(hz, (int, float)) and math.isfinite(hz) and hz > 0):
+            raise ConfigError(f"{what}: message_rates needs topic names of {list(_RATE_TOPICS)} and rates > 0 Hz, "
+                              f"got {name}={hz!r}")
+        every[name] = max(1, int(round(fs / float(hz))))
+
+    def due(name: str, k: int) -> bool:
+        return k % every.get(name, 1) == 0
     pwm = px4_pwm_from_u(u, prm).astype(float)
     q = euler_to_quaternion(tr.euler[:, 0], tr.euler[:, 1], tr.euler[:, 2])
     n = flight.n
@@ -175,13 +204,23 @@ def write_ulog(
     dt_us = int(round(flight.dt * 1e6))
     for k in range(n):
         tu = int(tr.t_us[k])
-        data("vehicle_attitude", tu, tu, *q[k].tolist(), 0.0, 0.0, 0.0, 0.0, 0)
-        data("vehicle_angular_velocity", tu, tu, *tr.rates[k].tolist(), *zeros12[:3])
-        data("vehicle_local_position", tu, tu, True, True, True, True, *tr.pos[k].tolist(), *tr.vel[k].tolist(),
-             float(tr.vel[k, 2]), *acc[k].tolist(), float(tr.euler[k, 2]))
-        data("actuator_motors", tu, tu, 0, *thrust[k].tolist(), *nan8)
-        data("actuator_outputs", tu, 4, *pwm[k].tolist(), *zeros12)
-        data("sensor_combined", tu, *tr.rates[k].tolist(), dt_us, 0, *tr.acc[k].tolist(), dt_us, 0)
+        if due("vehicle_attitude", k):
+            data("vehicle_attitude", tu, tu, *q[k].tolist(), 0.0, 0.0, 0.0, 0.0, 0)
+        if due("vehicle_angular_velocity", k):
+            data("vehicle_angular_velocity", tu, tu, *tr.rates[k].tolist(), *zeros12[:3])
+        if due("vehicle_local_position", k):
+            data("vehicle_local_position", tu, tu, True, True, True, True, *tr.pos[k].tolist(),
+                 *tr.vel[k].tolist(), float(tr.vel[k, 2]), *acc[k].tolist(), float(tr.euler[k, 2]))
+        if due("vehicle_torque_setpoint", k):
+            data("vehicle_torque_setpoint", tu, tu, *sp[k, :3].tolist())
+        if due("vehicle_thrust_setpoint", k):
+            data("vehicle_thrust_setpoint", tu, tu, 0.0, 0.0, -float(sp[k, 3]))
+        if due("actuator_motors", k):
+            data("actuator_motors", tu, tu, 0, *thrust[k].tolist(), *nan8)
+        if due("actuator_outputs", k):
+            data("actuator_outputs", tu, 4, *pwm[k].tolist(), *zeros12)
+        if due("sensor_combined", k):
+            data("sensor_combined", tu, *tr.rates[k].tolist(), dt_us, 0, *tr.acc[k].tolist(), dt_us, 0)
         if k in status:
             data("vehicle_land_detected", tu, False, False, False, False, False)
             data("vehicle_status", tu, t_arm, t_arm, _ARMING_STATE_ARMED, PX4_NAV_STATE_OFFBOARD,

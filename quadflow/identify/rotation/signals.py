@@ -12,7 +12,7 @@ import numpy as np
 from scipy import signal
 
 from ...flight import Flight
-from ..mixer import reconstruct
+from ..mixer import reconstruct, reconstruct_px4
 from .config import RotationConfig
 
 
@@ -71,8 +71,12 @@ def _signals(flight: Flight, cfg: RotationConfig | None = None) -> _Signals:
     want_mix = cfg.commands in ("auto", "mixer")
     if want_mix and "mixer" in st and st["mixer"].n > 50 and len(flight.meta.layout.xy) == 4:
         mx = st["mixer"]
+        alloc = (flight.meta.extra or {}).get("px4_allocation")
         try:
-            rec = reconstruct(mx.t, mx.v[:, :3], tu, T, flight.meta.layout)
+            if alloc is not None and mx.v.shape[1] >= 4:  # PX4: torque/thrust set-points through CA_ROTOR*
+                rec = reconstruct_px4(mx.t, mx.v[:, :4], tu, T, flight.meta.layout, np.asarray(alloc["mix"]))
+            else:
+                rec = reconstruct(mx.t, mx.v[:, :3], tu, T, flight.meta.layout)
         except ValueError as e:
             check = {"usable": False, "error": str(e)}
             rec = None
@@ -81,7 +85,7 @@ def _signals(flight: Flight, cfg: RotationConfig | None = None) -> _Signals:
             faster = rec.info["mixer_rate_hz"] > 1.2 * _rate(tu)
             check["used"] = bool(cfg.commands == "mixer" or (rec.usable and faster))
             if check["used"]:
-                tsum = np.interp(mx.t, tu, Rc[:, 0])
+                tsum = rec.tsum if rec.tsum is not None else np.interp(mx.t, tu, Rc[:, 0])
                 Rc = np.column_stack([tsum, rec.r])
                 tu = rec.t
                 csrc = (f"mixer ({mx.source}, {rec.info['mixer_rate_hz']:.3g} Hz) calibrated on {csrc}: R^2 "
