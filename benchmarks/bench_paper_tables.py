@@ -4,12 +4,15 @@ Scenario: the README's main job — quadflow's FMU flies the paper mission (Tabl
 0.05 m / 0.01 rad, seed 0), identified by the EKF (m, d known, as in the paper) and the PINN (told nothing) on the
 whole record (no hold-out, as in the paper). Rows: the reconstructed states of each method against the truth.
 
-Run: ``python benchmarks/bench_paper_tables.py [--seed 0] [--out benchmarks/results/paper_tables.md]``.
+Run: ``python benchmarks/bench_paper_tables.py [--seed 0] [--out benchmarks/results/paper_tables.md]``; the same
+numbers go to ``--json`` (default: ``--out`` with ``.json``).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import json
 import sys
 import time
 from pathlib import Path
@@ -28,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "paper_tables.md"))
+    ap.add_argument("--json", default=None, help="the same numbers as JSON (default: --out with .json)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     flight = fly_paper_mission_on_fmu(seed=args.seed)
@@ -48,6 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     for method, r in rep.results.items():
         lines.append(f"- {method}: {r.status} in {r.elapsed_s:.1f} s")
     text = "\n".join(lines) + "\n"
+    doc = {"benchmark": "paper_tables", "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+           "seed": args.seed, "convention": "paper", "wall_s": time.perf_counter() - t0,
+           "ours": {m: {v: {c: float(str(tab.loc[v, c])) for c in INDEX_NAMES} for v in UNITS}
+                    for m, tab in rep.indices.items()},
+           "paper": {v: {m: dict(zip(INDEX_NAMES, map(float, vals), strict=True))
+                         for m, vals in PAPER_TABLES[v].items()} for v in UNITS},
+           "status": {m: str(r.status) for m, r in rep.results.items()},
+           "fit_s": {m: r.elapsed_s for m, r in rep.results.items()}}
+    atomic_write_text(args.json or str(Path(args.out).with_suffix(".json")), json.dumps(doc, indent=1) + "\n")
     atomic_write_text(args.out, text)
     print(text)
     return 0

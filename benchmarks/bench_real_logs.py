@@ -12,6 +12,7 @@ Run: ``python benchmarks/bench_real_logs.py [--methods lsq,ekf,pinn] [--out benc
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
 import time
@@ -88,7 +89,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{path.name} seg {i + 1}: {m} {r.status} hover {row['methods'][m]['hover_thrust']} "
                       f"refs {f.meta.references}", flush=True)
             rows.append(row)
-    doc = {"benchmark": "real_logs", "methods": methods, "rows": rows}
+    doc = {"benchmark": "real_logs", "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+           "methods": methods, "args": {"min_rate": args.min_rate, "min_duration": args.min_duration,
+                                        "max_duration": args.max_duration}, "rows": rows}
     out = atomic_write_text(args.out, json.dumps(doc, indent=2, default=lambda o: None))
     print(f"written {out}")
     return 0

@@ -1,8 +1,9 @@
 """The README's results section is exactly what benchmarks/run_all.py renders from the latest RESULTS.json.
 
 Fails when the section is missing, edited by hand, or stale (RESULTS.json regenerated without updating the
-README): then run ``python benchmarks/run_all.py`` (or ``--collect-only``) and replace the README's text between
-the markers with ``benchmarks/README_results_section.md``.
+README): then run ``python benchmarks/run_all.py --collect-only --write-readme``, which replaces the README's text
+between the markers with the rendered section. Also fails when a figure outside the block, in the README's "What it
+reaches" section, is not in RESULTS.json (a hand-typed number).
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ README = ROOT / "README.md"
 RESULTS = ROOT / "benchmarks" / "RESULTS.json"
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
-FIX = ("run `python benchmarks/run_all.py --collect-only` and put benchmarks/README_results_section.md between "
-       f"{BEGIN} and {END} in README.md")
+SECTION = "## What it reaches"
+FIX = ("run `python benchmarks/run_all.py --collect-only --write-readme` (it puts "
+       f"benchmarks/README_results_section.md between {BEGIN} and {END} in README.md)")
 
 
 def _section() -> str:
@@ -60,6 +62,23 @@ def test_every_readme_figure_is_in_results_json() -> None:
     have = _numbers(json.dumps(R))
     missing = sorted(x for x in _numbers(section) if x not in have)
     assert not missing, f"README results figures not in {RESULTS.name}: {missing[:20]}; {FIX}"
+
+
+def test_no_hand_typed_figure_around_the_generated_block() -> None:
+    """The README's "What it reaches" section is the generated block plus number-free text: a figure typed by hand
+    beside the block (not in RESULTS.json) fails here, so every quoted figure comes from run_all's one run."""
+    text = README.read_text(encoding="utf-8")
+    if SECTION not in text:
+        pytest.fail(f"README.md has no {SECTION!r} section")
+    a = text.index(SECTION)
+    nxt = text.find("\n## ", a + len(SECTION))
+    part = text[a:nxt if nxt >= 0 else len(text)]
+    assert BEGIN in part and END in part, f"the generated block ({BEGIN} ... {END}) must be in {SECTION!r}"
+    outside = part[:part.index(BEGIN)] + part[part.index(END) + len(END):]
+    have = _numbers(json.dumps(_results()))
+    typed = sorted(x for x in _numbers(outside) if x not in have)
+    assert not typed, (f"figures in README.md's {SECTION!r} outside the generated block that RESULTS.json does not "
+                       f"hold: {typed[:20]}; quote them through benchmarks/run_all.py's render_readme_section")
 
 
 def test_results_json_records_run_identity() -> None:

@@ -24,15 +24,11 @@ Default configuration (:class:`PINNConfig`, what identifies the paper's mission;
   with the physics weight raised 10x and 100x (stage "refit").
 
 Architecture defaults (windows of 0.25 s, 2 x 16 tanh per window, physics_weight 1e4, first-layer weights of
-scale 2) were chosen on the paper mission (in-process flights, six outputs): windows of 1 s miss d*b/Jy by ~40 %,
-windows of 0.5 s by 2-16 % (the larger figure with Xavier-scaled first layers, whose features are nearly linear in
-tau); with 0.25 s windows the first-layer scale matters little. Without continuity terms the groups miss by up to
-33 %, without scaling by ~100 %. The refit stage (``refit_levels=2``, ``refit_factor=100``, ``refit_theta=True``)
-was chosen on validation seeds 50-54: at the final gamma alone the reconstruction still follows part of the noise
-(state MAE over the targets 4 mm / 1 mrad); the refit brings it to ~2.3 mm / 0.6 mrad. With the output-error
-refinement deciding the groups, the network budgets were cut (``lbfgs_iters`` 1500 -> 500, ``refit_iters`` 300 ->
-150: ~40 s -> ~30 s of CPU on the 15 s log flight): on the log path (seed 0, noisy and smooth velocities) the
-refined groups are unchanged to the digits printed and the reconstruction stays at 2.4-2.9 mm / 0.43-0.48 mrad.
+scale 2; the refit stage ``refit_levels=2``, ``refit_factor=100``, ``refit_theta=True``) were chosen on the paper
+mission and on validation seeds, before the output-error refinement below existed; the ablations measured then are
+not repeated here. The accuracy, calibration and cost of the current code are measured by
+``benchmarks/bench_pinn.py`` and ``benchmarks/bench_log_path.py`` and collected in ``benchmarks/RESULTS.md``
+(``python benchmarks/run_all.py``).
 
 ``PINNConfig.paper()`` is the paper's own configuration, kept as a baseline: one 4 x 80 tanh network of time over
 the whole record, six outputs (x y z phi theta psi), second-order residuals (translational and rotational
@@ -52,8 +48,8 @@ constraint).
 
 Output-error refinement (stage "output_error", ``polish_iters`` > 0, default): the PINN's trajectory satisfies
 the dynamics only to its residual, and at gamma = 1 its groups still sit several standard deviations from the
-optimum of the exact-dynamics problem it approximates (on the log path, paper mission, noisy velocities: d*b/Jy
--1.2 % at 9 sigma; smooth velocities: 3-6 % on every torque group). The last stage therefore solves that problem
+optimum of the exact-dynamics problem it approximates (``benchmarks/bench_pinn.py`` reports the networks' own
+estimate beside the refined groups). The last stage therefore solves that problem
 itself, from the PINN's trajectory and groups (:func:`output_error_refine`): the record is cut into segments of
 ``cov_segment`` (3 s) seconds, each segment's initial state is free and the segment is simulated with the
 held-command RK4; Levenberg-Marquardt Gauss-Newton on the initial states and the groups, exact sensitivities
@@ -67,16 +63,15 @@ Uncertainty (``theta_cov``): the Gauss-Newton covariance of that problem at the 
 per-channel noise and autocorrelation factors; each group's variance is raised to the block-score (sandwich)
 estimate over ``cov_block`` (0.5 s) blocks where that is larger (correlated or misfitting residuals); plus the
 propagated white rounding error of quantised commands (a log stores PWM in whole microseconds: the command moves
-in steps of ~1/800, :func:`input_quantum`; on the paper mission it is the largest part of Jz/Jx's sigma, 0.24 %
-of 0.29 %, which the noise-only covariance does not cover). Without refinement the step from the PINN's estimate
+in steps of ~1/800, :func:`input_quantum`; on the paper mission it is the largest part of Jz/Jx's sigma, which the
+noise-only covariance does not cover). Without refinement the step from the PINN's estimate
 to the output-error optimum is added to the covariance as an error of its own.
 
-Calibration (``benchmarks/bench_pinn.py``, section "calibration": distinct flights through the log path, 30 paper
-/ 15-20 smooth-velocity / 15-20 random-vehicle flights): RMS error/sigma 0.55-1.2 and 95 % coverage >= 90 % on
-every group and on Jx, Jy, Jz, b, k with m, d given. Flown with identical commands for every noise seed (the exact
-paper scenario) the seeds share one rounding error (Jz/Jx -1.25 input sigma on every seed), and a coverage count
-over them sees that one draw (Jz, k 70 %); the rounding error of the groups against the exact commands is
-predicted by the input term to within RMS 0.9-1.4 (``tests/test_pinn.py``: 1.1 on a 3 s flight).
+Calibration: ``benchmarks/bench_pinn.py --calibration`` counts RMS error/sigma and the 95 % coverage over
+distinct flights through the log path (paper vehicle, smooth velocities, random vehicles); the current figures are
+in ``benchmarks/RESULTS.md``. Flown with identical commands for every noise seed (the exact paper scenario) the
+seeds share one rounding error, and a coverage count over them sees that one draw; ``tests/test_pinn.py`` checks
+the input term's prediction of the groups' rounding error against the exact commands.
 
 Status: "converged" only when the network stages finished (no divergence, no failed L-BFGS run, no time limit),
 the output-error Gauss-Newton step on the groups is below 1 % of their standard deviation, and the state jumps
