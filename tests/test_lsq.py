@@ -309,12 +309,14 @@ def test_unmodelled_drag_is_estimated_and_does_not_bias_b_over_m():
 
 
 def test_messages_say_what_went_wrong_and_what_to_do(clean_flight, noisy_fits):
-    """Converged: what was done. A motor order that flips the roll torque: failed, naming the layout to check."""
+    """Converged: what was done. A motor order that flips the roll torque: d·b/Jx physically impossible (withheld,
+    the other groups stand), the message naming the layout to check."""
     assert noisy_fits[0].message.startswith("converged: ") and "equation windows" in noisy_fits[0].message
     U = clean_flight.U[:, [0, 3, 2, 1]]  # motors 2 and 4 swapped: the roll torque changes sign
     bad = Flight(clean_flight.t, U, clean_flight.states, clean_flight.measurements, clean_flight.meta)
     r = lsq.fit(bad, config=lsq.LSQConfig(free_run=False))
-    assert r.status == "failed"
+    assert r.status == "converged" and r.groups["db_over_Jx"].status == "physically impossible"
+    assert r.groups["b_over_m"].status == "identified"
     assert "db_over_Jx came out" in r.message and "not positive" in r.message and "layout" in r.message
     assert "well conditioned" not in r.message
 

@@ -204,10 +204,19 @@ def old_throttle_to_demand(params: Mapping[str, float], x: float | np.ndarray) -
 
 
 def ardupilot_references(params: Mapping[str, float]) -> dict[str, float]:
-    """Hover-throttle parameters as thrust fractions (0..1): MOT_THST_HOVER; THR_MID / TRIM_THROTTLE (<= 3.3)."""
+    """Hover-throttle parameters as thrust fractions (0..1): MOT_THST_HOVER; THR_MID / TRIM_THROTTLE (<= 3.3).
+
+    With MOT_HOVER_LEARN 1 or 2 the parameter is named ``MOT_THST_HOVER_at_boot``: the value stored before the
+    flight, not this flight's learned figure (CTUN.ThH)."""
     refs = {}
     if "MOT_THST_HOVER" in params:
-        refs["MOT_THST_HOVER"] = float(params["MOT_THST_HOVER"])
+        learn = params.get("MOT_HOVER_LEARN")
+        if learn is not None and int(round(float(learn))) in (1, 2):
+            # learning on: the logged parameter is the figure stored before this flight (learned on earlier flights,
+            # another pack or payload); this flight's learned figure is CTUN.ThH, compared under its own name
+            refs["MOT_THST_HOVER_at_boot"] = float(params["MOT_THST_HOVER"])
+        else:
+            refs["MOT_THST_HOVER"] = float(params["MOT_THST_HOVER"])
     for n in ("THR_MID", "TRIM_THROTTLE"):
         if n in params:
             refs[n] = float(old_throttle_to_demand(params, params[n]))

@@ -6,6 +6,7 @@ import math
 from collections.abc import Mapping
 
 from ..params import GROUP_NAMES, PARAM_NAMES
+from .drift import apply_drift
 from .identifiability import depends_on
 from .result import IdentificationResult
 from .status import DISAGREE_N_SIGMA, RELIABLE_STATUSES, EstimateStatus, FitStatus
@@ -20,10 +21,19 @@ def cross_check(results: Mapping[str, IdentificationResult], *, n_sigma: float =
     Where two converged methods' estimates of a quantity differ by more than ``n_sigma`` combined standard
     deviations, every such method's estimate is relabelled :attr:`EstimateStatus.DISAGREE` (none of them is
     called identified) and a note says by how much. Physical parameters derived from a disputed group are
-    relabelled too. Returns the new results and the notes.
+    relabelled too. First, when least squares' drift check fired (b/m on the two halves of the flight differ,
+    :mod:`.drift`), b/m and what scales with it lose the label identified in every converged method. Returns the
+    new results and the notes.
     """
     out = dict(results)
     notes: list[str] = []
+    lsq = results.get("lsq")
+    drift = lsq.diagnostics.get("drift") if lsq is not None else None
+    b_ok = lsq is not None and lsq.groups.get("b_over_m") is not None and lsq.groups["b_over_m"].value is not None
+    if isinstance(drift, Mapping) and drift.get("fires") and b_ok:
+        out, note = apply_drift(out, drift)
+        notes.append(note)
+    results = out
     ok = {m: r for m, r in results.items() if r.status == FitStatus.CONVERGED}
     names = list(GROUP_NAMES) + ["hover_thrust"]
     for name in names:

@@ -45,6 +45,9 @@ class EstimateStatus(StrEnum):
     """The method did not converge: the value is shown, with the reason, and never enters a summary."""
     DISAGREE = "methods disagree"
     """Converged methods disagree by more than their combined 3 sigma: none of them is called identified."""
+    IMPOSSIBLE = "physically impossible"
+    """The estimate came out negative by more than its uncertainty allows (a group of positive quantities): the data
+    contradict the model; no number is reported, the note gives the value and the reason."""
 
 
 class StatesKind(StrEnum):

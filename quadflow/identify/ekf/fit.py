@@ -127,6 +127,10 @@ def _failed(pb: EKFProblem, out: FilterOutput, sigma: np.ndarray, base: dict[str
             "give a better `initial`, or raise the process noise")
     msg = (f"EKF diverged at step {fail_k} (t={t[fail_k]:.3f} s of {t[-1]:.3f} s): {why}{worst}; initial "
            f"guess from {pb.initial_source} (the EKF is sensitive to initial estimates: {hint})")
+    qi = pb.q_info
+    if qi.get("diverged_at_lower_bounds") and qi.get("restart_decades") is None:
+        msg += ("; the noise search found no process noise within its range (q_bounds) at which the filter runs "
+                "through the first samples: the model does not describe this flight closely enough for the EKF")
     last = dict(zip(pb.spec.names, np.exp(X[max(fail_k - 1, 0), 12:]).tolist()))
     states = pd.DataFrame(X[:fail_k, :12], columns=list(STATE_NAMES))
     states.insert(0, "t", t[:fail_k])
@@ -179,6 +183,12 @@ def _converged_or_not(pb: EKFProblem, out: FilterOutput, base: dict[str, Any], c
     r_inn, w_inn = innovation_reasons(ia, N - 1, conv)
     reasons += r_inn
     warnings += w_inn
+    if pb.q_info.get("restart_decades") is not None:
+        # not a convergence failure by itself: the densities the search then chose are judged like any others
+        rise = pb.q_info["restart_decades"] - pb.config.process.q_bounds[0]
+        warnings.append("the filter diverged at the least process noise: the noise search restarted with all four "
+                        f"densities raised together by {rise:g} decade(s); the model describes this flight only "
+                        "with large process noise")
     for blk in pb.q_info.get("at_upper_bound", []) or []:
         reasons.append(f"process noise of the {blk} block at the upper end of its search range: the model does "
                        "not describe the data")

@@ -178,6 +178,20 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
 
     best, out = evaluate(fq, fu, Rd)
     ll_start = best
+    escaped_from = None
+    if not math.isfinite(best):
+        # the filter diverges at the least process noise (a real log the model does not describe closely): no
+        # single factor can leave such a start (one density raised alone still diverges, and every point scores
+        # -inf), so raise the four densities together a decade at a time until the filter runs, then search on
+        level = lo_q + 1.0
+        while level <= hi_q + 1e-9:
+            f2 = np.full(4, min(level, hi_q))
+            l2, o2 = evaluate(f2, fu, Rd)
+            if math.isfinite(l2):
+                escaped_from = float(f2[0])
+                fq, best, out = f2, l2, o2
+                break
+            level += 1.0
     # factor index: 0..3 the Q blocks, 4 the command term; order: rates and velocities carry the information
     order = [3, 1] + ([4] if have_u else []) + [2, 0]
 
@@ -268,6 +282,8 @@ def adapt_noise(pb: EKFProblem) -> tuple[EKFProblem, dict[str, Any]]:
         "objective_gain": float(best - ll_start) if math.isfinite(best - ll_start) else None,
         "evaluations": n_eval, "samples": int(sub.Y.shape[0]), "seconds": time.perf_counter() - t0,
         "at_upper_bound": at_upper,
+        "diverged_at_lower_bounds": escaped_from is not None or not math.isfinite(ll_start),
+        "restart_decades": escaped_from,
     }
     pb2 = _with_noise(pb, fq, fu, Rd, Su0)
     return replace(pb2, sigma=np.sqrt(Rd), q_info={**pb.q_info, **info}), info

@@ -25,6 +25,7 @@ from ...numerics import samples as _samples
 from ...numerics import sg_len as _sg_len
 from ...params import GROUP_NAMES
 from ..base import IdentificationResult, Prior, check_flight, make_result, model_for, theta_from_prior
+from ..drift import translational_drift
 from ..status import EstimateStatus
 from .config import _ANG, _NO_INFO, _POS, _VEL, COVARIANCE_METHOD, LINEAR_NAMES, LSQConfig, choose_windows
 from .covariance import _block_cov, _cond_scaled, _inv_scaled, _solve_block
@@ -249,6 +250,7 @@ def fit(
     bnd = prior.bounds
     eiv_t = 0.0
     drag: dict[str, Any] | None = None
+    drift: dict[str, Any] | None = None
     sgt = _sg_len(win["smooth_window_trans"], dt, cfg.smooth_polyorder, n)
     # ---------------------------------------------------------------- translational block: b/m (+ drag)
     c2t, c1t, wt = _kernel(Jt, dt)
@@ -297,6 +299,10 @@ def fit(
         bw_t = cfg.hac_factor * (2 * Jt + sgt)
         cov_t, info_t = _block_cov(Xw, es, sw, kern_t, bw_t, eiv, rss_u)
         beta[0], cov[0, 0] = beta_t[0], cov_t[0, 0]
+        # b/m on each half of the flight (diagnostics only: the fit's numbers are unchanged by it)
+        eiv_t_all, rss_t_all = eiv.copy(), float(rss_u)
+        drift = translational_drift(Xw, Lw, lambda Xh, eh, ratio: float(
+            _block_cov(Xh, eh, sw, kern_t, bw_t, eiv_t_all * ratio, 0.5 * rss_t_all)[0][0, 0]))
         n_rows["b_over_m"] = int(XA.shape[0])
         conds["b_over_m"] = _cond_scaled(XA.T @ XA) if p_t > 1 else 1.0
         resid_rms["trans"] = float(np.sqrt(np.mean(np.concatenate(es) ** 2)))
@@ -473,6 +479,7 @@ def fit(
         "free_run_rms": _rms_err(Sf, Y) if cfg.free_run else None,
         "timing_s": {"fit": elapsed},
         "initial_use": "only as the Jz_over_Jx start of the minimum-distance step (linear LS needs no guess)",
+        "drift": drift,
         "withheld_groups": {g: {k: v for k, v in w.items()} for g, w in withheld.items()},
     }
     result = make_result("lsq", flight, theta, theta_cov, Sf, known=prior.known, status=status, message=message,

@@ -141,8 +141,8 @@ def nonpositive_groups(beta: np.ndarray, cov: np.ndarray, skip: set[str], layout
                 "motor outputs are fast enough for the rotational dynamics")
         got = f"came out {v:.4g} ± {sd:.2g}" if math.isfinite(sd) else f"came out {v:.4g}"
         if impossible:
-            note = (f"{got} ({ns:.1f} sigma below zero): physically impossible, the {_AXES[g]} equation does not "
-                    f"fit the model F = b u^2 with these commands; withheld ({hint})")
+            note = (f"{got}, not positive ({ns:.1f} sigma below zero): physically impossible, the {_AXES[g]} "
+                    f"equation does not fit the model F = b u^2 with these commands; withheld ({hint})")
         else:
             note = (f"{got}, within {NEGATIVE_N_SIGMA:g} sigma of zero: not positive, so not a physical value; the "
                     f"data do not determine it")
