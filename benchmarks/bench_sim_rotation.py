@@ -7,7 +7,9 @@ gyro noise 0.02 rad/s on the logged rates. Targets: d·b/Jx, d·b/Jy within 5 %,
 within 20 %, sigma calibrated (RMS of z = (estimate - truth) / sigma within [0.5, 2] over the flights).
 The estimator never sees the truth; the truth is read here, after the fit, to score it.
 
-Run: ``nice -n 5 python benchmarks/bench_sim_rotation.py [--quick]``; writes benchmarks/results/sim_rotation.json/.md.
+Run: ``nice -n 5 python benchmarks/bench_sim_rotation.py [--seeds N] [--rates 10,50] [--quick]``; writes
+benchmarks/results/sim_rotation.json/.md (``-o`` elsewhere): per fit the groups with z, and per motor rate the
+calibration over the distinct flights (RMS z, 95 % coverage, mean z, worst error) of every group, lag and delay.
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+from benchutil import git_commit, write_result
 
+from quadflow._validate import json_safe
 from quadflow.control import Excitation
 from quadflow.identify import fit
 from quadflow.params import ARDUPILOT_QUAD_X
@@ -37,13 +41,31 @@ TOL = {"b_over_m": 0.05, "db_over_Jx": 0.05, "db_over_Jy": 0.05, "k_over_Jz": 0.
 GYRO_NOISE = 0.02
 
 
-def cases(quick: bool) -> list[dict]:
+PLANTS = [(0.02, 4), (0.035, 6), (0.05, 4), (0.03, 6)]
+"""Motor lag [s] and delay [plant steps] of seeds 1-4 (the original set, kept so that its rows stay comparable);
+seeds from 5 on draw theirs from ``numpy.random.default_rng(seed)``: lag uniform in 20-50 ms, 4-6 steps, redrawn
+until lag + delay <= :data:`MAX_LAG_PLUS_DELAY` (the original set's largest; the paper controller loses the vehicle
+at a 46 ms lag with 6 steps)."""
+MAX_LAG_PLUS_DELAY = 0.07
+
+
+def plant_of(seed: int) -> tuple[float, int]:
+    if 1 <= seed <= len(PLANTS):
+        return PLANTS[seed - 1]
+    rng = np.random.default_rng(seed)
+    while True:
+        lag, steps = round(float(rng.uniform(0.02, 0.05)), 4), int(rng.integers(4, 7))
+        if lag + steps * DT <= MAX_LAG_PLUS_DELAY + 1e-9:
+            return lag, steps
+
+
+def cases(seeds: int, rates: tuple[int, ...] = (10, 50)) -> list[dict]:
+    """One distinct flight per seed (its own excitation phases, gyro noise, lag and delay), written once per motor
+    rate: the fits of one seed at 10 and 50 Hz share the flight, so calibration is counted per rate."""
     out = []
-    plants = [(0.02, 4), (0.035, 6), (0.05, 4), (0.03, 6)]
-    seeds = (1, 2) if quick else (1, 2, 3, 4)
-    for i, seed in enumerate(seeds):
-        lag, steps = plants[i % len(plants)]
-        for rcou in (10, 50):
+    for seed in range(1, seeds + 1):
+        lag, steps = plant_of(seed)
+        for rcou in rates:
             out.append({"seed": seed, "lag": lag, "delay_steps": steps, "rcou_hz": rcou})
     return out
 
@@ -84,26 +106,59 @@ def one(c: dict, tmp: Path) -> dict:
     return row
 
 
+Z95 = 1.959964
+
+
+def calib(z: list[float], err: list[float] | None = None) -> dict:
+    """RMS z, 95 % coverage (|z| <= 1.96), mean z (with its standard error) over the finite z; worst |error|."""
+    a = np.array([v for v in z if v is not None and math.isfinite(v)])
+    d: dict = {"n_z": int(a.size)}
+    if a.size:
+        d.update({"rms_z": float(np.sqrt(np.mean(a ** 2))), "coverage95": float(np.mean(np.abs(a) <= Z95)),
+                  "mean_z": float(a.mean()), "mean_z_se": float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1
+                  else math.nan, "max_abs_z": float(np.abs(a).max())})
+        d["calibrated"] = bool(0.5 <= d["rms_z"] <= 2.0 and d["coverage95"] >= 0.85)
+    if err is not None:
+        d["max_abs_rel_err"] = float(max(abs(e) for e in err))
+        d["rms_rel_err"] = float(np.sqrt(np.mean(np.square(err))))
+    return d
+
+
 def summary(rows: list[dict]) -> dict:
     s: dict = {}
     for rc in sorted({r["rcou_hz"] for r in rows}):
         sel = [r for r in rows if r["rcou_hz"] == rc]
-        d = {"n": len(sel),
+        d = {"n": len(sel), "flights": len({r["seed"] for r in sel}),
              "lag_within_20pct": sum(abs(r["lag_err"]) <= 0.2 for r in sel),
              "delay_within_20pct": sum(abs(r["delay_err"]) <= 0.2 for r in sel),
              "min_ratio_0.1s_roll_pitch": float(min(min(r["prediction"]["0.1s"][:2]) for r in sel)),
              "min_ratio_0.1s_smoothed": [float(min(r["prediction_smoothed"]["0.1s"][i] for r in sel))
                                          for i in range(3)],
              "rms_z_lag": float(np.sqrt(np.mean([r["lag_z"] ** 2 for r in sel]))),
-             "rms_z_delay": float(np.sqrt(np.mean([r["delay_z"] ** 2 for r in sel])))}
+             "rms_z_delay": float(np.sqrt(np.mean([r["delay_z"] ** 2 for r in sel]))),
+             "lag": calib([r["lag_z"] for r in sel], [r["lag_err"] for r in sel]),
+             "delay": calib([r["delay_z"] for r in sel], [r["delay_err"] for r in sel])}
         for g in GROUPS:
-            z = np.array([r["groups"][g]["z"] for r in sel])
-            d[g] = {"within_tol": sum(r["groups"][g]["within_tol"] for r in sel),
-                    "max_abs_rel_err": float(max(abs(r["groups"][g]["rel_err"]) for r in sel)),
-                    "rms_z": float(np.sqrt(np.mean(z ** 2))),
+            z = [r["groups"][g]["z"] for r in sel]
+            d[g] = {"within_tol": sum(bool(r["groups"][g]["within_tol"]) for r in sel),
+                    **calib(z, [r["groups"][g]["rel_err"] for r in sel]),
                     "identified": sum(r["groups"][g]["status"] == "identified" for r in sel)}
         s[f"rcou_{rc}hz"] = d
     return s
+
+
+def calibration_table(summ: dict) -> list[str]:
+    out = ["| RCOU | quantity | fits (flights) | within tol | worst abs err % | RMS err % | RMS z | coverage 95 % "
+           "| mean z (se) | max abs z | calibrated |", "|" + "---|" * 11]
+    for key, d in summ.items():
+        for q in ("lag", "delay", *GROUPS):
+            c = d[q]
+            tol = d.get(f"{q}_within_20pct") if q in ("lag", "delay") else c["within_tol"]
+            out.append(f"| {key[5:]} | {q} | {d['n']} ({d['flights']}) | {tol} | {100 * c['max_abs_rel_err']:.1f} "
+                       f"| {100 * c['rms_rel_err']:.1f} | {c['rms_z']:.2f} | {100 * c['coverage95']:.0f} "
+                       f"| {c['mean_z']:+.2f} ({c['mean_z_se']:.2f}) | {c['max_abs_z']:.1f} "
+                       f"| {'yes' if c['calibrated'] else 'NO'} |")
+    return out
 
 
 def markdown(res: dict) -> str:
@@ -123,25 +178,45 @@ def markdown(res: dict) -> str:
                    f"| {g(r, 'db_over_Jx')} | {g(r, 'db_over_Jy')} | {g(r, 'k_over_Jz')} | {g(r, 'b_over_m')} | "
                    + ", ".join(f"{x:.1f}" for x in r["prediction"]["0.1s"]) + " | "
                    + ", ".join(f"{x:.1f}" for x in r["prediction_smoothed"]["0.1s"]) + " |")
-    out += ["", "Summary (counts out of n; RMS z should lie in [0.5, 2]):", "", "```",
-            json.dumps(res["summary"], indent=1, default=int), "```"]
+    out += ["", "Calibration per motor rate (z = (estimate - truth) / sigma over the distinct flights; calibrated: "
+            "RMS z in [0.5, 2] and 95 % coverage >= 85 %; tolerances 5 % d·b/Jx, d·b/Jy, b/m, 10 % k/Jz, 20 % lag and "
+            "delay):", "", *calibration_table(res["summary"]), "",
+            "Summary (counts out of n; RMS z should lie in [0.5, 2]):", "", "```",
+            json.dumps(json_safe(res["summary"]), indent=1), "```"]
     return "\n".join(out) + "\n"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="2 seeds instead of 4")
+    ap.add_argument("--quick", action="store_true", help="2 seeds (shorthand for --seeds 2)")
+    ap.add_argument("--seeds", type=int, default=4, help="distinct flights, seeds 1..N (default 4)")
+    ap.add_argument("--rates", default="10,50", help="motor (RCOU) rates [Hz], comma-separated (default 10,50)")
+    ap.add_argument("-o", "--out", type=Path, default=HERE / "results" / "sim_rotation.json",
+                    help="result JSON (the .md beside it)")
     a = ap.parse_args()
+    n = 2 if a.quick else a.seeds
+    if n < 1:
+        ap.error(f"--seeds must be at least 1, got {n}")
+    try:
+        rates = tuple(int(v) for v in a.rates.split(","))
+    except ValueError:
+        ap.error(f"--rates must be comma-separated integers [Hz], got {a.rates!r}")
     t0 = time.perf_counter()
+    rows = []
     with tempfile.TemporaryDirectory() as td:
-        rows = [one(c, Path(td)) for c in cases(a.quick)]
+        for c in cases(n, rates):
+            rows.append(one(c, Path(td)))
+            print(f"seed {c['seed']} RCOU {c['rcou_hz']} Hz: " + ", ".join(
+                f"{g} {100 * v['rel_err']:+.1f} % (z {v['z']:+.1f})" for g, v in rows[-1]["groups"].items()),
+                flush=True)
     res = {"date": datetime.now(UTC).isoformat(timespec="seconds"),
            "machine": f"{platform.node()} ({platform.machine()}, {platform.processor() or 'cpu'}), shared 2 cores",
+           "commit": git_commit(),
            "note": (f"paper mission 40 s, dt {DT} s, multisine excitation 2 % RMS 0.3-8 Hz, gyro noise "
-                    f"{GYRO_NOISE} rad/s; wall {time.perf_counter() - t0:.0f} s under load"),
+                    f"{GYRO_NOISE} rad/s; {n} distinct flights x motor rates {', '.join(map(str, rates))} Hz; wall "
+                    f"{time.perf_counter() - t0:.0f} s under load"),
            "rows": rows, "summary": summary(rows)}
-    (HERE / "results" / "sim_rotation.json").write_text(json.dumps(res, indent=1, default=str))
-    (HERE / "results" / "sim_rotation.md").write_text(markdown(res))
+    write_result(a.out, res, markdown(res))
     print(markdown(res))
 
 

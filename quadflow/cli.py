@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from collections.abc import Callable, Sequence
 from enum import IntEnum
@@ -31,6 +32,19 @@ class ExitCode(IntEnum):
 
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = ExitCode.OK, ExitCode.FAILED, ExitCode.USAGE
+
+
+class UsageError(Exception):
+    """A command line that parsed but is wrong as a whole (e.g. a --config setting for a method not run): one line,
+    exit 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``quadflow identify: error: argument --holdout: ... (see quadflow identify
+    --help)``, exit 2; the usage block is left to ``--help``."""
+
+    def error(self, message: str) -> Any:  # argparse's signature: NoReturn
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see: {self.prog} --help)\n")
 
 
 def _kv_floats(text: str, what: str) -> dict[str, float]:
@@ -89,6 +103,48 @@ def _fraction(lo: float, hi: float) -> Any:
     return parse
 
 
+def _positive(unit: str) -> Any:
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (v > 0 and v < float("inf")):
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0 [{unit}], got {text}")
+        return v
+    return parse
+
+
+def _setting_value(text: str) -> Any:
+    """A --config value: JSON (numbers, true/false/null, lists, objects, quoted strings), Python's True/False/None,
+    or else the text itself (a plain word such as ``numpy``)."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        pass
+    return {"True": True, "False": False, "None": None}.get(text, text)
+
+
+def _config_item(text: str) -> tuple[str, str, Any]:
+    """``METHOD.NAME=VALUE`` -> (method, name, value), the name and value checked by the method's config."""
+    from .pipeline import CONFIG_CLASSES, method_config
+
+    head, eq, raw = text.partition("=")
+    method, dot, name = head.strip().partition(".")
+    if not eq or not dot or not method or not name.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected METHOD.NAME=VALUE, e.g. ekf.q_vel=0.01 (methods: "
+                                         f"{', '.join(sorted(CONFIG_CLASSES))})")
+    if method not in CONFIG_CLASSES:
+        raise argparse.ArgumentTypeError(f"{text!r}: unknown method {method!r}; choose from "
+                                         f"{', '.join(sorted(CONFIG_CLASSES))}")
+    value = _setting_value(raw.strip())
+    try:
+        method_config(method, {name.strip(): value})
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(f"{text}: {e}") from None
+    return method, name.strip(), value
+
+
 def _workers(text: str) -> int:
     try:
         n = int(text)
@@ -108,6 +164,32 @@ def _pinn_config(args: argparse.Namespace) -> Any:
                                                    "paper": PINNConfig.paper}
     base = makers[args.pinn]()
     return base if args.gamma is None else base.with_(gamma=args.gamma)
+
+
+def _method_configs(args: argparse.Namespace) -> dict[str, Any]:
+    """Method name -> config object: the PINN's from --pinn/--gamma, then every ``--config METHOD.NAME=VALUE`` on
+    top (a later one for the same name wins). A setting for a method --methods does not run is a usage error."""
+    from .pipeline import method_config
+
+    configs: dict[str, Any] = {}
+    pc = _pinn_config(args)
+    if pc is not None:
+        configs["pinn"] = pc
+    given: dict[str, dict[str, Any]] = {}
+    for method, name, value in getattr(args, "config", None) or []:
+        given.setdefault(method, {})[name] = value
+    idle = [m for m in given if m not in args.methods]
+    if idle:
+        shown = " ".join(f"--config {m}.{k}=..." for m in idle for k in given[m])
+        raise UsageError(f"argument {shown}: {', '.join(idle)} is not among --methods "
+                         f"{','.join(args.methods)}; add it to --methods or drop the setting")
+    for method, settings in given.items():
+        try:
+            configs[method] = method_config(method, settings, base=configs.get(method))
+        except ConfigError as e:
+            items = " ".join(f"--config {method}.{k}={v!r}" for k, v in settings.items())
+            raise UsageError(f"argument {items}: {e}") from None
+    return configs
 
 
 def _add_fmu_options(p: argparse.ArgumentParser) -> None:
@@ -171,20 +253,58 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+_CONFIG_NAMED = re.compile(r"\b(EKF|PINN|LSQ|Rotation)Config\.([A-Za-z_][A-Za-z0-9_*]*)")
+_CONFIG_METHOD = {"EKF": "ekf", "PINN": "pinn", "LSQ": "lsq", "Rotation": "rotation"}
+
+
+def config_hints(texts: Sequence[str]) -> list[str]:
+    """For messages that name a config field (``EKFConfig.r_floor_*``): one line per method saying how to set it on
+    the command line (``--config ekf.r_floor_att=VALUE``)."""
+    import fnmatch
+
+    from .pipeline import config_settings
+
+    named: dict[str, list[str]] = {}
+    for text in texts:
+        for cls, fieldname in _CONFIG_NAMED.findall(str(text)):
+            named.setdefault(_CONFIG_METHOD[cls], []).append(fieldname)
+    hints = []
+    for method, names in named.items():
+        try:
+            allowed = config_settings(method)
+        except QuadflowError:
+            continue
+        real = [a for n in dict.fromkeys(names) for a in allowed if fnmatch.fnmatchcase(a, n)]
+        if real:
+            hints.append(f"hint: the {method} settings named above are set on the command line with --config "
+                         f"{method}.NAME=VALUE, e.g. --config {method}.{real[0]}={_example(method, real[0])}")
+    return hints
+
+
+def _example(method: str, name: str) -> str:
+    """A value to show in a hint: twice the default for a positive number, else the default."""
+    from .pipeline import config_defaults
+
+    v = config_defaults(method).get(name)
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0:
+        return f"{2 * v:g}"
+    return json.dumps(v) if isinstance(v, (bool, int, float, str)) or v is None else "VALUE"
+
+
 def _identify_and_write(flights: list[Any], args: argparse.Namespace, out_root: Path | None) -> int:
     from .identify.base import FitStatus
     from .pipeline import identify_and_report, mission_text
 
-    configs = {}
-    pc = _pinn_config(args)
-    if pc is not None:
-        configs["pinn"] = pc
+    configs = args.method_configs
     done = identify_and_report(flights, out_root, figures=not args.no_figures, force=args.force,
                                methods=args.methods, known=args.known or None, configs=configs,
                                convention=args.convention, holdout=args.holdout)
     failed = []
     for rep, where in done:
         print(mission_text(rep))
+        for hint in config_hints([*(r.message for r in rep.results.values()), *rep.failures.values(),
+                                  *(w for r in rep.results.values() for w in r.warnings)]):
+            print(hint)
         # a mission fails when any requested method failed: raised (failures) or returned no estimate
         if rep.failures or not rep.results or any(r.status == FitStatus.FAILED for r in rep.results.values()):
             failed.append(rep.name)
@@ -262,10 +382,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     if not src.exists():  # bad input, not bad usage: exit 1 like any input that cannot be read
         print(f"quadflow batch: error: {src}: no such folder or file", file=sys.stderr)
         return EXIT_FAILED
-    configs = {}
-    pc = _pinn_config(args)
-    if pc is not None:
-        configs["pinn"] = pc
+    configs = args.method_configs
     settings = BatchSettings(methods=tuple(args.methods), known=args.known or {}, configs=configs,
                              convention=args.convention, holdout=args.holdout, figures=not args.no_figures,
                              read_options={k: v for k, v in (("rate", args.rate), ("layout", args.layout))
@@ -286,14 +403,18 @@ def cmd_batch(args: argparse.Namespace) -> int:
         print(f"  {what}: {r.get('outcome')}: {reason[:300]}{'...' if len(reason) > 300 else ''}")
     if len(bad) > 50:
         print(f"  ... and {len(bad) - 50} more: see {res.summary_csv}")
+    for hint in config_hints([str(r.get("reason", "")) for r in bad]):
+        print(f"  {hint}")
     warned = sum(1 for r in res.rows if r.get("warnings"))
     if warned:
         print(f"  {warned} mission(s) with warnings (e.g. a report without figures): see the summary")
+    for note in res.notes:
+        print(f"note: {note}")
     print(f"summary: {res.summary_html} and {res.summary_csv}")
     if args.json:
         print(json.dumps({"summary_html": str(res.summary_html), "summary_csv": str(res.summary_csv),
                           "missions": res.n_missions, "logs": res.n_logs, "not_ok": len(bad),
-                          "resumed": res.n_resumed}))
+                          "resumed": res.n_resumed, "notes": list(res.notes)}))
     if not res.rows:
         print(f"quadflow batch: error: no log found under {src}", file=sys.stderr)
         return EXIT_FAILED
@@ -316,6 +437,7 @@ def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | N
                    help="index convention: true integrals (default) or the paper's sums over samples")
     p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
                    help="fraction of the flight held out for the free-run prediction (0..0.5, default 0.2)")
+    _add_config_option(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the co-simulation measurement noise")
     p.add_argument("-o", "--output", default=default_output,
                    help="report folder" + ("" if default_output else " (default: quadflow-reports/<source>)")
@@ -326,10 +448,19 @@ def _add_identify_options(p: argparse.ArgumentParser, *, default_output: str | N
     p.add_argument("--json", action="store_true", help="print the report paths as JSON at the end")
 
 
+def _add_config_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=_config_item, action="append", default=[], metavar="METHOD.NAME=VALUE",
+                   help="set a field of a method's config, e.g. --config ekf.q_vel=0.01 --config "
+                   "pinn.time_limit_s=60 (repeatable; values are JSON: numbers, true/false, null, [lists], or a "
+                   "plain word; applied on top of --pinn and --gamma; the names are those of EKFConfig, PINNConfig, "
+                   "LSQConfig and RotationConfig, listed when one is wrong; recorded in report.json under "
+                   "meta.method_settings)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = argparse.ArgumentParser(prog="quadflow", description="Identify quadrotor dynamics from flight data "
+    parser = _Parser(prog="quadflow", description="Identify quadrotor dynamics from flight data "
                                      "(PINN, EKF, least squares) - PX4/ArduPilot logs or FMU co-simulation.")
     parser.add_argument("--version", action="version", version=f"quadflow {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -348,9 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "default: the FMU's own, plus for the Python model)")
     p.add_argument("--noise", type=_noise, default=None,
                    help="noise sigma per channel, e.g. x=0.05,phi=0.01 (default: paper)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dt", type=float, default=0.01, help="communication step [s]")
-    p.add_argument("--duration", type=float, default=None, help="flight length [s] (default: the mission's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the measurement noise")
+    p.add_argument("--dt", type=_positive("s"), default=0.01, help="communication step [s]")
+    p.add_argument("--duration", type=_positive("s"), default=None, help="flight length [s] (default: the mission's)")
     p.add_argument("-o", "--output", required=True, help="output Flight file (.npz); an existing file is only "
                    "replaced when it is a quadflow Flight file")
     p.add_argument("--force", action="store_true", help="replace an existing output file that is not a Flight file")
@@ -362,21 +493,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant", choices=("fmu", "python"), default="fmu", help="plant for --mission")
     p.add_argument("--layout", default=None, help="rotor layout of a log's vehicle when its parameters do not say "
                    "(plus, px4_quad_x, ardupilot_quad_x, ardupilot_quad_plus; default: from the log)")
-    p.add_argument("--rate", type=float, default=None, help="log resampling rate [Hz] (default: from the data)")
+    p.add_argument("--rate", type=_positive("Hz"), default=None,
+                   help="log resampling rate [Hz] (default: from the data)")
     _add_identify_options(p, default_output=None)
     _add_fmu_options(p)
     p.set_defaults(func=cmd_identify)
 
     p = sub.add_parser("info", help="what a log holds: messages, rates, airborne segments, references")
-    p.add_argument("log")
+    p.add_argument("log", help="flight log (.tlog .bin .log .ulg; the format is told by the content)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("ingest", help="read a log and write each airborne segment as a Flight file")
-    p.add_argument("log")
+    p.add_argument("log", help="flight log (.tlog .bin .log .ulg; the format is told by the content)")
     p.add_argument("-o", "--output", default=".", help="output folder (files <log>_seg<N>.flight.npz; an existing "
                    "one is only replaced when it is a quadflow Flight file)")
     p.add_argument("--force", action="store_true", help="replace existing output files that are not Flight files")
-    p.add_argument("--rate", type=float, default=None, help="resampling rate [Hz] (default: from the data)")
+    p.add_argument("--rate", type=_positive("Hz"), default=None, help="resampling rate [Hz] (default: from the data)")
     p.set_defaults(func=cmd_ingest)
 
     p = sub.add_parser("build-fmu", help="build quadflow's quadrotor FMU from its C sources")
@@ -398,15 +530,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "the same paths)")
     p.add_argument("--force", action="store_true", help="redo missions already done with the same log content "
                    "and settings, and write into a folder holding other files (only quadflow's are replaced)")
-    p.add_argument("--methods", type=_methods, default="lsq,ekf,pinn", help="comma-separated methods (lsq, ekf, pinn)")
+    p.add_argument("--methods", type=_methods, default="lsq,ekf,pinn",
+                   help="comma-separated methods (lsq, ekf, pinn; rotation: the rotational estimator)")
     p.add_argument("--known", type=_known, default={}, help="known parameters (anchors) for every mission, e.g. "
                    "m=1.2,d=0.25 (default: none)")
     p.add_argument("--gamma", type=_fraction(0.0, 1.0), default=None, help="PINN physics weight in [0, 1]")
     p.add_argument("--pinn", choices=("default", "fast", "paper"), default="default", help="PINN configuration")
+    _add_config_option(p)
     p.add_argument("--convention", choices=("integral", "paper"), default="integral", help="index convention")
     p.add_argument("--holdout", type=_fraction(0.0, 0.5), default=0.2,
                    help="fraction of each mission held out for the free-run prediction (default 0.2)")
-    p.add_argument("--rate", type=float, default=None, help="log resampling rate [Hz] (default: from the data)")
+    p.add_argument("--rate", type=_positive("Hz"), default=None,
+                   help="log resampling rate [Hz] (default: from the data)")
     p.add_argument("--layout", default=None, help="rotor layout of every log's vehicle when its parameters do not say "
                    "(a preset name, as for identify)")
     p.add_argument("--no-figures", action="store_true", help="do not draw figures: neither the per-mission figures "
@@ -417,11 +552,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _unrecognized(extra: list[str]) -> str:
+    """The one-line error for arguments no option takes, with a hint for the usual cause."""
+    from .identify import METHODS
+
+    msg = f"unrecognized argument(s): {' '.join(extra)}"
+    words = [w.strip(",") for w in extra]
+    if any(w in METHODS for w in words):
+        msg += " (--methods takes one comma-separated list without spaces, e.g. --methods lsq,ekf)"
+    elif any(w.startswith("-") for w in extra):
+        msg += " (an option this command does not have)"
+    else:
+        msg += " (one SOURCE or folder per command; quote a path that holds spaces)"
+    return msg
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    import os
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        prog = f"quadflow {args.command}" if getattr(args, "command", None) else "quadflow"
+        print(f"{prog}: error: {_unrecognized(extra)} (see: {prog} --help)", file=sys.stderr)
+        sys.exit(EXIT_USAGE)  # as argparse's own usage errors
     try:
+        if hasattr(args, "methods"):
+            args.method_configs = _method_configs(args)
         return int(args.func(args))
+    except UsageError as e:
+        print(f"quadflow {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except OutputRefused as e:  # the override is the command-line flag here, not the library's force=True
         print(f"quadflow {args.command}: error: {e.message_for(cli=True)}", file=sys.stderr)
         return ExitCode.FAILED
@@ -435,6 +596,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return ExitCode.INTERRUPTED
+    except Exception as e:  # a bug: one line, not a traceback, unless asked for
+        if os.environ.get("QUADFLOW_TRACEBACK"):
+            raise
+        from .pipeline import internal_error_text
+
+        print(f"quadflow {args.command}: error: {internal_error_text(e)}; QUADFLOW_TRACEBACK=1 shows the traceback",
+              file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":  # pragma: no cover

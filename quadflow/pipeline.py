@@ -50,6 +50,95 @@ MISSION_PAGE = "report.html"
 """The mission's self-contained HTML page inside its report folder (:func:`quadflow.html.mission_html`)."""
 DEMO_KNOWN: dict[str, float] = {"m": 0.65, "d": 0.165}
 """Anchors the demo passes explicitly: m and d of the paper's Table 1 (its EKF is told them)."""
+CONFIG_CLASSES: dict[str, tuple[str, str]] = {"ekf": ("ekf", "EKFConfig"), "pinn": ("pinn", "PINNConfig"),
+                                              "lsq": ("lsq", "LSQConfig"), "rotation": ("rotation", "RotationConfig")}
+"""Method name -> (module under :mod:`quadflow.identify`, config class name): what :func:`method_config` builds."""
+
+
+def segment_folder(index: int) -> str:
+    """The name of the report folder of airborne segment ``index`` (1-based) of a log: ``segment<N>``, the same for
+    ``quadflow identify`` (a report set, :func:`identify_and_report`) and ``quadflow batch`` (``DIR/<log>/``)."""
+    return f"segment{int(index)}"
+
+
+def config_class(method: str) -> type:
+    """The config class of ``method`` (imported on demand: the PINN's pulls in torch)."""
+    import importlib
+
+    if method not in CONFIG_CLASSES:
+        raise ConfigError(f"no settings for method {method!r}; methods with settings: {sorted(CONFIG_CLASSES)}")
+    mod, name = CONFIG_CLASSES[method]
+    cls: type = getattr(importlib.import_module(f".identify.{mod}", __package__), name)
+    return cls
+
+
+def _flat_settings(cfg: Any) -> dict[str, Any]:
+    """A config's settings by their flat names (grouped configs: :meth:`to_dict`; plain dataclasses: their fields)."""
+    import dataclasses
+
+    if hasattr(cfg, "to_dict"):
+        return dict(cfg.to_dict())
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+
+
+def config_settings(method: str) -> list[str]:
+    """The names :func:`method_config` accepts for ``method`` (the flat settings of its config class)."""
+    return sorted(config_defaults(method))
+
+
+def config_defaults(method: str) -> dict[str, Any]:
+    """``method``'s settings at their defaults, by flat name."""
+    return _flat_settings(config_class(method)())
+
+
+def method_config(method: str, settings: Mapping[str, Any], base: Any = None) -> Any:
+    """``method``'s config object: ``base`` (default: the class's defaults) with ``settings`` (flat name -> value)
+    applied, checked by the config's own validators (:func:`quadflow._validate.check_fields`). A name the config
+    does not have, or a value its validator refuses, is a :class:`ConfigError` naming the method and (for a bad
+    name) every allowed name."""
+    import dataclasses
+
+    cls = config_class(method)
+    if base is None:
+        base = cls()
+    elif not isinstance(base, cls):
+        raise ConfigError(f"the base config of {method} must be a {cls.__name__}, got {type(base).__name__}")
+    allowed = sorted(_flat_settings(base))
+    bad = [k for k in settings if k not in allowed]
+    if bad:
+        raise ConfigError(f"{method} ({cls.__name__}) has no setting {', '.join(map(repr, bad))}; its settings: "
+                          f"{', '.join(allowed)}")
+    if not settings:
+        return base
+    try:
+        return dataclasses.replace(base, **dict(settings))
+    except TypeError as e:  # a grouped config refusing a name the flat view showed: say which config
+        raise ConfigError(f"{method} ({cls.__name__}): {e}") from None
+
+
+def changed_settings(config: Any) -> dict[str, Any]:
+    """The settings of a config object (or a mapping of settings) that differ from its class's defaults, by flat
+    name: what a caller changed (recorded in the report)."""
+    if config is None:
+        return {}
+    if isinstance(config, Mapping):
+        return dict(config)
+    try:
+        default = _flat_settings(type(config)())
+    except Exception:  # noqa: BLE001 - a config without defaults: record it whole
+        return _flat_settings(config)
+    mine = _flat_settings(config)
+    return {k: v for k, v in mine.items() if k not in default or not _same(v, default[k])}
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            return bool(np.array_equal(a, b))
+        return bool(a == b)
+    except Exception:  # noqa: BLE001 - values that do not compare: treat as changed
+        return False
+
 
 
 @dataclass(frozen=True)
@@ -76,6 +165,11 @@ class MissionReport:
         Fraction of the flight held out for the free-run prediction (0: in-sample, labelled so).
     elapsed_s
         Wall time of the whole mission [s].
+    notes
+        Notes on the mission (reading, anchors, settings) shown with the report.
+    method_settings
+        Method name -> the settings of its config that differ from the defaults (what the caller changed, e.g.
+        ``--config ekf.q_vel=0.01``); recorded in ``report.json`` under ``meta.method_settings``.
     """
 
     flight: Flight
@@ -88,6 +182,7 @@ class MissionReport:
     holdout: float
     elapsed_s: float = 0.0
     notes: tuple[str, ...] = field(default_factory=tuple)
+    method_settings: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -169,6 +264,11 @@ def identify_flight(
     known = dict(known or {})
     if known:
         notes.append("anchors given by the caller: " + ", ".join(f"{k} = {v:g}" for k, v in known.items()))
+    method_settings = {m: changed_settings(configs.get(m)) for m in methods if configs.get(m) is not None}
+    method_settings = {m: v for m, v in method_settings.items() if v}
+    for m, changed in method_settings.items():
+        notes.append(f"{m} settings changed from the defaults: "
+                     + ", ".join(f"{k} = {v!r}" for k, v in changed.items()))
     truth = flight.meta.true_params
     if truth is None and flight.meta.extra.get("truth_note"):  # e.g. an FMU that does not expose b, d, k, J
         notes.append(str(flight.meta.extra["truth_note"]))
@@ -177,6 +277,9 @@ def identify_flight(
             r = fit_method(train, method, known=known, config=configs.get(method))
         except QuadflowError as e:
             failures[method] = str(e)
+            continue
+        except Exception as e:  # noqa: BLE001 - a bug in one method must not stop the others; it is named
+            failures[method] = internal_error_text(e)
             continue
         # scoring only: the truth of a simulation is attached after the fit, never given to the identifier
         results[method] = r.with_truth(truth)
@@ -207,7 +310,23 @@ def identify_flight(
                 failures[f"{method} free run"] = str(e)
     return MissionReport(flight=flight, train=train, results=results, failures=failures, indices=indices,
                          free_run=free, convention=convention, holdout=holdout,
-                         elapsed_s=time.perf_counter() - t0, notes=tuple(notes))
+                         elapsed_s=time.perf_counter() - t0, notes=tuple(notes), method_settings=method_settings)
+
+
+def internal_error_text(e: BaseException) -> str:
+    """One line for an unexpected exception in a method: its type, message and where in quadflow it was raised."""
+    import traceback
+
+    frames = traceback.extract_tb(e.__traceback__)
+    mine = [f for f in frames if "quadflow" in f.filename.replace("\\", "/").split("/")]
+    where = mine[-1] if mine else (frames[-1] if frames else None)
+    at = ""
+    if where is not None:
+        parts = where.filename.replace("\\", "/").split("/")
+        rel = "/".join(parts[parts.index("quadflow"):]) if "quadflow" in parts else parts[-1]
+        at = f" at {rel}:{where.lineno}"
+    return (f"internal error {type(e).__name__}: {e}{at} (a bug in quadflow, not a problem of the data; please "
+            "report it)")
 
 
 def mission_text(report: MissionReport, *, style: str = "text") -> str:
@@ -287,7 +406,8 @@ def _write_mission_files(report: MissionReport, folder: Path, *, figures: bool,
             "source_kind": report.flight.meta.source_kind, "duration_s": report.flight.duration,
             "sample_rate_hz": report.flight.meta.sample_rate, "layout": report.flight.meta.layout.name,
             "convention": report.convention, "holdout": report.holdout, "failures": dict(report.failures),
-            "elapsed_s": report.elapsed_s, "notes": list(report.notes)}
+            "elapsed_s": report.elapsed_s, "notes": list(report.notes),
+            "method_settings": {m: dict(v) for m, v in report.method_settings.items()}}
     write_json(folder / "report.json", results=list(report.results.values()) or None,
                labels=list(report.results) or None, indices=report.indices or None,
                free_run=report.free_run or None, meta=meta)
@@ -338,10 +458,10 @@ def identify_and_report(
 
     One report directory per flight: ``out_root`` itself for a single flight (:func:`write_mission`); for
     several, ``out_root`` becomes a report set (its own manifest, kind ``mission-report-set``) holding
-    ``segment<N>`` report folders, each with its own manifest, all written and committed together. The folder
-    rules of :func:`write_mission` (and ``force``) apply to ``out_root``, checked before any fitting; None writes
-    nothing. A flight whose identification fails in every method still gets its report (with the failures);
-    ``identify_options`` go to :func:`identify_flight`.
+    ``segment<N>`` report folders (:func:`segment_folder`, the name batch uses too), each with its own manifest,
+    all written and committed together. The folder rules of :func:`write_mission` (and ``force``) apply to
+    ``out_root``, checked before any fitting; None writes nothing. A flight whose identification fails in every
+    method still gets its report (with the failures); ``identify_options`` go to :func:`identify_flight`.
     """
     root = check_report_folder(out_root, force=force) if out_root is not None else None
     reports = [identify_flight(flight, **identify_options) for flight in flights]
@@ -351,8 +471,8 @@ def identify_and_report(
         return [(reports[0], write_mission(reports[0], root, figures=figures, force=force))]
     with ReportFolder(root, force=force, kind="mission-report-set") as rf:
         for i, rep in enumerate(reports, start=1):
-            _write_mission_files(rep, rf.subreport(f"segment{i}"), figures=figures)
-    return [(rep, rf.final / f"segment{i}") for i, rep in enumerate(reports, start=1)]
+            _write_mission_files(rep, rf.subreport(segment_folder(i)), figures=figures)
+    return [(rep, rf.final / segment_folder(i)) for i, rep in enumerate(reports, start=1)]
 
 
 def fly_paper_mission_on_fmu(*, seed: int = 0, fmu_path: str | os.PathLike[str] | None = None) -> Flight:
@@ -383,6 +503,7 @@ def run_demo(out_dir: str | os.PathLike[str] = "quadflow-demo", *, methods: Sequ
     return report, where
 
 
-__all__ = ["DEFAULT_METHODS", "DEMO_KNOWN", "MISSION_PAGE", "MissionReport", "fly_paper_mission_on_fmu",
-           "identify_and_report", "identify_flight", "reference_comparison", "load_source", "mission_text", "run_demo",
-           "write_mission"]
+__all__ = ["CONFIG_CLASSES", "DEFAULT_METHODS", "DEMO_KNOWN", "MISSION_PAGE", "MissionReport", "changed_settings",
+           "config_class", "config_defaults", "config_settings", "fly_paper_mission_on_fmu", "identify_and_report",
+           "identify_flight", "internal_error_text", "load_source", "method_config", "mission_text",
+           "reference_comparison", "run_demo", "segment_folder", "write_mission"]

@@ -61,11 +61,32 @@ def _limit(ax: Any, v: np.ndarray, pad: float = 0.15) -> None:
     ax.set_ylim(lo - m, hi + m)
 
 
+DIVERGENCE_BAND = 0.5
+"""A free run has diverged once it is further outside the reference's range than this fraction of that range (or
+non-finite): :func:`divergence_index`."""
+
+
+def divergence_index(y: np.ndarray, ref: np.ndarray, band: float = DIVERGENCE_BAND) -> int:
+    """The first sample where the free run ``y`` leaves the reference's range widened by ``band`` times its span on
+    each side (or is not finite); ``len(y)`` when it never does."""
+    r = ref[np.isfinite(ref)]
+    if r.size == 0:
+        return len(y)
+    lo, hi = float(np.min(r)), float(np.max(r))
+    span = max(hi - lo, 1e-3 * max(abs(lo), abs(hi), 1.0))
+    with np.errstate(invalid="ignore"):
+        out = ~np.isfinite(y) | (y < lo - band * span) | (y > hi + band * span)
+    hits = np.flatnonzero(out)
+    return int(hits[0]) if hits.size else len(y)
+
+
 def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], name: str,
                 axes: Sequence[Any] | None = None) -> Sequence[Any]:
     """One of the paper's Figures 3-8: output ``name`` of each method against the reference, and the errors.
 
-    ``axes``: two matplotlib axes (trajectory, error), created when None.
+    ``axes``: two matplotlib axes (trajectory, error), created when None. A free run of the identified model
+    (least squares' states) is drawn up to where it diverges (:func:`divergence_index`), that point marked in both
+    panels; both panels are scaled to what is drawn, so an open-loop drift never flattens the rest.
     """
     if axes is None:
         _, axes = _figure((7, 5), 2, sharex=True)
@@ -77,27 +98,38 @@ def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], nam
     ax0.plot(t, ref, "k-", lw=1.2, label=kind)
     keep0 = [ref[np.isfinite(ref)]]
     keep1: list[np.ndarray] = []
-    drifted = []
+    diverged = []
     for method, r in results.items():
         if name not in r.states.columns or r.status == FitStatus.FAILED:
             continue
-        y = r.states[name].to_numpy()[: len(t)]
-        lab = method.upper() + (" (free run)" if r.states_kind == StatesKind.FREE_RUN else "")
-        ax0.plot(t[: len(y)], y, lw=1.0, label=lab)
-        e = y - ref[: len(y)]
-        ax1.plot(t[: len(y)], e, lw=0.9, label=lab)
-        if r.states_kind == StatesKind.FREE_RUN:
-            drifted.append(lab)
-        else:
-            keep0.append(y[np.isfinite(y)])
-            keep1.append(e[np.isfinite(e)])
-    # the axes follow the reference and the reconstructions: an open-loop free run that drifts away (metres in
-    # seconds) would flatten everything else; it leaves the frame, and the title says so
-    _limit(ax0, np.concatenate(keep0) if keep0 else np.zeros(0))
-    if keep1:
-        _limit(ax1, np.concatenate(keep1))
-    if drifted:
-        ax0.set_title(f"{', '.join(drifted)} drift beyond the frame (open loop)", fontsize=8)
+        y = r.states[name].to_numpy(dtype=float)[: len(t)]
+        free = r.states_kind == StatesKind.FREE_RUN
+        lab = method.upper() + (" (free run)" if free else "")
+        n = divergence_index(y, ref[: len(y)]) if free else len(y)
+        if free and n < len(y):
+            lab += f", diverges at {t[n]:.1f} s"
+            diverged.append(method.upper())
+        e = y[:n] - ref[:n]
+        line = ax0.plot(t[:n], y[:n], lw=1.0, label=lab)[0]
+        ax1.plot(t[:n], e, lw=0.9, color=line.get_color(), label=lab)
+        if n < len(y):
+            for ax in (ax0, ax1):
+                ax.axvline(t[n], color=line.get_color(), lw=0.8, ls="--")
+            if n > 0:
+                ax0.plot([t[n - 1]], [y[n - 1]], "x", color=line.get_color(), ms=6)
+        keep0.append(y[:n][np.isfinite(y[:n])])
+        keep1.append(e[np.isfinite(e)])
+    # the axes follow what is drawn: the reference, the reconstructions and each free run up to its divergence
+    _limit(ax0, np.concatenate(keep0))
+    errs = np.concatenate(keep1) if keep1 else np.zeros(0)
+    if errs.size:
+        _limit(ax1, errs)
+    else:
+        ax1.text(0.5, 0.5, "no estimate of this output to compare", ha="center", va="center",
+                 transform=ax1.transAxes, fontsize=8, color="0.4")
+    if diverged:
+        ax0.set_title(f"{', '.join(diverged)} free run (open loop) diverges: drawn up to the dashed line",
+                      fontsize=8)
     unit = STATE_UNITS.get(name, "")
     ax0.set_ylabel(f"{_LABELS.get(name, name)} [{unit}]")
     ax1.set_ylabel(f"error [{unit}]")

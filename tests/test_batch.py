@@ -128,6 +128,8 @@ def test_mixed_folder_every_mission_reported_bad_files_listed(mixed_run):
     if REAL_LOG.is_file():
         real = [r for r in df.itertuples() if r.source == "real.BIN"]
         assert [r.segment for r in real] == [1, 2]  # split into its airborne missions
+        # the report folders are named as identify names a log's segments: DIR/<log>/segment<N>
+        assert [r.report for r in real] == ["real.BIN/segment1", "real.BIN/segment2"]
         assert all(r.firmware.startswith("ArduCopter V3.3") and r.ref_name == "THR_MID" for r in real)
         assert all(r.outcome in ("ok", "failed") and (r.outcome == "ok" or r.reason) for r in real)
     assert "README.txt" not in set(df.source) and ".hidden.ulg" not in set(df.source)
@@ -140,9 +142,11 @@ def test_mixed_summary_columns_and_reliable_values_only(mixed_run):
                 "lsq.b_over_m.status", "lsq.hover_thrust", "ref_name", "ref_value", "lsq.hover_vs_ref_pct",
                 "lsq.freerun_pos_rmse_m", "time_s", "reason", "report", "report_html"):
         assert col in df.columns, col
-    # the samples were flown with a known vehicle: hover thrust within 1 % of the autopilot's own figure
-    assert (ok["lsq.hover_vs_ref_pct"].abs() < 1.0).all()
-    assert (ok["lsq.freerun_pos_rmse_m"] < 0.05).all() and (ok["time_s"] > 0).all()
+    # the samples were flown with a known vehicle: hover thrust within 1 % of the autopilot's own figure (the real
+    # log's missions may be ok with an unreliable hover thrust: they are not held to it)
+    samples = ok[ok.source != "real.BIN"]
+    assert len(samples) == 4 and (samples["lsq.hover_vs_ref_pct"].abs() < 1.0).all()
+    assert (samples["lsq.freerun_pos_rmse_m"] < 0.05).all() and (ok["time_s"] > 0).all()
     # a value appears only with a reliable status; everything else has its status and no number
     for q in ("b_over_m", "db_over_Jx", "hover_thrust", "m", "Jx", "k"):
         st, v, sd = df[f"lsq.{q}.status"], df[f"lsq.{q}"], df[f"lsq.{q}.std"]
@@ -162,6 +166,7 @@ def test_outputs_stay_inside_the_output_folder(mixed_run):
         assert root in p.resolve().parents, p
     reports = df.loc[df.outcome != "error", "report"].tolist()
     assert len(reports) == len(set(reports))  # a/x.bin and b/x.bin get different folders
+    assert all(rel.split("/")[-1] == "segment1" for rel in reports if not rel.startswith("real.BIN/"))
     for rel in reports:
         folder = (out / rel).resolve()
         assert root in folder.parents and (folder / "report.json").is_file()
@@ -237,6 +242,69 @@ def test_resume_skips_done_work_changed_setting_or_force_redoes(tmp_path):
     shutil.copy(SAMPLES / "sample_px4.ulg", src / "t.tlog")
     swapped = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.3), workers=0)
     assert swapped.n_resumed == 0 and swapped.rows[0]["source_kind"] == "ulog"
+
+
+def _to_old_layout(out: Path, log_id: str) -> None:
+    """Make a batch output look like one of an earlier version: mission folders ``seg<N>`` (the record too)."""
+    logdir = out / log_id
+    for d in sorted(logdir.glob("segment*")):
+        d.rename(logdir / ("seg" + d.name[len("segment"):]))
+    rec = logdir / RECORD_NAME
+    doc = json.loads(rec.read_text())
+    for row in doc["rows"]:
+        for key in ("report", "report_html"):
+            row[key] = row[key].replace("/segment", "/seg")
+    rec.write_text(json.dumps(doc))
+
+
+def test_old_seg_folders_are_adopted_not_deleted(tmp_path, capsys):
+    """An earlier version's output (DIR/<log>/seg<N>): a rerun renames quadflow's seg<N> report folders to
+    segment<N> and resumes them (same content, nothing redone, nothing deleted), says so, and leaves anything it
+    cannot adopt (not a quadflow report folder; segment<N> already there) where it is, also saying so."""
+    src = tmp_path / "logs"
+    src.mkdir()
+    shutil.copy(SAMPLES / "sample_ardupilot.tlog", src / "t.tlog")
+    shutil.copy(SAMPLES / "sample_px4.ulg", src / "u.ulg")
+    out = tmp_path / "out"
+    first = run_batch(src, out, settings=LSQ, workers=0)
+    assert first.ok and [r["report"] for r in first.rows] == ["t.tlog/segment1", "u.ulg/segment1"]
+    assert first.notes == ()
+    before = (out / "t.tlog" / "segment1" / "report.json").read_bytes()
+    _to_old_layout(out, "t.tlog")
+    _to_old_layout(out, "u.ulg")
+    (out / "u.ulg" / "segment1").mkdir()  # segment1 in the way of u.ulg's seg1 (with a user's file)
+    (out / "u.ulg" / "segment1" / "mine.txt").write_text("mine")
+    (out / "t.tlog" / "seg7").mkdir()  # a folder named like a report that quadflow did not make
+    (out / "t.tlog" / "seg7" / "notes.txt").write_text("keep me")
+
+    assert main(["batch", str(src), "-o", str(out), "--methods", "lsq", "--no-figures", "--workers", "0", "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "renamed 1 mission folder(s)" in text and "t.tlog/seg1 -> t.tlog/segment1" in text
+    assert "left 2 folder(s) named seg<N> in place" in text and "t.tlog/seg7 (not a quadflow report folder)" in text
+    assert "u.ulg/seg1 (u.ulg/segment1 exists)" in text
+    # t.tlog: adopted and resumed, its report untouched, the record pointing at the new name
+    assert not (out / "t.tlog" / "seg1").exists()
+    assert (out / "t.tlog" / "segment1" / "report.json").read_bytes() == before
+    assert (out / "t.tlog" / "seg7" / "notes.txt").read_text() == "keep me"
+    rows = {r["source"]: r for r in pd.read_csv(out / "summary.csv").to_dict("records")}
+    assert rows["t.tlog"]["resumed"] and rows["t.tlog"]["report"] == "t.tlog/segment1"
+    rec = json.loads((out / "t.tlog" / RECORD_NAME).read_text())
+    assert [r["report"] for r in rec["rows"]] == ["t.tlog/segment1"]
+    # u.ulg: its seg1 left where it was and still resumed from there (its record says so); the user's folder kept
+    assert rows["u.ulg"]["resumed"] and rows["u.ulg"]["report"] == "u.ulg/seg1"
+    assert (out / "u.ulg" / "seg1" / "report.json").is_file()
+    assert (out / "u.ulg" / "segment1" / "mine.txt").read_text() == "mine"
+    # a redo with other settings replaces the adopted report in place and still removes nothing else
+    redo = run_batch(src, out, settings=BatchSettings(methods=("lsq",), figures=False, holdout=0.3), workers=0)
+    by = {r["source"]: r for r in redo.rows}
+    assert not any(r["resumed"] for r in redo.rows) and by["t.tlog"]["outcome"] == "ok"
+    assert (out / "t.tlog" / "segment1" / "report.json").read_bytes() != before
+    # u.ulg's segment1 holds a file quadflow did not write: refused (as any such folder), nothing replaced
+    assert by["u.ulg"]["outcome"] == "error" and "mine.txt" in by["u.ulg"]["reason"]
+    assert (out / "t.tlog" / "seg7" / "notes.txt").read_text() == "keep me"
+    assert (out / "u.ulg" / "seg1" / "report.json").is_file()
+    assert (out / "u.ulg" / "segment1" / "mine.txt").read_text() == "mine"
+    assert any("u.ulg/seg1" in n for n in redo.notes)
 
 
 def test_interrupted_batch_leaves_nothing_that_looks_complete(tmp_path):

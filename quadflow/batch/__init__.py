@@ -29,7 +29,9 @@ Output folder ``out_dir``::
     consistency.json            per vehicle with >= 2 missions, per method and quantity: do the missions agree
                                 within their sigmas (:func:`vehicle_consistency`; a table per vehicle on index.html)
     fleet/*.png                 fleet plots (not with figures=False)
-    <log id>/seg<N>/            the report folder of mission N of that log (write_mission; its own manifest),
+    <log id>/segment<N>/        the report folder of mission N of that log (write_mission; its own manifest;
+                                the name identify gives segments; seg<N> folders of earlier versions are
+                                renamed to it on the next run, see adopt_old_layout),
                                 with its self-contained HTML page report.html (quadflow.html.mission_html)
     <log id>/batch-record.json  what was done for that log: file hash, settings fingerprint, its rows
 

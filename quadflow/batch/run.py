@@ -15,7 +15,7 @@ from ..errors import ConfigError
 from .discovery import find_logs, log_ids
 from .executors import dask_client, run_dask, run_pool, run_serial
 from .settings import BatchSettings
-from .state import batch_lock, clear_summary, prepare_out_dir
+from .state import adopt_old_layout, batch_lock, clear_summary, prepare_out_dir
 from .summary import BatchResult, write_summary
 from .task import LogTask, Outcome
 
@@ -132,6 +132,7 @@ def _run_locked(src: Path, out: Path, settings: BatchSettings, *, force: bool, c
     tasks = [LogTask(path=str(p.resolve()), rel=rel, log_id=ids[rel], out_dir=str(out), settings=settings,
                      force=force) for p, rel in zip(logs, rels)]
     clear_summary(out, settings)
+    notes = _adopt_old_layout(out, [t.log_id for t in tasks])
     torch_too = "pinn" in settings.methods
     if client is not None:
         runner = run_dask(tasks, client)
@@ -159,4 +160,24 @@ def _run_locked(src: Path, out: Path, settings: BatchSettings, *, force: bool, c
     csv_path, html_path = write_summary(rows, out, settings=settings, source=str(src), ignored=ignored,
                                         n_ignored=n_ignored, elapsed_s=elapsed, n_logs=len(tasks))
     return BatchResult(out_dir=out, rows=tuple(rows), summary_csv=csv_path, summary_html=html_path,
-                       n_logs=len(tasks), elapsed_s=elapsed, ignored=tuple(ignored), n_ignored=n_ignored)
+                       n_logs=len(tasks), elapsed_s=elapsed, ignored=tuple(ignored), n_ignored=n_ignored,
+                       notes=tuple(notes))
+
+
+def _adopt_old_layout(out: Path, log_ids: Sequence[str]) -> list[str]:
+    """Adopt the ``seg<N>`` mission folders of an earlier version in these logs' folders (:func:`adopt_old_layout`)
+    and say what was done: renamed to ``segment<N>``, or left in place (never removed)."""
+    renamed: list[str] = []
+    left: list[str] = []
+    for log_id in log_ids:
+        r, keep = adopt_old_layout(out / log_id)
+        renamed += r
+        left += keep
+    notes = []
+    if renamed:
+        notes.append(f"renamed {len(renamed)} mission folder(s) of an earlier quadflow version from seg<N> to "
+                     f"segment<N> (nothing removed): {', '.join(renamed[:5])}{', ...' if len(renamed) > 5 else ''}")
+    if left:
+        notes.append(f"left {len(left)} folder(s) named seg<N> in place, untouched and not part of this summary: "
+                     f"{', '.join(left[:5])}{', ...' if len(left) > 5 else ''}")
+    return notes

@@ -9,11 +9,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import socket
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,12 +23,11 @@ from .._validate import json_safe
 from ..errors import ConfigError, OutputLocked, OutputRefused, QuadflowError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from collections.abc import Mapping
-
     from .settings import BatchSettings
 
-__all__ = ["CONSISTENCY_JSON", "LOCK_NAME", "MARKER_NAME", "RECORD_NAME", "batch_lock", "cached_rows", "clear_summary",
-           "prepare_out_dir", "read_marker", "remove_stale", "write_marker", "write_record"]
+__all__ = ["CONSISTENCY_JSON", "LOCK_NAME", "MARKER_NAME", "OLD_SEGMENT_RE", "RECORD_NAME", "SEGMENT_RE",
+           "adopt_old_layout", "batch_lock", "cached_rows", "clear_summary", "prepare_out_dir", "read_marker",
+           "remove_stale", "write_marker", "write_record"]
 
 MARKER_NAME = "quadflow-batch.json"
 RECORD_NAME = "batch-record.json"
@@ -38,6 +38,10 @@ CONSISTENCY_JSON = "consistency.json"
 FLEET_DIR = "fleet"
 MARKER_SCHEMA = 1
 RECORD_FORMAT = "quadflow.batch-record"
+SEGMENT_RE = re.compile(r"segment([1-9][0-9]*)")
+"""A mission's report folder in a log's folder: ``segment<N>`` (:func:`quadflow.pipeline.segment_folder`)."""
+OLD_SEGMENT_RE = re.compile(r"seg([1-9][0-9]*)")
+"""The name earlier versions gave it: ``seg<N>`` (adopted by :func:`adopt_old_layout`)."""
 
 
 # ============================================================================================ the lock
@@ -184,18 +188,80 @@ def cached_rows(logdir: Path, sha: str, settings: BatchSettings) -> list[dict[st
 
 
 def remove_stale(logdir: Path, keep: set[str]) -> None:
-    """Remove mission folders of this log's earlier runs that this run did not write (only quadflow's own report
-    folders: they carry a manifest), and the ``seg<N>.html`` pages earlier versions wrote beside the folders."""
+    """Remove mission folders ``segment<N>`` of this log's earlier runs that this run did not write (only
+    quadflow's own report folders: they carry a manifest), and the ``seg<N>.html`` pages early versions wrote
+    beside the folders. Folders of the ``seg<N>`` layout are never removed here (:func:`adopt_old_layout`)."""
     if not logdir.is_dir():
         return
     for e in os.scandir(logdir):
         name = e.name
-        if name in keep or not name.startswith("seg"):
+        if name in keep:
             continue
-        if e.is_dir(follow_symlinks=False) and read_manifest(e.path) is not None:
+        if SEGMENT_RE.fullmatch(name) and e.is_dir(follow_symlinks=False) and read_manifest(e.path) is not None:
             shutil.rmtree(e.path, ignore_errors=True)
-        elif name.endswith(".html") and e.is_file(follow_symlinks=False):  # pages beside the folders: the old layout
+        elif (name.endswith(".html") and OLD_SEGMENT_RE.fullmatch(name[:-5])
+              and e.is_file(follow_symlinks=False)):  # pages beside the folders: the oldest layout
             os.unlink(e.path)
+
+
+def adopt_old_layout(logdir: Path) -> tuple[list[str], list[str]]:
+    """Rename the mission folders an earlier version named ``seg<N>`` in a log's folder to ``segment<N>`` (the
+    name ``quadflow identify`` gives segments too), and the record's paths with them, so that a rerun resumes or
+    redoes them like any other; nothing is removed. A ``seg<N>`` folder is left where it is, untouched, when it is
+    not a quadflow report folder (no manifest) or ``segment<N>`` exists already.
+
+    Returns (renamed, left): the paths, relative to the batch output folder, of the folders renamed
+    (``"<log>/seg1 -> <log>/segment1"``) and of those left in place (with the reason).
+    """
+    renamed: list[str] = []
+    left: list[str] = []
+    if not logdir.is_dir():
+        return renamed, left
+    moves: dict[str, str] = {}
+    for e in sorted(os.scandir(logdir), key=lambda e: e.name):
+        m = OLD_SEGMENT_RE.fullmatch(e.name)
+        if m is None or not e.is_dir(follow_symlinks=False):
+            continue
+        new = f"segment{m.group(1)}"
+        where = f"{logdir.name}/{e.name}"
+        if read_manifest(e.path) is None:
+            left.append(f"{where} (not a quadflow report folder)")
+        elif os.path.lexists(logdir / new):
+            left.append(f"{where} ({logdir.name}/{new} exists)")
+        else:
+            try:
+                os.rename(e.path, logdir / new)
+            except OSError as err:
+                left.append(f"{where} (cannot rename it: {err.strerror or err})")
+                continue
+            moves[e.name] = new
+            renamed.append(f"{where} -> {logdir.name}/{new}")
+    if moves:
+        _rename_in_record(logdir, moves)
+    return renamed, left
+
+
+def _rename_in_record(logdir: Path, moves: Mapping[str, str]) -> None:
+    """Point the rows of a log's record at the renamed mission folders (a record that cannot be read is left: the
+    log is then redone, as it would be anyway)."""
+    p = logdir / RECORD_NAME
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list):
+        return
+    prefix = f"{logdir.name}/"
+    for row in doc["rows"]:
+        if not isinstance(row, dict):
+            continue
+        for key in ("report", "report_html"):
+            v = row.get(key)
+            if isinstance(v, str) and v.startswith(prefix):
+                head, _, tail = v[len(prefix):].partition("/")
+                if head in moves:
+                    row[key] = prefix + moves[head] + (f"/{tail}" if tail else "")
+    write_record(logdir, doc)
 
 def write_record(logdir: Path, doc: Mapping[str, Any]) -> None:
     """Write a log's record (:data:`RECORD_NAME`) atomically: the log is done with these rows."""

@@ -26,7 +26,9 @@ DERIVED_NAMES = ("hover_command", "hover_thrust", "thrust_to_weight", "Jy_over_J
 @dataclass(frozen=True)
 class BatchResult:
     """What a batch did. ``rows``: one dict per mission (columns: :func:`summary_columns`), sorted by source and
-    mission; ``ignored``: up to 20 files under the folder that were not logs (``n_ignored`` in all)."""
+    mission; ``ignored``: up to 20 files under the folder that were not logs (``n_ignored`` in all); ``notes``: what
+    the batch did to the output folder beyond its reports (e.g. mission folders of an earlier version renamed from
+    ``seg<N>`` to ``segment<N>``, or left in place)."""
 
     out_dir: Path
     rows: tuple[dict[str, Any], ...]
@@ -36,6 +38,7 @@ class BatchResult:
     elapsed_s: float
     ignored: tuple[str, ...] = ()
     n_ignored: int = 0
+    notes: tuple[str, ...] = ()
 
     @property
     def n_missions(self) -> int:

@@ -18,7 +18,7 @@ from typing import Any
 
 from ..errors import QuadflowError
 from ..flight import autopilot_text, frame_text
-from ..pipeline import MISSION_PAGE
+from ..pipeline import MISSION_PAGE, segment_folder
 from .executors import limit_threads
 from .settings import BatchSettings
 from .state import (
@@ -146,7 +146,7 @@ def _mission_row(task: LogTask, index: int, flight: Any, read_s: float, sha: str
                 "motor_rate_hz": fnum(meta.extra.get("motor_output_rate")), "ref_name": ref_name,
                 "ref_value": ref_value, "ref_note": ref_note, "read_s": read_s})
     t0 = time.perf_counter()
-    seg = f"seg{index}"
+    seg = segment_folder(index)
     logdir = Path(task.out_dir) / task.log_id
     try:
         rep = identify_flight(flight, methods=s.methods, known=s.known or None, configs=s.configs or None,
@@ -246,7 +246,7 @@ def process_log(task: LogTask) -> list[dict[str, Any]]:
         rows.append(_mission_row(task, len(rows) + 1, flight, share, sha))
         del flight
     n = len(rows)
-    remove_stale(logdir, {f"seg{i}" for i in range(1, n + 1)})
+    remove_stale(logdir, {segment_folder(i) for i in range(1, n + 1)})
     if all(r["outcome"] != Outcome.ERROR for r in rows):
         write_record(logdir, {"format": RECORD_FORMAT, "version": 1, "source": task.rel, "sha256": sha,
                               "settings": task.settings.fingerprint(), "settings_doc": task.settings.describe(),
