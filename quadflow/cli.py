@@ -266,6 +266,8 @@ def config_hints(texts: Sequence[str]) -> list[str]:
 
     named: dict[str, list[str]] = {}
     for text in texts:
+        if "--config" in str(text):  # the message already says how to set it
+            continue
         for cls, fieldname in _CONFIG_NAMED.findall(str(text)):
             named.setdefault(_CONFIG_METHOD[cls], []).append(fieldname)
     hints = []

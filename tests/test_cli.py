@@ -329,3 +329,4 @@ def test_messages_naming_config_fields_get_the_cli_switch():
     (hint,) = config_hints([msg, "lsq: converged"])
     assert "--config ekf.NAME=VALUE" in hint and "--config ekf.r_floor_att=0.004" in hint
     assert config_hints(["EKFConfig.no_such_field is wrong", "plain text"]) == []
+    assert config_hints(["EKFConfig.r_floor_* (e.g. --config ekf.r_floor_att=0.01)"]) == []

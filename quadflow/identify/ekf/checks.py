@@ -88,6 +88,10 @@ def assess_innovations(Nu: np.ndarray, Sd: np.ndarray, NIS: np.ndarray, channels
     rho_tol = 3.0 / math.sqrt(K) + cfg.white_tol
     precise = {c for c in at_floor if ist["nis"].get(c, 1.0) < 1.0 - nis_c_tol}
     nis_joint, m_test = nis_mean, m
+    if precise and len(precise) == m:
+        # every channel is more precise than its floor: nothing is left to test on its own, so the joint test
+        # stands (its NIS sits below 1 by construction: the test will say Q or R is larger than the data need)
+        precise = set()
     if precise:
         # the joint NIS counts the precise channels, whose R is a floor above their noise (an upper bound: their
         # normalised squares sit well below 1 by construction); the consistency test is then that of the tested
