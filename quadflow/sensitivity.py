@@ -381,7 +381,7 @@ def _entry_points(key: int) -> dict[str, Any]:
            "jacobians": k_jacobians}
     if not HAVE_NUMBA:
         return {}
-    jit = _numba.njit(nogil=True, cache=True)
+    jit = _numba.njit(nogil=True, cache=True, error_model="numpy")  # inf/nan, not ZeroDivisionError (kernel.py)
     return {k: jit(f) for k, f in fns.items()}
 
 

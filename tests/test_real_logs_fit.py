@@ -91,3 +91,47 @@ def test_learned_hover_parameter_is_named_as_the_value_stored_before_the_flight(
     assert ardupilot_references({"MOT_THST_HOVER": 0.4, "MOT_HOVER_LEARN": 2}) == {"MOT_THST_HOVER_at_boot": 0.4}
     assert ardupilot_references({"MOT_THST_HOVER": 0.4, "MOT_HOVER_LEARN": 0}) == {"MOT_THST_HOVER": 0.4}
     assert ardupilot_references({"MOT_THST_HOVER": 0.4}) == {"MOT_THST_HOVER": 0.4}
+
+
+def test_ekf_and_pinn_start_withheld_groups_from_the_log_not_table1(paper_flights, monkeypatch):
+    """Least squares withholds db_over_Jx (mirrored motor order): the EKF and the PINN keep its other groups as
+    their start and start db_over_Jx from the log with a one-decade prior; Table 1 is never read."""
+    import math
+
+    from quadflow.identify.base import Prior
+    from quadflow.identify.ekf import problem
+    from quadflow.identify.pinn import data as pinn_data
+    from quadflow.identify.pinn.config import PINNConfig
+    from quadflow.model import QuadModel
+    from quadflow.params import GROUP_NAMES
+
+    f = paper_flights[0]
+    xy = np.asarray(f.meta.layout.xy)
+    perm = [int(np.argmin(np.hypot(xy[:, 0] - x, xy[:, 1] + y))) for x, y in xy]
+    g = Flight(f.t, f.U[:, perm], f.states, f.measurements, f.meta, streams=f.streams)
+    th_l = np.asarray(lsq.fit(g).theta, dtype=float)
+    assert not np.isfinite(th_l[1]) and np.all(np.isfinite(th_l[[0, 2, 3]]))
+
+    def no_table1(*a, **k):
+        raise AssertionError("Table 1 / the nominal guess was read")
+
+    monkeypatch.setattr(problem, "_nominal_groups", no_table1)
+    monkeypatch.setattr(pinn_data, "nominal_theta", no_table1)
+    pb = problem.build_problem(g)
+    start = np.exp(pb.x0[12:])
+    src = {n: s.source for n, s in pb.initial_groups.items()}
+    assert src == {"b_over_m": "lsq", "db_over_Jx": "log", "db_over_Jy": "lsq", "k_over_Jz": "lsq",
+                   "Jz_over_Jx": "log"}, src
+    np.testing.assert_allclose(start[[0, 2, 3]], th_l[[0, 2, 3]], rtol=1e-12)  # the partial result, as it is
+    sd = np.sqrt(np.diag(pb.P0)[12:])
+    assert sd[1] == pytest.approx(math.log(10.0)) and sd[0] == pytest.approx(0.3)  # wide only where withheld
+    truth = f.meta.true_params.groups()  # the test may read the truth; the start must not have
+    assert abs(math.log(start[1] / truth[1])) < math.log(10.0), start  # within its prior's 1 sigma
+    assert start[1] != pytest.approx(truth[1], rel=1e-3)  # not Table 1 (= this flight's truth)
+    assert "db_over_Jx" in pb.initial_source and "Table 1 not used" in pb.initial_source
+    assert any("least squares withheld db_over_Jx" in w for w in pb.warnings)
+    warnings: list[str] = []
+    th_p, src_p = pinn_data.initial_theta(g, Prior.build(None, None, None), PINNConfig(), QuadModel(), warnings)
+    assert np.allclose(th_p[[0, 2, 3]], th_l[[0, 2, 3]]) and th_p[1] == pytest.approx(start[1])
+    assert "Table 1 not used" in src_p and any("PINN starts them from the log" in w for w in warnings)
+    assert list(GROUP_NAMES) == list(pb.initial_groups)

@@ -40,7 +40,7 @@ def _jit(fn: Any) -> Any:
     ``fn`` itself."""
     if not HAVE_NUMBA:
         return fn
-    return _numba.njit(nogil=True)(fn)
+    return _numba.njit(nogil=True, error_model="numpy")(fn)
 
 
 @_jit
@@ -303,7 +303,9 @@ def _entry_points(key: int) -> tuple[Any, Any, Any]:
 
     if not HAVE_NUMBA:
         return k_filter, k_transition, k_rts
-    jit = _numba.njit(nogil=True, cache=True)
+    # numpy's error model: a division by zero gives inf/nan (caught by the filter's divergence test and reported as
+    # a divergence at that step) instead of raising ZeroDivisionError out of the compiled code
+    jit = _numba.njit(nogil=True, cache=True, error_model="numpy")
     return jit(k_filter), jit(k_transition), jit(k_rts)
 
 

@@ -22,6 +22,7 @@ from ...model import OUTPUT_NAMES, STATE_NAMES, QuadModel
 from ...params import GROUP_NAMES, PARAM_NAMES, TABLE1
 from ...sensitivity import transition
 from ..base import LOG_GROUPS, Prior, check_flight, determined, model_for, physical_from_groups
+from ..start import GroupStart, describe, partial_start
 from .config import Q_BLOCKS, EKFConfig
 from .tuning import command_covariance, command_resolution, is_log, meas_sigma
 
@@ -127,6 +128,9 @@ class EKFProblem:
     floored: tuple[str, ...] = ()
     Su: np.ndarray | None = None
     r_adapt: np.ndarray | None = None
+    initial_groups: Mapping[str, GroupStart] = field(default_factory=dict)
+    """Where each group started when least squares withheld some (:func:`..start.partial_start`); empty when
+    least squares gave all five, or when the start is the nominal guess or ``initial``."""
 
     def transition(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Numpy transition from ``t_k`` (command ``U[k]``): ``(x_next, Phi)``."""
@@ -175,7 +179,7 @@ def build_problem(
     U = np.ascontiguousarray(flight.U)
     dt = flight.dt
     kind = "log" if is_log(flight) else "simulation"
-    z0, init_source, w_init, lsq_out = _initial_guess(flight, spec, prior, cfg, model)
+    z0, init_source, w_init, lsq_out, starts = _initial_guess(flight, spec, prior, cfg, model)
     warnings += w_init
     s0, sd0 = _initial_state(Y, channels, sigma, dt, cfg)
     x0 = np.concatenate([s0, z0])
@@ -187,6 +191,8 @@ def build_problem(
         rel = np.sqrt(np.clip(np.diag(cov_l), 0.0, None)) / th_l
         rel = np.where(np.isfinite(rel), rel, 1.0)
         pstd = np.maximum(pstd, np.minimum(rel, 1.0))
+    if starts:
+        pstd = _withheld_prior(pstd, spec, prior, starts)
     P0 = np.diag(np.concatenate([sd0, pstd]) ** 2)
     qs = np.concatenate([np.repeat(cfg.process.base_q, 3), np.full(spec.n_par, cfg.process.q_param)])
     Qd = qs**2 * dt
@@ -204,7 +210,28 @@ def build_problem(
                       sigma=sigma, Y=np.ascontiguousarray(Y), U=U, dt=dt, x0=x0, P0=P0, Qd=np.ascontiguousarray(Qd),
                       Rd=sigma**2, obs=obs, wrap=wrap, initial_source=init_source, known_note=known_note,
                       warnings=tuple(warnings), kind=kind, lsq=lsq_out, q_info=q_info, floored=tuple(floored),
-                      Su=np.ascontiguousarray(Su), r_adapt=r_adapt)
+                      Su=np.ascontiguousarray(Su), r_adapt=r_adapt, initial_groups=starts)
+
+
+def _withheld_prior(pstd: np.ndarray, spec: AugmentedSpec, prior: Prior, starts: Mapping[str, GroupStart]
+                    ) -> np.ndarray:
+    """The prior std (log scale) widened to each withheld group's start width (one decade), so that the filter can
+    move it; in the physical case on the parameters that enter only the withheld groups (else all of its own)."""
+    pstd = pstd.copy()
+    wide = {i: s.log_sd for i, (g, s) in enumerate(starts.items())
+            if s.source != "lsq" and g not in prior.initial and math.isfinite(s.log_sd)}
+    if not spec.physical:
+        for i, sd in wide.items():
+            pstd[i] = max(pstd[i], sd)
+        return pstd
+    used_by_lsq = np.any(spec.Lu[[i for i in range(5) if i not in wide]] != 0, axis=0)
+    for i, sd in wide.items():
+        cols = np.flatnonzero(spec.Lu[i] != 0)
+        own = [j for j in cols if not used_by_lsq[j]]
+        for j in own or cols:
+            if spec.names[j] not in prior.initial:
+                pstd[j] = max(pstd[j], sd)
+    return pstd
 
 
 def _resolve_known(flight: Flight, known: Mapping[str, float] | None) -> tuple[dict[str, float], str]:
@@ -284,10 +311,14 @@ def _nominal_groups(flight: Flight, cfg: EKFConfig, model: QuadModel) -> np.ndar
 
 
 def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFConfig, model: QuadModel
-                   ) -> tuple[np.ndarray, str, list[str], tuple[np.ndarray, np.ndarray | None] | None]:
-    """Initial log-parameters (p,), where they came from, warnings, and the least-squares (theta, cov) when
-    that baseline ran."""
+                   ) -> tuple[np.ndarray, str, list[str], tuple[np.ndarray, np.ndarray | None] | None,
+                              dict[str, GroupStart]]:
+    """Initial log-parameters (p,), where they came from, warnings, the least-squares (theta, cov) when that
+    baseline ran, and the per-group starts when least squares withheld some groups (NaN in its theta): its
+    finite positive groups are kept, the others start from the log (:func:`..start.partial_start`), never from
+    Table 1."""
     warnings: list[str] = []
+    starts: dict[str, GroupStart] = {}
     lsq_out: tuple[np.ndarray, np.ndarray | None] | None = None
     given = set(prior.initial)
     if spec.physical:
@@ -306,6 +337,14 @@ def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFCo
                 base_theta, source = th, "lsq"
                 cov = None if res.theta_cov is None else np.asarray(res.theta_cov, dtype=float)
                 lsq_out = (th.copy(), cov)
+            elif th.shape == (5,):
+                base_theta, starts = partial_start(th, flight, model.gravity, prior.known)
+                source = describe(starts)
+                cov = None if res.theta_cov is None else np.asarray(res.theta_cov, dtype=float)
+                lsq_out = (th.copy(), cov)  # NaN where withheld: no cross-check reason for those
+                warnings.append("least squares withheld " + ", ".join(g for g, s in starts.items()
+                                                                     if s.source != "lsq")
+                                + "; the EKF starts them from the log, with a wide prior (" + source + ")")
             else:
                 warnings.append("least-squares initial guess unusable (non-finite or non-positive groups); "
                                 "used the nominal guess")
@@ -355,7 +394,7 @@ def _initial_guess(flight: Flight, spec: AugmentedSpec, prior: Prior, cfg: EKFCo
                     vv = hi / 2
                 warnings.append(f"initial {nme}={v:.4g} outside bounds {prior.bounds[nme]}; clipped to {vv:.4g}")
                 z[i] = math.log(vv)
-    return z, source, warnings, lsq_out
+    return z, source, warnings, lsq_out, starts
 
 
 __all__ = ["AugmentedSpec", "EKFProblem", "GYRO_CHANNELS", "WRAP_CHANNELS", "build_problem", "is_log"]

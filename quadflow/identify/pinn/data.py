@@ -162,8 +162,11 @@ def nominal_theta(flight: Flight, model: QuadModel) -> np.ndarray:
 
 def initial_theta(flight: Flight, prior: Prior, cfg: PINNConfig, model: QuadModel,
                    warnings: list[str]) -> tuple[np.ndarray, str]:
-    nominal = nominal_theta(flight, model)
-    fallback, source = nominal, "nominal"
+    """Initial groups (5,) and where they came from: least squares (``cfg.init == "lsq"``; the groups it withholds
+    start from the log, :func:`quadflow.identify.start.partial_start`), else :func:`nominal_theta`; ``initial``
+    overrides either."""
+    fallback: np.ndarray | None = None
+    source = "nominal"
     if cfg.init == "lsq" and not any(g in prior.initial for g in GROUP_NAMES):
         try:
             from .. import lsq  # written by another engineer; optional at run time
@@ -172,12 +175,24 @@ def initial_theta(flight: Flight, prior: Prior, cfg: PINNConfig, model: QuadMode
             th = np.asarray(r.theta, dtype=float)
             if th.shape == (5,) and np.all(np.isfinite(th)) and np.all(th > 0):
                 fallback, source = th, "lsq"
+            elif th.shape == (5,):
+                # groups least squares withheld (NaN): its finite positive ones stand, the others start from the
+                # log (hover balance, response magnitude, plausible ranges), never from Table 1
+                from ..start import describe, partial_start
+
+                fallback, starts = partial_start(th, flight, model.gravity, prior.known)
+                source = describe(starts)
+                warnings.append("least squares withheld " + ", ".join(g for g, s in starts.items()
+                                                                     if s.source != "lsq")
+                                + "; the PINN starts them from the log (" + source + ")")
             else:
                 warnings.append("least-squares initial guess unusable (non-finite or non-positive); nominal used")
         except ImportError:
             warnings.append("least-squares baseline (quadflow.identify.lsq) not available; nominal initial guess")
         except Exception as e:  # the baseline failing must not stop the PINN
             warnings.append(f"least-squares initial guess failed ({type(e).__name__}: {e}); nominal used")
+    if fallback is None:
+        fallback = nominal_theta(flight, model)
     th = theta_from_prior(prior, fallback)
     if prior.initial:
         source = "initial"
