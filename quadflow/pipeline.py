@@ -288,7 +288,13 @@ def identify_flight(
     for method, r in results.items():
         if r.status == FitStatus.FAILED:
             continue  # no estimate: its states are not a reconstruction worth scoring, and no model to free-run
-        if r.states_kind != StatesKind.RECONSTRUCTION:
+        st = r.states
+        vals = (st.drop(columns=["t"], errors="ignore").to_numpy(dtype=float) if isinstance(st, pd.DataFrame)
+                else np.asarray(st, dtype=float) if st is not None else np.empty(0))
+        if not bool(np.isfinite(vals).any()):
+            notes.append(f"{method}: reconstructs no states (the rotational estimator fits the logged rates): no index "
+                         "tables of states for it")
+        elif r.states_kind != StatesKind.RECONSTRUCTION:
             notes.append(f"{method}: its states are a free run of the identified model over the whole fitted part "
                          "(an open-loop quadrotor drifts away in seconds); see the windowed free-run tables")
         else:

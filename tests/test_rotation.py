@@ -103,6 +103,36 @@ def test_sigma_covers_error_at_realistic_rates(sim_slow_log):
         assert e.std < 0.05 * truth[i], (g, e.std)  # the joint sigma is not inflated into meaninglessness
 
 
+def test_spectral_sigma_matches_the_spread_of_differentiated_noise():
+    """The torque gains' sigma (regression._spectral_cov): a low-frequency regressor (0.35-0.8 Hz, as the yaw
+    commands) against differentiated band-passed white noise (the gyro noise in the equation). Over 300 noise draws
+    the estimate's spread is matched within 15 %; Newey-West with its bandwidth rule overstates it (the scores'
+    spectrum dips at zero frequency), which is why the fit does not use it there."""
+    from scipy import signal
+
+    from quadflow.identify.rotation.regression import _hac_cov, _spectral_cov, _spectral_nper
+
+    fs, n, pad = 50.0, 1400, 100
+    rng = np.random.default_rng(7)
+    sos = signal.butter(2, [0.3, 3.75], btype="bandpass", fs=fs, output="sos")
+    tt = np.arange(n + 2 * pad) / fs
+    x = signal.sosfiltfilt(sos, sum(np.sin(2 * np.pi * f * tt + rng.uniform(0, 2 * np.pi))
+                                    for f in (0.35, 0.5, 0.65, 0.8)))[pad:-pad]
+    nper = _spectral_nper(n, fs, 0.3)
+    est, spec, hac = [], [], []
+    for k in range(300):
+        e = np.gradient(signal.sosfiltfilt(sos, rng.normal(0.0, 0.02, n + 2 * pad)), 1.0 / fs)[pad:-pad]
+        y = 2.0 * x + e
+        th = float(x @ y / (x @ x))
+        est.append(th)
+        if k < 60:
+            spec.append(float(np.sqrt(_spectral_cov(x[:, None], y - th * x, nper)[0, 0])))
+            hac.append(float(np.sqrt(_hac_cov(x[:, None], y - th * x, 250)[0][0, 0])))
+    sd = float(np.std(est, ddof=1))
+    assert abs(np.mean(spec) / sd - 1) < 0.15, (np.mean(spec), sd)
+    assert np.mean(hac) / sd > 1.3, (np.mean(hac), sd)  # the case discriminates
+
+
 def test_gate_withholds_unexcited_flight(tmp_path):
     """Hover without excitation: the commands barely move, so no torque group may be called identified."""
     fl = fly("hover_steps", plant=PythonPlant(motor_lag=0.03, delay_steps=4), layout=ARDUPILOT_QUAD_X, dt=DT,
@@ -145,3 +175,15 @@ def test_log171_prediction_gate_is_honest():
         else:
             assert e.status in (EstimateStatus.IDENTIFIED, EstimateStatus.WEAK), (g, e)
     assert d["b_over_m"]["std"] > 0 and np.isfinite(d["b_over_m"]["value"])
+
+
+def test_pipeline_reports_no_state_indices_for_rotation(sim_log):
+    """The rotational estimator reconstructs no states: the mission has no index table for it and no failure
+    (it used to fail the mission with "y_ref holds NaN"), and says why in a note."""
+    from quadflow.pipeline import identify_flight
+
+    _, f = sim_log
+    rep = identify_flight(f.slice(0.0, 20.0), methods=("rotation",))
+    assert "rotation" in rep.results and not rep.failures, rep.failures
+    assert "rotation" not in rep.indices
+    assert any("rotation: reconstructs no states" in n for n in rep.notes)

@@ -24,11 +24,18 @@ says which band). The logged commands are reconstructed between samples by a cub
 at least 200 Hz with the exact first-order-hold discretisation (:func:`.signals._effective`). Lag and delay: grid search
 (as Eschmann et al. 2024) minimising the roll+pitch(+yaw) residual, each axis normalised by its own variance,
 then refined continuously (Nelder-Mead on the profiled cost). Least squares per axis (gain and gyroscopic
-coefficient) on the first ``1 - holdout`` of the flight. The standard deviations are the Newey-West (HAC,
-Bartlett kernel) sandwich of the *joint* problem (gains, gyroscopic coefficients, lag, delay; lag/delay columns
-of the Jacobian by central differences, scores summed over the axes), so they include the lag/delay trade-off;
-the kernel length comes from the score autocorrelation (filtered residuals are strongly correlated: an OLS
-sigma would be several times too small). ``std_lag_delay_fixed`` keeps the per-axis sigma at fixed lag/delay.
+coefficient) on the first ``1 - holdout`` of the flight. The standard deviations are the sandwich of the *joint*
+problem (gains, gyroscopic coefficients, lag, delay; lag/delay columns of the Jacobian by central differences,
+scores summed over the axes), so they include the lag/delay trade-off. Its meat is spectral (fixed regressors):
+``sum_k g_ab(k) sum_t J_a(t)' J_b(t + k)`` with the residuals' auto- and cross-covariances ``g_ab`` from their
+Welch spectra (segments of two periods of the band's low edge), so the sigma follows the residual's actual
+spectrum in the band. The residual is mostly differentiated gyro noise, whose spectrum rises with frequency while
+the regressors sit low: a white-noise (OLS) sigma is wrong for it, and Newey-West on the scores with a bandwidth
+of a few tens of lags smears the scores' spectral dip at zero frequency and overstated k/Jz's sigma by 1.4x (200
+noise draws on one flight, lag and delay fixed: spread 1.11 %, Newey-West 1.52 %, spectral 1.09 %). It assumes
+residuals independent of the commands (noise, not feedback); b/m keeps Newey-West (its basis-point errors are
+systematic, not noise, and the spectral sigma would not cover them). ``std_lag_delay_fixed`` keeps the per-axis
+sigma at fixed lag/delay, ``hac_std_lag_delay_fixed`` the Newey-West one for comparison.
 
 Controlled experiment (noise-free simulated log, lag and delay fixed at the truth; before these three steps the
 gains came out 1.5-2.7 % low): neglecting the gyroscopic term -1.6 / -1.2 % (roll / pitch, 200 Hz); the

@@ -19,7 +19,18 @@ from ...model import GRAVITY, STATE_NAMES
 from ..base import EstimateStatus, FitStatus, IdentificationResult, make_result
 from .config import AXES, AXIS_GROUP, RotationConfig
 from .prediction import _best_possible, _iv_gate, _noise_rms, _predict, _why
-from .regression import _gyro_products, _hac_cov, _hac_var, _instruments, _iv_cost, _iv_fit, _joint_cov, _search
+from .regression import (
+    _gyro_products,
+    _hac_cov,
+    _hac_var,
+    _instruments,
+    _iv_cost,
+    _iv_fit,
+    _joint_cov,
+    _search,
+    _spectral_cov,
+    _spectral_nper,
+)
 from .signals import _bandpass, _choose_band, _deriv, _effective, _fit_gyro, _signals, _simpson
 
 
@@ -67,6 +78,7 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     R = _effective(sg, lag, delay)
     Rb = signal.sosfiltfilt(sos, _simpson(R), axis=0)[tr]
     max_lag = int(5 * sg.fs)
+    nper = _spectral_nper(len(ydat), sg.fs, lo)
     axes: dict[str, dict[str, Any]] = {}
     gyro_coef = np.zeros(3)
     coefs, resid = [], []
@@ -76,29 +88,31 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
         e = y - X @ c
         coefs.append(c)
         resid.append(e)
-        V, L = _hac_cov(X, e, max_lag)
+        V = _spectral_cov(X, e, nper)
+        Vh, L = _hac_cov(X, e, max_lag)
         x = X[:, 0]
         sxx = float(x @ x)
         th = float(c[0])
         ols_sd = math.sqrt(float(e @ e) / max(len(e) - X.shape[1], 1) * float(np.linalg.pinv(X.T @ X)[0, 0]))
         r2 = 1.0 - float(e @ e) / float(y @ y) if float(y @ y) > 0 else math.nan
         axes[name] = {"value": th, "std": math.sqrt(max(float(V[0, 0]), 0.0)), "std_lag_delay_fixed":
-                      math.sqrt(max(float(V[0, 0]), 0.0)), "ols_std": ols_sd, "hac_lags": L,
+                      math.sqrt(max(float(V[0, 0]), 0.0)), "ols_std": ols_sd,
+                      "hac_std_lag_delay_fixed": math.sqrt(max(float(Vh[0, 0]), 0.0)), "hac_lags": L,
                       "r2_in_band": r2, "excitation_rms": float(np.sqrt(sxx / len(x)))}
         if Pb is not None:
             gyro_coef[ax] = float(c[1])
             axes[name]["gyroscopic_coef"] = float(c[1])
             axes[name]["gyroscopic_coef_std"] = math.sqrt(max(float(V[1, 1]), 0.0))
             axes[name]["gyroscopic_coef_physical"] = bool(abs(c[1]) <= 1.0)  # |(Jy - Jz) / Jx| <= 1 etc.
-    # joint sandwich over (gains, gyroscopic coefficients, lag, delay): the gains' sigma includes the lag/delay
-    # uncertainty (their trade-off is the dominant error at 50 Hz)
-    joint = _joint_cov(bp, lag, delay, lmax, dmax, Rb, design, coefs, resid, yvar, axes_search, max_lag)
+    # joint sandwich over (gains, gyroscopic coefficients, lag, delay), spectral meat (regression._spectral_meat):
+    # the gains' sigma includes the lag/delay uncertainty (their trade-off is the dominant error at 50 Hz)
+    joint = _joint_cov(bp, lag, delay, lmax, dmax, Rb, design, coefs, resid, yvar, axes_search, nper)
     if joint is not None:
         Vj, kp, Lj = joint
         for ax, name in enumerate(AXES):
             axes[name]["std"] = math.sqrt(max(float(Vj[ax * kp, ax * kp]), 0.0))
         lag_sd, delay_sd = math.sqrt(max(float(Vj[-2, -2]), 0.0)), math.sqrt(max(float(Vj[-1, -1]), 0.0))
-        refine_info.update({"lag_std_s": lag_sd, "delay_std_s": delay_sd, "hac_lags": Lj,
+        refine_info.update({"lag_std_s": lag_sd, "delay_std_s": delay_sd, "spectral_nperseg": Lj,
                             "corr_lag_delay": float(Vj[-2, -1] / max(lag_sd * delay_sd, 1e-300))})
     # closed loop: two-stage least squares on instruments, the Durbin-Wu-Hausman test and the choice (docstring)
     iv_info: dict[str, Any] = {"estimator_config": cfg.estimator, "used": False}

@@ -1,5 +1,6 @@
-"""Regression of the rotational fit (one job: the estimators and their covariances): Newey-West (HAC) sandwiches,
-the joint covariance of gains, gyroscopic coefficients, lag and delay, the lag/delay grid search with its
+"""Regression of the rotational fit (one job: the estimators and their covariances): the spectral (fixed-regressor)
+sandwich of the least-squares fit, Newey-West (HAC) sandwiches (2SLS, b/m), the joint covariance of gains,
+gyroscopic coefficients, lag and delay, the lag/delay grid search with its
 continuous refinement, and the closed-loop instruments with two-stage least squares (first-stage F, DWH)."""
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ from .signals import _Signals, _spline
 
 def _joint_cov(bp: Any, lag: float, delay: float, lmax: float, dmax: float, Rb: np.ndarray, design: Any,
                coefs: Sequence[np.ndarray], resid: Sequence[np.ndarray], yvar: np.ndarray,
-               axes_search: Sequence[int], max_lag: int) -> tuple[np.ndarray, int, int] | None:
-    """Sandwich (HAC) covariance of all parameters ``[theta_r, c_r, theta_p, c_p, theta_y, c_y, lag, delay]`` of the
+               axes_search: Sequence[int], nper: int) -> tuple[np.ndarray, int, int] | None:
+    """Sandwich covariance of all parameters ``[theta_r, c_r, theta_p, c_p, theta_y, c_y, lag, delay]`` of the
     weighted (1 / var(y) per axis, as the search cost) least squares, with the lag and delay columns of the Jacobian
-    from central differences of the band-passed regressors; scores are summed over the axes at each sample."""
+    from central differences of the band-passed regressors; the meat is the spectral one of :func:`_spectral_meat`
+    (the residuals' auto- and cross-covariances over the three axes). Returns ``(cov, kp, nper)``."""
     h = 1e-3
     l0, l1 = max(lag - h, 0.0), min(lag + h, lmax) if lmax > lag else lag + h
     d0, d1 = max(delay - h, 0.0), min(delay + h, dmax) if dmax > delay else delay + h
@@ -30,7 +32,7 @@ def _joint_cov(bp: Any, lag: float, delay: float, lmax: float, dmax: float, Rb: 
     kp = len(coefs[0])
     n, npar = Rb.shape[0], 3 * kp + 2
     H = np.zeros((npar, npar))
-    G = np.zeros((n, npar))
+    Js, ws = [], []
     for ax in range(3):
         J = np.zeros((n, npar))
         J[:, ax * kp:(ax + 1) * kp] = design(Rb, ax)
@@ -39,13 +41,72 @@ def _joint_cov(bp: Any, lag: float, delay: float, lmax: float, dmax: float, Rb: 
             J[:, -1] = coefs[ax][0] * dRd[:, ax + 1]
         w = 1.0 / float(yvar[ax])
         H += w * (J.T @ J)
-        G += w * J * resid[ax][:, None]
+        Js.append(J)
+        ws.append(w)
     try:
         Hi = np.linalg.inv(H)
     except np.linalg.LinAlgError:
         return None
-    S, L = _hac_scores(G, max_lag)
-    return Hi @ S @ Hi, kp, L
+    S = _spectral_meat(Js, np.column_stack(resid), np.array(ws), nper)
+    return Hi @ S @ Hi, kp, nper
+
+
+def _spectral_nper(n: int, fs: float, f_low: float) -> int:
+    """Welch segment length of the residual spectra [samples]: two periods of the band's low edge (the residual's
+    spectrum is shaped on the scale of the band), at most a quarter of the fit's samples, at least 16."""
+    return int(max(16, min(n // 4, math.ceil(2.0 * fs / f_low))))
+
+
+def _residual_covariances(E: np.ndarray, nper: int) -> np.ndarray:
+    """``g[K + k, a, b] = E[e_a(t) e_b(t + k)]`` for ``k = -K..K`` (``K = nper // 2``) of the residual columns ``E``
+    (n, m): the inverse transform of their Welch cross-spectra (Hann, ``nper``, half overlap), i.e. the sample
+    cross-covariances under Welch's lag window."""
+    m = E.shape[1]
+    K = nper // 2
+    g = np.zeros((2 * K + 1, m, m))
+    for a in range(m):
+        for b in range(m):
+            _, P = signal.csd(E[:, a], E[:, b], fs=1.0, nperseg=nper, return_onesided=False, detrend="constant")
+            c = np.real(np.fft.ifft(P))  # c[k] = E[e_a(t) e_b(t + k)], c[-k] the negative lags
+            g[K:, a, b] = c[:K + 1]
+            g[:K, a, b] = c[-K:]
+    return g
+
+
+def _spectral_meat(Js: Sequence[np.ndarray], E: np.ndarray, w: np.ndarray, nper: int) -> np.ndarray:
+    """Covariance of the summed scores ``sum_t sum_a w_a J_a(t) e_a(t)`` given the regressors (Jacobians ``Js[a]``,
+    (n, p)) and the residuals' covariances (:func:`_residual_covariances`):
+    ``sum_ab w_a w_b sum_k g_ab(k) sum_t J_a(t)' J_b(t + k)``, made symmetric positive semi-definite.
+
+    Why not Newey-West on the scores: the residual is mostly differentiated, band-passed gyro noise, whose spectrum
+    rises with frequency and vanishes at zero, while the regressors sit at low frequencies; the scores' spectrum
+    then dips at zero frequency, and a Bartlett window of a few tens of lags (the HAC bandwidth rule) smears the dip
+    and overstates the variance (k/Jz: sigma 1.5 % against 1.1 % from 200 noise draws on one flight, lag and delay
+    fixed; bench_sim_rotation). Here the regressors' products are exact and only the residual's covariance is
+    estimated, so the lag window can span the residual's correlation. It assumes residuals independent of the
+    regressors (noise, not feedback; the closed-loop case is biased anyway and is what the prediction gate and the
+    2SLS diagnostics are for)."""
+    g = _residual_covariances(E, nper)
+    K = (len(g) - 1) // 2
+    n, p = Js[0].shape
+    S = np.zeros((p, p))
+    for a, Ja in enumerate(Js):
+        for b, Jb in enumerate(Js):
+            wab = float(w[a] * w[b])
+            acc = g[K, a, b] * (Ja.T @ Jb)
+            for k in range(1, min(K, n - 1) + 1):
+                acc += g[K + k, a, b] * (Ja[:-k].T @ Jb[k:]) + g[K - k, a, b] * (Ja[k:].T @ Jb[:-k])
+            S += wab * acc
+    S = 0.5 * (S + S.T)
+    ev, U = np.linalg.eigh(S)
+    return (U * np.clip(ev, 0.0, None)) @ U.T
+
+
+def _spectral_cov(X: np.ndarray, e: np.ndarray, nper: int) -> np.ndarray:
+    """Fixed-regressor sandwich ``(X'X)^-1 X' Cov(e) X (X'X)^-1`` of the LSQ coefficients of ``X`` (n, p), with
+    ``Cov(e)`` from the residual's spectrum (:func:`_spectral_meat`)."""
+    Qi = np.linalg.pinv(X.T @ X)
+    return Qi @ _spectral_meat([X], e[:, None], np.ones(1), nper) @ Qi
 
 
 def _hac_scores(G: np.ndarray, max_lag: int) -> tuple[np.ndarray, int]:
