@@ -569,7 +569,41 @@ def _unrecognized(extra: list[str]) -> str:
     return msg
 
 
+RUN_GC_THRESHOLDS = (700, 10, 100)
+"""The garbage collector's thresholds for one ``quadflow`` command run as a program (``gc.set_threshold``):
+CPython's defaults but full collections ten times rarer. A command imports a few hundred thousand long-lived
+objects (numpy, scipy, pandas, numba, matplotlib) and makes little cyclic garbage; with the defaults the full
+collections during those imports rescan all of them, about 0.5 s of a least-squares run that find next to nothing.
+Young collections run as before; a long run (EKF noise search, PINN training) still gets full collections."""
+
+
+def _program_gc(start: bool) -> None:
+    """Garbage-collector settings of a command run as a program (:func:`main` without ``argv``): at the start
+    :data:`RUN_GC_THRESHOLDS`; at the end, everything alive is frozen (``gc.freeze``), so the interpreter's exit
+    does not scan the whole heap once more just before the process ends (about 0.3-0.6 s; atexit handlers, stream
+    flushes and module cleanup run as always)."""
+    import gc
+
+    if start:
+        gc.set_threshold(*RUN_GC_THRESHOLDS)
+    else:
+        gc.freeze()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one ``quadflow`` command; ``argv`` None: the program's own command line (the ``quadflow`` script and
+    ``python -m quadflow``, which exit right after, so the collector is set for one short process:
+    :func:`_program_gc`). Returns the exit status (:class:`ExitCode`)."""
+    if argv is not None:
+        return _main(argv)
+    _program_gc(True)
+    try:
+        return _main(None)
+    finally:
+        _program_gc(False)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     import os
 
     parser = build_parser()

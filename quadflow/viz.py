@@ -30,6 +30,22 @@ def _figure(figsize: tuple[float, float], nrows: int = 1, sharex: bool = False) 
     return fig, axes
 
 
+def _tight(fig: Any) -> None:
+    """``fig.tight_layout()``, then the figure left without a layout engine.
+
+    ``Figure.tight_layout`` fixes the subplot positions once but leaves a placeholder layout engine behind, and
+    ``savefig`` treats any engine as a reason to draw the whole figure once more (text layout, ticks, legend,
+    rendering disabled) before the real draw. The positions are final here, so that extra draw only costs time
+    (about a fifth of a figure's); without the engine the saved PNG is the same, byte for byte.
+    """
+    import matplotlib as mpl
+
+    fig.tight_layout()
+    # set_layout_engine(None) consults these rcParams; pinned so that a user's rc cannot turn a layout engine back on
+    with mpl.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+        fig.set_layout_engine(None)
+
+
 def _save(fig: Any, path: Path) -> Path:
     import io
 
@@ -232,7 +248,7 @@ def mission_figures(flight: Flight, results: Mapping[str, IdentificationResult],
         fig, axes = _figure((7, 5), 2, sharex=True)
         plot_output(flight, results, name, axes)
         fig.suptitle(f"Figure {3 + i}: {_LABELS.get(name, name)} and its error")
-        fig.tight_layout()
+        _tight(fig)
         paths.append(_save(fig, out / f"fig{3 + i}_{name}.png"))
     for method, r in results.items():
         for key, draw, title, suffix in (("param_history", plot_param_history, "parameter estimates ±1σ",
@@ -243,6 +259,6 @@ def mission_figures(flight: Flight, results: Mapping[str, IdentificationResult],
                 fig, ax = _figure((7, 4))
                 draw(r, ax)
                 ax.set_title(f"{method.upper()} {title}")
-                fig.tight_layout()
+                _tight(fig)
                 paths.append(_save(fig, out / f"{method}_{suffix}.png"))
     return paths
