@@ -9,7 +9,10 @@ The estimator never sees the truth; the truth is read here, after the fit, to sc
 
 Run: ``nice -n 5 python benchmarks/bench_sim_rotation.py [--seeds N] [--rates 10,50] [--quick]``; writes
 benchmarks/results/sim_rotation.json/.md (``-o`` elsewhere): per fit the groups with z, and per motor rate the
-calibration over the distinct flights (RMS z, 95 % coverage, mean z, worst error) of every group, lag and delay.
+calibration over the distinct flights (RMS z, 95 % coverage, mean z, worst error) of every group, lag and delay,
+for the reported result and for each of its two stages (equation error, output error: ``rows[i]["stages"]``,
+``summary[rate]["equation_error" | "output_error"]``, ``summary[rate]["oe_used"]``: how often the rule chose the
+output error).
 """
 
 from __future__ import annotations
@@ -102,8 +105,37 @@ def one(c: dict, tmp: Path) -> dict:
         row["groups"][g] = {"value": e.value, "std": e.std, "truth": truth[g], "rel_err": rel,
                             "z": (e.value - truth[g]) / e.std if e.std else math.nan, "status": str(e.status),
                             "within_tol": abs(rel) <= TOL[g]}
+    row["stages"] = stages(d, truth, c["lag"], eff_delay)
     row["elapsed_s"] = round(time.perf_counter() - t0, 1)
     return row
+
+
+STAGE_GROUPS = {"roll": "db_over_Jx", "pitch": "db_over_Jy", "yaw": "k_over_Jz"}
+
+
+def stages(d: dict, truth: dict, lag: float, delay: float) -> dict:
+    """Both stages of the rotational fit scored against the truth (diagnostics["output_error"]): the
+    equation-error and the output-error estimates with their sigmas, lag and delay; which one the result used."""
+    oe = d.get("output_error") or {}
+    out: dict = {"oe_used": bool(oe.get("used")), "rule": oe.get("rule") or oe.get("reason")}
+    ee = oe.get("equation_error")
+    if ee is None:
+        return out
+    est = oe.get("estimate")
+    for key, s in (("ee", ee), ("oe", est)):
+        if s is None:
+            continue
+        r: dict = {"prediction_score": s.get("prediction_score"), "converged": s.get("converged", True)}
+        for ax, g in STAGE_GROUPS.items():
+            v, sd = s["axes"][ax]["value"], s["axes"][ax]["std"]
+            r[g] = {"value": v, "std": sd, "rel_err": v / truth[g] - 1,
+                    "z": (v - truth[g]) / sd if sd else math.nan}
+        for q, true in (("lag", lag), ("delay", delay)):
+            v, sd = s[f"{q}_s"], s.get(f"{q}_std_s")
+            r[q] = {"value": v, "std": sd, "rel_err": v / true - 1,
+                    "z": (v - true) / sd if sd else math.nan}
+        out[key] = r
+    return out
 
 
 Z95 = 1.959964
@@ -143,6 +175,14 @@ def summary(rows: list[dict]) -> dict:
             d[g] = {"within_tol": sum(bool(r["groups"][g]["within_tol"]) for r in sel),
                     **calib(z, [r["groups"][g]["rel_err"] for r in sel]),
                     "identified": sum(r["groups"][g]["status"] == "identified" for r in sel)}
+        d["oe_used"] = sum(bool(r.get("stages", {}).get("oe_used")) for r in sel)
+        for key, name in (("ee", "equation_error"), ("oe", "output_error")):
+            st = [r["stages"][key] for r in sel if key in r.get("stages", {})]
+            if st:
+                d[name] = {"n": len(st), "converged": sum(bool(x["converged"]) for x in st), **{
+                    q: {"within_tol": sum(abs(x[q]["rel_err"]) <= TOL.get(q, 0.2) for x in st),
+                        **calib([x[q]["z"] for x in st], [x[q]["rel_err"] for x in st])}
+                    for q in ("lag", "delay", *STAGE_GROUPS.values())}}
         s[f"rcou_{rc}hz"] = d
     return s
 
@@ -158,6 +198,23 @@ def calibration_table(summ: dict) -> list[str]:
                        f"| {100 * c['rms_rel_err']:.1f} | {c['rms_z']:.2f} | {100 * c['coverage95']:.0f} "
                        f"| {c['mean_z']:+.2f} ({c['mean_z_se']:.2f}) | {c['max_abs_z']:.1f} "
                        f"| {'yes' if c['calibrated'] else 'NO'} |")
+    return out
+
+
+def stage_table(summ: dict) -> list[str]:
+    """Both stages side by side (equation error / output error) per motor rate."""
+    out = ["| RCOU | quantity | stage | fits | within tol | worst abs err % | RMS err % | RMS z | coverage 95 % "
+           "| mean z (se) | calibrated |", "|" + "---|" * 11]
+    for key, d in summ.items():
+        for q in ("lag", "delay", *STAGE_GROUPS.values()):
+            for name in ("equation_error", "output_error"):
+                if name not in d:
+                    continue
+                c = d[name][q]
+                z = (f"{c['rms_z']:.2f} | {100 * c['coverage95']:.0f} | {c['mean_z']:+.2f} ({c['mean_z_se']:.2f}) | "
+                     f"{'yes' if c['calibrated'] else 'NO'}") if c.get("n_z") else "— | — | — | —"
+                out.append(f"| {key[5:]} | {q} | {name.replace('_', ' ')} | {d[name]['n']} | {c['within_tol']} "
+                           f"| {100 * c['max_abs_rel_err']:.1f} | {100 * c['rms_rel_err']:.1f} | {z} |")
     return out
 
 
@@ -181,6 +238,9 @@ def markdown(res: dict) -> str:
     out += ["", "Calibration per motor rate (z = (estimate - truth) / sigma over the distinct flights; calibrated: "
             "RMS z in [0.5, 2] and 95 % coverage >= 85 %; tolerances 5 % d·b/Jx, d·b/Jy, b/m, 10 % k/Jz, 20 % lag and "
             "delay):", "", *calibration_table(res["summary"]), "",
+            "Both stages (diagnostics[\"output_error\"]; the table above is what the result reports, output error "
+            "where the rule chose it: " + ", ".join(f"{k[5:]} {d['oe_used']} of {d['n']}" for k, d in
+                                                   res["summary"].items()) + "):", "", *stage_table(res["summary"]), "",
             "Summary (counts out of n; RMS z should lie in [0.5, 2]):", "", "```",
             json.dumps(json_safe(res["summary"]), indent=1), "```"]
     return "\n".join(out) + "\n"

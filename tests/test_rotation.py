@@ -103,6 +103,34 @@ def test_sigma_covers_error_at_realistic_rates(sim_slow_log):
         assert e.std < 0.05 * truth[i], (g, e.std)  # the joint sigma is not inflated into meaninglessness
 
 
+def test_output_error_refinement_recovers_truth(sim_slow_log):
+    """The output-error stage (rotation.output_error: multiple shooting on the rates from the equation-error
+    estimate), run in report mode so that it is scored whatever the choice rule says: converged, every sigma positive
+    and finite, the gains, lag and delay within 3 sigma of the truth; report mode leaves the result to the equation
+    error, and the default (auto) reports the stage the rule chose, saying so in the message."""
+    truth, f = sim_slow_log
+    r = fit(f, "rotation", config={"gyro": "rates", "output_error": "report"})
+    oe = r.diagnostics["output_error"]
+    assert not oe["used"] and "reported only" in oe["rule"], oe.get("rule")
+    est = oe["estimate"]
+    assert est["converged"], est["message"]
+    for i, ax in enumerate(("roll", "pitch", "yaw")):
+        a = est["axes"][ax]
+        assert np.isfinite(a["std"]) and 0 < a["std"] < 0.05 * truth[i + 1], (ax, a)
+        assert abs(a["value"] - truth[i + 1]) < 3 * a["std"], (ax, a["value"], a["std"], truth[i + 1])
+    for q, true in (("lag", 0.04), ("delay", 4 * DT + DT / 2)):
+        sd = est[f"{q}_std_s"]
+        assert np.isfinite(sd) and sd > 0 and abs(est[f"{q}_s"] - true) < 3 * sd, (q, est[f"{q}_s"], sd, true)
+    r_off = fit(f, "rotation", config={"gyro": "rates", "output_error": "off"})
+    assert r_off.groups["db_over_Jx"].value == r.groups["db_over_Jx"].value
+    assert r_off.diagnostics["output_error"]["reason"] == "output_error='off'"
+    r_auto = fit(f, "rotation", config={"gyro": "rates"})
+    used = r_auto.diagnostics["output_error"]["used"]
+    ref = est["axes"]["roll"]["value"] if used else r_off.groups["db_over_Jx"].value
+    assert r_auto.groups["db_over_Jx"].value == pytest.approx(ref, rel=1e-12)
+    assert r_auto.message.startswith("output error" if used else "equation error") and "score" in r_auto.message
+
+
 def test_spectral_sigma_matches_the_spread_of_differentiated_noise():
     """The torque gains' sigma (regression._spectral_cov): a low-frequency regressor (0.35-0.8 Hz, as the yaw
     commands) against differentiated band-passed white noise (the gyro noise in the equation). Over 300 noise draws

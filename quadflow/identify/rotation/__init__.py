@@ -43,6 +43,24 @@ zero-order-hold form of the lag filter, ``y[k] = a y[k-1] + (1-a) x[k]`` (half a
 50 Hz; linear interpolation of 50 Hz commands (``sinc^2`` attenuation) +1.4 / +1.9 % once the lag is exact. With
 all three fixed the noise-free errors are below 0.05 % at 50 Hz and 200 Hz, lag and delay exact.
 
+Output-error refinement (:mod:`.output_error`, :attr:`RotationConfig.output_error`). From the equation-error
+estimate, the same model integrated over consecutive 0.5 s windows of the training part (multiple shooting; each
+window's start rate a nuisance, profiled out by demeaning model and gyro per window), gyro and model low-passed
+zero-phase at the band's upper edge, fitted to the fit's gyro by :func:`scipy.optimize.least_squares` (gains,
+gyroscopic coefficients, trims, lag, delay jointly). Sigma: sandwich with a window-cluster meat (neighbouring
+windows' scores correlated with Bartlett weight 1/2). Both stages are reported (``diagnostics["output_error"]``:
+``equation_error`` and ``estimate``, each with sigmas, lag, delay and its hold-out prediction score). Rule (no
+truth read; said in the result's message): the output error replaces the equation error when it converged (least
+squares succeeded, gains positive, sigmas finite), its hold-out prediction score (mean over the axes of model RMS /
+null RMS at the shortest horizon, against the gate's target) is below 1, and at most the equation error's plus
+:attr:`RotationConfig.oe_prediction_tol` (1 %: the score differs by ~1e-4 between the stages on simulated flights
+whose gains differ by several per cent). Below-1 matters on real logs where neither stage predicts: there the
+output error's optimum drifts toward the null model (gains shrunk toward zero), so the equation error stays. It
+is not run after 2SLS (it is least squares and would bring the closed-loop bias back). bench_sim_rotation (20
+flights x 2 motor rates, 50 Hz motors): worst error equation error 7.7 / 8.2 / 2.6 % (d·b/Jx, d·b/Jy, k/Jz),
+output error 1.0 / 1.7 / 1.6 %; lag and delay worst 26 / 20 % vs 7.6 / 7.6 %; output error RMS z 0.90 / 1.02 / 1.09,
+lag 1.05, delay 1.14, coverage 90-100 %; the rule chose it on all 40 fits (benchmarks/results/sim_rotation.md).
+
 Validation. On the held-out last ``holdout`` of the flight the body rates are predicted over each horizon
 (default 0.1 s and 0.3 s) from every start sample, initialised with the measured (raw, unfiltered) gyro at the
 start and integrating the model on the recorded commands; the null model holds the rate. The ratio
@@ -80,7 +98,8 @@ Modules (one job each)
 :mod:`.config` (settings and their validation), :mod:`.signals` (streams to a uniform grid, command
 reconstruction, lag/delay filter, band choice and band-pass), :mod:`.regression` (HAC covariances, the joint
 sandwich, the lag/delay search and refinement, instruments and 2SLS), :mod:`.prediction` (hold-out rate
-prediction and the gates' notes), :mod:`.fit` (:func:`estimate`, the numerical core, and :func:`fit`, the result
+prediction and the gates' notes), :mod:`.output_error` (the output-error refinement), :mod:`.fit` (:func:`estimate`,
+the numerical core, and :func:`fit`, the result
 with its gates), :mod:`.consistency` (hover check against the autopilot's figures, cross-flight consistency).
 """
 

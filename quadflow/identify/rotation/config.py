@@ -72,6 +72,19 @@ class RotationConfig:
     :mod:`quadflow.identify.mixer`) or ``"auto"``: the mixer when it is logged faster than the motors and reproduces
     them (R^2 >= :data:`quadflow.identify.mixer.MIN_R2`)."""
 
+    output_error: str = "auto"
+    """The output-error refinement after the equation-error fit (:mod:`.output_error`): ``"off"`` (not run),
+    ``"report"`` (run and reported in ``diagnostics["output_error"]``, never used) or ``"auto"`` (used when it
+    converged and its hold-out rate prediction is at least as good as the equation error's; package docstring)."""
+    oe_window_s: float = 0.5
+    """Multiple-shooting window of the output-error refinement [s] (each re-initialised: its start is a nuisance)."""
+    oe_prediction_tol: float = 0.01
+    """How much worse (relative) the output error's hold-out prediction score may be and still count as "at least
+    as good" as the equation error's: the score moves by ~1e-4 between the two stages on simulated flights whose
+    gains differ by 1-5 %, i.e. it is dominated by what neither model predicts."""
+    oe_max_nfev: int = 60
+    """Most residual evaluations of the output-error least squares."""
+
     RULES: ClassVar[dict[str, tuple[Any, ...]]] = {
         "lags": ("numbers", _GE0), "delays": ("numbers", _GE0),
         "f_low": ("num", {**_GT0, "unit": "Hz"}), "f_high": ("num?", {**_GT0, "unit": "Hz"}),
@@ -83,6 +96,9 @@ class RotationConfig:
         "estimator": ("choice", ("auto", "ols", "iv")),
         "iv_sp_lags": ("numbers", {**_GE0, "unit": "s"}), "iv_cmd_lags": ("numbers", {**_GE0, "unit": "s"}),
         "min_first_stage_F": ("num", _GE0), "dwh_t": ("num", _GE0),
+        "output_error": ("choice", ("off", "report", "auto")), "oe_window_s": ("num", {**_GT0, "unit": "s"}),
+        "oe_max_nfev": ("int", 1),
+        "oe_prediction_tol": ("num", _GE0),
         "gyro": ("choice", ("auto", "gyro", "rates")), "commands": ("choice", ("auto", "motors", "mixer")),
     }
 

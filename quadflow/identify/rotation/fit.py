@@ -18,6 +18,7 @@ from ...flight import Flight
 from ...model import GRAVITY, STATE_NAMES
 from ..base import EstimateStatus, FitStatus, IdentificationResult, make_result
 from .config import AXES, AXIS_GROUP, RotationConfig
+from .output_error import refine
 from .prediction import _best_possible, _iv_gate, _noise_rms, _predict, _why
 from .regression import (
     _gyro_products,
@@ -181,15 +182,25 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
     # the gyroscopic terms are a nuisance of the fit and stay out of the prediction check: it tests the torque
     # groups (on real logs the fitted coefficients can leave the physical range |c| <= 1 and would "predict"
     # through the other axes' rates)
-    pred = _predict(sg, R, axes, bias, n_train, cfg)
-    # the same check against the zero-phase low-passed gyro (cut-off: the band's upper edge), so that white gyro
-    # noise, which no model can predict, does not cap the ratio (it does for yaw, whose 0.1 s change is small)
     w_s = signal.sosfiltfilt(sos_lp, sg.gyro, axis=0)
-    pred["smoothed"] = _predict(sg, R, axes, bias, n_train, cfg, w=w_s, smooth=sos_lp,
-                                target=f"gyro low-passed zero-phase (Butterworth 2, {hi:.3g} Hz, forward-backward) at "
-                                       "the end of each horizon; start: the same; the model's integrated "
-                                       "acceleration through the same filter")
-    pred["smoothed"]["cutoff_hz"] = hi
+    pred = _predictions(sg, R, axes, bias, n_train, cfg, w_s, sos_lp, hi)
+    # the output-error refinement on the rates and the rule that picks the stage (package docstring)
+    oe_info, oe_pred, R_oe = _output_error(sg, sos_lp, tr, P, axes, gyro_coef, bias, lag, delay, lmax, dmax,
+                                           iv_info, pred, n_train, cfg, w_s, hi)
+    oe_info["equation_error"].update({k: refine_info.get(k) for k in ("lag_std_s", "delay_std_s")})
+    if oe_info.get("used") and oe_pred is not None and R_oe is not None:
+        oe = oe_info["estimate"]
+        for name in AXES:
+            a, o = axes[name], oe["axes"][name]
+            a.update({"ee_value": a["value"], "ee_std": a["std"], "value": o["value"], "std": o["std"],
+                      "estimator": "output error"})
+            if Pb is not None:
+                a.update({"gyroscopic_coef": o["gyroscopic_coef"], "gyroscopic_coef_std": o["gyroscopic_coef_std"]})
+        refine_info = {**refine_info, "ee_lag_s": lag, "ee_delay_s": delay, "lag_std_s": oe["lag_std_s"],
+                       "delay_std_s": oe["delay_std_s"], "corr_lag_delay": oe["corr_lag_delay"],
+                       "criterion": "output error (multiple shooting on the rates)"}
+        lag, delay, R, pred = oe["lag_s"], oe["delay_s"], R_oe, oe_pred
+        bias, gyro_coef = np.array(oe["trim_torque"]), np.array(oe["gyro_coef"])
     # why a prediction may fail: closed-loop indicators (package docstring, "Diagnostics")
     wb = signal.sosfiltfilt(sos, _fit_gyro(sg), axis=0)[tr]
     closed = {}
@@ -206,7 +217,71 @@ def estimate(flight: Flight, config: RotationConfig | None = None) -> dict[str, 
             "trim_torque": bias.tolist(), "prediction": pred, "train_s": float((n_train - 2 * edge) / sg.fs),
             "holdout_s": float((n - n_train) / sg.fs), "search_cost_min": cmin, "mixer_check": sg.mixer_check,
             "closed_loop": closed, "iv": iv_info, "best_possible_ratio": best,
-            "gyro_noise_rms": _noise_rms(sg.gyro).tolist()}
+            "gyro_noise_rms": _noise_rms(sg.gyro).tolist(), "output_error": oe_info}
+
+
+def _predictions(sg: Any, R: np.ndarray, axes: Mapping[str, Any], bias: np.ndarray, n_train: int,
+                 cfg: RotationConfig, w_s: np.ndarray, sos_lp: np.ndarray, hi: float) -> dict[str, Any]:
+    """The hold-out prediction against the raw gyro and, under ``"smoothed"``, against the gyro low-passed
+    zero-phase at the band's upper edge (so that white gyro noise, which no model can predict, does not cap the
+    ratio; it does for yaw, whose 0.1 s change is small)."""
+    pred = _predict(sg, R, axes, bias, n_train, cfg)
+    pred["smoothed"] = _predict(sg, R, axes, bias, n_train, cfg, w=w_s, smooth=sos_lp,
+                                target=f"gyro low-passed zero-phase (Butterworth 2, {hi:.3g} Hz, forward-backward) at "
+                                       "the end of each horizon; start: the same; the model's integrated "
+                                       "acceleration through the same filter")
+    pred["smoothed"]["cutoff_hz"] = hi
+    return pred
+
+
+def _score(pred: Mapping[str, Any], cfg: RotationConfig) -> float:
+    """The stage-choice score: mean over the three axes of model RMS / null RMS at the shortest horizon, against the
+    gate's target (lower is better; nan without a hold-out prediction)."""
+    p = pred["smoothed"] if cfg.prediction_target == "smoothed" else pred
+    hkey = next((k for k in p if k.endswith("s") and isinstance(p[k], dict)), None)
+    return math.nan if hkey is None else float(np.mean(1.0 / np.asarray(p[hkey]["ratio"])))
+
+
+def _output_error(sg: Any, sos_lp: np.ndarray, tr: slice, P: np.ndarray, axes: Mapping[str, Any],
+                  gyro_coef: np.ndarray, bias: np.ndarray, lag: float, delay: float, lmax: float, dmax: float,
+                  iv_info: Mapping[str, Any], pred: dict[str, Any], n_train: int, cfg: RotationConfig,
+                  w_s: np.ndarray, hi: float) -> tuple[dict[str, Any], dict[str, Any] | None, np.ndarray | None]:
+    """Run :func:`.output_error.refine` from the equation-error estimate and apply the choice rule (package
+    docstring): returns the diagnostics (``used``, ``rule``, both stages' estimates and scores), the output-error
+    prediction and regressors (None when it did not run)."""
+    info: dict[str, Any] = {"config": cfg.output_error, "used": False}
+    ee: dict[str, Any] = {"axes": {nm: {"value": axes[nm]["value"], "std": axes[nm]["std"]} for nm in AXES},
+          "lag_s": lag,
+          "delay_s": delay, "prediction_score": _score(pred, cfg)}
+    info["equation_error"] = ee
+    if cfg.output_error == "off":
+        info["reason"] = "output_error='off'"
+        return info, None, None
+    if iv_info.get("used"):
+        info["reason"] = ("2SLS used: the output-error refinement is least squares and would bring the closed-loop "
+                          "bias back")
+        return info, None, None
+    try:
+        oe = refine(sg, sos_lp, tr.start, tr.stop, P, [axes[nm]["value"] for nm in AXES], gyro_coef, bias, lag,
+                    delay, lmax, dmax, cfg)
+    except (ValueError, np.linalg.LinAlgError) as e:
+        info["reason"] = f"output error failed: {e}"
+        return info, None, None
+    R_oe = _effective(sg, oe["lag_s"], oe["delay_s"])
+    oe_pred = _predictions(sg, R_oe, oe["axes"], np.array(oe["trim_torque"]), n_train, cfg, w_s, sos_lp, hi)
+    oe["prediction_score"] = _score(oe_pred, cfg)
+    oe["prediction_0.1s_smoothed"] = next((v["ratio"] for k, v in oe_pred["smoothed"].items()
+                                           if k.endswith("s") and isinstance(v, dict)), None)
+    better = bool(oe["prediction_score"] <= ee["prediction_score"] * (1.0 + cfg.oe_prediction_tol))
+    predicts = bool(oe["prediction_score"] < 1.0)  # else OE's own optimum drifts toward the null model
+    use = bool(cfg.output_error == "auto" and oe["converged"] and better and predicts)
+    info.update({"estimate": oe, "used": use, "rule": (
+        "output error when it converged (least squares succeeded, gains positive, sigmas finite) and its hold-out "
+        "prediction score (mean over the axes of model/null RMS at the shortest horizon) is below 1 (it predicts "
+        f"better than holding the rate) and at most the equation error's (+{100 * cfg.oe_prediction_tol:g} %): "
+        f"converged {oe['converged']}, score {oe['prediction_score']:.4f} vs {ee['prediction_score']:.4f}"
+        + ("" if cfg.output_error == "auto" else "; output_error='report': reported only"))})
+    return info, oe_pred, R_oe
 
 
 
@@ -233,8 +308,14 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
     cov = np.diag(sd ** 2)
     ok = bool(np.all(np.isfinite(theta)) and np.all(theta[1:4] > 0))
     status = FitStatus.CONVERGED if ok else FitStatus.NOT_CONVERGED
-    msg = (f"equation error in {res['band_hz'][0]:.2g}-{res['band_hz'][1]:.3g} Hz at {res['grid_rate_hz']:.3g} Hz; "
+    oe = res["output_error"]
+    stage = (f"output error on the rates ({oe['estimate']['window_s']:.2g} s windows, low-passed at "
+             f"{res['band_hz'][1]:.3g} Hz) from equation error" if oe["used"] else "equation error")
+    msg = (f"{stage} in {res['band_hz'][0]:.2g}-{res['band_hz'][1]:.3g} Hz at {res['grid_rate_hz']:.3g} Hz; "
            f"lag {res['lag_s'] * 1e3:.0f} ms, delay {res['delay_s'] * 1e3:.0f} ms")
+    if oe["config"] != "off":
+        msg += "; " + (f"{'output error chosen' if oe['used'] else 'equation error kept'} by the rule: {oe['rule']}"
+                       if oe.get("rule") else f"output error not used: {oe.get('reason')}")
     if not ok:
         msg += "; a torque gain came out non-positive or non-finite (wrong layout, or no excitation)"
         theta = np.where(np.isfinite(theta) & (theta > 0), theta, 1.0)

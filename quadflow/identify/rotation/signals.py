@@ -141,6 +141,24 @@ def _effective(sg: _Signals, lag: float, delay: float) -> np.ndarray:
 _FINE_HZ = 200.0
 """Smallest rate at which the motor lag is applied [Hz] (:func:`_effective`)."""
 
+_INT_HZ = 400.0
+"""Smallest rate at which :func:`_integrated` integrates the regressors [Hz]: the cumulative trapezoid's gain error
+``(wh)^2 / 12`` is then below 0.2 % up to 10 Hz (3 % at 5 Hz if it integrated 50 Hz samples)."""
+
+
+def _integrated(sg: _Signals, lag: float, delay: float) -> np.ndarray:
+    """The running integral (n, 4) of :func:`_effective`'s regressors on the grid, from the grid's first time [s]:
+    the same reconstruction (cubic spline), delay and exact first-order-hold lag, applied and integrated
+    (trapezoid) on a grid of at least :data:`_INT_HZ`, then taken at the grid times (the output-error model,
+    :mod:`.output_error`)."""
+    m = max(1, int(math.ceil(_INT_HZ / sg.fs - 1e-9)))
+    tf = sg.t[0] + np.arange((len(sg.t) - 1) * m + 1) / (sg.fs * m)
+    x = _spline(sg.tu, sg.Rc, tf - delay)
+    if lag > 0:
+        x = _lag_filter(x, sg.fs * m, lag)
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(0.5 * (x[1:] + x[:-1]), axis=0) / (sg.fs * m)])
+    return c[::m]
+
 
 def _lag_filter(x: np.ndarray, fs: float, lag: float) -> np.ndarray:
     """First-order lag ``lag y' = x - y`` of samples ``x`` (n, p) at ``fs``, exact for an input linear between
