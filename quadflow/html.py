@@ -44,7 +44,7 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; }
 tr.failed td { background: #fde8e8; } tr.resumed td:first-child { color: #666; }
 .wide { overflow-x: auto; max-width: 100%; }
 .status-identified, .status-known { color: #126b12; } .status-weak { color: #8a6d00; }
-.status-unreliable, .status-methods-disagree, .status-failed, .status-not_converged,
+.status-unreliable, .status-methods-disagree, .status-failed, .status-not-converged,
 .status-physically-impossible { color: #b00020; }
 ul.notes { font-size: 0.85em; color: #444; } .warn { color: #8a4b00; } .err { color: #b00020; }
 figure { display: inline-block; margin: 0.5em 1em 0.5em 0; } figure img { max-width: 640px; width: 100%; }

@@ -292,8 +292,10 @@ def identify_flight(
         vals = (st.drop(columns=["t"], errors="ignore").to_numpy(dtype=float) if isinstance(st, pd.DataFrame)
                 else np.asarray(st, dtype=float) if st is not None else np.empty(0))
         if not bool(np.isfinite(vals).any()):
-            notes.append(f"{method}: reconstructs no states (the rotational estimator fits the logged rates): no index "
-                         "tables of states for it")
+            why = ("the rotational estimator fits the logged rates" if method == "rotation" else
+                   "some groups were withheld, so there is no model to run" if r.states_kind == StatesKind.FREE_RUN
+                   else "its states are not finite")
+            notes.append(f"{method}: no states ({why}): no index tables of states for it")
         elif r.states_kind != StatesKind.RECONSTRUCTION:
             notes.append(f"{method}: its states are a free run of the identified model over the whole fitted part "
                          "(an open-loop quadrotor drifts away in seconds); see the windowed free-run tables")

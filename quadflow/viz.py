@@ -119,6 +119,8 @@ def plot_output(flight: Flight, results: Mapping[str, IdentificationResult], nam
         if name not in r.states.columns or r.status == FitStatus.FAILED:
             continue
         y = r.states[name].to_numpy(dtype=float)[: len(t)]
+        if not np.isfinite(y).any():
+            continue  # no states at all (e.g. least squares withheld groups: no free run): nothing to draw
         free = r.states_kind == StatesKind.FREE_RUN
         lab = method.upper() + (" (free run)" if free else "")
         n = divergence_index(y, ref[: len(y)]) if free else len(y)

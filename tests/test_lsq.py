@@ -433,3 +433,36 @@ def test_sigma_covers_pwm_rounding_of_noise_free_commands():
         assert np.all(np.abs(z) < 4.0), (seed, dict(zip(GROUP_NAMES, z)))
         assert r.diagnostics["eiv_var_commands"]["b_over_m"] > 0
         assert "thrust curve" in r.diagnostics["command_resolution"]["method"]
+
+
+def test_an_impossible_torque_group_makes_the_other_torque_groups_unreliable(clean_flight):
+    """Motors renumbered by a quarter turn (a layout/motor-order mismatch): some torque groups come out negative
+    (physically impossible) and the positive one beside them is wrong; it must not be labelled identified or weak
+    (it would enter summaries), and its theta is NaN so the EKF/PINN do not start from it. b/m stands."""
+    U = clean_flight.U[:, [1, 2, 3, 0]]
+    bad = Flight(clean_flight.t, U, clean_flight.states, clean_flight.measurements, clean_flight.meta)
+    r = lsq.fit(bad, config=lsq.LSQConfig(free_run=False))
+    torque = ("db_over_Jx", "db_over_Jy", "k_over_Jz", "Jz_over_Jx")
+    st = {g: r.groups[g].status for g in torque}
+    assert "physically impossible" in st.values(), st
+    for g in torque:
+        assert st[g] in ("physically impossible", "not determined", "unreliable"), (g, st[g])
+        assert not np.isfinite(r.theta[GROUP_NAMES.index(g)]) or st[g] != "unreliable"
+    assert r.groups["b_over_m"].status == "identified"
+    assert r.derived["hover_thrust"].status == "identified"
+
+
+def test_jz_over_jx_is_mapped_when_only_k_over_jz_is_withheld(clean_flight):
+    """Jz/Jx enters through d·b/Jx, d·b/Jy and the roll/pitch coupling only: a yaw equation that does not fit
+    (yaw spin directions flipped) withholds k/Jz and must leave Jz/Jx mapped."""
+    import dataclasses
+
+    lay = clean_flight.meta.layout
+    flipped = dataclasses.replace(lay, yaw_sign=tuple(-s for s in lay.yaw_sign))
+    meta = dataclasses.replace(clean_flight.meta, layout=flipped)
+    bad = Flight(clean_flight.t, clean_flight.U, clean_flight.states, clean_flight.measurements, meta)
+    r = lsq.fit(bad, config=lsq.LSQConfig(free_run=False))
+    assert r.groups["k_over_Jz"].status == "physically impossible"
+    assert r.groups["Jz_over_Jx"].value is not None and r.groups["Jz_over_Jx"].status != "not determined"
+    truth = clean_flight.meta.true_params.groups()
+    assert abs(r.groups["db_over_Jx"].value / truth[1] - 1) < 0.01

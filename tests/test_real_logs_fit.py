@@ -94,8 +94,9 @@ def test_learned_hover_parameter_is_named_as_the_value_stored_before_the_flight(
 
 
 def test_ekf_and_pinn_start_withheld_groups_from_the_log_not_table1(paper_flights, monkeypatch):
-    """Least squares withholds db_over_Jx (mirrored motor order): the EKF and the PINN keep its other groups as
-    their start and start db_over_Jx from the log with a one-decade prior; Table 1 is never read."""
+    """Least squares withholds db_over_Jx (mirrored motor order: physically impossible, so its other torque groups
+    are unreliable and NaN too): the EKF and the PINN keep its b/m as their start and start the torque groups from
+    the log with a one-decade prior; Table 1 is never read."""
     import math
 
     from quadflow.identify.base import Prior
@@ -109,8 +110,11 @@ def test_ekf_and_pinn_start_withheld_groups_from_the_log_not_table1(paper_flight
     xy = np.asarray(f.meta.layout.xy)
     perm = [int(np.argmin(np.hypot(xy[:, 0] - x, xy[:, 1] + y))) for x, y in xy]
     g = Flight(f.t, f.U[:, perm], f.states, f.measurements, f.meta, streams=f.streams)
-    th_l = np.asarray(lsq.fit(g).theta, dtype=float)
-    assert not np.isfinite(th_l[1]) and np.all(np.isfinite(th_l[[0, 2, 3]]))
+    rl = lsq.fit(g)
+    th_l = np.asarray(rl.theta, dtype=float)
+    assert rl.groups["db_over_Jx"].status == "physically impossible"
+    assert rl.groups["db_over_Jy"].status == "unreliable" and rl.groups["k_over_Jz"].status == "unreliable"
+    assert np.isfinite(th_l[0]) and not np.any(np.isfinite(th_l[1:4]))
 
     def no_table1(*a, **k):
         raise AssertionError("Table 1 / the nominal guess was read")
@@ -120,9 +124,9 @@ def test_ekf_and_pinn_start_withheld_groups_from_the_log_not_table1(paper_flight
     pb = problem.build_problem(g)
     start = np.exp(pb.x0[12:])
     src = {n: s.source for n, s in pb.initial_groups.items()}
-    assert src == {"b_over_m": "lsq", "db_over_Jx": "log", "db_over_Jy": "lsq", "k_over_Jz": "lsq",
+    assert src == {"b_over_m": "lsq", "db_over_Jx": "log", "db_over_Jy": "log", "k_over_Jz": "log",
                    "Jz_over_Jx": "log"}, src
-    np.testing.assert_allclose(start[[0, 2, 3]], th_l[[0, 2, 3]], rtol=1e-12)  # the partial result, as it is
+    np.testing.assert_allclose(start[0], th_l[0], rtol=1e-12)  # the partial result, as it is
     sd = np.sqrt(np.diag(pb.P0)[12:])
     assert sd[1] == pytest.approx(math.log(10.0)) and sd[0] == pytest.approx(0.3)  # wide only where withheld
     truth = f.meta.true_params.groups()  # the test may read the truth; the start must not have
@@ -132,6 +136,6 @@ def test_ekf_and_pinn_start_withheld_groups_from_the_log_not_table1(paper_flight
     assert any("least squares withheld db_over_Jx" in w for w in pb.warnings)
     warnings: list[str] = []
     th_p, src_p = pinn_data.initial_theta(g, Prior.build(None, None, None), PINNConfig(), QuadModel(), warnings)
-    assert np.allclose(th_p[[0, 2, 3]], th_l[[0, 2, 3]]) and th_p[1] == pytest.approx(start[1])
+    assert np.isclose(th_p[0], th_l[0]) and th_p[1] == pytest.approx(start[1])
     assert "Table 1 not used" in src_p and any("PINN starts them from the log" in w for w in warnings)
     assert list(GROUP_NAMES) == list(pb.initial_groups)

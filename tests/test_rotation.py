@@ -214,4 +214,4 @@ def test_pipeline_reports_no_state_indices_for_rotation(sim_log):
     rep = identify_flight(f.slice(0.0, 20.0), methods=("rotation",))
     assert "rotation" in rep.results and not rep.failures, rep.failures
     assert "rotation" not in rep.indices
-    assert any("rotation: reconstructs no states" in n for n in rep.notes)
+    assert any("rotation: no states (the rotational estimator" in n for n in rep.notes)

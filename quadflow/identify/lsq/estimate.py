@@ -379,7 +379,18 @@ def fit(
     # regressions). Never on a flight whose groups all come out positive: nothing below changes there.
     skip = set(unexcited) | ({"b_over_m"} if trans_src is None else set())
     withheld = nonpositive_groups(beta, cov, skip, flight.meta.layout.name)
-    torque_withheld = [g for g in withheld if g != "b_over_m"]
+    # Jz/Jx enters only through d b/Jx, d b/Jy and the roll/pitch coupling coefficients (_to_groups): it is mapped
+    # unless one of those two is withheld; a withheld b/m or k/Jz gets a placeholder for the mapping only
+    torque_withheld = [g for g in withheld if g in ("db_over_Jx", "db_over_Jy")]
+    beta_map, cov_map = beta, cov
+    if withheld and not torque_withheld:
+        beta_map, cov_map = beta.copy(), cov.copy()
+        for g in withheld:
+            i = ("b_over_m", "db_over_Jx", "db_over_Jy", "k_over_Jz").index(g)
+            beta_map[i] = 1.0
+            cov_map[i, :] = 0.0
+            cov_map[:, i] = 0.0
+            cov_map[i, i] = _NO_INFO**2
     if torque_withheld:
         # the coupling coefficients map to Jz/Jx only through positive d b/Jx, d b/Jy: no minimum-distance step;
         # the torque groups are their linear estimates (the rotational blocks are separate), Jz/Jx withheld
@@ -390,7 +401,7 @@ def fit(
         md_info = {"iterations": 0, "chi2": math.nan, "dof": 2, "rz_start": float(rz0), "rz_at_bound": False,
                    "skipped": f"{', '.join(torque_withheld)} not positive: Jz_over_Jx not mapped"}
     else:
-        theta, theta_cov, md_info = _to_groups(beta, cov, rz0, bnd.get("Jz_over_Jx"))
+        theta, theta_cov, md_info = _to_groups(beta_map, cov_map, rz0, bnd.get("Jz_over_Jx"))
     if withheld and theta_cov is not None:
         theta = theta.copy()
         theta_cov = theta_cov.copy()
@@ -502,7 +513,54 @@ def fit(
             result = replace(result, theta=th_out, theta_cov=cov_out)
     if withheld:
         result = _label_withheld(result, withheld)
+        result = _distrust_with_impossible(result, withheld)
     return result
+
+
+def _distrust_with_impossible(result: IdentificationResult, withheld: Mapping[str, Mapping[str, Any]]
+                              ) -> IdentificationResult:
+    """A physically impossible group is evidence against the assumptions every group of its block shares: an
+    impossible torque group points at the layout or motor order (which mix the torques of all three axes), an
+    impossible b/m at the thrust curve or the frames (which scale every group). The groups that came out positive
+    beside it are labelled ``unreliable`` (shown, never in a summary), as are the figures and parameters derived
+    from them, and their theta is NaN, so the EKF and the PINN start them from the log
+    (:func:`quadflow.identify.start.partial_start`), not from these values."""
+    from ..identifiability import depends_on
+
+    impossible = [g for g, w in withheld.items() if w["impossible"]]
+    if not impossible:
+        return result
+    if "b_over_m" in impossible:
+        suspect = [g for g in GROUP_NAMES if g not in withheld]
+        why = ("b_over_m came out physically impossible in the same fit: the thrust curve or the frames are "
+               "suspect, so this value is not reliable")
+    else:
+        suspect = [g for g in ("db_over_Jx", "db_over_Jy", "k_over_Jz", "Jz_over_Jx") if g not in withheld]
+        why = (f"{', '.join(impossible)} came out physically impossible in the same fit: the rotor layout or the "
+               "motor order is suspect (it mixes the torques of every axis), so this value is not reliable")
+    r = result
+    theta = None if r.theta is None else np.array(r.theta, dtype=float)
+    bad = set()
+    for g in suspect:
+        e = r.groups.get(g)
+        if e is None or e.value is None:
+            continue
+        r = r.relabel(g, EstimateStatus.UNRELIABLE, why)
+        bad.add(g)
+        if theta is not None:
+            theta[GROUP_NAMES.index(g)] = np.nan
+    if not bad:
+        return r
+    uses = {"hover_command": {"b_over_m"}, "hover_thrust": {"b_over_m"}, "thrust_to_weight": {"b_over_m"},
+            "Jy_over_Jx": {"db_over_Jx", "db_over_Jy"},
+            "k_over_db": {"db_over_Jx", "k_over_Jz", "Jz_over_Jx"}}
+    for name, e in r.derived.items():
+        if e.value is not None and uses.get(name, set(GROUP_NAMES)) & bad:
+            r = r.relabel(name, EstimateStatus.UNRELIABLE, why)
+    for p, e in r.params.items():
+        if e.value is not None and e.status != EstimateStatus.KNOWN and depends_on(p, r.known) & bad:
+            r = r.relabel(p, EstimateStatus.UNRELIABLE, why)
+    return r if theta is None else replace(r, theta=theta)
 
 
 def _label_withheld(result: IdentificationResult, withheld: Mapping[str, Mapping[str, Any]]) -> IdentificationResult:
