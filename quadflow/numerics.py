@@ -529,10 +529,13 @@ def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int 
 
 def wrap_angle_error(ref: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """``ref`` moved by whole turns to lie within pi of ``pred`` (same shape, [rad]): an angle reference whose
-    difference from ``pred`` is the error modulo 2 pi, in (-pi, pi]."""
+    difference from ``pred`` is the error modulo 2 pi, in (-pi, pi]. Where ``pred`` is not finite (a diverged
+    prediction) ``ref`` is left as it is: the reference never takes on the prediction's NaN."""
     ref = np.asarray(ref, dtype=float)
     pred = np.asarray(pred, dtype=float)
-    return pred + np.angle(np.exp(1j * (ref - pred)))
+    with np.errstate(invalid="ignore"):
+        moved = pred + np.angle(np.exp(1j * (ref - pred)))
+    return np.where(np.isfinite(pred), moved, ref)
 
 
 __all__ = ["H_MAX_S", "H_MIN_S", "NoiseEstimate", "SMOOTH_COEF", "WhitenessTest", "autocorrelation", "autocovariance",

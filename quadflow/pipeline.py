@@ -44,6 +44,7 @@ from .metrics import (
     free_run_prediction,
     indices_from_result_states,
 )
+from .model import OUTPUT_NAMES
 
 DEFAULT_METHODS: tuple[str, ...] = ("lsq", "ekf", "pinn")
 MISSION_PAGE = "report.html"
@@ -285,6 +286,10 @@ def identify_flight(
         results[method] = r.with_truth(truth)
     results, disagreements = cross_check(results)
     notes.extend(disagreements)
+    # the outputs a reconstruction can be scored on, and what a free run (started from the reference) needs
+    have = set(flight.available_states()) if len(flight.available_states()) == 12 else set(flight.observed_channels())
+    scored = tuple(c for c in OUTPUT_NAMES if c in have)
+    lacking = [c for c in OUTPUT_NAMES if c not in have]
     for method, r in results.items():
         if r.status == FitStatus.FAILED:
             continue  # no estimate: its states are not a reconstruction worth scoring, and no model to free-run
@@ -299,15 +304,22 @@ def identify_flight(
         elif r.states_kind != StatesKind.RECONSTRUCTION:
             notes.append(f"{method}: its states are a free run of the identified model over the whole fitted part "
                          "(an open-loop quadrotor drifts away in seconds); see the windowed free-run tables")
+        elif not scored:
+            notes.append(f"{method}: no index tables of states: the flight has none of {', '.join(OUTPUT_NAMES)} "
+                         "to compare with")
         else:
             try:
-                indices[method] = indices_from_result_states(train, r.states, convention=convention, label=method)
+                indices[method] = indices_from_result_states(train, r.states, names=scored, convention=convention,
+                                                             label=method)
             except QuadflowError as e:
                 failures[f"{method} indices"] = str(e)
         finite = r.theta is not None and bool(np.all(np.isfinite(r.theta)) and np.all(np.asarray(r.theta) > 0))
         if not finite:
             notes.append(f"{method}: no free-run prediction: the fit gave no complete set of positive groups "
                          f"({r.message})")
+        elif lacking:
+            notes.append(f"{method}: no free-run prediction: the flight has no {', '.join(lacking)} to start and score "
+                         "the windows from")
         elif r.status != FitStatus.FAILED:
             # the model the groups belong to, as the identifier fitted it (layout, small-angle setting, gravity)
             model = r.model if r.model is not None else model_for(flight, gravity=r.gravity)

@@ -174,3 +174,26 @@ def test_indices_from_result_states_wraps_yaw_and_checks_length():
     assert tab.loc["psi"].to_numpy().max() < 1e-9
     with pytest.raises(ConfigError, match="rows"):
         indices_from_result_states(f, f.S[:-3])
+
+
+def test_a_diverging_free_run_is_scored_not_blamed_on_the_reference():
+    """A model so wrong that a window overflows to NaN (Jz/Jx 0.002, as a PINN gave on a real ULog) is counted as
+    diverged; the yaw wrap must not copy the prediction's NaN into the reference ("y_ref holds NaN"), and the
+    reference is unchanged where the prediction is not finite."""
+    from quadflow.numerics import wrap_angle_error
+
+    ref = np.array([0.1, 6.5, -0.2])
+    pred = np.array([0.0, np.nan, np.inf])
+    out = wrap_angle_error(ref, pred)
+    assert out[1] == ref[1] and out[2] == ref[2] and out[0] == pytest.approx(0.1)
+    assert wrap_angle_error(np.array([6.4]), np.array([0.1]))[0] == pytest.approx(6.4 - 2 * np.pi)
+    f = _flight()
+
+    class Overflowing(QuadModel):
+        def simulate(self, *a, **k):  # a window that overflows in its second half, as a diverging model does
+            seg = np.array(super().simulate(*a, **k), dtype=float)
+            seg[seg.shape[0] // 2:] = np.nan
+            return seg
+
+    fr = free_run_prediction(Overflowing(), f, TABLE1.groups(), t_split=1.0, horizon_s=1.0)
+    assert fr.diverged_windows == len(fr.windows) and np.all(np.isfinite(fr.y_ref))

@@ -139,3 +139,18 @@ def test_ekf_and_pinn_start_withheld_groups_from_the_log_not_table1(paper_flight
     assert np.isclose(th_p[0], th_l[0]) and th_p[1] == pytest.approx(start[1])
     assert "Table 1 not used" in src_p and any("PINN starts them from the log" in w for w in warnings)
     assert list(GROUP_NAMES) == list(pb.initial_groups)
+
+
+def test_a_log_without_positions_scores_the_angles_and_does_not_fail():
+    """A fleet log whose EKF1 positions are all zero (no position source): the EKF runs on the attitude channels; the
+    mission scores the channels the log has and skips the free run with a note, instead of failing the mission on
+    x/y/z it does not have."""
+    from quadflow.pipeline import identify_flight
+    from quadflow.sources.logs import read_log
+
+    f = read_log(LOGS / "fleet" / "30-3-2015_73.BIN")[0]
+    assert "x" not in f.observed_channels()
+    rep = identify_flight(f, methods=("ekf",))
+    assert not rep.failures, rep.failures
+    assert any("no free-run prediction: the flight has no x" in n for n in rep.notes)
+    assert set(rep.indices["ekf"].index) == {"phi", "theta", "psi"}
