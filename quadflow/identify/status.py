@@ -42,7 +42,8 @@ class EstimateStatus(StrEnum):
     NO_STD = "no uncertainty"
     """An estimate whose identifier gave no uncertainty: printed, never labelled identified."""
     UNRELIABLE = "unreliable"
-    """The method did not converge: the value is shown, with the reason, and never enters a summary."""
+    """The method did not converge, or the value failed a check of its own fit (another group of the fit physically
+    impossible; the rotational estimator's rate-prediction gate): shown, with the reason, never in a summary."""
     DISAGREE = "methods disagree"
     """Converged methods disagree by more than their combined 3 sigma: none of them is called identified."""
     IMPOSSIBLE = "physically impossible"

@@ -123,9 +123,10 @@ def _failed(pb: EKFProblem, out: FilterOutput, sigma: np.ndarray, base: dict[str
             worst = (f"; the last good step's largest innovation was {pb.channels[j]} at {zn[j]:.3g} "
                      "measurement sigma")
     hint = ("raise the measurement-noise floors (EKFConfig.r_floor_*, e.g. --config ekf.r_floor_att=0.01 on the "
-            "command line) or the process noise (q_*, e.g. --config ekf.q_vel=0.01): on a log the model error, not "
-            "the reader's noise estimate, sets the scale" if pb.kind == "log" else
-            "give a better `initial`, or raise the process noise (e.g. --config ekf.q_vel=0.01)")
+            "command line) or the process noise (q_*, tuned on the log unless --config ekf.process_noise=fixed): on a "
+            "log the model error, not the reader's noise estimate, sets the scale" if pb.kind == "log" else
+            "give a better `initial`, or fix a larger process noise (--config ekf.process_noise=fixed "
+            "--config ekf.q_vel=0.01)")
     msg = (f"EKF diverged at step {fail_k} (t={t[fail_k]:.3f} s of {t[-1]:.3f} s): {why}{worst}; initial "
            f"guess from {pb.initial_source} (the EKF is sensitive to initial estimates: {hint})")
     qi = pb.q_info

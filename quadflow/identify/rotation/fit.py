@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 import numpy as np
@@ -333,6 +333,7 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
     pred = res["prediction"]
     pred = pred["smoothed"] if cfg.prediction_target == "smoothed" else pred
     hkey = next((k for k in pred if k.endswith("s") and isinstance(pred[k], dict)), None)
+    gated: list[str] = []
     for i, name in enumerate(AXES):
         g = AXIS_GROUP[name]
         if hkey is None:
@@ -344,5 +345,8 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
             note = "; ".join(x for x in (note, _why(res, name, hkey, ratio, cfg)) if x)
         if note:
             r = r.relabel(g, EstimateStatus.UNRELIABLE, note)
+            gated.append(f"{g} not identified: {note}")
+    if gated:  # the reason goes to the printout and the reports, not only to the JSON's group notes
+        r = replace(r, warnings=[*r.warnings, *gated])
     return r
 
