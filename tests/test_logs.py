@@ -471,11 +471,11 @@ def test_takeoff_after_the_motors_spin_up(name: str) -> None:
 HOVER = [
     ("dataflash-sample-1.bin", "CTUN.ThO_median", 0.05, None),
     ("dataflash-sample-1.bin", "CTUN.ThH_median", 0.05, None),
-    ("dataflash-sample-1.bin", "MOT_THST_HOVER", 0.10, None),
-    ("mav.tlog", "MOT_THST_HOVER", 0.10, None),
+    ("dataflash-sample-1.bin", "MOT_THST_HOVER_at_boot", 0.10, None),  # hover learning on: the stored figure
+    ("mav.tlog", "MOT_THST_HOVER_at_boot", 0.10, None),
     ("mav.tlog", "VFR_HUD.throttle_median", None, 0.02),
     ("2018-09-25 15-36-53.tlog", "VFR_HUD.throttle_median", None, 0.02),
-    ("2018-09-25 15-36-53.tlog", "MOT_THST_HOVER", 0.10, None),
+    ("2018-09-25 15-36-53.tlog", "MOT_THST_HOVER_at_boot", 0.10, None),
     ("esc_status_log.ulg", "MPC_THR_HOVER", 0.12, None),
     ("16.BIN", "CTUN.ThrOut_median", 0.05, None),
     ("16.BIN", "TRIM_THROTTLE", 0.10, None),
