@@ -500,15 +500,11 @@ def rates_from_euler(a: np.ndarray, ad: np.ndarray) -> np.ndarray:
     return np.column_stack([w1, w2, w3])
 
 
-def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int = 3,
-                  model: QuadModel | None = None) -> np.ndarray:
-    """Smoothed 12-state trajectory (N, 12) from the six outputs ``Y`` (N, 6) = x y z [m], phi theta psi [rad].
-
-    ``t`` (N,) [s], uniform. Savitzky-Golay over ``window_s`` [s] (odd number of samples, at least
-    polyorder + 3): positions and angles smoothed, velocities = first derivative of the positions, body rates
-    ``w = M(alpha)^-1 alpha'`` from the smoothed Euler angles and their derivative (``w = alpha'`` for a
-    small-angle model). Yaw is unwrapped. States in the model's frames (z up, FLU).
-    """
+def smoothed_outputs(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int = 3
+                     ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The six outputs ``Y`` (N, 6) = x y z [m], phi theta psi [rad] smoothed by Savitzky-Golay over ``window_s``
+    [s] (odd number of samples, at least polyorder + 3; yaw unwrapped) and their first derivative: ``(ys, yd, dt)``.
+    The one smoothing that :func:`smooth_states` and least squares' interval midpoints share."""
     Y = np.array(Y, dtype=float)
     Y[:, 5] = np.unwrap(Y[:, 5])
     dt = float(t[1] - t[0])
@@ -518,13 +514,32 @@ def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int 
         raise IdentificationError(f"flight of {n} samples is too short to smooth with a cubic window")
     ys = savgol_filter(Y, win, polyorder, deriv=0, axis=0, mode="interp")
     yd = savgol_filter(Y, win, polyorder, deriv=1, delta=dt, axis=0, mode="interp")
-    S = np.empty((n, 12))
-    S[:, 0:3] = ys[:, 0:3]
+    return ys, yd, dt
+
+
+def states_from_outputs(y: np.ndarray, yd: np.ndarray, small_angle: bool = False) -> np.ndarray:
+    """States (N, 12) from outputs ``y`` (N, 6) and their time derivatives ``yd``: positions, velocities = the
+    positions' derivative, Euler angles, body rates ``w = M(alpha)^-1 alpha'`` (``alpha'`` for a small-angle
+    model)."""
+    S = np.empty((y.shape[0], 12))
+    S[:, 0:3] = y[:, 0:3]
     S[:, 3:6] = yd[:, 0:3]
-    S[:, 6:9] = ys[:, 3:6]
-    small = model.small_angle if model is not None else False
-    S[:, 9:12] = yd[:, 3:6] if small else rates_from_euler(ys[:, 3:6], yd[:, 3:6])
+    S[:, 6:9] = y[:, 3:6]
+    S[:, 9:12] = yd[:, 3:6] if small_angle else rates_from_euler(y[:, 3:6], yd[:, 3:6])
     return S
+
+
+def smooth_states(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int = 3,
+                  model: QuadModel | None = None) -> np.ndarray:
+    """Smoothed 12-state trajectory (N, 12) from the six outputs ``Y`` (N, 6) = x y z [m], phi theta psi [rad].
+
+    ``t`` (N,) [s], uniform. Savitzky-Golay over ``window_s`` [s] (odd number of samples, at least
+    polyorder + 3): positions and angles smoothed, velocities = first derivative of the positions, body rates
+    ``w = M(alpha)^-1 alpha'`` from the smoothed Euler angles and their derivative (``w = alpha'`` for a
+    small-angle model). Yaw is unwrapped. States in the model's frames (z up, FLU).
+    """
+    ys, yd, _ = smoothed_outputs(t, Y, window_s, polyorder)
+    return states_from_outputs(ys, yd, model.small_angle if model is not None else False)
 
 
 def wrap_angle_error(ref: np.ndarray, pred: np.ndarray) -> np.ndarray:
@@ -541,4 +556,5 @@ def wrap_angle_error(ref: np.ndarray, pred: np.ndarray) -> np.ndarray:
 __all__ = ["H_MAX_S", "H_MIN_S", "NoiseEstimate", "SMOOTH_COEF", "WhitenessTest", "autocorrelation", "autocovariance",
            "bartlett_weights", "correlation_inflation", "cross_products", "effective_sample_size", "estimate_noise",
            "hac_meat", "noise_estimates", "rates_from_euler", "samples", "sandwich_covariance", "sg_len",
-           "smooth_states", "smoothing_window", "whiteness_test", "window_rule", "wrap_angle_error"]
+           "smooth_states", "smoothed_outputs", "smoothing_window", "states_from_outputs", "whiteness_test",
+           "window_rule", "wrap_angle_error"]

@@ -16,11 +16,10 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from ... import sensitivity
 from ...model import QuadModel
-from ...numerics import noise_estimates, rates_from_euler, sg_len
+from ...numerics import noise_estimates, smoothed_outputs, states_from_outputs
 from .config import _Q
 
 
@@ -116,19 +115,11 @@ def _midpoints(t: np.ndarray, Y: np.ndarray, window_s: float, polyorder: int, mo
     the thrust direction by O(dt^2) -- relative 2e-5 on b/m for the paper mission, 30 sigma on exact data.
     Velocities are ``y_m'`` of the positions, body rates ``M(alpha_m)^-1 alpha_m'``.
     """
-    Y = np.array(Y, dtype=float)
-    Y[:, 5] = np.unwrap(Y[:, 5])
-    dt = float(t[1] - t[0])
-    win = sg_len(window_s, dt, polyorder, Y.shape[0])
-    ys = savgol_filter(Y, win, polyorder, deriv=0, axis=0, mode="interp")
-    yd = savgol_filter(Y, win, polyorder, deriv=1, delta=dt, axis=0, mode="interp")
+    ys, yd, dt = smoothed_outputs(t, Y, window_s, polyorder)
     y0, y1, d0, d1 = ys[:-1], ys[1:], yd[:-1], yd[1:]
     ym = 0.5 * (y0 + y1) + 0.125 * dt * (d0 - d1)
     dm = 1.5 * (y1 - y0) / dt - 0.25 * (d0 + d1)
-    S = np.empty((ym.shape[0], 12))
-    S[:, 0:3], S[:, 3:6], S[:, 6:9] = ym[:, 0:3], dm[:, 0:3], ym[:, 3:6]
-    S[:, 9:12] = dm[:, 3:6] if model.small_angle else rates_from_euler(ym[:, 3:6], dm[:, 3:6])
-    return S
+    return states_from_outputs(ym, dm, model.small_angle)
 
 
 def _interval_weights(f0: np.ndarray, fm: np.ndarray, f1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
