@@ -347,6 +347,6 @@ def fit(flight: Flight, *, known: Mapping[str, float] | None = None, bounds: Any
             r = r.relabel(g, EstimateStatus.UNRELIABLE, note)
             gated.append(f"{g} not identified: {note}")
     if gated:  # the reason goes to the printout and the reports, not only to the JSON's group notes
-        r = replace(r, warnings=[*r.warnings, *gated])
+        r = replace(r, warnings=(*r.warnings, *gated))
     return r
 
