@@ -246,7 +246,7 @@ def mission_html(report: MissionReport, *, figures_dir: str | Path | None = None
     if refs:
         body.append("<h2>Hover thrust fraction vs the autopilot's own estimates</h2><ul>"
                     + "".join(f"<li>{esc(x.strip())}</li>" for x in refs) + "</ul>")
-    notes = list(report.notes) + list(m.notes)
+    notes = list(dict.fromkeys([*report.notes, *m.notes]))  # the mission's and the flight's notes, each once
     if notes:
         body.append("<h2>Notes</h2><ul class=\"notes\">" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
     if figures_dir is not None and Path(figures_dir).is_dir():

@@ -75,3 +75,16 @@ def test_report_folder_holds_its_html_page(tmp_path):
     assert "<h1>Mission:" in page and 'href="../index.html"' in page and 'href="report.json"' in page
     assert pipeline.MISSION_PAGE in json.loads((where / "quadflow-manifest.json").read_text())["files"]
     assert not list(tmp_path.glob("*.html"))  # nothing beside the folder
+
+
+def test_mission_page_lists_each_note_once():
+    """A note the flight carries and the mission repeats (e.g. a reader's "no positions" note) appears once."""
+    import dataclasses
+
+    from quadflow.html import mission_html
+
+    flight = _flight()
+    rep = pipeline.identify_flight(flight, methods=["lsq"], holdout=0.2)
+    rep = dataclasses.replace(rep, notes=(*rep.notes, "a note said twice", "a note said twice"))
+    page = mission_html(rep)
+    assert page.count("a note said twice") == 1
