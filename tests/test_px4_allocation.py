@@ -92,6 +92,7 @@ def test_simulated_px4_log_uses_the_allocation(tmp_path, seed, lag, steps, param
     assert round(f.streams["mixer"].median_rate()) == 50 and round(f.streams["motors"].median_rate()) == 10
     geometry = f.meta.extra["px4_allocation"]["geometry"]
     assert geometry.startswith("CA_ROTOR") == (params is not None), geometry
+    assert f.meta.extra["px4_allocation"]["from_layout"] == (params is None)  # then rebuilt from meta.layout
     r = fit(f, "rotation", config={"gyro": gyro})
     d = r.diagnostics
     mc = d["mixer_check"]

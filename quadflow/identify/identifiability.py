@@ -132,6 +132,14 @@ def _numjac(fun: Any, x: np.ndarray) -> np.ndarray:
     return jac
 
 
+DERIVED_USES: dict[str, frozenset[str]] = {
+    "hover_command": frozenset({"b_over_m"}), "hover_thrust": frozenset({"b_over_m"}),
+    "thrust_to_weight": frozenset({"b_over_m"}), "Jy_over_Jx": frozenset({"db_over_Jx", "db_over_Jy"}),
+    "k_over_db": frozenset({"db_over_Jx", "k_over_Jz", "Jz_over_Jx"}),
+}
+"""The groups each figure of :func:`derived_figures` is computed from."""
+
+
 def derived_figures(theta: np.ndarray, theta_cov: np.ndarray | None, layout: RotorLayout,
                     gravity: float = GRAVITY) -> dict[str, tuple[float, float | None, str, str]]:
     """Physically meaningful figures that the groups alone determine: ``{name: (value, std, unit, description)}``."""

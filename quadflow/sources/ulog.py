@@ -241,6 +241,8 @@ def _mixer_stream(raw: RawLog, ts: Series | None, th: Series | None) -> None:
     tilted = bool(np.any(mix[:, 3:5] != 0.0))
     raw.extra["px4_allocation"] = {
         "mix": px4_quad_mix(mix).tolist(), "columns": ["roll", "pitch", "yaw", "thrust_up"], "geometry": src,
+        # no CA_ROTOR*: the matrix is the layout's, so a user's layout override (read_log(layout=...)) replaces it
+        "from_layout": not src.startswith("CA_ROTOR"),
         "rule": "motor thrust fractions = mix @ (torque set-point FRD, -thrust set-point z) (PX4 "
                 "ControlAllocationPseudoInverse, normalised; desaturation not modelled)"
                 + ("; tilted rotors: thrust set-point x/y taken 0" if tilted else "")}

@@ -525,7 +525,7 @@ def _distrust_with_impossible(result: IdentificationResult, withheld: Mapping[st
     beside it are labelled ``unreliable`` (shown, never in a summary), as are the figures and parameters derived
     from them, and their theta is NaN, so the EKF and the PINN start them from the log
     (:func:`quadflow.identify.start.partial_start`), not from these values."""
-    from ..identifiability import depends_on
+    from ..identifiability import DERIVED_USES, depends_on
 
     impossible = [g for g, w in withheld.items() if w["impossible"]]
     if not impossible:
@@ -551,11 +551,8 @@ def _distrust_with_impossible(result: IdentificationResult, withheld: Mapping[st
             theta[GROUP_NAMES.index(g)] = np.nan
     if not bad:
         return r
-    uses = {"hover_command": {"b_over_m"}, "hover_thrust": {"b_over_m"}, "thrust_to_weight": {"b_over_m"},
-            "Jy_over_Jx": {"db_over_Jx", "db_over_Jy"},
-            "k_over_db": {"db_over_Jx", "k_over_Jz", "Jz_over_Jx"}}
     for name, e in r.derived.items():
-        if e.value is not None and uses.get(name, set(GROUP_NAMES)) & bad:
+        if e.value is not None and DERIVED_USES.get(name, frozenset(GROUP_NAMES)) & bad:
             r = r.relabel(name, EstimateStatus.UNRELIABLE, why)
     for p, e in r.params.items():
         if e.value is not None and e.status != EstimateStatus.KNOWN and depends_on(p, r.known) & bad:

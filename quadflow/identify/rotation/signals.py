@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
+from ...autopilots.px4 import px4_allocation, px4_quad_mix
 from ...flight import Flight
 from ..mixer import reconstruct, reconstruct_px4
 from .config import RotationConfig
@@ -74,7 +75,10 @@ def _signals(flight: Flight, cfg: RotationConfig | None = None) -> _Signals:
         alloc = (flight.meta.extra or {}).get("px4_allocation")
         try:
             if alloc is not None and mx.v.shape[1] >= 4:  # PX4: torque/thrust set-points through CA_ROTOR*
-                rec = reconstruct_px4(mx.t, mx.v[:, :4], tu, T, flight.meta.layout, np.asarray(alloc["mix"]))
+                mix = np.asarray(alloc["mix"])
+                if alloc.get("from_layout"):  # no CA_ROTOR* in the log: the allocation of the flight's own layout
+                    mix = px4_quad_mix(px4_allocation({}, flight.meta.layout, 4)[0])
+                rec = reconstruct_px4(mx.t, mx.v[:, :4], tu, T, flight.meta.layout, mix)
             else:
                 rec = reconstruct(mx.t, mx.v[:, :3], tu, T, flight.meta.layout)
         except ValueError as e:
